@@ -1,0 +1,1 @@
+"""Flight control: the geometric controller on SE(3) and the flat-output reference it tracks."""

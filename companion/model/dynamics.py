@@ -1,0 +1,147 @@
+"""Rigid-body dynamics of a multirotor in wind, batch over N states (paper eqs. 1-6, paper-notes).
+
+State layout, one row per state, shape (N, 18), world NED / body FRD, SI:
+
+    [0:3]   x      position, NED, m
+    [3:6]   v      velocity, NED, m/s
+    [6:15]  R      rotation body FRD -> NED, row-major 3x3
+    [15:18] Omega  angular velocity, body FRD, rad/s
+
+Equations (paper-notes "Model", which corrects the printed eqs. 2 and 5):
+
+    x'     = v                                                       (eq. 1)
+    v'     = g e3 - (f/m) R e3 + (1/m) R D + (1/m) Delta1            (eq. 5)
+    R'     = R hat(Omega)                                            (eq. 3)
+    Omega' = J^-1 (-Omega x J Omega + M + Delta2)                    (eq. 4)
+    D      = -1/2 rho C_d |v_r| v_r - k_lin v_r,  v_r = R^T (v - v_w)  (eq. 6, plus linear term)
+
+C_d and k_lin are diagonal (per body axis). Delta1 is a world-frame force, Delta2 a body torque.
+The accelerometer measures specific force (paper-notes item 1):
+
+    a_imu = R^T (v' - g e3) = (-f e3 + D + R^T Delta1) / m
+
+All functions work on whole batches with no Python loop over states, so an unscented filter can
+push every sigma point through in one call. Inputs (f, M, v_w, Delta1, Delta2) broadcast: pass
+one value for all rows, or one per row.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.model.airframe import Airframe
+
+STATE_DIM = 18
+POS = slice(0, 3)
+VEL = slice(3, 6)
+ROT = slice(6, 15)
+RATE = slice(15, 18)
+
+
+def pack_state(pos_ned, vel_ned, rot_body_to_ned, rate_body) -> np.ndarray:
+    """Stack state parts (each with an optional leading batch axis) into the (N, 18) layout."""
+    pos = np.atleast_2d(pos_ned)
+    n = pos.shape[0]
+    out = np.empty((n, STATE_DIM))
+    out[:, POS] = pos
+    out[:, VEL] = np.atleast_2d(vel_ned)
+    out[:, ROT] = np.reshape(rot_body_to_ned, (n, 9))
+    out[:, RATE] = np.atleast_2d(rate_body)
+    return out
+
+
+def rotations(state: np.ndarray) -> np.ndarray:
+    """View of the rotation block as (N, 3, 3) (no copy for a C-ordered state array)."""
+    return state[:, ROT].reshape(-1, 3, 3)
+
+
+class RigidBodyModel:
+    """Paper eqs. 1-6 with constants taken once from an Airframe, so the hot path does no set-up."""
+
+    def __init__(self, airframe: Airframe):
+        self.airframe = airframe
+        self.mass_kg = airframe.mass_kg
+        self.inv_mass = 1.0 / airframe.mass_kg
+        self.gravity_mps2 = airframe.gravity_mps2
+        self.inertia = np.array(airframe.inertia_kgm2, dtype=float)
+        self.inertia_inv = np.linalg.inv(self.inertia)
+        self.half_rho_cd = 0.5 * airframe.air_density_kgm3 * np.asarray(airframe.drag_quadratic_m2)
+        self.k_lin = np.asarray(airframe.drag_linear_kgps, dtype=float)
+
+    # -- drag and specific force ---------------------------------------------------------------
+    def drag_body(self, v_rel_body: np.ndarray) -> np.ndarray:
+        """Body drag force ``D = -1/2 rho C_d |v_r| v_r - k_lin v_r`` (paper eq. 6 + linear term).
+
+        v_rel_body: air-relative velocity in body FRD, (..., 3), m/s. Returns N.
+        """
+        speed = np.sqrt(np.sum(v_rel_body * v_rel_body, axis=-1, keepdims=True))
+        return -(self.half_rho_cd * speed + self.k_lin) * v_rel_body
+
+    def air_relative_velocity_body(self, state: np.ndarray, wind_ned) -> np.ndarray:
+        """``v_r = R^T (v - v_w)`` (paper, below eq. 6), body FRD, (N, 3)."""
+        v_rel_ned = state[:, VEL] - wind_ned
+        return np.matmul(v_rel_ned[:, None, :], rotations(state))[:, 0, :]
+
+    def specific_force_body(self, state, thrust_n, wind_ned, force_dist_ned=None) -> np.ndarray:
+        """Accelerometer model ``a = (-f e3 + D + R^T Delta1) / m`` (paper-notes item 1), (N, 3).
+
+        ``thrust_n`` is the thrust acting at the sample instant; at rest and level with f = m g
+        this is [0, 0, -g].
+        """
+        R = rotations(state)
+        a = self.drag_body(np.matmul((state[:, VEL] - wind_ned)[:, None, :], R)[:, 0, :])
+        a[:, 2] -= thrust_n
+        if force_dist_ned is not None:
+            force = np.broadcast_to(force_dist_ned, a.shape)
+            a += np.matmul(force[:, None, :], R)[:, 0, :]
+        a *= self.inv_mass
+        return a
+
+    # -- the vector field ------------------------------------------------------------------------
+    def derivative(self, state, thrust_n, moment_body_nm, wind_ned, force_dist_ned=0.0,
+                   torque_dist_body=0.0) -> np.ndarray:
+        """d(state)/dt by paper eqs. 1-5 for every row of ``state`` (N, 18) -> (N, 18).
+
+        thrust_n: (N,) or scalar; moment_body_nm, wind_ned, force_dist_ned, torque_dist_body:
+        (N, 3) or (3,).
+        """
+        n = state.shape[0]
+        R = rotations(state)
+        v = state[:, VEL]
+        w = state[:, RATE]
+        out = np.empty((n, STATE_DIM))
+        out[:, POS] = v
+
+        # v' = g e3 - (f/m) R e3 + (1/m) R D + Delta1/m
+        v_rel_body = np.matmul((v - wind_ned)[:, None, :], R)[:, 0, :]
+        drag = self.drag_body(v_rel_body)
+        drag[:, 2] -= thrust_n  # thrust -f e3 joins the drag in the body frame before one rotation
+        acc = np.matmul(R, drag[:, :, None])[:, :, 0]
+        acc += force_dist_ned
+        acc *= self.inv_mass
+        acc[:, 2] += self.gravity_mps2
+        out[:, VEL] = acc
+
+        # R' = R hat(Omega): row i of R hat(w) is (r_i x w)^T.
+        wx, wy, wz = w[:, 0:1], w[:, 1:2], w[:, 2:3]
+        rdot = out[:, ROT].reshape(n, 3, 3)
+        rdot[:, :, 0] = R[:, :, 1] * wz - R[:, :, 2] * wy
+        rdot[:, :, 1] = R[:, :, 2] * wx - R[:, :, 0] * wz
+        rdot[:, :, 2] = R[:, :, 0] * wy - R[:, :, 1] * wx
+
+        # Omega' = J^-1 (-Omega x J Omega + M + Delta2); -w x Jw = Jw x w
+        Jw = w @ self.inertia.T
+        torque = np.empty((n, 3))
+        torque[:, 0] = Jw[:, 1] * w[:, 2] - Jw[:, 2] * w[:, 1]
+        torque[:, 1] = Jw[:, 2] * w[:, 0] - Jw[:, 0] * w[:, 2]
+        torque[:, 2] = Jw[:, 0] * w[:, 1] - Jw[:, 1] * w[:, 0]
+        torque += moment_body_nm
+        torque += torque_dist_body
+        out[:, RATE] = torque @ self.inertia_inv.T
+        return out
+
+    def derivative_single(self, state, thrust_n, moment_body_nm, wind_ned, force_dist_ned=0.0,
+                          torque_dist_body=0.0) -> np.ndarray:
+        """Same as derivative() for one state of shape (18,)."""
+        return self.derivative(state[None, :], thrust_n, moment_body_nm, wind_ned, force_dist_ned,
+                               torque_dist_body)[0]

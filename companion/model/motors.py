@@ -1,0 +1,112 @@
+"""Motor model and mixer of the vehicle interface (spec/vehicle-interface.md, "Motor model").
+
+Quad X in PX4 order: 1 front-right (CCW), 2 rear-left (CCW), 3 front-left (CW), 4 rear-right (CW),
+rotors at 45 degrees and distance d from the centre of mass, body FRD.
+
+- normalised command ``u = clamp((pwm - pwm_min) / (pwm_max - pwm_min), 0, 1)``
+- rotor thrust ``T = T_max u^2``
+- total thrust ``f = sum T_i``; torque ``M = sum r_i x (-T_i e3) + sum s_i c_tau T_i e3`` with
+  s_i = +1 for CCW rotors and -1 for CW (the reaction torque of a CCW rotor yaws the body CW seen
+  from above, which is +z in FRD).
+
+Both directions are provided: (f, M) -> rotor thrust -> PWM (with clamping and 1 us quantisation),
+and PWM -> rotor thrust -> (f, M). All functions accept a trailing axis of 4 rotors and any
+leading batch shape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ROTOR_COUNT = 4
+# Rotor azimuths from the body x axis, towards +y (right), in PX4 quad-X order.
+_ROTOR_AZIMUTH_RAD = np.deg2rad([45.0, 225.0, 315.0, 135.0])
+# +1: rotor spins CCW seen from above; -1: CW.
+ROTOR_SPIN = np.array([1.0, 1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class MotorModel:
+    """Quadratic-thrust motor model with PWM endpoints (vehicle-interface.md defaults)."""
+
+    arm_length_m: float = 0.169
+    thrust_max_n: float = 12.0
+    yaw_moment_coeff_m: float = 0.0135
+    pwm_min_us: float = 1000.0
+    pwm_max_us: float = 2000.0
+    allocation: np.ndarray = field(init=False, repr=False, compare=False)
+    allocation_inv: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        A = allocation_matrix(self.arm_length_m, self.yaw_moment_coeff_m)
+        object.__setattr__(self, "allocation", A)
+        object.__setattr__(self, "allocation_inv", np.linalg.inv(A))
+
+    @property
+    def rotor_positions_body_m(self) -> np.ndarray:
+        """Rotor positions r_i in body FRD, metres, shape (4, 3)."""
+        return rotor_positions(self.arm_length_m)
+
+    # -- (f, M) -> PWM -----------------------------------------------------------------------
+    def wrench_to_rotor_thrust(self, thrust_n, moment_body_nm) -> np.ndarray:
+        """Rotor thrusts T = A^-1 [f, M] (unclamped; may be negative or above T_max)."""
+        moment = np.asarray(moment_body_nm, dtype=float)
+        thrust = np.broadcast_to(np.asarray(thrust_n, dtype=float), moment.shape[:-1])
+        wrench = np.concatenate([thrust[..., None], moment], axis=-1)
+        return wrench @ self.allocation_inv.T
+
+    def clamp_thrust(self, rotor_thrust_n: np.ndarray) -> np.ndarray:
+        """What the rotors can realise: each T_i clamped to [0, T_max]."""
+        return np.clip(rotor_thrust_n, 0.0, self.thrust_max_n)
+
+    def thrust_to_pwm(self, rotor_thrust_n: np.ndarray, quantize: bool = True) -> np.ndarray:
+        """PWM for each rotor thrust, inverting T = T_max u^2; clamped to the PWM range.
+
+        With ``quantize`` the result is rounded to whole microseconds, as an ESC receives it.
+        """
+        u = np.sqrt(np.clip(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
+        pwm = self.pwm_min_us + (self.pwm_max_us - self.pwm_min_us) * u
+        return np.rint(pwm) if quantize else pwm
+
+    # -- PWM -> (f, M) -----------------------------------------------------------------------
+    def pwm_to_rotor_thrust(self, pwm_us: np.ndarray) -> np.ndarray:
+        """T = T_max u^2 with u = clamp((pwm - pwm_min) / (pwm_max - pwm_min), 0, 1)."""
+        u = np.clip((np.asarray(pwm_us, dtype=float) - self.pwm_min_us)
+                    / (self.pwm_max_us - self.pwm_min_us), 0.0, 1.0)
+        return self.thrust_max_n * u * u
+
+    def rotor_thrust_to_wrench(self, rotor_thrust_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(f, M) = A T: total thrust (N) and body torque (N m)."""
+        wrench = np.asarray(rotor_thrust_n) @ self.allocation.T
+        return wrench[..., 0], wrench[..., 1:]
+
+    def pwm_to_wrench(self, pwm_us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(f, M) from motor PWM, as the companion computes it from SERVO_OUTPUT_RAW."""
+        return self.rotor_thrust_to_wrench(self.pwm_to_rotor_thrust(pwm_us))
+
+    def pwm_step_thrust_n(self, rotor_thrust_n: np.ndarray) -> np.ndarray:
+        """Thrust change of half a PWM microsecond at the given thrust: the quantisation error.
+
+        ``dT = T_max ((u + h)^2 - u^2)`` with ``h = 0.5 / (pwm_max - pwm_min)``.
+        """
+        u = np.sqrt(np.clip(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
+        h = 0.5 / (self.pwm_max_us - self.pwm_min_us)
+        return self.thrust_max_n * ((u + h) ** 2 - u * u)
+
+
+def rotor_positions(arm_length_m: float) -> np.ndarray:
+    """r_i = d [cos a_i, sin a_i, 0] in body FRD for the PX4 quad-X azimuths, shape (4, 3)."""
+    return arm_length_m * np.stack(
+        [np.cos(_ROTOR_AZIMUTH_RAD), np.sin(_ROTOR_AZIMUTH_RAD), np.zeros(ROTOR_COUNT)], axis=-1
+    )
+
+
+def allocation_matrix(arm_length_m: float, yaw_moment_coeff_m: float) -> np.ndarray:
+    """A with [f, Mx, My, Mz] = A T.
+
+    ``r x (-T e3) = T (-r_y, r_x, 0)`` gives the roll and pitch rows; the yaw row is s_i c_tau.
+    """
+    r = rotor_positions(arm_length_m)
+    return np.vstack([np.ones(ROTOR_COUNT), -r[:, 1], r[:, 0], ROTOR_SPIN * yaw_moment_coeff_m])

@@ -1,0 +1,173 @@
+"""SO(3) helpers: hat, vee, exp, log and the right retraction, single and batch forms.
+
+Conventions (paper-notes, Conventions): a rotation R maps body FRD vectors to world NED.
+Perturbations are on the right, in the body frame: ``R_perturbed = R exp(hat(xi))``
+(paper-notes item 5; UKF on manifolds, Brossard et al. 2020).
+
+The single forms take shape (3,) / (3, 3) and use scalar arithmetic (they sit in the
+controller's loop). The batch forms take (N, 3) / (N, 3, 3) and never loop in Python; they are
+written independently so that a test comparing the two is a real check.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# Below this angle the series forms are used; their truncation error is below 1e-16 there.
+_SMALL_ANGLE_RAD = 1e-4
+# Within this of pi, log() reads the axis off the symmetric part, where sin(theta) loses accuracy.
+_NEAR_PI_RAD = 1e-3
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew matrix of a 3-vector: ``hat(w) @ u == cross(w, u)`` (the paper's hat map)."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def vee(W: np.ndarray) -> np.ndarray:
+    """Inverse of hat: the 3-vector of a skew matrix (the paper's vee map)."""
+    return np.array([W[2, 1], W[0, 2], W[1, 0]])
+
+
+def exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix exp(hat(w)) by Rodrigues' formula.
+
+    ``exp(hat(w)) = I + (sin t / t) hat(w) + ((1 - cos t) / t^2) hat(w)^2``, t = |w|, with Taylor
+    series of both coefficients below 1e-4 rad.
+    """
+    wx, wy, wz = float(w[0]), float(w[1]), float(w[2])
+    t2 = wx * wx + wy * wy + wz * wz
+    if t2 < _SMALL_ANGLE_RAD**2:
+        a = 1.0 - t2 / 6.0
+        b = 0.5 - t2 / 24.0
+    else:
+        t = math.sqrt(t2)
+        a = math.sin(t) / t
+        b = (1.0 - math.cos(t)) / t2
+    return np.array(
+        [
+            [1.0 - b * (wy * wy + wz * wz), b * wx * wy - a * wz, b * wx * wz + a * wy],
+            [b * wx * wy + a * wz, 1.0 - b * (wx * wx + wz * wz), b * wy * wz - a * wx],
+            [b * wx * wz - a * wy, b * wy * wz + a * wx, 1.0 - b * (wx * wx + wy * wy)],
+        ]
+    )
+
+
+def log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector w with exp(hat(w)) = R and |w| in [0, pi].
+
+    Away from 0 and pi: ``w = t / (2 sin t) vee(R - R^T)`` with ``cos t = (tr R - 1) / 2``.
+    Near 0 the series ``t / sin t ~ 1 + t^2/6`` is used; near pi the axis is read off
+    ``(R + R^T)/2 = cos t I + (1 - cos t) a a^T`` (largest diagonal), its sign from vee(R - R^T).
+    """
+    cos_t = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    cos_t = min(1.0, max(-1.0, cos_t))
+    skew = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    t = math.acos(cos_t)
+    if t < _SMALL_ANGLE_RAD:
+        return 0.5 * (1.0 + t * t / 6.0) * skew
+    if t < math.pi - _NEAR_PI_RAD:
+        return (t / (2.0 * math.sin(t))) * skew
+    sym = 0.5 * (R + R.T)
+    outer = (sym - cos_t * np.eye(3)) / (1.0 - cos_t)
+    k = int(np.argmax(np.diag(outer)))
+    axis = outer[:, k] / math.sqrt(outer[k, k])
+    if axis @ skew < 0.0:
+        axis = -axis
+    return t * axis
+
+
+def plus(R: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """Right retraction ``R exp(hat(xi))``, xi a body-frame rotation vector (paper-notes item 5)."""
+    return R @ exp(xi)
+
+
+def minus(R2: np.ndarray, R1: np.ndarray) -> np.ndarray:
+    """Inverse of plus: ``log(R1^T R2)``, so that ``plus(R1, minus(R2, R1)) == R2``."""
+    return log(R1.T @ R2)
+
+
+def attitude_error(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    """The paper's attitude error vector ``1/2 vee(R^T R_t - (R^T R_t)^T)`` (Section III, Table IV)."""
+    E = R_est.T @ R_true
+    return 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+
+
+# --------------------------------------------------------------------------- batch forms
+
+
+def hat_batch(w: np.ndarray) -> np.ndarray:
+    """hat over an array of vectors: (N, 3) -> (N, 3, 3)."""
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 0, 1] = -w[..., 2]
+    W[..., 0, 2] = w[..., 1]
+    W[..., 1, 0] = w[..., 2]
+    W[..., 1, 2] = -w[..., 0]
+    W[..., 2, 0] = -w[..., 1]
+    W[..., 2, 1] = w[..., 0]
+    return W
+
+
+def vee_batch(W: np.ndarray) -> np.ndarray:
+    """vee over an array of skew matrices: (N, 3, 3) -> (N, 3)."""
+    return np.stack([W[..., 2, 1], W[..., 0, 2], W[..., 1, 0]], axis=-1)
+
+
+def exp_batch(w: np.ndarray) -> np.ndarray:
+    """exp(hat(w)) for each row of w (N, 3) -> (N, 3, 3); Rodrigues with series near 0."""
+    t2 = np.einsum("...i,...i->...", w, w)
+    small = t2 < _SMALL_ANGLE_RAD**2
+    t = np.sqrt(np.where(small, 1.0, t2))
+    a = np.where(small, 1.0 - t2 / 6.0, np.sin(t) / t)
+    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / np.where(small, 1.0, t2))
+    W = hat_batch(w)
+    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+
+
+def log_batch(R: np.ndarray) -> np.ndarray:
+    """log of each rotation (N, 3, 3) -> (N, 3), |w| in [0, pi]; same branches as log()."""
+    cos_t = np.clip(0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0), -1.0, 1.0)
+    t = np.arccos(cos_t)
+    skew = vee_batch(R - np.swapaxes(R, -1, -2))
+    small = t < _SMALL_ANGLE_RAD
+    near_pi = t >= math.pi - _NEAR_PI_RAD
+    sin_t = np.where(small | near_pi, 1.0, np.sin(t))
+    scale = np.where(small, 0.5 * (1.0 + t * t / 6.0), t / (2.0 * sin_t))
+    w = scale[..., None] * skew
+    if np.any(near_pi):
+        Rp = R[near_pi]
+        cp = cos_t[near_pi]
+        sym = 0.5 * (Rp + np.swapaxes(Rp, -1, -2))
+        outer = (sym - cp[:, None, None] * np.eye(3)) / (1.0 - cp)[:, None, None]
+        diag = np.diagonal(outer, axis1=-2, axis2=-1)
+        k = np.argmax(diag, axis=-1)
+        rows = np.arange(len(k))
+        axis = outer[rows, :, k] / np.sqrt(diag[rows, k])[:, None]
+        sign = np.where(np.einsum("ni,ni->n", axis, skew[near_pi]) < 0.0, -1.0, 1.0)
+        w[near_pi] = (sign * t[near_pi])[:, None] * axis
+    return w
+
+
+def plus_batch(R: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """``R exp(hat(xi))`` for each pair; R (N, 3, 3) or (3, 3), xi (N, 3)."""
+    return R @ exp_batch(xi)
+
+
+def minus_batch(R2: np.ndarray, R1: np.ndarray) -> np.ndarray:
+    """``log(R1^T R2)`` for each pair; R1 may be a single (3, 3) rotation."""
+    return log_batch(np.swapaxes(R1, -1, -2) @ R2)
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation in the Frobenius norm (polar decomposition by SVD), single or batch.
+
+    ``R = U S V^T -> U diag(1, 1, det(U V^T)) V^T`` (paper-notes item 5: the weighted mean of
+    rotation matrices is not a rotation and must be projected back).
+    """
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U = U.copy()
+    U[..., :, 2] *= d[..., None] if np.ndim(d) else d
+    return U @ Vt

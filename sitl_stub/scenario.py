@@ -1,0 +1,255 @@
+"""Scenarios: everything a simulated flight needs, loaded from TOML (shipped ones by name).
+
+The IMU samples every simulation step, so its rate is ``1 / dt_s`` (the paper: 200 Hz). Shape of
+a scenario file (all tables optional except [trajectory]; see sitl_stub/scenarios/*.toml)::
+
+    name = "case3"
+    description = "..."
+    duration_s = 15.0
+    dt_s = 0.005
+    [trajectory]        kind = "lissajous" | "point_to_point" | "figure_eight"
+    [initial]           pos_ned_m: start there at rest and level (default: in the state that
+                        flies the reference exactly at t = 0)
+    [wind]              constant_ned_mps, and tables sinusoid, dryden, [[wind.gust]]; all summed
+    [disturbance]       force_ned_n (Delta1, world), torque_body_nm (Delta2, body)
+    [airframe]          as companion.model.airframe
+    [sensors.imu]       accel_noise_mps2, gyro_noise_rps, accel_bias_mps2, gyro_bias_rps
+    [sensors.gps]       rate_hz, pos_noise_m, alt_noise_m, vel_noise_mps, latency_s,
+                        bias_sigma_m, bias_tau_s
+    [sensors.motors]    rate_hz, realisation = "ideal" | "pwm"
+    [controller]        bandwidths, dampings and integral times of ControllerGains.from_bandwidth
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion import config_tables as ct
+from companion.control.geometric import ControllerGains
+from companion.control.reference import FlatReference
+from companion.model.airframe import Airframe, airframe_from_table
+from sitl_stub import trajectories as tr
+from sitl_stub import wind as wf
+from sitl_stub.sensors import GpsSpec, ImuSpec, MotorSpec
+
+
+@dataclass
+class Scenario:
+    """A flight: trajectory, wind, fixed disturbances, airframe, sensors and controller."""
+
+    name: str
+    trajectory: Callable[[float], FlatReference]
+    wind: wf.WindField
+    airframe: Airframe = field(default_factory=Airframe)
+    description: str = ""
+    duration_s: float = 15.0
+    dt_s: float = 0.005
+    initial_pos_ned_m: np.ndarray | None = None
+    force_dist_ned_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    torque_dist_body_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    imu: ImuSpec = field(default_factory=ImuSpec)
+    gps: GpsSpec = field(default_factory=GpsSpec)
+    motors: MotorSpec = field(default_factory=MotorSpec)
+    controller_gains: ControllerGains | None = None
+
+    def copy(self, **changes: Any) -> Scenario:
+        """A deep copy with fields replaced (the wind field holds run state, so never share it)."""
+        new = copy.deepcopy(self)
+        for key, value in changes.items():
+            if not hasattr(new, key):
+                raise AttributeError(f"Scenario has no field {key!r}")
+            setattr(new, key, value)
+        return new
+
+
+_TOP_KEYS = ("name", "description", "duration_s", "dt_s", "trajectory", "initial", "wind",
+             "disturbance", "airframe", "sensors", "controller")
+
+
+def scenario_from_table(data: Mapping[str, Any], origin: str = "scenario") -> Scenario:
+    """Build a Scenario from a parsed TOML document; errors name the key (prefixed by origin)."""
+    try:
+        return _scenario_from_table(data)
+    except ct.ConfigError as exc:
+        raise ct.ConfigError(f"{origin}: {exc}") from exc
+
+
+def _scenario_from_table(data: Mapping[str, Any]) -> Scenario:
+    ct.reject_unknown(data, _TOP_KEYS, "")
+    name = ct.string(data, "name", "", "custom")
+    description = ct.string(data, "description", "", "")
+    duration = ct.number(data, "duration_s", "", 15.0, minimum=0.0, exclusive_minimum=True)
+    dt = ct.number(data, "dt_s", "", 0.005, minimum=1e-4, maximum=0.1)
+    if "trajectory" not in data:
+        raise ct.ConfigError("trajectory: required")
+    airframe = airframe_from_table(ct.subtable(data, "airframe", ""), "airframe")
+
+    initial = ct.subtable(data, "initial", "")
+    ct.reject_unknown(initial, ("pos_ned_m",), "initial")
+    init_pos = ct.vector(initial, "pos_ned_m", "initial") if "pos_ned_m" in initial else None
+
+    dist = ct.subtable(data, "disturbance", "")
+    ct.reject_unknown(dist, ("force_ned_n", "torque_body_nm"), "disturbance")
+
+    sensors = ct.subtable(data, "sensors", "")
+    ct.reject_unknown(sensors, ("imu", "gps", "motors"), "sensors")
+    imu, gps, motors = _sensors(sensors)
+    if gps.rate_hz > 1.0 / dt + 1e-9 or motors.rate_hz > 1.0 / dt + 1e-9:
+        raise ct.ConfigError(f"sensors: GPS and motor rates cannot exceed the step rate {1 / dt:g} Hz")
+
+    return Scenario(
+        name=name,
+        description=description,
+        duration_s=duration,
+        dt_s=dt,
+        trajectory=_trajectory(ct.subtable(data, "trajectory", "")),
+        wind=_wind(ct.subtable(data, "wind", "")),
+        airframe=airframe,
+        initial_pos_ned_m=init_pos,
+        force_dist_ned_n=ct.vector(dist, "force_ned_n", "disturbance", np.zeros(3)),
+        torque_dist_body_nm=ct.vector(dist, "torque_body_nm", "disturbance", np.zeros(3)),
+        imu=imu,
+        gps=gps,
+        motors=motors,
+        controller_gains=_controller(ct.subtable(data, "controller", ""), airframe),
+    )
+
+
+def _trajectory(t: Mapping[str, Any]) -> Callable[[float], FlatReference]:
+    s = "trajectory"
+    kind = ct.string(t, "kind", s, choices=("lissajous", "point_to_point", "figure_eight"))
+    if kind == "lissajous":
+        ct.reject_unknown(t, ("kind", "amplitude_m", "angular_rate_rps", "phase_rad", "offset_ned_m",
+                              "yaw_rad"), s)
+        return tr.Lissajous(
+            ct.vector(t, "amplitude_m", s), ct.vector(t, "angular_rate_rps", s),
+            ct.vector(t, "phase_rad", s, np.zeros(3)), ct.vector(t, "offset_ned_m", s, np.zeros(3)),
+            ct.number(t, "yaw_rad", s, 0.0),
+        )
+    if kind == "point_to_point":
+        ct.reject_unknown(t, ("kind", "start_ned_m", "end_ned_m", "duration_s", "start_time_s",
+                              "yaw_rad"), s)
+        return tr.PointToPoint(
+            ct.vector(t, "start_ned_m", s), ct.vector(t, "end_ned_m", s),
+            ct.number(t, "duration_s", s, minimum=0.0, exclusive_minimum=True),
+            ct.number(t, "start_time_s", s, 0.0, minimum=0.0), ct.number(t, "yaw_rad", s, 0.0),
+        )
+    ct.reject_unknown(t, ("kind", "half_width_m", "mean_speed_mps", "altitude_m", "yaw_rad"), s)
+    return tr.figure_eight(
+        ct.number(t, "half_width_m", s, minimum=0.0, exclusive_minimum=True),
+        ct.number(t, "mean_speed_mps", s, minimum=0.0, exclusive_minimum=True),
+        ct.number(t, "altitude_m", s, 5.0), ct.number(t, "yaw_rad", s, 0.0),
+    )
+
+
+def _wind(w: Mapping[str, Any]) -> wf.WindField:
+    s = "wind"
+    ct.reject_unknown(w, ("constant_ned_mps", "sinusoid", "dryden", "gust"), s)
+    parts: list[wf.WindField] = []
+    if "constant_ned_mps" in w:
+        parts.append(wf.ConstantWind(ct.vector(w, "constant_ned_mps", s)))
+    if "sinusoid" in w:
+        q, qs = ct.subtable(w, "sinusoid", s), "wind.sinusoid"
+        ct.reject_unknown(q, ("amplitude_mps", "frequency_hz", "phase_rad", "mean_ned_mps"), qs)
+        parts.append(wf.SinusoidalWind(
+            ct.vector(q, "amplitude_mps", qs), ct.vector(q, "frequency_hz", qs, minimum=0.0),
+            ct.vector(q, "phase_rad", qs, np.zeros(3)), ct.vector(q, "mean_ned_mps", qs, np.zeros(3)),
+        ))
+    if "dryden" in w:
+        q, qs = ct.subtable(w, "dryden", s), "wind.dryden"
+        ct.reject_unknown(q, ("mean_ned_mps", "sigma_mps", "altitude_m", "airspeed_mps"), qs)
+        sigma_raw = q.get("sigma_mps")
+        sigma = (ct.vector(q, "sigma_mps", qs, minimum=0.0) if isinstance(sigma_raw, list)
+                 else ct.number(q, "sigma_mps", qs, minimum=0.0))
+        airspeed = (ct.number(q, "airspeed_mps", qs, minimum=0.0, exclusive_minimum=True)
+                    if "airspeed_mps" in q else None)
+        parts.append(wf.DrydenTurbulence(
+            ct.vector(q, "mean_ned_mps", qs, np.zeros(3)), sigma,
+            ct.number(q, "altitude_m", qs, 10.0, minimum=0.0, exclusive_minimum=True), airspeed,
+        ))
+    gusts = w.get("gust", [])
+    if not isinstance(gusts, list):
+        raise ct.ConfigError("wind.gust: must be an array of tables ([[wind.gust]])")
+    for i, g in enumerate(gusts):
+        gs = f"wind.gust[{i}]"
+        if not isinstance(g, Mapping):
+            raise ct.ConfigError(f"{gs}: must be a table")
+        ct.reject_unknown(g, ("amplitude_ned_mps", "start_s", "rise_s", "hold_s"), gs)
+        parts.append(wf.OneCosineGust(
+            ct.vector(g, "amplitude_ned_mps", gs), ct.number(g, "start_s", gs, minimum=0.0),
+            ct.number(g, "rise_s", gs, minimum=0.0, exclusive_minimum=True),
+            ct.number(g, "hold_s", gs, 0.0, minimum=0.0),
+        ))
+    if not parts:
+        return wf.ConstantWind(np.zeros(3))
+    return parts[0] if len(parts) == 1 else wf.SumWind(parts)
+
+
+def _sensors(sensors: Mapping[str, Any]) -> tuple[ImuSpec, GpsSpec, MotorSpec]:
+    i, s = ct.subtable(sensors, "imu", "sensors"), "sensors.imu"
+    ct.reject_unknown(i, ("accel_noise_mps2", "gyro_noise_rps", "accel_bias_mps2", "gyro_bias_rps"), s)
+    d = ImuSpec()
+    imu = ImuSpec(
+        ct.number(i, "accel_noise_mps2", s, d.accel_noise_mps2, minimum=0.0),
+        ct.number(i, "gyro_noise_rps", s, d.gyro_noise_rps, minimum=0.0),
+        ct.vector(i, "accel_bias_mps2", s, np.zeros(3)), ct.vector(i, "gyro_bias_rps", s, np.zeros(3)),
+    )
+    g, s = ct.subtable(sensors, "gps", "sensors"), "sensors.gps"
+    dg = GpsSpec()
+    ct.reject_unknown(g, tuple(GpsSpec.__dataclass_fields__), s)
+    positive = {"minimum": 0.0, "exclusive_minimum": True}
+    gps = GpsSpec(
+        ct.number(g, "rate_hz", s, dg.rate_hz, **positive),
+        ct.number(g, "pos_noise_m", s, dg.pos_noise_m, minimum=0.0),
+        ct.number(g, "alt_noise_m", s, dg.alt_noise_m, minimum=0.0),
+        ct.number(g, "vel_noise_mps", s, dg.vel_noise_mps, minimum=0.0),
+        ct.number(g, "latency_s", s, dg.latency_s, minimum=0.0, maximum=2.0),
+        ct.number(g, "bias_sigma_m", s, dg.bias_sigma_m, minimum=0.0),
+        ct.number(g, "bias_tau_s", s, dg.bias_tau_s, **positive),
+    )
+    m, s = ct.subtable(sensors, "motors", "sensors"), "sensors.motors"
+    ct.reject_unknown(m, ("rate_hz", "realisation"), s)
+    motors = MotorSpec(
+        ct.number(m, "rate_hz", s, MotorSpec.rate_hz, **positive),
+        ct.string(m, "realisation", s, "ideal", choices=("ideal", "pwm")),
+    )
+    return imu, gps, motors
+
+
+_CONTROLLER_KEYS = ("position_bandwidth_rps", "position_damping", "attitude_bandwidth_rps",
+                    "attitude_damping", "position_integral_time_s", "attitude_integral_time_s")
+
+
+def _controller(c: Mapping[str, Any], airframe: Airframe) -> ControllerGains:
+    ct.reject_unknown(c, _CONTROLLER_KEYS, "controller")
+    kwargs = {k: ct.number(c, k, "controller", minimum=0.0, exclusive_minimum=True)
+              for k in _CONTROLLER_KEYS if k in c}
+    return ControllerGains.from_bandwidth(airframe, **kwargs)
+
+
+# ---------------------------------------------------------------------- shipped scenarios
+
+
+def shipped_scenarios() -> list[str]:
+    """Names of the scenario files shipped in the package."""
+    folder = resources.files("sitl_stub") / "scenarios"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A shipped scenario by name (``case3``), or any scenario TOML file by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        return scenario_from_table(ct.read_toml(path), str(path))
+    name = str(name_or_path)
+    resource = resources.files("sitl_stub") / "scenarios" / f"{name}.toml"
+    if not resource.is_file():
+        raise ct.ConfigError(f"unknown scenario {name!r} (shipped: {', '.join(shipped_scenarios())})")
+    return scenario_from_table(ct.parse_toml(resource.read_text(), name), name)

@@ -1,0 +1,238 @@
+"""The closed-loop simulation: plant (companion.model), motors, wind, disturbances and sensors.
+
+One step of ``dt``:
+  0. the vehicle starts in the flat state of the reference at t = 0 (or at rest where [initial]
+     says);
+  1. the caller's controller turns a state (truth, or an estimate) and ``reference()`` into (f, M);
+  2. ``step(f, M)`` realises them through the motor model (or ideally), integrates the plant by RK4
+     with wind, Delta1 and Delta2 held over the step, and projects R back onto SO(3);
+  3. the sensors sample the new state: the IMU every step (specific force with the thrust that
+     acted over the step), GPS and motor outputs on their own schedules.
+
+``fly()`` runs it with the controller on truth. Same scenario and seed give the same run.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.control.geometric import GeometricController, flat_state
+from companion.control.reference import FlatReference
+from companion.model import so3
+from companion.model.dynamics import RATE, ROT, RigidBodyModel
+from companion.model.integrators import rk4_step
+from companion.model.state import RigidBodyState
+from sitl_stub.scenario import Scenario
+from sitl_stub.sensors import GpsReceiver
+
+
+@dataclass
+class StepSamples:
+    """What the sensors produced during one step (GPS fixes and motor output may be absent)."""
+
+    t_s: float
+    accel_body_mps2: np.ndarray
+    gyro_body_rps: np.ndarray
+    gps: list  # (t_sample_s, t_arrival_s, pos_ned, vel_ned)
+    pwm_us: np.ndarray | None
+
+
+@dataclass
+class FlightRecord:
+    """Truth and sensor data of one run, as arrays. Truth is on the step grid t_s (K+1 points);
+    commands and IMU samples belong to steps 1..K (the IMU sample at t_s[k+1])."""
+
+    scenario: str
+    seed: int
+    dt_s: float
+    t_s: np.ndarray
+    state: np.ndarray  # (K+1, 18), companion.model.dynamics layout
+    wind_ned: np.ndarray  # (K+1, 3)
+    ref_pos_ned: np.ndarray  # (K+1, 3)
+    thrust_cmd_n: np.ndarray  # (K,)
+    moment_cmd_nm: np.ndarray  # (K, 3)
+    thrust_n: np.ndarray  # (K,) realised
+    moment_nm: np.ndarray  # (K, 3) realised
+    rotor_thrust_n: np.ndarray  # (K, 4) realised
+    specific_force_true: np.ndarray  # (K, 3) at t_s[1:]
+    imu_accel: np.ndarray  # (K, 3)
+    imu_gyro: np.ndarray  # (K, 3)
+    gps_t_sample_s: np.ndarray
+    gps_t_arrival_s: np.ndarray
+    gps_pos_ned: np.ndarray
+    gps_vel_ned: np.ndarray
+    motor_t_s: np.ndarray
+    motor_pwm_us: np.ndarray
+    force_dist_ned: np.ndarray
+    torque_dist_body: np.ndarray
+
+    @property
+    def pos_ned(self) -> np.ndarray:
+        return self.state[:, 0:3]
+
+    @property
+    def vel_ned(self) -> np.ndarray:
+        return self.state[:, 3:6]
+
+    @property
+    def rot_body_to_ned(self) -> np.ndarray:
+        return self.state[:, ROT].reshape(-1, 3, 3)
+
+    @property
+    def rate_body(self) -> np.ndarray:
+        return self.state[:, RATE]
+
+
+class Simulation:
+    """A scenario being flown; see the module docstring for the step contract."""
+
+    def __init__(self, scenario: Scenario, seed: int = 0):
+        self.scenario = scenario
+        self.seed = seed
+        self.airframe = scenario.airframe
+        self.model = RigidBodyModel(scenario.airframe)
+        self.motors = scenario.airframe.motors
+        self.dt = scenario.dt_s
+        self.n_steps = int(round(scenario.duration_s / scenario.dt_s))
+        rng_wind, rng_imu, rng_gps = np.random.default_rng(seed).spawn(3)
+        self.rng_imu = rng_imu
+        self.wind = copy.deepcopy(scenario.wind)  # it holds run state (turbulence)
+        self.wind.reset(rng_wind, self.dt)
+        self.gps = GpsReceiver(scenario.gps, rng_gps)
+        self.delta1 = np.asarray(scenario.force_dist_ned_n, dtype=float)
+        self.delta2 = np.asarray(scenario.torque_dist_body_nm, dtype=float)
+        self.k = 0
+        if scenario.initial_pos_ned_m is None:
+            # start in the state that flies the reference exactly (differential flatness)
+            start = flat_state(scenario.trajectory(0.0), self.airframe)
+        else:
+            start = RigidBodyState.at_rest(scenario.initial_pos_ned_m)
+        self._state = start.to_array()[None, :]
+        self._next_motor_s = 1.0 / scenario.motors.rate_hz
+        self._alloc_record()
+        self._record_truth(0)
+
+    # ------------------------------------------------------------------ interface
+    @property
+    def t_s(self) -> float:
+        return self.k * self.dt
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.n_steps
+
+    def truth(self) -> RigidBodyState:
+        return RigidBodyState.from_array(self._state[0])
+
+    def reference(self) -> FlatReference:
+        return self.scenario.trajectory(self.t_s)
+
+    def make_controller(self) -> GeometricController:
+        """The scenario's controller (gains from its [controller] table)."""
+        return GeometricController(self.airframe, self.scenario.controller_gains)
+
+    def step(self, thrust_cmd_n: float, moment_cmd_nm: np.ndarray) -> StepSamples:
+        """Advance the plant one step under the commanded (f, M); return the new sensor samples."""
+        k, dt = self.k, self.dt
+        wind_now = self._wind[k]
+        rotor_cmd = self.motors.wrench_to_rotor_thrust(thrust_cmd_n, moment_cmd_nm)
+        pwm = self.motors.thrust_to_pwm(rotor_cmd, quantize=True)
+        if self.scenario.motors.realisation == "pwm":
+            rotor = self.motors.pwm_to_rotor_thrust(pwm)
+            thrust, moment = self.motors.rotor_thrust_to_wrench(rotor)
+            thrust = float(thrust)
+        else:
+            rotor = rotor_cmd
+            thrust, moment = float(thrust_cmd_n), np.asarray(moment_cmd_nm, dtype=float)
+
+        new = rk4_step(self.model.derivative, self._state, dt, thrust, moment, wind_now,
+                       self.delta1, self.delta2)
+        new[0, ROT] = so3.orthonormalize(new[0, ROT].reshape(3, 3)).reshape(9)
+        self._state = new
+        self.k = k + 1
+        t = self.k * dt
+        self._record_truth(self.k)
+
+        sf = self.model.specific_force_body(new, thrust, self._wind[self.k], self.delta1)[0]
+        imu = self.scenario.imu
+        noise = self.rng_imu.standard_normal(6)
+        accel = sf + imu.accel_bias_mps2 + imu.accel_noise_mps2 * noise[:3]
+        gyro = new[0, RATE] + imu.gyro_bias_rps + imu.gyro_noise_rps * noise[3:]
+
+        tol = 0.5 * dt
+        self.gps.maybe_sample(t, new[0, 0:3], new[0, 3:6], tol)
+        fixes = self.gps.release(t, tol)
+        pwm_out = None
+        if t + tol >= self._next_motor_s:
+            pwm_out = pwm
+            self._next_motor_s += 1.0 / self.scenario.motors.rate_hz
+            self._motor_t.append(t)
+            self._motor_pwm.append(pwm)
+
+        i = k
+        self._thrust_cmd[i] = thrust_cmd_n
+        self._moment_cmd[i] = moment_cmd_nm
+        self._thrust[i] = thrust
+        self._moment[i] = moment
+        self._rotor[i] = rotor
+        self._sf[i] = sf
+        self._accel[i] = accel
+        self._gyro[i] = gyro
+        self._gps.extend(fixes)
+        return StepSamples(t, accel, gyro, fixes, pwm_out)
+
+    def record(self) -> FlightRecord:
+        """The run so far as arrays (call once done)."""
+        k = self.k
+        gps = self._gps
+        return FlightRecord(
+            scenario=self.scenario.name, seed=self.seed, dt_s=self.dt,
+            t_s=np.arange(k + 1) * self.dt, state=self._truth[: k + 1].copy(),
+            wind_ned=self._wind[: k + 1].copy(), ref_pos_ned=self._ref[: k + 1].copy(),
+            thrust_cmd_n=self._thrust_cmd[:k].copy(), moment_cmd_nm=self._moment_cmd[:k].copy(),
+            thrust_n=self._thrust[:k].copy(), moment_nm=self._moment[:k].copy(),
+            rotor_thrust_n=self._rotor[:k].copy(), specific_force_true=self._sf[:k].copy(),
+            imu_accel=self._accel[:k].copy(), imu_gyro=self._gyro[:k].copy(),
+            gps_t_sample_s=np.array([g[0] for g in gps]), gps_t_arrival_s=np.array([g[1] for g in gps]),
+            gps_pos_ned=np.array([g[2] for g in gps]).reshape(-1, 3),
+            gps_vel_ned=np.array([g[3] for g in gps]).reshape(-1, 3),
+            motor_t_s=np.array(self._motor_t), motor_pwm_us=np.array(self._motor_pwm).reshape(-1, 4),
+            force_dist_ned=self.delta1.copy(), torque_dist_body=self.delta2.copy(),
+        )
+
+    # ------------------------------------------------------------------ internals
+    def _alloc_record(self) -> None:
+        K = self.n_steps
+        self._truth = np.empty((K + 1, 18))
+        self._wind = np.empty((K + 1, 3))
+        self._ref = np.empty((K + 1, 3))
+        self._thrust_cmd = np.empty(K)
+        self._moment_cmd = np.empty((K, 3))
+        self._thrust = np.empty(K)
+        self._moment = np.empty((K, 3))
+        self._rotor = np.empty((K, 4))
+        self._sf = np.empty((K, 3))
+        self._accel = np.empty((K, 3))
+        self._gyro = np.empty((K, 3))
+        self._gps: list = []
+        self._motor_t: list = []
+        self._motor_pwm: list = []
+
+    def _record_truth(self, k: int) -> None:
+        t = k * self.dt
+        self._truth[k] = self._state[0]
+        self._wind[k] = self.wind.sample(t)
+        self._ref[k] = self.scenario.trajectory(t).pos_ned
+
+
+def fly(scenario: Scenario, seed: int = 0) -> FlightRecord:
+    """Fly ``scenario`` with its geometric controller on the true state; return the record."""
+    sim = Simulation(scenario, seed)
+    controller = sim.make_controller()
+    while not sim.done:
+        out = controller.update(sim.truth(), sim.reference(), sim.dt)
+        sim.step(out.thrust_n, out.moment_body_nm)
+    return sim.record()

@@ -1,0 +1,105 @@
+"""Reference trajectories with analytic derivatives up to snap (for the geometric controller).
+
+Each trajectory is a callable ``reference(t_s) -> FlatReference``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.control.reference import FlatReference
+
+
+def _septic_smoothstep(tau: float) -> tuple[float, float, float, float, float]:
+    """s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 and its four derivatives in tau.
+
+    s(0) = 0, s(1) = 1, and the first three derivatives vanish at both ends, so a move built on it
+    starts and stops with zero velocity, acceleration and jerk (finite snap).
+    """
+    if tau <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    if tau >= 1.0:
+        return 1.0, 0.0, 0.0, 0.0, 0.0
+    t2, t3 = tau * tau, tau**3
+    t4 = t2 * t2
+    s = t4 * (35.0 - 84.0 * tau + 70.0 * t2 - 20.0 * t3)
+    ds = t3 * (140.0 - 420.0 * tau + 420.0 * t2 - 140.0 * t3)
+    dds = t2 * (420.0 - 1680.0 * tau + 2100.0 * t2 - 840.0 * t3)
+    ddds = tau * (840.0 - 5040.0 * tau + 8400.0 * t2 - 4200.0 * t3)
+    dddds = 840.0 - 10080.0 * tau + 25200.0 * t2 - 16800.0 * t3
+    return s, ds, dds, ddds, dddds
+
+
+@dataclass(frozen=True)
+class PointToPoint:
+    """Rest-to-rest move along a straight line from ``start`` to ``end``, then hold ``end``.
+
+    ``x_d(t) = start + s((t - t0)/T) (end - start)`` with the septic smoothstep s. The paper's
+    hover is start [0, 0, 0], end [1, 0, -1]; the straight-line flight is a longer move.
+    """
+
+    start_ned_m: np.ndarray
+    end_ned_m: np.ndarray
+    duration_s: float
+    start_time_s: float = 0.0
+    yaw_rad: float = 0.0
+
+    def __call__(self, t_s: float) -> FlatReference:
+        T = self.duration_s
+        s, ds, dds, ddds, dddds = _septic_smoothstep((t_s - self.start_time_s) / T)
+        d = np.asarray(self.end_ned_m) - np.asarray(self.start_ned_m)
+        return FlatReference(
+            np.asarray(self.start_ned_m) + s * d, (ds / T) * d, (dds / T**2) * d,
+            (ddds / T**3) * d, (dddds / T**4) * d, self.yaw_rad,
+        )
+
+
+@dataclass(frozen=True)
+class Lissajous:
+    """``x_d,i(t) = a_i sin(w_i t + phi_i) + c_i`` per NED axis; the k-th derivative is
+    ``a_i w_i^k sin(w_i t + phi_i + k pi/2)``.
+
+    The paper's curve ``[sin t, sin 2t, -1 + 0.2 cos 2t]`` is a = [1, 1, 0.2], w = [1, 2, 2],
+    phi = [0, 0, pi/2], c = [0, 0, -1].
+    """
+
+    amplitude_m: np.ndarray
+    angular_rate_rps: np.ndarray
+    phase_rad: np.ndarray
+    offset_ned_m: np.ndarray
+    yaw_rad: float = 0.0
+
+    def __call__(self, t_s: float) -> FlatReference:
+        a, w = np.asarray(self.amplitude_m), np.asarray(self.angular_rate_rps)
+        arg = w * t_s + np.asarray(self.phase_rad)
+        s, c = np.sin(arg), np.cos(arg)
+        return FlatReference(
+            a * s + np.asarray(self.offset_ned_m), a * w * c, -a * w**2 * s, -a * w**3 * c,
+            a * w**4 * s, self.yaw_rad,
+        )
+
+
+def paper_lissajous() -> Lissajous:
+    """The paper's Lissajous ``[sin t, sin 2t, -1 + 0.2 cos 2t]`` (Section II-D)."""
+    return Lissajous(np.array([1.0, 1.0, 0.2]), np.array([1.0, 2.0, 2.0]),
+                     np.array([0.0, 0.0, math.pi / 2]), np.array([0.0, 0.0, -1.0]))
+
+
+def figure_eight(half_width_m: float, mean_speed_mps: float, altitude_m: float = 5.0,
+                 yaw_rad: float = 0.0) -> Lissajous:
+    """Horizontal figure-eight ``[A sin wt, (A/2) sin 2wt, -h]`` flown at a mean ground speed.
+
+    w is chosen so that one loop (period 2 pi / w) covers the curve's length L at the requested
+    mean speed: ``w = 2 pi v / L``, L from the arc-length integral of the unit-rate curve.
+    """
+    if half_width_m <= 0.0 or mean_speed_mps <= 0.0:
+        raise ValueError("figure_eight: half_width_m and mean_speed_mps must be positive")
+    u = np.linspace(0.0, 2.0 * math.pi, 4001)
+    speed_unit = np.hypot(half_width_m * np.cos(u), half_width_m * np.cos(2.0 * u))
+    length_m = float(np.sum(0.5 * (speed_unit[1:] + speed_unit[:-1]) * np.diff(u)))
+    w = 2.0 * math.pi * mean_speed_mps / length_m
+    return Lissajous(np.array([half_width_m, 0.5 * half_width_m, 0.0]), np.array([w, 2.0 * w, 0.0]),
+                     np.zeros(3), np.array([0.0, 0.0, -altitude_m]), yaw_rad)

@@ -1,0 +1,68 @@
+"""Motor model and mixer (spec/vehicle-interface.md): geometry, clamping, round trip."""
+
+import numpy as np
+import pytest
+
+from companion.model.motors import MotorModel
+
+
+def test_geometry_px4_quad_x():
+    m = MotorModel()
+    r = m.rotor_positions_body_m
+    # 1 front-right, 2 rear-left, 3 front-left, 4 rear-right (FRD: x forward, y right)
+    assert (r[0, 0] > 0 and r[0, 1] > 0) and (r[1, 0] < 0 and r[1, 1] < 0)
+    assert (r[2, 0] > 0 and r[2, 1] < 0) and (r[3, 0] < 0 and r[3, 1] > 0)
+    np.testing.assert_allclose(np.linalg.norm(r, axis=1), 0.169)
+    # thrust on the front-right rotor alone: lifts the right side (roll < 0) and the nose (pitch > 0),
+    # and its CCW spin yaws the body clockwise from above (+z in FRD)
+    f, M = m.rotor_thrust_to_wrench(np.array([1.0, 0.0, 0.0, 0.0]))
+    assert f == 1.0 and M[0] < 0 and M[1] > 0 and M[2] == pytest.approx(0.0135)
+    _, M3 = m.rotor_thrust_to_wrench(np.array([0.0, 0.0, 1.0, 0.0]))
+    assert M3[2] == pytest.approx(-0.0135)
+    # r x (-T e3) for every rotor
+    T = np.array([1.0, 2.0, 3.0, 4.0])
+    _, M = m.rotor_thrust_to_wrench(T)
+    expected = sum(np.cross(r[i], [0, 0, -T[i]]) for i in range(4))
+    np.testing.assert_allclose(M[:2], expected[:2], atol=1e-15)
+
+
+def test_pwm_law_and_clamping():
+    m = MotorModel()
+    np.testing.assert_allclose(m.pwm_to_rotor_thrust(np.array([900, 1000, 1500, 2000, 2100])),
+                               [0.0, 0.0, 3.0, 12.0, 12.0])
+    np.testing.assert_allclose(m.thrust_to_pwm(np.array([-1.0, 0.0, 3.0, 12.0, 20.0])),
+                               [1000, 1000, 1500, 2000, 2000])
+    assert m.thrust_to_pwm(np.array([4.9]))[0] == np.rint(1000 + 1000 * np.sqrt(4.9 / 12))
+
+
+def test_mixer_round_trip_within_quantisation():
+    """(f, M) -> rotor thrust -> PWM (1 us) -> (f, M) differs by at most the quantisation error."""
+    m = MotorModel()
+    rng = np.random.default_rng(0)
+    n = 2000
+    f = rng.uniform(8.0, 35.0, n)
+    M = rng.normal(size=(n, 3)) * np.array([0.3, 0.3, 0.05])
+    T = m.wrench_to_rotor_thrust(f, M)
+    ok = np.all((T > 0.0) & (T < m.thrust_max_n), axis=1)
+    assert ok.sum() > 1000
+    f, M, T = f[ok], M[ok], T[ok]
+    pwm = m.thrust_to_pwm(T)
+    assert np.all(pwm == np.rint(pwm))
+    f2, M2 = m.pwm_to_wrench(pwm)
+    # per-rotor bound of half a microsecond, carried through the allocation matrix
+    dT = m.pwm_step_thrust_n(T)
+    bound = dT @ np.abs(m.allocation.T)
+    err = np.abs(np.column_stack([f2 - f, M2 - M]))
+    assert np.all(err <= bound + 1e-12)
+    # and it is not trivially small: quantisation is really there
+    assert err.max() > 0.1 * bound.max()
+    # without quantisation the round trip is exact
+    f3, M3 = m.pwm_to_wrench(m.thrust_to_pwm(T, quantize=False))
+    np.testing.assert_allclose(f3, f, atol=1e-12)
+    np.testing.assert_allclose(M3, M, atol=1e-12)
+
+
+def test_hover_pwm():
+    m = MotorModel()
+    pwm = m.thrust_to_pwm(m.wrench_to_rotor_thrust(2.0 * 9.81, np.zeros(3)))
+    assert np.all(pwm == pwm[0]) and 1600 < pwm[0] < 1700
