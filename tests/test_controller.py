@@ -87,8 +87,8 @@ def test_known_disturbance_feed_forward_cancels_it():
     np.testing.assert_allclose(out.att_error, 0.0, atol=1e-15)
     np.testing.assert_allclose(out.moment_body_nm, -d2, atol=1e-12)
     # the thrust vector cancels gravity plus Delta1: -f b3_c = -m g e3 - Delta1
-    np.testing.assert_allclose(-out.thrust_n * out.rot_cmd[:, 2], -af.mass_kg * 9.81 * np.array([0, 0, 1]) - d1,
-                               atol=1e-12)
+    weight = af.mass_kg * 9.81 * np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(-out.thrust_n * out.rot_cmd[:, 2], -weight - d1, atol=1e-12)
 
 
 def test_gains_from_bandwidth_are_stable_third_order_loops():

@@ -5,8 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from sitl_stub.wind import DrydenTurbulence, OneCosineGust, SumWind, dryden_low_altitude_scales, \
-    paper_sinusoidal_wind
+from sitl_stub.wind import (
+    DrydenTurbulence,
+    OneCosineGust,
+    SumWind,
+    dryden_low_altitude_scales,
+    paper_sinusoidal_wind,
+)
 
 
 def sample_series(field, seed, dt, duration):

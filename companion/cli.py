@@ -1,0 +1,103 @@
+"""The ``companion`` command.
+
+Subcommands that run experiments (``simulate``, and later ``paper``, ``bench``, ``demo``) may use
+the bundled SITL library; the service and the estimators never import it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from companion import __version__
+from companion.config_tables import ConfigError
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from sitl_stub.scenario import load_scenario, shipped_scenarios
+    from sitl_stub.simulation import fly
+
+    if args.list:
+        for name in shipped_scenarios():
+            print(f"{name:18s} {load_scenario(name).description}")
+        return 0
+    scenario = load_scenario(args.scenario)
+    if args.duration is not None:
+        scenario = scenario.copy(duration_s=args.duration)
+    t0 = time.perf_counter()
+    rec = fly(scenario, args.seed)
+    elapsed = time.perf_counter() - t0
+    err = rec.pos_ned - rec.ref_pos_ned
+    window = rec.t_s >= min(1.0, rec.t_s[-1])
+    rmse = np.sqrt(np.mean(err[window] ** 2, axis=0))
+    summary = {
+        "scenario": scenario.name,
+        "seed": args.seed,
+        "duration_s": float(rec.t_s[-1]),
+        "tracking_rmse_m_after_1s": rmse.tolist(),
+        "tracking_max_error_m_after_1s": float(np.max(np.linalg.norm(err[window], axis=1))),
+        "wind_mean_ned_mps": rec.wind_ned.mean(axis=0).tolist(),
+        "wind_std_ned_mps": rec.wind_ned.std(axis=0).tolist(),
+        "rotor_thrust_range_n": [float(rec.rotor_thrust_n.min()), float(rec.rotor_thrust_n.max())],
+        "imu_samples": len(rec.imu_accel),
+        "gps_fixes": len(rec.gps_t_sample_s),
+        "motor_outputs": len(rec.motor_t_s),
+        "wall_time_s": elapsed,
+    }
+    print(f"scenario {scenario.name}: {scenario.description}")
+    print(f"flew {summary['duration_s']:.2f} s (seed {args.seed}) in {elapsed:.2f} s of wall time, "
+          "controller on truth")
+    print(f"  tracking RMSE after 1 s  N {rmse[0]:.4f}  E {rmse[1]:.4f}  D {rmse[2]:.4f} m "
+          f"(max {summary['tracking_max_error_m_after_1s']:.4f} m)")
+    wm, ws = rec.wind_ned.mean(axis=0), rec.wind_ned.std(axis=0)
+    print(f"  wind mean [{wm[0]:.2f}, {wm[1]:.2f}, {wm[2]:.2f}] m/s, std [{ws[0]:.2f}, {ws[1]:.2f}, "
+          f"{ws[2]:.2f}] m/s")
+    lo, hi = summary["rotor_thrust_range_n"]
+    mode = scenario.motors.realisation
+    what = "allocated (ideal realisation: the plant flies f, M exactly)" if mode == "ideal" else "realised"
+    print(f"  rotor thrust {lo:.2f} .. {hi:.2f} N {what}; limit {scenario.airframe.motors.thrust_max_n:g} N")
+    print(f"  sensors: {summary['imu_samples']} IMU samples, {summary['gps_fixes']} GPS fixes, "
+          f"{summary['motor_outputs']} motor outputs")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(summary, fh, indent=2)
+        print(f"  summary written to {args.json}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="companion",
+        description="Live 3D wind estimation for multirotors from IMU, GPS and motor outputs.",
+    )
+    parser.add_argument("--version", action="version", version=f"companion {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="fly a SITL scenario with the controller on truth and summarise it")
+    sim.add_argument("--scenario", default="case3", help="shipped scenario name or a scenario TOML path")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    sim.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
+    sim.add_argument("--list", action="store_true", help="list the shipped scenarios and exit")
+    sim.set_defaults(func=_cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"companion: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("companion: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,5 @@
+import sys
+
+from sitl_stub.cli import main
+
+sys.exit(main())
