@@ -69,6 +69,31 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_paper(args: argparse.Namespace) -> int:
+    from companion.experiments import paper
+
+    seeds = 3 if args.quick else args.seeds
+    if seeds < 1:
+        raise ConfigError("--seeds: must be at least 1")
+    if args.duration is not None and args.duration <= 1.0:
+        raise ConfigError("--duration: must exceed the 1 s start of the RMSE window")
+    duration = args.duration if args.duration is not None else 15.0
+    settings = paper.PaperSettings(seeds=seeds, cutoff_hz=args.cutoff, duration_s=duration,
+                                   window_s=(1.0, duration), first_seed=args.first_seed)
+    jobs = args.jobs if args.jobs is not None else paper.default_jobs()
+    print(f"companion paper: {seeds} seeds x ({', '.join(settings.estimators)}); stage 1 identification "
+          f"then cases 1-3, closed loop; {jobs} process(es)", file=sys.stderr)
+    result = paper.run_monte_carlo(settings, jobs=jobs)
+    paper.print_tables(result)
+    cmd = "companion paper " + " ".join(args.argv)
+    print(f"Command: {cmd.strip()}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(paper.to_jsonable({**result, "command": cmd.strip()}), fh, indent=1)
+        print(f"JSON written to {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="companion",
@@ -84,11 +109,24 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
     sim.add_argument("--list", action="store_true", help="list the shipped scenarios and exit")
     sim.set_defaults(func=_cmd_simulate)
+
+    pap = sub.add_parser("paper", help="reproduce the paper's experiments and print Tables II-IV beside ours")
+    pap.add_argument("--seeds", type=int, default=20, help="Monte Carlo seeds (default 20)")
+    pap.add_argument("--quick", action="store_true", help="3 seeds")
+    pap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    pap.add_argument("--jobs", type=int, help="processes to spread seeds over (default: CPU count)")
+    pap.add_argument("--cutoff", type=float, default=1.0,
+                     help="Butterworth post-filter cut-off, Hz (default 1)")
+    pap.add_argument("--first-seed", type=int, default=0, help=argparse.SUPPRESS)
+    pap.add_argument("--duration", type=float, help=argparse.SUPPRESS)  # shortened flights, for tests
+    pap.set_defaults(func=_cmd_paper)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv[1:]
     try:
         return args.func(args)
     except ConfigError as exc:

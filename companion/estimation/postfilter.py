@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal
 
-DEFAULT_CUTOFF_HZ = 0.5
+DEFAULT_CUTOFF_HZ = 1.0
 
 
 def butterworth_sos(cutoff_hz: float, sample_rate_hz: float) -> np.ndarray:

@@ -1,0 +1,168 @@
+"""Estimator-in-the-loop flights on the bundled simulator, and the figures the paper reports.
+
+The paper's closed loop: the geometric controller flies on the estimator's output; the estimator is
+given the controller's (f, M) and the sensors at 200 Hz. The oracle instead rides along a flight
+whose controller flies on truth, since it needs the true state anyway.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.estimation.interface import GpsMeasurement, ImuMeasurement, WindEstimator
+from companion.estimation.oracle import OracleTuning, OracleWind
+from companion.estimation.postfilter import DEFAULT_CUTOFF_HZ, causal_lowpass, zero_phase_lowpass
+from companion.model import so3
+from companion.model.state import RigidBodyState
+from sitl_stub.scenario import Scenario
+from sitl_stub.simulation import Simulation
+
+EstimatorFactory = Callable[[Scenario, RigidBodyState], WindEstimator]
+
+
+@dataclass
+class RunResult:
+    """Estimates against truth on the IMU sample times t_s[1:] of one flight."""
+
+    t_s: np.ndarray  # (K,)
+    wind_true: np.ndarray  # (K, 3)
+    wind_est: np.ndarray  # (K, 3)
+    wind_cov: np.ndarray  # (K, 3, 3)
+    state_true: np.ndarray  # (K, 18)
+    state_est: np.ndarray  # (K, 18)
+    step_us: np.ndarray  # (K,) estimator compute time per 200 Hz step
+    force_dist_final: np.ndarray | None = None
+    torque_dist_final: np.ndarray | None = None
+
+
+def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
+                       controller_on_truth: bool = False) -> RunResult:
+    """Fly ``scenario`` with the estimator in the loop (the controller on its output by default)."""
+    sim = Simulation(scenario, seed)
+    ctrl = sim.make_controller()
+    est = make(scenario, sim.truth())
+    K, dt = sim.n_steps, sim.dt
+    wind_est = np.empty((K, 3))
+    wind_cov = np.empty((K, 3, 3))
+    state_est = np.empty((K, 18))
+    step_us = np.empty(K)
+    for k in range(K):
+        control_state = sim.truth() if controller_on_truth else est.estimate().state
+        cmd = ctrl.update(control_state, sim.reference(), dt)
+        samples = sim.step(cmd.thrust_n, cmd.moment_body_nm)
+        t0 = time.perf_counter_ns()
+        est.predict(cmd.thrust_n, cmd.moment_body_nm, dt)
+        est.update(ImuMeasurement(samples.t_s, samples.accel_body_mps2, samples.gyro_body_rps))
+        for t_fix, _, pos, vel in samples.gps:
+            est.update(GpsMeasurement(t_fix, pos, vel))
+        step_us[k] = (time.perf_counter_ns() - t0) / 1e3
+        e = est.estimate()
+        wind_est[k], wind_cov[k], state_est[k] = e.wind_ned_mps, e.wind_cov, e.state.to_array()
+    rec = sim.record()
+    final = est.estimate()
+    return RunResult(rec.t_s[1:], rec.wind_ned[1:], wind_est, wind_cov, rec.state[1:], state_est, step_us,
+                     final.force_dist_ned_n, final.torque_dist_body_nm)
+
+
+def fly_with_oracle(scenario: Scenario, seed: int, tuning: OracleTuning | None = None) -> RunResult:
+    """Fly with the controller on truth; the oracle estimates the wind from the true state."""
+    sim = Simulation(scenario, seed)
+    ctrl = sim.make_controller()
+    oracle = OracleWind(scenario.airframe, scenario.force_dist_ned_n, tuning)
+    K, dt = sim.n_steps, sim.dt
+    wind_est = np.empty((K, 3))
+    wind_cov = np.empty((K, 3, 3))
+    step_us = np.empty(K)
+    for k in range(K):
+        cmd = ctrl.update(sim.truth(), sim.reference(), dt)
+        samples = sim.step(cmd.thrust_n, cmd.moment_body_nm)
+        t0 = time.perf_counter_ns()
+        oracle.predict(dt)
+        oracle.update(samples.accel_body_mps2, cmd.thrust_n, sim.truth())
+        step_us[k] = (time.perf_counter_ns() - t0) / 1e3
+        e = oracle.estimate()
+        wind_est[k], wind_cov[k] = e.wind_ned_mps, e.wind_cov
+    rec = sim.record()
+    return RunResult(rec.t_s[1:], rec.wind_ned[1:], wind_est, wind_cov, rec.state[1:], rec.state[1:].copy(),
+                     step_us)
+
+
+# ------------------------------------------------------------------------------------- metrics
+
+
+def window_mask(t_s: np.ndarray, window_s: tuple[float, float]) -> np.ndarray:
+    return (t_s >= window_s[0] - 1e-9) & (t_s <= window_s[1] + 1e-9)
+
+
+def wind_error_sums(run: RunResult, window_s, cutoff_hz: float = DEFAULT_CUTOFF_HZ,
+                    extra_cutoffs_hz: tuple[float, ...] = ()) -> dict:
+    """Sums over the window from which pooled RMSE, std, NEES and coverage follow (so that Monte
+    Carlo figures pool every sample of every seed, rather than averaging per-seed RMSEs)."""
+    fs = 1.0 / float(np.median(np.diff(run.t_s)))
+    m = window_mask(run.t_s, window_s)
+    err = run.wind_est - run.wind_true
+    filtered = zero_phase_lowpass(run.wind_est, cutoff_hz, fs) - run.wind_true
+    causal = causal_lowpass(run.wind_est, cutoff_hz, fs) - run.wind_true
+    var = np.diagonal(run.wind_cov, axis1=1, axis2=2)
+    e, P = err[m], run.wind_cov[m]
+    nees = np.einsum("ni,ni->n", e, np.linalg.solve(P + 1e-12 * np.eye(3), e[..., None])[..., 0]) \
+        if np.all(np.isfinite(P)) and np.any(P) else np.full(len(e), np.nan)
+    inside = np.abs(err[m]) <= 2.0 * np.sqrt(var[m])
+    return {
+        "n": int(m.sum()),
+        "sum_e": err[m].sum(axis=0), "sum_e2": (err[m] ** 2).sum(axis=0),
+        "sum_f2": (filtered[m] ** 2).sum(axis=0), "sum_f": filtered[m].sum(axis=0),
+        "sum_c2": (causal[m] ** 2).sum(axis=0),
+        "sum_nees": float(np.sum(nees)), "sum_inside": inside.sum(axis=0).astype(float),
+        "sens": {fc: ((zero_phase_lowpass(run.wind_est, fc, fs) - run.wind_true)[m] ** 2).sum(axis=0)
+                 for fc in extra_cutoffs_hz},
+    }
+
+
+def state_error_sums(run: RunResult, window_s) -> dict:
+    """Sums of squared and plain errors of x, v, Omega and the paper's attitude error vector."""
+    m = window_mask(run.t_s, window_s)
+    est, tru = run.state_est[m], run.state_true[m]
+    R_e = est[:, 6:15].reshape(-1, 3, 3)
+    R_t = tru[:, 6:15].reshape(-1, 3, 3)
+    E = np.swapaxes(R_e, 1, 2) @ R_t
+    att = 0.5 * so3.vee_batch(E - np.swapaxes(E, 1, 2))
+    parts = {"x": est[:, 0:3] - tru[:, 0:3], "v": est[:, 3:6] - tru[:, 3:6],
+             "Omega": est[:, 15:18] - tru[:, 15:18], "R": att}
+    out = {"n": int(m.sum())}
+    for k, e in parts.items():
+        out[k] = (e.sum(axis=0), (e**2).sum(axis=0))
+    return out
+
+
+def pool_wind(sums: list[dict]) -> dict:
+    """Pooled figures over runs: RMSE, error std, filtered RMSE and std, NEES, 2-sigma coverage."""
+    n = sum(s["n"] for s in sums)
+    tot = {k: sum(s[k] for s in sums) for k in ("sum_e", "sum_e2", "sum_f2", "sum_f", "sum_c2",
+                                                 "sum_nees", "sum_inside")}
+    mean_e = tot["sum_e"] / n
+    mean_f = tot["sum_f"] / n
+    return {
+        "wind_rmse": np.sqrt(tot["sum_e2"] / n).tolist(),
+        "wind_err_std": np.sqrt(np.maximum(tot["sum_e2"] / n - mean_e**2, 0.0)).tolist(),
+        "wind_rmse_filtered": np.sqrt(tot["sum_f2"] / n).tolist(),
+        "wind_err_std_filtered": np.sqrt(np.maximum(tot["sum_f2"] / n - mean_f**2, 0.0)).tolist(),
+        "wind_rmse_causal_filtered": np.sqrt(tot["sum_c2"] / n).tolist(),
+        "nees_wind": float(tot["sum_nees"] / n),
+        "coverage_2sigma": (tot["sum_inside"] / n).tolist(),
+    }
+
+
+def pool_state(sums: list[dict]) -> dict:
+    n = sum(s["n"] for s in sums)
+    out = {}
+    for k in ("x", "v", "Omega", "R"):
+        s1 = sum(s[k][0] for s in sums)
+        s2 = sum(s[k][1] for s in sums)
+        out[k] = {"rmse": np.sqrt(s2 / n).tolist(),
+                  "std": np.sqrt(np.maximum(s2 / n - (s1 / n) ** 2, 0.0)).tolist()}
+    return out
