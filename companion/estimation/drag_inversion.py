@@ -25,6 +25,8 @@ _E3 = np.array([0.0, 0.0, 1.0])
 def air_velocity_from_drag(drag_body_n: np.ndarray, half_rho_cd: np.ndarray, k_lin: np.ndarray) -> np.ndarray:
     """Solve ``D = -(k |v_r| + l) v_r`` (per body axis) for v_r, body FRD, m/s."""
     D = np.asarray(drag_body_n, dtype=float)
+    if not np.any(D):
+        return np.zeros(3)
     if not np.any(k_lin):
         u = -D / half_rho_cd
         norm_u = float(np.sqrt(u @ u))

@@ -12,11 +12,12 @@ As the paper describes it, with the corrections of paper-notes items 1, 3, 4 and
 - measurement Y = [x_gps, Omega_imu], additive noise, update ``P+ = P- - K Pyy K^T`` (item 4);
   the two parts are fused as they arrive, one after the other, which for these linear measurements
   is the same as the paper's joint update;
-- wind prior from the accelerometer by inverting the drag law (Section II-B, "a_imu is directly
-  used in updating the wind velocity"): after each prediction the wind entries of the mean and of
-  every sigma point are shifted so that the mean equals ``v - R v_r(a_imu)``
-  (drag_inversion.wind_from_accelerometer); the spread of the points, and with it the wind's
-  covariance and its correlation with the rest of the state, is kept.
+- wind prior from the accelerometer by inverting the drag law (Section II-B: "a_imu is directly
+  used in updating the wind velocity"). After each prediction the wind entries of the mean are set
+  to ``v - R v_r(a_imu)`` (drag_inversion.wind_from_accelerometer). The covariance is kept, and
+  with it the wind's correlation with the rest of the state;
+- the update's sigma points are drawn afresh from the predicted mean and covariance, so that Q
+  takes part in Pyy and Pxy (the paper reuses the propagated points; see unscented.VectorUKF).
 
 Stage 1 (``identify_disturbances=True``): in the windless identification flights the wind entries
 are replaced by Delta1 and Delta2 (X in R^24, 49 sigma points), constant with a small random walk,
@@ -143,11 +144,8 @@ class PaperUKF(WindEstimator):
         m = self.ukf.mean
         prior = wind_from_accelerometer(self.model, accel_body, self._thrust_n,
                                         m[P_ROT].reshape(3, 3), m[P_VEL], self.delta1)
-        shift = prior - m[P_WIND]
         self.ukf.mean = m.copy()
         self.ukf.mean[P_WIND] = prior
-        if self.ukf.points is not None:
-            self.ukf.points[:, P_WIND] += shift
 
     def estimate(self) -> Estimate:
         m, P = self.ukf.mean, self.ukf.cov

@@ -93,13 +93,16 @@ class VectorUKF:
     ``process(points, *inputs) -> points`` and ``measure(points) -> outputs`` act on all sigma
     points at once. ``project(mean)`` may map the predicted mean back onto a constraint (paper-ukf
     re-orthonormalises its rotation entries).
+
+    The update draws fresh sigma points from the predicted mean and ``P- = P_points + Q``. Reusing
+    the propagated points, as the paper's text reads, would leave Q out of Pyy and Pxy. The filter
+    would then no longer be exact on a linear model, and it would be overconfident.
     """
 
     def __init__(self, mean: np.ndarray, cov: np.ndarray, weights: UnscentedWeights):
         self.mean = np.array(mean, dtype=float)
         self.cov = np.array(cov, dtype=float)
         self.weights = weights
-        self.points: np.ndarray | None = None  # propagated sigma points, reused by the update
 
     def predict(self, process, Q: np.ndarray, *inputs, project=None) -> None:
         X = sigma_points(self.mean, self.cov, self.weights)
@@ -108,14 +111,11 @@ class VectorUKF:
         if project is not None:
             mean = project(mean)
         _, P = weighted_mean_cov(Xp, self.weights, mean)
-        self.mean, self.cov, self.points = mean, P + Q, Xp
+        self.mean, self.cov = mean, P + Q
 
     def update(self, measure, z: np.ndarray, R: np.ndarray, project=None) -> float:
-        """Fuse z with the propagated sigma points (redrawn from mean and cov if there are none).
-
-        Returns the NIS of the innovation.
-        """
-        X = self.points if self.points is not None else sigma_points(self.mean, self.cov, self.weights)
+        """Fuse z; returns the NIS of the innovation."""
+        X = sigma_points(self.mean, self.cov, self.weights)
         Y = measure(X)
         y_mean = self.weights.mean @ Y
         dy = Y - y_mean
@@ -126,5 +126,4 @@ class VectorUKF:
         self.mean = self.mean + correction
         if project is not None:
             self.mean = project(self.mean)
-        self.points = None  # after an update the old points no longer describe the estimate
         return nis

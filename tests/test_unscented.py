@@ -1,0 +1,48 @@
+"""The unscented machinery: weights (paper-notes item 3) and exactness on a linear model."""
+
+import numpy as np
+import pytest
+
+from companion.estimation.unscented import UnscentedWeights, VectorUKF, robust_cholesky
+
+
+def test_standard_weights_for_the_papers_parameters():
+    w = UnscentedWeights.scaled(21, alpha=1.0, beta=2.0, kappa=0.0)
+    assert w.mean.sum() == pytest.approx(1.0)
+    assert w.mean[0] == 0.0  # lambda = 0
+    assert w.cov[0] == pytest.approx(2.0)  # lambda/(n+lambda) + (1 - alpha^2 + beta), not 0
+    assert w.scale == pytest.approx(np.sqrt(21.0))
+    assert len(w.mean) == 43
+
+
+def test_ukf_is_exact_for_a_linear_model():
+    """Same mean and covariance as a Kalman filter, to 1e-9, over many steps."""
+    rng = np.random.default_rng(0)
+    n, m = 6, 3
+    F = np.eye(n) + 0.05 * rng.normal(size=(n, n))
+    B = rng.normal(size=(n, 2))
+    H = rng.normal(size=(m, n))
+    A = rng.normal(size=(n, n))
+    Q = 0.01 * A @ A.T + 1e-3 * np.eye(n)
+    R = np.diag([0.1, 0.2, 0.05])
+    x0, P0 = rng.normal(size=n), np.eye(n)
+    ukf = VectorUKF(x0, P0, UnscentedWeights.scaled(n, alpha=1.0, beta=2.0, kappa=0.0))
+    x, P = x0.copy(), P0.copy()
+    for _ in range(100):
+        u = rng.normal(size=2)
+        ukf.predict(lambda X, u: X @ F.T + B @ u, Q, u)
+        x, P = F @ x + B @ u, F @ P @ F.T + Q
+        z = rng.normal(size=m)
+        ukf.update(lambda X: X @ H.T, z, R)
+        S = H @ P @ H.T + R
+        K = P @ H.T @ np.linalg.inv(S)
+        x, P = x + K @ (z - H @ x), P - K @ S @ K.T
+    np.testing.assert_allclose(ukf.mean, x, atol=1e-9)
+    np.testing.assert_allclose(ukf.cov, P, atol=1e-9)
+
+
+def test_robust_cholesky_on_a_singular_covariance():
+    v = np.array([[1.0, 2.0, 3.0]])
+    P = v.T @ v  # rank 1
+    L = robust_cholesky(P)
+    np.testing.assert_allclose(L @ L.T, P, atol=1e-9)
