@@ -38,6 +38,7 @@ class Estimate:
     wind_cov: np.ndarray
     force_dist_ned_n: np.ndarray | None = None
     torque_dist_body_nm: np.ndarray | None = None
+    t_s: float | None = None  # the time the estimate describes, where it differs from "now"
 
 
 class WindEstimator(ABC):

@@ -37,35 +37,71 @@ class RunResult:
     step_us: np.ndarray  # (K,) estimator compute time per 200 Hz step
     force_dist_final: np.ndarray | None = None
     torque_dist_final: np.ndarray | None = None
+    smoothed: RunResult | None = None
 
 
 def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
-                       controller_on_truth: bool = False) -> RunResult:
-    """Fly ``scenario`` with the estimator in the loop (the controller on its output by default)."""
+                       controller_on_truth: bool = False, thrust_from: str = "command",
+                       smooth: bool = False) -> RunResult:
+    """Fly ``scenario`` with the estimator in the loop (the controller on its output by default).
+
+    ``thrust_from="command"``: the estimator is handed the controller's (f, M), as in the paper.
+    ``"motors"``: what a companion computer sees, the last reported motor PWM through the airframe's
+    motor model, held until the next report.
+
+    An estimator with ``wind_at`` (the production filter) is recorded at the present: its wind
+    extrapolated from its fusion horizon to the IMU sample's time. With ``smooth`` the run also
+    carries the fixed-interval smoothed wind.
+    """
     sim = Simulation(scenario, seed)
     ctrl = sim.make_controller()
     est = make(scenario, sim.truth())
+    motors = scenario.airframe.motors
     K, dt = sim.n_steps, sim.dt
     wind_est = np.empty((K, 3))
     wind_cov = np.empty((K, 3, 3))
     state_est = np.empty((K, 18))
     step_us = np.empty(K)
+    held = (scenario.airframe.hover_thrust_n, np.zeros(3))
+    at_present = hasattr(est, "wind_at")
     for k in range(K):
         control_state = sim.truth() if controller_on_truth else est.estimate().state
         cmd = ctrl.update(control_state, sim.reference(), dt)
         samples = sim.step(cmd.thrust_n, cmd.moment_body_nm)
+        if thrust_from == "motors":
+            if samples.pwm_us is not None:
+                f, M = motors.pwm_to_wrench(samples.pwm_us)
+                held = (float(f), M)
+            thrust, moment = held
+        else:
+            thrust, moment = cmd.thrust_n, cmd.moment_body_nm
         t0 = time.perf_counter_ns()
-        est.predict(cmd.thrust_n, cmd.moment_body_nm, dt)
+        est.predict(thrust, moment, dt)
         est.update(ImuMeasurement(samples.t_s, samples.accel_body_mps2, samples.gyro_body_rps))
         for t_fix, _, pos, vel in samples.gps:
             est.update(GpsMeasurement(t_fix, pos, vel))
         step_us[k] = (time.perf_counter_ns() - t0) / 1e3
         e = est.estimate()
-        wind_est[k], wind_cov[k], state_est[k] = e.wind_ned_mps, e.wind_cov, e.state.to_array()
+        state_est[k] = e.state.to_array()
+        if at_present:
+            wind_est[k], wind_cov[k] = est.wind_at(samples.t_s), est.wind_cov_at(samples.t_s)
+        else:
+            wind_est[k], wind_cov[k] = e.wind_ned_mps, e.wind_cov
     rec = sim.record()
     final = est.estimate()
-    return RunResult(rec.t_s[1:], rec.wind_ned[1:], wind_est, wind_cov, rec.state[1:], state_est, step_us,
-                     final.force_dist_ned_n, final.torque_dist_body_nm)
+    result = RunResult(rec.t_s[1:], rec.wind_ned[1:], wind_est, wind_cov, rec.state[1:], state_est, step_us,
+                       final.force_dist_ned_n, final.torque_dist_body_nm)
+    if smooth:
+        est.flush()
+        smoothed = est.smooth()
+        t_sm = np.array([s[0] for s in smoothed])
+        w_sm = np.array([s[1].wind_ned for s in smoothed])
+        P_sm = np.array([s[2][9:12, 9:12] for s in smoothed])
+        # the smoother's grid is the IMU grid from the first sample on; align by time
+        idx = np.clip(np.searchsorted(t_sm, result.t_s - 1e-9), 0, len(t_sm) - 1)
+        result.smoothed = RunResult(result.t_s, result.wind_true, w_sm[idx], P_sm[idx], result.state_true,
+                                    result.state_est, result.step_us)
+    return result
 
 
 def fly_with_oracle(scenario: Scenario, seed: int, tuning: OracleTuning | None = None) -> RunResult:

@@ -1,0 +1,60 @@
+"""Stochastic process models of the wind, shared by the production filter and the oracle.
+
+The paper holds the wind constant between steps (``v_w' = 0``, paper-notes "Model"). A filter needs
+a stochastic model (paper-notes item 6). Two are offered, each discretised exactly over dt:
+
+- ``random_walk``: state w; ``w' = n_w``, ``E[n_w n_w^T] = q_w^2 I delta(t)``.
+  ``F = I``, ``Q = q_w^2 dt I``.
+- ``constant_rate``: state [w, w_dot]; ``w' = w_dot + n_w``, ``w_dot' = -w_dot / tau + n_r``
+  (tau = inf: an integrated random walk, "nearly constant rate"). With ``a = e^(-dt/tau)``:
+  ``F = [[I, tau (1 - a) I], [0, a I]]``; Q is the exact integral of the noise over dt, below.
+
+Units: q_w in m/s/sqrt(s), q_r in m/s^2/sqrt(s), tau in s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class WindProcess:
+    kind: str = "constant_rate"
+    q_wind: float = 0.1
+    q_rate: float = 1.0
+    rate_tau_s: float = math.inf
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("random_walk", "constant_rate"):
+            raise ValueError(f"wind process kind must be random_walk or constant_rate, got {self.kind!r}")
+        if self.q_wind < 0 or self.q_rate < 0 or self.rate_tau_s <= 0:
+            raise ValueError("wind process: q_wind, q_rate must be >= 0 and rate_tau_s > 0")
+
+    @property
+    def dim(self) -> int:
+        return 3 if self.kind == "random_walk" else 6
+
+    def transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(F, Q) of the discrete model over dt, for the wind block (3 or 6 states)."""
+        I3 = np.eye(3)
+        if self.kind == "random_walk":
+            return I3.copy(), I3 * (self.q_wind**2 * dt)
+        tau = self.rate_tau_s
+        if math.isinf(tau):
+            g, h, k = dt, dt**3 / 3.0, dt**2 / 2.0  # int phi12, int phi12^2, int phi12 phi22
+            a, m = 1.0, dt  # phi22, int phi22^2
+        else:
+            a = math.exp(-dt / tau)
+            g = tau * (1.0 - a)
+            # phi12(s) = tau (1 - e^(-s/tau)), phi22(s) = e^(-s/tau), integrated over s in [0, dt]
+            h = tau**2 * (dt - 2.0 * tau * (1.0 - a) + 0.5 * tau * (1.0 - a * a))
+            k = tau * (tau * (1.0 - a) - 0.5 * tau * (1.0 - a * a))
+            m = 0.5 * tau * (1.0 - a * a)
+        F = np.block([[I3, g * I3], [np.zeros((3, 3)), a * I3]])
+        q_r2 = self.q_rate**2
+        Q = np.block([[(q_r2 * h + self.q_wind**2 * dt) * I3, q_r2 * k * I3],
+                      [q_r2 * k * I3, q_r2 * m * I3]])
+        return F, Q
