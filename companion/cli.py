@@ -94,6 +94,28 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from companion.experiments import bench
+
+    try:
+        import filterpy  # noqa: F401
+
+        with_filterpy = True
+    except ImportError:
+        with_filterpy = False
+        print("companion bench: filterpy is not installed (pip install '.[bench]'); timing ours only",
+              file=sys.stderr)
+    res = bench.run_bench(duration_s=args.duration, with_filterpy=with_filterpy)
+    bench.print_bench(res)
+    cmd = "companion bench " + " ".join(args.argv)
+    print(f"Command: {cmd.strip()}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({**res, "command": cmd.strip()}, fh, indent=1)
+        print(f"JSON written to {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="companion",
@@ -120,6 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
     pap.add_argument("--first-seed", type=int, default=0, help=argparse.SUPPRESS)
     pap.add_argument("--duration", type=float, help=argparse.SUPPRESS)  # shortened flights, for tests
     pap.set_defaults(func=_cmd_paper)
+
+    ben = sub.add_parser("bench", help="time one filter step of each estimator, and filterpy's UKF")
+    ben.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    ben.add_argument("--duration", type=float, default=15.0, help="length of the recorded flight, s")
+    ben.set_defaults(func=_cmd_bench)
     return parser
 
 

@@ -184,6 +184,10 @@ class Simulation:
         self._gps.extend(fixes)
         return StepSamples(t, accel, gyro, fixes, pwm_out)
 
+    def record_thrust_n(self, k: int) -> float:
+        """The thrust realised over step k (0-based), as the plant flew it."""
+        return float(self._thrust[k])
+
     def record(self) -> FlightRecord:
         """The run so far as arrays (call once done)."""
         k = self.k

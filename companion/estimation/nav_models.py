@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.estimation.nav_state import NavBatch, NavLayout
+from companion.estimation.nav_state import NavLayout
 from companion.estimation.wind_process import WindProcess
 from companion.model import so3
 from companion.model.airframe import Airframe
@@ -50,7 +50,9 @@ class NavNoise:
 
 
 class NavProcessModel:
-    def __init__(self, airframe: Airframe, layout: NavLayout, wind: WindProcess, noise: NavNoise):
+    def __init__(self, airframe: Airframe, layout: NavLayout, wind: WindProcess, noise: NavNoise,
+                 kinematic: bool = False):
+        self.kinematic = kinematic
         self.body = RigidBodyModel(airframe)
         self.layout = layout
         self.wind = wind
@@ -60,14 +62,20 @@ class NavProcessModel:
         if layout.wind_rate != (wind.kind == "constant_rate"):
             raise ValueError("the layout's wind-rate block must match the wind process model")
         self._cache_dt: float | None = None
+        self._force_dist = np.zeros(3)
+        self._dist = slice(12, 15) if layout.wind_rate else slice(9, 12)
 
     def _transition(self, dt: float):
-        if dt != self._cache_dt:
+        # IMU intervals differ in the last bits; a microsecond is the vehicle clock's resolution
+        if self._cache_dt is None or abs(dt - self._cache_dt) > 5e-7:
             self._Fw, Qw = self.wind.transition(dt)
             L, nz = self.layout, self.noise
             Q = np.zeros((L.dof, L.dof))
             Q[0:3, 0:3] = np.eye(3) * nz.q_pos**2 * dt
-            Q[3:6, 3:6] = np.eye(3) * nz.q_vel**2 * dt
+            q_vel2 = nz.q_vel**2 * dt
+            if self.kinematic:  # the accelerometer's white noise enters as an input
+                q_vel2 += 0.5 * (nz.accel_noise_mps2 * dt) ** 2
+            Q[3:6, 3:6] = np.eye(3) * q_vel2
             # mid-point of two white gyro samples, plus bias instability
             Q[6:9, 6:9] = np.eye(3) * (0.5 * (nz.gyro_noise_rps * dt) ** 2 + nz.q_att**2 * dt)
             k = 6 if L.wind_rate else 3
@@ -81,40 +89,67 @@ class NavProcessModel:
     def noise_covariance(self, dt: float) -> np.ndarray:
         return self._transition(dt)[1]
 
-    def propagate(self, b: NavBatch, thrust_n: float, gyro_rps: np.ndarray, dt: float):
-        """Propagate every state of ``b`` over dt; returns (batch, E) with E = exp(hat(omega dt))."""
+    def propagate(self, X: np.ndarray, rot: np.ndarray, thrust_n: float, gyro_rps: np.ndarray, dt: float,
+                  accel_input_body: np.ndarray | None = None):
+        """Propagate every sigma point over dt.
+
+        X: Euclidean parts (N, dof - 3) in NavState.vector() order; rot: (N, 3, 3).
+        With ``accel_input_body`` the model is kinematic (an INS): ``a = R_mid a_imu + g e3``, with no
+        drag, thrust or disturbance model; the identification uses it so that the parameters it
+        estimates cannot bias the states it regresses on.
+        Returns (X+, rot+, E) with E = exp(hat(omega dt)).
+        """
         Fw, _ = self._transition(dt)
-        E = so3.exp(gyro_rps * dt)
         E_half = so3.exp(0.5 * gyro_rps * dt)
-        R = b.rot
-        v_rel_body = np.matmul((b.vel - b.wind)[:, None, :], R)[:, 0, :]
-        drag = self.body.drag_body(v_rel_body)
-        # thrust at mid-interval attitude: -f R E_half e3 = -f R (E_half[:, 2])
-        force = np.matmul(R, (drag[:, :, None]))[:, :, 0] - thrust_n * (R @ E_half[:, 2])
-        acc = (force + b.force_dist) * self.inv_mass
-        acc[:, 2] += self.g
-        vel = b.vel + acc * dt
-        pos = b.pos + (b.vel + 0.5 * dt * acc) * dt
-        if self.layout.wind_rate:
-            wind = b.wind + Fw[0, 3] * b.wind_rate
-            rate = Fw[3, 3] * b.wind_rate
+        E = E_half @ E_half
+        v = X[:, 3:6]
+        if accel_input_body is not None:
+            acc = rot @ (E_half @ accel_input_body)
         else:
-            wind, rate = b.wind, b.wind_rate
-        return NavBatch(pos, vel, R @ E, wind, rate, b.force_dist), E
+            thrust_dir = E_half[:, 2]  # body thrust axis at mid-interval
+            v_rel_body = np.matmul((v - X[:, 6:9])[:, None, :], rot)[:, 0, :]
+            drag = self.body.drag_body(v_rel_body)
+            drag -= thrust_n * thrust_dir
+            acc = np.matmul(rot, drag[:, :, None])[:, :, 0]
+            if self.layout.force_disturbance:
+                acc += X[:, self._dist]
+            else:
+                acc += self._force_dist
+            acc *= self.inv_mass
+        acc[:, 2] += self.g
+        Xn = X.copy()
+        Xn[:, 3:6] += acc * dt
+        Xn[:, 0:3] += (v + (0.5 * dt) * acc) * dt
+        if self.layout.wind_rate:
+            Xn[:, 6:9] += Fw[0, 3] * X[:, 9:12]
+            Xn[:, 9:12] *= Fw[3, 3]
+        return Xn, rot @ E, E
+
+    def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
+        """Delta1 used when it is not a state (from calibration)."""
+        self._force_dist = np.asarray(force_dist_ned, float)
 
 
 class AccelerometerModel:
-    """``a_imu = (-f e3 + D(R^T (v - v_w)) + R^T Delta1) / m`` for every state of a batch."""
+    """``a_imu = (-f e3 + D(R^T (v - v_w)) + R^T Delta1) / m`` for every sigma point."""
 
-    def __init__(self, airframe: Airframe, noise: NavNoise):
+    def __init__(self, airframe: Airframe, layout: NavLayout, noise: NavNoise):
         self.body = RigidBodyModel(airframe)
+        self.layout = layout
         self.inv_mass = 1.0 / airframe.mass_kg
         self.R = np.eye(3) * noise.accel_noise_mps2**2
+        self._force_dist = np.zeros(3)
+        self._dist = slice(12, 15) if layout.wind_rate else slice(9, 12)
 
-    def predict(self, b: NavBatch, thrust_n: float) -> np.ndarray:
-        stacked = np.stack([b.vel - b.wind, b.force_dist], axis=1)  # (N, 2, 3)
-        body = np.matmul(stacked, b.rot)  # rows: R^T (v - w), R^T Delta1
-        a = self.body.drag_body(body[:, 0, :]) + body[:, 1, :]
+    def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
+        self._force_dist = np.asarray(force_dist_ned, float)
+
+    def predict(self, X: np.ndarray, rot: np.ndarray, thrust_n: float) -> np.ndarray:
+        a = self.body.drag_body(np.matmul((X[:, 3:6] - X[:, 6:9])[:, None, :], rot)[:, 0, :])
+        if self.layout.force_disturbance:
+            a += np.matmul(X[:, self._dist][:, None, :], rot)[:, 0, :]
+        else:
+            a += np.matmul(self._force_dist, rot)  # rows: (R_i^T Delta1)^T
         a[:, 2] -= thrust_n
         a *= self.inv_mass
         return a

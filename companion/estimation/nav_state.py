@@ -6,8 +6,9 @@ rate and the world-frame force disturbance Delta1. Tangent vector, in this order
     [dpos (3), dvel (3), dtheta (3), dwind (3), (dwind_rate (3)), (dDelta1 (3))]
 
 with ``R (+) dtheta = R exp(hat(dtheta))`` (paper-notes item 5) and plain addition elsewhere.
-``x.plus(dx).minus(x) == dx`` for |dtheta| < pi (tested). Batches are struct-of-arrays so that every
-sigma point is retracted and propagated in one pass.
+``x.plus(dx).minus(x) == dx`` for |dtheta| < pi (tested). Sigma points are kept flat: one
+(N, dof - 3) array of the Euclidean parts and one (N, 3, 3) array of rotations, so every point is
+retracted and propagated in one pass.
 """
 
 from __future__ import annotations
@@ -43,18 +44,6 @@ class NavLayout:
 
 
 POS, VEL, ATT, WIND = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
-
-
-@dataclass
-class NavBatch:
-    """N states as arrays: pos, vel, wind, wind_rate, force_dist (N, 3); rot (N, 3, 3)."""
-
-    pos: np.ndarray
-    vel: np.ndarray
-    rot: np.ndarray
-    wind: np.ndarray
-    wind_rate: np.ndarray
-    force_dist: np.ndarray
 
 
 @dataclass
@@ -95,33 +84,42 @@ class NavState:
             parts.append(self.force_dist_ned - other.force_dist_ned)
         return np.concatenate(parts)
 
-    # -- batch forms ---------------------------------------------------------------------------
-    def plus_batch(self, dx: np.ndarray) -> NavBatch:
-        """Retract every row of dx (N, dof) at this state."""
-        L = self.layout
-        rate = self.wind_rate_ned + dx[:, L.rate_slice] if L.wind_rate else \
-            np.broadcast_to(self.wind_rate_ned, (len(dx), 3))
-        dist = self.force_dist_ned + dx[:, L.dist_slice] if L.force_disturbance else \
-            np.broadcast_to(self.force_dist_ned, (len(dx), 3))
-        return NavBatch(self.pos_ned + dx[:, POS], self.vel_ned + dx[:, VEL],
-                        self.rot_body_to_ned @ so3.exp_batch(dx[:, ATT]), self.wind_ned + dx[:, WIND],
-                        rate, dist)
+    # -- flat forms used by the filter's hot path -------------------------------------------------
+    def vector(self) -> np.ndarray:
+        """The Euclidean parts in tangent order without the attitude: [x, v, v_w, (v_w'), (Delta1)]."""
+        parts = [self.pos_ned, self.vel_ned, self.wind_ned]
+        if self.layout.wind_rate:
+            parts.append(self.wind_rate_ned)
+        if self.layout.force_disturbance:
+            parts.append(self.force_dist_ned)
+        return np.concatenate(parts)
 
-    def minus_batch(self, batch: NavBatch, att_dev: np.ndarray | None = None) -> np.ndarray:
-        """Tangent vectors (N, dof) from this state to each member of ``batch``.
+    @classmethod
+    def from_vector(cls, vec: np.ndarray, rot: np.ndarray, layout: NavLayout, template: NavState) -> NavState:
+        rate = vec[9:12] if layout.wind_rate else template.wind_rate_ned
+        k = 12 if layout.wind_rate else 9
+        dist = vec[k : k + 3] if layout.force_disturbance else template.force_dist_ned
+        return cls(vec[0:3], vec[3:6], rot, vec[6:9], rate, dist, layout)
 
-        ``att_dev`` may supply the attitude part when the caller knows it exactly (the process
-        model does), saving the batch log.
-        """
-        L = self.layout
-        n = batch.pos.shape[0]
-        out = np.empty((n, L.dof))
-        out[:, POS] = batch.pos - self.pos_ned
-        out[:, VEL] = batch.vel - self.vel_ned
-        out[:, ATT] = so3.minus_batch(batch.rot, self.rot_body_to_ned) if att_dev is None else att_dev
-        out[:, WIND] = batch.wind - self.wind_ned
-        if L.wind_rate:
-            out[:, L.rate_slice] = batch.wind_rate - self.wind_rate_ned
-        if L.force_disturbance:
-            out[:, L.dist_slice] = batch.force_dist - self.force_dist_ned
+    def plus_batch(self, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Retract every row of dx (N, dof): (vector parts (N, dof - 3), rotations (N, 3, 3))."""
+        vec = self.vector() + dx[:, vector_index(self.layout)]
+        return vec, self.rot_body_to_ned @ so3.exp_batch(dx[:, ATT])
+
+    def minus_batch(self, vec: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        """Tangent vectors (N, dof) from this state to each (vector, rotation) pair."""
+        out = np.empty((vec.shape[0], self.layout.dof))
+        out[:, vector_index(self.layout)] = vec - self.vector()
+        out[:, ATT] = so3.minus_batch(rot, self.rot_body_to_ned)
         return out
+
+
+_VECTOR_INDEX: dict[NavLayout, np.ndarray] = {}
+
+
+def vector_index(layout: NavLayout) -> np.ndarray:
+    """Tangent-vector columns of the Euclidean parts, in the order of NavState.vector() (cached)."""
+    idx = _VECTOR_INDEX.get(layout)
+    if idx is None:
+        idx = _VECTOR_INDEX[layout] = np.r_[0:6, 9 : layout.dof]
+    return idx

@@ -33,7 +33,7 @@ from scipy.stats import chi2
 
 from companion.estimation.interface import Estimate, GpsMeasurement, ImuMeasurement, WindEstimator
 from companion.estimation.nav_models import AccelerometerModel, NavNoise, NavProcessModel
-from companion.estimation.nav_state import ATT, POS, NavLayout, NavState
+from companion.estimation.nav_state import ATT, POS, NavLayout, NavState, vector_index
 from companion.estimation.unscented import UnscentedWeights, robust_cholesky
 from companion.estimation.wind_process import WindProcess
 from companion.model.airframe import Airframe
@@ -45,6 +45,7 @@ class UkfConfig:
     wind: WindProcess = field(default_factory=lambda: WindProcess("constant_rate", q_wind=0.1, q_rate=1.0))
     noise: NavNoise = field(default_factory=NavNoise)
     estimate_force_disturbance: bool = False
+    kinematic: bool = False  # accelerometer as input, no drag model (identification only)
     alpha: float = 1.0
     beta: float = 2.0
     kappa: float = 0.0
@@ -92,14 +93,17 @@ class WindUKF(WindEstimator):
         self.layout = NavLayout(wind_rate=c.wind.kind == "constant_rate",
                                 force_disturbance=c.estimate_force_disturbance)
         self.airframe = airframe
-        self.process = NavProcessModel(airframe, self.layout, c.wind, c.noise)
-        self.accel_model = AccelerometerModel(airframe, c.noise)
+        self.process = NavProcessModel(airframe, self.layout, c.wind, c.noise, kinematic=c.kinematic)
+        self.accel_model = AccelerometerModel(airframe, self.layout, c.noise)
         self.R_gps = np.diag([c.noise.gps_pos_noise_m**2] * 2 + [c.noise.gps_alt_noise_m**2])
         self.weights = UnscentedWeights.scaled(self.layout.dof, c.alpha, c.beta, c.kappa)
         self.gate_accel = float(chi2.ppf(c.gate_accel_probability, 3))
         self.gate_gps = float(chi2.ppf(c.gate_gps_probability, 3))
         self.calibrated_force_dist = np.zeros(3) if force_dist_ned_n is None else \
             np.asarray(force_dist_ned_n, float)
+        self.process.set_force_disturbance(self.calibrated_force_dist)
+        self.accel_model.set_force_disturbance(self.calibrated_force_dist)
+        self._vec_idx = vector_index(self.layout)
         self.counters: Counter[str] = Counter()
         self.last_nis: dict[str, float] = {}
         self.record_history = record_history
@@ -108,6 +112,7 @@ class WindUKF(WindEstimator):
         self._gps_queue: list[GpsMeasurement] = []
         self._pending_thrust = airframe.mass_kg * airframe.gravity_mps2
         self._last_gyro: np.ndarray | None = None
+        self._last_accel: np.ndarray | None = None
         self._last_gps: GpsMeasurement | None = None
         self._last_gps_fused_s = -math.inf
         self._gps_rejections_in_row = 0
@@ -152,8 +157,8 @@ class WindUKF(WindEstimator):
 
     def update(self, measurement: ImuMeasurement | GpsMeasurement) -> None:
         if isinstance(measurement, ImuMeasurement):
-            if not (np.all(np.isfinite(measurement.accel_body_mps2))
-                    and np.all(np.isfinite(measurement.gyro_body_rps)) and np.isfinite(measurement.t_s)):
+            accel, gyro = measurement.accel_body_mps2, measurement.gyro_body_rps
+            if not math.isfinite(float(accel @ accel) + float(gyro @ gyro) + measurement.t_s):
                 self.counters["imu_nonfinite"] += 1
                 return
             if measurement.t_s <= self._newest_imu_s and self._last_gyro is not None:
@@ -240,70 +245,73 @@ class WindUKF(WindEstimator):
         w = self.weights
         gyro_mid = 0.5 * (ev.gyro + self._last_gyro)
         self._last_gyro = ev.gyro
-        Q = self.process.noise_covariance(dt)
-        Pz = self.cov + Q
+        accel_input = None
+        if self.config.kinematic:
+            accel_input = ev.accel if self._last_accel is None else 0.5 * (ev.accel + self._last_accel)
+            self._last_accel = ev.accel
+        Pz = self.cov + self.process.noise_covariance(dt)
         try:
             S = np.linalg.cholesky(Pz)
         except np.linalg.LinAlgError:
             self.counters["covariance_repair"] += 1
             S = robust_cholesky(Pz)
         n = self.layout.dof
+        A = S.T * w.scale
         dx = np.empty((2 * n + 1, n))
         dx[0] = 0.0
-        dx[1 : n + 1] = w.scale * S.T
-        dx[n + 1 :] = -w.scale * S.T
+        dx[1 : n + 1] = A
+        np.negative(A, out=dx[n + 1 :])
         prior = self.mean
-        points = prior.plus_batch(dx)
-        prop, E = self.process.propagate(points, ev.thrust_n, gyro_mid, dt)
+        X, rot = prior.plus_batch(dx)
+        Xn, rot_n, E = self.process.propagate(X, rot, ev.thrust_n, gyro_mid, dt, accel_input)
 
-        wm = w.mean
-        mean = NavState(wm @ prop.pos, wm @ prop.vel, prior.rot_body_to_ned @ E, wm @ prop.wind,
-                        wm @ prop.wind_rate if self.layout.wind_rate else prior.wind_rate_ned,
-                        wm @ prop.force_dist if self.layout.force_disturbance else prior.force_dist_ned,
-                        self.layout)
-        D = mean.minus_batch(prop, att_dev=dx[:, ATT] @ E)
+        # mean: weighted for the Euclidean parts; the attitude of the central point, since the
+        # propagated attitude deviations E^T dtheta_i are exact and average to zero
+        vec_mean = w.mean @ Xn
+        rot_mean = prior.rot_body_to_ned @ E
+        D = np.empty_like(dx)
+        D[:, self._vec_idx] = Xn - vec_mean
+        D[:, ATT] = dx[:, ATT] @ E
         Dw = D.T * w.cov
         P_pred = Dw @ D
+        mean = NavState.from_vector(vec_mean, rot_mean, self.layout, prior)
 
         if self.record_history:
             # smoother gain: Cov(x_k, x_k+1) = P_k (P_k + Q)^-1 Cov(z_k, x_k+1), z_k = x_k + w_k
-            Cz = (dx.T * w.cov) @ D
-            C = self.cov @ np.linalg.solve(Pz, Cz)
+            C = self.cov @ np.linalg.solve(Pz, (dx.T * w.cov) @ D)
             G = np.linalg.solve(P_pred.T, C.T).T
             self.history.append(StepRecord(self.t_s, prior.copy(), self.cov.copy(), mean.copy(),
                                            P_pred.copy(), G))
 
+        if self.config.kinematic:  # the accelerometer was the input
+            self.t_s = ev.t_s
+            self.mean, self.cov = mean, 0.5 * (P_pred + P_pred.T)
+            return
+
         # accelerometer: a measurement of the drag
-        Y = self.accel_model.predict(prop, ev.thrust_n)
-        y_mean = wm @ Y
+        Y = self.accel_model.predict(Xn, rot_n, ev.thrust_n)
+        y_mean = w.mean @ Y
         dY = Y - y_mean
         Pyy = (dY.T * w.cov) @ dY + self.accel_model.R
         Pxy = Dw @ dY
         nu = ev.accel - y_mean
         self.t_s = ev.t_s
-        try:
-            L = np.linalg.cholesky(Pyy)
-        except np.linalg.LinAlgError:
-            self.counters["covariance_repair"] += 1
-            self._accept_prediction(mean, P_pred)
-            return
-        z = np.linalg.solve(L, nu)
-        nis = float(z @ z)
+        Pyy_inv = np.linalg.inv(Pyy)
+        nis = float(nu @ Pyy_inv @ nu)
         self.last_nis["accel"] = nis
-        if not nis <= self.gate_accel:
+        if not nis <= self.gate_accel:  # also catches NaN
             self.counters["accel_gate"] += 1
-            self._accept_prediction(mean, P_pred)
+            self.mean, self.cov = mean, P_pred
             return
-        K = np.linalg.solve(L.T, np.linalg.solve(L, Pxy.T)).T
-        P = P_pred - K @ Pyy @ K.T
-        self.mean = mean.plus(K @ nu)
+        K = Pxy @ Pyy_inv
+        P = P_pred - K @ Pxy.T
+        correction = K @ nu
+        if not math.isfinite(float(correction @ correction) + float(P.trace())):
+            self.counters["nonfinite_state"] += 1
+            self.reset("nonfinite")
+            return
+        self.mean = mean.plus(correction)
         self.cov = 0.5 * (P + P.T)
-        self._check_health()
-
-    def _accept_prediction(self, mean: NavState, P_pred: np.ndarray) -> None:
-        self.mean = mean
-        self.cov = 0.5 * (P_pred + P_pred.T)
-        self._check_health()
 
     def _gps_update(self, fix: GpsMeasurement) -> None:
         self._last_gps = fix
@@ -328,17 +336,14 @@ class WindUKF(WindEstimator):
         self._gps_rejections_in_row = 0
         K = np.linalg.solve(L.T, np.linalg.solve(L, P[POS, :])).T
         Pn = P - K @ S @ K.T
-        self.mean = self.mean.plus(K @ nu)
-        self.cov = 0.5 * (Pn + Pn.T)
-        self._last_gps_fused_s = self.t_s
-        self._check_health()
-
-    def _check_health(self) -> None:
-        m = self.mean
-        if not (np.all(np.isfinite(self.cov)) and np.all(np.isfinite(m.pos_ned)) and np.all(np.isfinite(m.vel_ned))
-                and np.all(np.isfinite(m.wind_ned)) and np.all(np.isfinite(m.rot_body_to_ned))):
+        correction = K @ nu
+        if not math.isfinite(float(correction @ correction) + float(Pn.trace())):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
+            return
+        self.mean = self.mean.plus(correction)
+        self.cov = 0.5 * (Pn + Pn.T)
+        self._last_gps_fused_s = self.t_s
 
     # ------------------------------------------------------------------ smoothing
     def smooth(self) -> list[tuple[float, NavState, np.ndarray]]:

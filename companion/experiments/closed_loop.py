@@ -38,26 +38,33 @@ class RunResult:
     force_dist_final: np.ndarray | None = None
     torque_dist_final: np.ndarray | None = None
     smoothed: RunResult | None = None
+    at_present: RunResult | None = None
 
 
 def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
                        controller_on_truth: bool = False, thrust_from: str = "command",
-                       smooth: bool = False) -> RunResult:
+                       smooth: bool = False, motor_model=None) -> RunResult:
     """Fly ``scenario`` with the estimator in the loop (the controller on its output by default).
 
     ``thrust_from="command"``: the estimator is handed the controller's (f, M), as in the paper.
     ``"motors"``: what a companion computer sees, the last reported motor PWM through the airframe's
     motor model, held until the next report.
 
-    An estimator with ``wind_at`` (the production filter) is recorded at the present: its wind
-    extrapolated from its fusion horizon to the IMU sample's time. With ``smooth`` the run also
-    carries the fixed-interval smoothed wind.
+    ``motor_model`` is the estimator's own motor model for that mapping (default: the true one).
+
+    An estimate that says which time it describes (``Estimate.t_s``: the production filter runs a
+    fusion horizon behind the newest IMU sample) is compared with the truth at that time. The same
+    run's wind extrapolated to the present (``wind_at``) goes into ``result.at_present``. With
+    ``smooth`` the run also carries the fixed-interval smoothed wind in ``result.smoothed``.
     """
     sim = Simulation(scenario, seed)
     ctrl = sim.make_controller()
     est = make(scenario, sim.truth())
-    motors = scenario.airframe.motors
+    motors = motor_model or scenario.airframe.motors
     K, dt = sim.n_steps, sim.dt
+    est_t = np.empty(K)
+    wind_now = np.empty((K, 3))
+    cov_now = np.empty((K, 3, 3))
     wind_est = np.empty((K, 3))
     wind_cov = np.empty((K, 3, 3))
     state_est = np.empty((K, 18))
@@ -83,29 +90,35 @@ def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
         step_us[k] = (time.perf_counter_ns() - t0) / 1e3
         e = est.estimate()
         state_est[k] = e.state.to_array()
+        wind_est[k], wind_cov[k] = e.wind_ned_mps, e.wind_cov
+        est_t[k] = samples.t_s if e.t_s is None else e.t_s
         if at_present:
-            wind_est[k], wind_cov[k] = est.wind_at(samples.t_s), est.wind_cov_at(samples.t_s)
-        else:
-            wind_est[k], wind_cov[k] = e.wind_ned_mps, e.wind_cov
+            wind_now[k], cov_now[k] = est.wind_at(samples.t_s), est.wind_cov_at(samples.t_s)
     rec = sim.record()
     final = est.estimate()
-    result = RunResult(rec.t_s[1:], rec.wind_ned[1:], wind_est, wind_cov, rec.state[1:], state_est, step_us,
+    idx = np.clip(np.rint(est_t / dt).astype(int), 0, K)
+    result = RunResult(est_t, rec.wind_ned[idx], wind_est, wind_cov, rec.state[idx], state_est, step_us,
                        final.force_dist_ned_n, final.torque_dist_body_nm)
+    if at_present:
+        result.at_present = RunResult(rec.t_s[1:], rec.wind_ned[1:], wind_now, cov_now, rec.state[1:],
+                                      state_est, step_us)
     if smooth:
         est.flush()
         smoothed = est.smooth()
         t_sm = np.array([s[0] for s in smoothed])
         w_sm = np.array([s[1].wind_ned for s in smoothed])
         P_sm = np.array([s[2][9:12, 9:12] for s in smoothed])
-        # the smoother's grid is the IMU grid from the first sample on; align by time
-        idx = np.clip(np.searchsorted(t_sm, result.t_s - 1e-9), 0, len(t_sm) - 1)
-        result.smoothed = RunResult(result.t_s, result.wind_true, w_sm[idx], P_sm[idx], result.state_true,
-                                    result.state_est, result.step_us)
+        k_sm = np.clip(np.rint(t_sm / dt).astype(int), 0, K)
+        result.smoothed = RunResult(t_sm, rec.wind_ned[k_sm], w_sm, P_sm, rec.state[k_sm],
+                                    np.array([np.r_[s[1].pos_ned, s[1].vel_ned, s[1].rot_body_to_ned.reshape(9),
+                                                    np.zeros(3)] for s in smoothed]), result.step_us)
     return result
 
 
-def fly_with_oracle(scenario: Scenario, seed: int, tuning: OracleTuning | None = None) -> RunResult:
-    """Fly with the controller on truth; the oracle estimates the wind from the true state."""
+def fly_with_oracle(scenario: Scenario, seed: int, tuning: OracleTuning | None = None,
+                    thrust_from: str = "command") -> RunResult:
+    """Fly with the controller on truth; the oracle estimates the wind from the true state and the
+    thrust that acts (the commanded one, or, with ``thrust_from="motors"``, the realised one)."""
     sim = Simulation(scenario, seed)
     ctrl = sim.make_controller()
     oracle = OracleWind(scenario.airframe, scenario.force_dist_ned_n, tuning)
@@ -118,7 +131,8 @@ def fly_with_oracle(scenario: Scenario, seed: int, tuning: OracleTuning | None =
         samples = sim.step(cmd.thrust_n, cmd.moment_body_nm)
         t0 = time.perf_counter_ns()
         oracle.predict(dt)
-        oracle.update(samples.accel_body_mps2, cmd.thrust_n, sim.truth())
+        thrust = cmd.thrust_n if thrust_from == "command" else float(sim.record_thrust_n(k))
+        oracle.update(samples.accel_body_mps2, thrust, sim.truth())
         step_us[k] = (time.perf_counter_ns() - t0) / 1e3
         e = oracle.estimate()
         wind_est[k], wind_cov[k] = e.wind_ned_mps, e.wind_cov

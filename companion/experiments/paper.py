@@ -19,8 +19,11 @@ from importlib import resources
 
 import numpy as np
 
+from companion.estimation.identification import FlightData, identify_airframe, states_for_identification
+from companion.estimation.oracle import OracleTuning
 from companion.estimation.paper_ekf import PaperEKF
 from companion.estimation.paper_ukf import PaperUKF
+from companion.estimation.ukf import UkfConfig, WindUKF
 from companion.experiments.closed_loop import (
     fly_with_estimator,
     fly_with_oracle,
@@ -28,14 +31,35 @@ from companion.experiments.closed_loop import (
     pool_wind,
     state_error_sums,
     wind_error_sums,
+    window_mask,
 )
+from companion.model.state import RigidBodyState
 from sitl_stub.scenario import load_scenario
+from sitl_stub.sensors import GpsSpec, MotorSpec
+from sitl_stub.simulation import fly
 
 CASES = ("case1", "case2", "case3")
 IDENTIFICATION_FLIGHTS = ("ident-hover", "ident-line", "ident-lissajous")
 FILTERS = {"paper-ukf": PaperUKF, "paper-ekf": PaperEKF}
-ESTIMATORS = ("paper-ukf", "paper-ekf", "oracle")
+ESTIMATORS = ("paper-ukf", "paper-ekf", "oracle", "ukf")
+UNITS = ("paper-ukf", "paper-ekf", "oracle", "ukf", "ukf-realistic")
 PAPER_ROW = {"paper-ukf": "UKF", "paper-ekf": "EKF"}
+REALISTIC_HORIZON_S = 0.12  # fusion horizon for GPS with 100 ms latency
+
+
+def ukf_config(realistic: bool = False) -> UkfConfig:
+    """The production filter as the experiments run it (the oracle shares its wind model and noise)."""
+    return UkfConfig(fusion_horizon_s=REALISTIC_HORIZON_S if realistic else 0.0)
+
+
+def oracle_tuning() -> OracleTuning:
+    c = ukf_config()
+    return OracleTuning(wind=c.wind, accel_std_mps2=c.noise.accel_noise_mps2)
+
+
+def realistic(sc):
+    """GPS at 10 Hz with 100 ms latency and motor outputs as PWM at 50 Hz (physical realisation)."""
+    return sc.copy(gps=GpsSpec(rate_hz=10.0, latency_s=0.1), motors=MotorSpec(rate_hz=50.0, realisation="pwm"))
 SENSITIVITY_CUTOFFS_HZ = (0.5, 1.0, 2.0, 5.0, 10.0)
 _CASE_KEYS = {"case1": "case1_lissajous_constant_wind", "case2": "case2_hover_sinusoidal_wind",
               "case3": "case3_lissajous_sinusoidal_wind"}
@@ -47,7 +71,7 @@ class PaperSettings:
     cutoff_hz: float = 1.0
     duration_s: float = 15.0
     window_s: tuple[float, float] = (1.0, 15.0)
-    estimators: tuple[str, ...] = ESTIMATORS
+    estimators: tuple[str, ...] = UNITS
     first_seed: int = 0
     sensitivity_cutoffs_hz: tuple[float, ...] = field(default=SENSITIVITY_CUTOFFS_HZ)
 
@@ -71,9 +95,11 @@ def run_unit(seed: int, estimator: str, settings: PaperSettings) -> dict:
     out: dict = {"seed": seed, "estimator": estimator, "cases": {}, "step_us": []}
     win, full = settings.window_s, settings.full_window_s
     cut, sens = settings.cutoff_hz, settings.sensitivity_cutoffs_hz
+    if estimator in ("ukf", "ukf-realistic"):
+        return _run_ukf_unit(seed, estimator == "ukf-realistic", settings, out)
     if estimator == "oracle":
         for case in CASES:
-            run = fly_with_oracle(_scenario(case, settings), seed)
+            run = fly_with_oracle(_scenario(case, settings), seed, oracle_tuning())
             out["cases"][case] = {"window": wind_error_sums(run, win, cut, sens),
                                   "full": wind_error_sums(run, full, cut)}
             out["step_us"].append(run.step_us)
@@ -98,6 +124,100 @@ def run_unit(seed: int, estimator: str, settings: PaperSettings) -> dict:
         out["cases"][case] = entry
         out["step_us"].append(run.step_us)
     return out
+
+
+def calibrate_from_stage1(seed: int, settings: PaperSettings, is_realistic: bool) -> np.ndarray:
+    """Delta1 for the production filter: the identification routine on each windless stage-1 flight
+    (flown with the controller on truth, as an autopilot flies on its own estimator), averaged."""
+    d1s = []
+    for flight in IDENTIFICATION_FLIGHTS:
+        sc = _scenario(flight, settings)
+        sc = realistic(sc) if is_realistic else sc
+        rec = fly(sc, seed)
+        thrust, moment = _companion_thrust(rec, sc, is_realistic)
+        data = FlightData(rec.t_s[1:], rec.imu_accel, rec.imu_gyro, thrust, moment, rec.gps_t_sample_s,
+                          rec.gps_pos_ned)
+        vel, rot = states_for_identification(data, sc.airframe, RigidBodyState.from_array(rec.state[0]))
+        res = identify_airframe(data, vel, rot, sc.airframe, estimate=("force_dist_ned_n",))
+        d1s.append(res.values["force_dist_ned_n"])
+    return np.mean(d1s, axis=0)
+
+
+def _companion_thrust(rec, sc, from_motors: bool):
+    """Thrust and torque over each IMU interval as the companion knows them: the realised command in
+    the paper setting, else the last reported PWM through the motor model, held."""
+    if not from_motors:
+        return rec.thrust_n, rec.moment_nm
+    K = len(rec.imu_accel)
+    thrust, moment = np.empty(K), np.empty((K, 3))
+    k_report = np.rint(rec.motor_t_s / rec.dt_s).astype(int)
+    j, cur = 0, (sc.airframe.hover_thrust_n, np.zeros(3))
+    for k in range(K):
+        while j < len(k_report) and k_report[j] <= k + 1:
+            f, M = sc.airframe.motors.pwm_to_wrench(rec.motor_pwm_us[j])
+            cur = (float(f), M)
+            j += 1
+        thrust[k], moment[k] = cur
+    return thrust, moment
+
+
+def _run_ukf_unit(seed: int, is_realistic: bool, settings: PaperSettings, out: dict) -> dict:
+    win, full = settings.window_s, settings.full_window_s
+    cut = settings.cutoff_hz
+    d1 = calibrate_from_stage1(seed, settings, is_realistic)
+    out["identification"] = {"Delta1": d1}
+    config = ukf_config(is_realistic)
+    thrust_from = "motors" if is_realistic else "command"
+    for case in CASES:
+        sc = _scenario(case, settings)
+        sc = realistic(sc) if is_realistic else sc
+        run = fly_with_estimator(sc, seed, lambda s_, x0: WindUKF(s_.airframe, x0, config, force_dist_ned_n=d1,
+                                                                  record_history=not is_realistic),
+                                 controller_on_truth=is_realistic, thrust_from=thrust_from,
+                                 smooth=not is_realistic)
+        entry = {"window": wind_error_sums(run, win, cut), "full": wind_error_sums(run, full, cut),
+                 "nees_series": _nees_series(run)[window_mask(run.t_s, win)]}
+        if run.smoothed is not None:
+            entry["smoothed"] = wind_error_sums(run.smoothed, win, cut)
+        if run.at_present is not None:
+            entry["at_present"] = wind_error_sums(run.at_present, win, cut)
+        if case == "case3" and not is_realistic:
+            entry["state"] = state_error_sums(run, win)
+        if is_realistic:
+            orc = fly_with_oracle(sc, seed, oracle_tuning(), thrust_from="motors")
+            entry["oracle"] = wind_error_sums(orc, win, cut)
+        out["cases"][case] = entry
+        out["step_us"].append(run.step_us)
+    if is_realistic:  # model-error sensitivity, case 3, no target
+        sc = realistic(_scenario("case3", settings))
+        out["sensitivity"] = {}
+        for label, af in (("thrust model +5%", sc.airframe.with_changes(
+                              motors=_scaled_motors(sc.airframe.motors, 1.05))),
+                          ("drag coefficients +20%", sc.airframe.with_changes(
+                              drag_quadratic_m2=1.2 * sc.airframe.drag_quadratic_m2))):
+            run = fly_with_estimator(sc, seed, lambda s_, x0, af=af: WindUKF(af, x0, config, force_dist_ned_n=d1),
+                                     controller_on_truth=True, thrust_from="motors", motor_model=af.motors)
+            out["sensitivity"][label] = wind_error_sums(run, win, cut)
+    return out
+
+
+def _scaled_motors(motors, factor: float):
+    from dataclasses import replace
+
+    return replace(motors, thrust_max_n=motors.thrust_max_n * factor)
+
+
+def _nees_series(run) -> np.ndarray:
+    e = run.wind_est - run.wind_true
+    return np.einsum("ni,ni->n", e, np.linalg.solve(run.wind_cov + 1e-12 * np.eye(3), e[..., None])[..., 0])
+
+
+def nees_band(seeds: int, dof: int = 3, probability: float = 0.95) -> tuple[float, float]:
+    """Two-sided band of the NEES averaged over ``seeds`` runs: ``chi2(dof * seeds) / seeds``."""
+    from scipy.stats import chi2
+
+    lo = (1.0 - probability) / 2.0
+    return (float(chi2.ppf(lo, dof * seeds) / seeds), float(chi2.ppf(1.0 - lo, dof * seeds) / seeds))
 
 
 def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress=sys.stderr) -> dict:
@@ -126,6 +246,14 @@ def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress=sys.stderr)
     return aggregate(results, settings, time.perf_counter() - t0)
 
 
+def _band_share(mine: list[dict], case: str, out: dict) -> float:
+    """Share of time steps at which the NEES averaged over the seeds is inside the 95% band."""
+    n = min(len(r["cases"][case]["nees_series"]) for r in mine)
+    avg = np.array([r["cases"][case]["nees_series"][:n] for r in mine]).mean(axis=0)
+    lo, hi = out["nees_band_95"]
+    return float(np.mean((avg >= lo) & (avg <= hi)))
+
+
 def aggregate(results: list[dict], settings: PaperSettings, elapsed_s: float) -> dict:
     """Pool the per-unit sums into the JSON of the issue (more keys than asked are welcome)."""
     out = {
@@ -134,19 +262,46 @@ def aggregate(results: list[dict], settings: PaperSettings, elapsed_s: float) ->
         "cases": {}, "cases_full_window": {}, "identification": {}, "state_rmse_case3": {},
         "step_time_us": {}, "cutoff_sensitivity": {}, "wall_time_s": elapsed_s,
     }
+    out["realistic"], out["realistic_at_present"], out["sensitivity_realistic_case3"] = {}, {}, {}
+    out["nees_band_95"] = list(nees_band(settings.seeds))
     for est in settings.estimators:
         mine = [r for r in results if r["estimator"] == est]
+        if est == "ukf-realistic":
+            for case in CASES:
+                out["realistic"].setdefault(case, {})["ukf"] = pool_wind([r["cases"][case]["window"] for r in mine])
+                out["realistic"][case]["oracle"] = pool_wind([r["cases"][case]["oracle"] for r in mine])
+                out["realistic"][case]["ukf"]["nees_time_inside_band"] = _band_share(mine, case, out)
+                out["realistic_at_present"][case] = {"ukf": pool_wind([r["cases"][case]["at_present"] for r in mine])}
+            for label in mine[0]["sensitivity"]:
+                out["sensitivity_realistic_case3"][label] = pool_wind([r["sensitivity"][label] for r in mine])
+            out["sensitivity_realistic_case3"]["nominal"] = out["realistic"]["case3"]["ukf"]
+            d1 = np.array([r["identification"]["Delta1"] for r in mine])
+            out["identification"]["ukf-realistic"] = {"Delta1": d1.mean(axis=0).tolist()}
+            steps = np.concatenate([s for r in mine for s in r["step_us"]])
+            out["step_time_us"]["ukf-realistic"] = {"median": float(np.median(steps)),
+                                                    "p99": float(np.percentile(steps, 99))}
+            continue
+        if est == "ukf":
+            for case in CASES:
+                out["cases"].setdefault(case, {})["ukf-smoothed"] = pool_wind(
+                    [r["cases"][case]["smoothed"] for r in mine])
         for case in CASES:
             out["cases"].setdefault(case, {})[est] = pool_wind([r["cases"][case]["window"] for r in mine])
             out["cases_full_window"].setdefault(case, {})[est] = pool_wind(
                 [r["cases"][case]["full"] for r in mine])
             sens = {}
-            for fc in settings.sensitivity_cutoffs_hz:
+            for fc in (settings.sensitivity_cutoffs_hz if mine[0]["cases"][case]["window"].get("sens") else ()):
                 n = sum(r["cases"][case]["window"]["n"] for r in mine)
                 s2 = sum(r["cases"][case]["window"]["sens"][fc] for r in mine)
                 sens[str(fc)] = np.sqrt(s2 / n).tolist()
             out["cutoff_sensitivity"].setdefault(case, {})[est] = sens
-        if est != "oracle":
+            if est == "ukf":
+                out["cases"][case]["ukf"]["nees_time_inside_band"] = _band_share(mine, case, out)
+        if est == "ukf":
+            d1 = np.array([r["identification"]["Delta1"] for r in mine])
+            out["identification"]["ukf"] = {"Delta1": d1.mean(axis=0).tolist()}
+            out["state_rmse_case3"]["ukf"] = pool_state([r["cases"]["case3"]["state"] for r in mine])
+        elif est != "oracle":
             d1 = np.array([r["identification"]["Delta1"] for r in mine])
             d2 = np.array([r["identification"]["Delta2"] for r in mine])
             out["identification"][est] = {
@@ -171,6 +326,7 @@ def print_tables(res: dict, out=sys.stdout) -> None:
     ref = paper_reference()
     p = lambda *a: print(*a, file=out)  # noqa: E731
     ests = [e for e in ESTIMATORS if e in res["step_time_us"]]
+    rows = ests + (["ukf-smoothed"] if "ukf" in ests else [])
     w0, w1 = res["window_s"]
     p(f"\nSeeds: {res['seeds']}.  RMSE window: t in [{w0:g}, {w1:g}] s (also [0, {res['duration_s']:g}] s "
       f"below).  Post-filter: 2nd-order Butterworth, {res['cutoff_hz']:g} Hz cut-off.")
@@ -184,11 +340,16 @@ def print_tables(res: dict, out=sys.stdout) -> None:
                                + " ".join(f"{x:9.3f}" for x in b))
     row("true", t2["true"]["Delta1"], t2["true"]["Delta2"])
     for est in ests:
-        if est in res["identification"]:
+        if est in res["identification"] and est in PAPER_ROW:
             paper_name = PAPER_ROW[est]
             row(f"paper {paper_name}", t2[paper_name]["Delta1"], t2[paper_name]["Delta2"])
             ident = res["identification"][est]
             row(f"ours {est}", ident["Delta1"], ident["Delta2"])
+    for est in ("ukf", "ukf-realistic"):
+        if est in res["identification"]:
+            d1 = res["identification"][est]["Delta1"]
+            p(f"  {'ours ' + est:22s} " + " ".join(f"{x:9.3f}" for x in d1)
+              + "   (Delta1 only: the production filter needs no Delta2; identification routine)")
 
     p("\nTable III  Wind velocity error, m/s: RMSE (± std of the error), axes N, E, D")
     t3 = ref["table3_wind_rmse_filtered"]
@@ -196,33 +357,43 @@ def print_tables(res: dict, out=sys.stdout) -> None:
         desc = load_scenario(case).description
         p(f"\n  {case}: {desc}")
         p(f"  {'':28s} {'N':^17s}   {'E':^17s}   {'D':^17s}")
-        for est in ests:
+        for est in rows:
             r = res["cases"][case][est]
             if est in PAPER_ROW:
                 paper = t3[_CASE_KEYS[case]][PAPER_ROW[est]]
                 p(f"  {'paper ' + PAPER_ROW[est] + ' (filtered)':28s} "
                   + _fmt([a[0] for a in paper], [a[1] for a in paper]))
+            if est == "ukf-smoothed":
+                p(f"  {'ours ukf-smoothed (offline)':28s} " + _fmt(r["wind_rmse"], r["wind_err_std"]))
+                continue
             p(f"  {'ours ' + est + ' realtime':28s} " + _fmt(r["wind_rmse"], r["wind_err_std"]))
             p(f"  {'ours ' + est + ' filtered':28s} "
               + _fmt(r["wind_rmse_filtered"], r["wind_err_std_filtered"]))
     p(f"\n  The same over the full flight, t in [0, {res['duration_s']:g}] s (RMSE realtime / filtered):")
     for case in CASES:
         for est in ests:
+            if est not in res["cases_full_window"][case]:
+                continue
             r = res["cases_full_window"][case][est]
             p(f"  {case} {est:10s} realtime " + " ".join(f"{x:6.3f}" for x in r["wind_rmse"])
               + "   filtered " + " ".join(f"{x:6.3f}" for x in r["wind_rmse_filtered"]))
 
     p("\n  Wind NEES (3 dof; 3 is consistent) and share of time the truth is inside 2 sigma (N, E, D):")
+    lo, hi = res["nees_band_95"]
+    p(f"  (95% band of the NEES averaged over {res['seeds']} seeds: [{lo:.2f}, {hi:.2f}])")
     for case in CASES:
-        for est in ests:
+        for est in rows:
             r = res["cases"][case][est]
-            p(f"  {case} {est:10s} NEES {r['nees_wind']:8.2f}   inside 2 sigma "
-              + " ".join(f"{x:5.1%}" for x in r["coverage_2sigma"]))
+            extra = f"   time inside band {r['nees_time_inside_band']:5.1%}" if "nees_time_inside_band" in r else ""
+            p(f"  {case} {est:12s} NEES {r['nees_wind']:8.2f}   inside 2 sigma "
+              + " ".join(f"{x:5.1%}" for x in r["coverage_2sigma"]) + extra)
 
     p("\n  Cut-off sensitivity (the paper gives none): zero-phase filtered RMSE, N E D, by cut-off")
     for case in CASES:
         for est in ests:
-            sens = res["cutoff_sensitivity"][case][est]
+            sens = res["cutoff_sensitivity"][case].get(est)
+            if not sens:
+                continue
             p(f"  {case} {est:10s} " + "  ".join(
                 f"{float(fc):g} Hz: " + " ".join(f"{x:.2f}" for x in v) for fc, v in sens.items()))
 
@@ -234,6 +405,11 @@ def print_tables(res: dict, out=sys.stdout) -> None:
             for est in ests:
                 if est not in res["state_rmse_case3"]:
                     continue
+                if est not in PAPER_ROW:
+                    ours = res["state_rmse_case3"][est][key]
+                    p(f"  {'':13s} ours {est:9s} "
+                      + "  ".join(f"{r:.4f} (±{s:.4f})" for r, s in zip(ours["rmse"], ours["std"], strict=True)))
+                    continue
                 paper = t4[PAPER_ROW[est]][key]
                 ours = res["state_rmse_case3"][est][key]
                 p(f"  {key:5s} ({units[key]:5s}) paper {PAPER_ROW[est]}   "
@@ -241,13 +417,63 @@ def print_tables(res: dict, out=sys.stdout) -> None:
                 p(f"  {'':13s} ours {est:9s} "
                   + "  ".join(f"{r:.4f} (±{s:.4f})" for r, s in zip(ours["rmse"], ours["std"], strict=True)))
 
+    if res.get("realistic"):
+        _print_realistic(res, p)
+    if "ukf" in ests:
+        _print_targets(res, p)
+
     p("\nTime per filter iteration (predict + updates of one 200 Hz step), this machine, one process:")
     times = ref["time_per_iteration_s"]
-    for est in ests:
+    for est in list(res["step_time_us"]):
         st = res["step_time_us"][est]
         paper = f"   (paper, MATLAB: {times[PAPER_ROW[est]] * 1e6:.0f} us)" if est in PAPER_ROW else ""
         p(f"  {est:10s} median {st['median']:7.1f} us   p99 {st['p99']:7.1f} us{paper}")
     p(f"\nMeasured in {res['wall_time_s']:.0f} s of wall time.")
+
+
+def _paper_ukf(case: str) -> np.ndarray:
+    ref = paper_reference()["table3_wind_rmse_filtered"][_CASE_KEYS[case]]["UKF"]
+    return np.array([a[0] for a in ref])
+
+
+def _print_realistic(res: dict, p) -> None:
+    p("\nRealistic block: GPS 10 Hz with 100 ms latency, motor outputs as PWM at 50 Hz (physical), the controller")
+    p(f"on truth, the filter {REALISTIC_HORIZON_S * 1e3:.0f} ms behind the newest IMU sample (its fusion horizon).")
+    p(f"  {'':34s} {'N':^17s}   {'E':^17s}   {'D':^17s}")
+    for case in CASES:
+        r = res["realistic"][case]
+        p(f"  {case} paper UKF (filtered)         " + _fmt(_paper_ukf(case)))
+        p(f"  {case} ours ukf realtime            " + _fmt(r["ukf"]["wind_rmse"], r["ukf"]["wind_err_std"]))
+        now = res["realistic_at_present"][case]["ukf"]
+        p(f"  {case} ours ukf extrapolated to now " + _fmt(now["wind_rmse"], now["wind_err_std"]))
+        p(f"  {case} ours oracle realtime         " + _fmt(r["oracle"]["wind_rmse"], r["oracle"]["wind_err_std"]))
+        p(f"  {case} ukf NEES {r['ukf']['nees_wind']:.2f}, inside 2 sigma "
+          + " ".join(f"{x:5.1%}" for x in r["ukf"]["coverage_2sigma"]))
+    p("\n  Model-error sensitivity, realistic case 3 (no target): realtime ukf RMSE, N E D")
+    for label, r in res["sensitivity_realistic_case3"].items():
+        p(f"  {label:26s} " + " ".join(f"{x:6.3f}" for x in r["wind_rmse"]))
+
+
+def _print_targets(res: dict, p) -> None:
+    """Issue 4's targets beside what was measured (realtime = the streamed estimate)."""
+    p("\nThe production filter against its targets (ratios to the paper's published UKF, Table III):")
+    ratios = np.array([np.array(res["cases"][c]["ukf"]["wind_rmse"]) / _paper_ukf(c) for c in CASES])
+    smooth = np.array([np.array(res["cases"][c]["ukf-smoothed"]["wind_rmse"]) / _paper_ukf(c) for c in CASES])
+    vs_oracle = np.array([np.array(res["cases"][c]["ukf"]["wind_rmse"])
+                          / np.array(res["cases"][c]["oracle"]["wind_rmse"]) for c in CASES])
+    p(f"  realtime ukf: max {ratios.max():.2f} (target <= 0.80), mean {ratios.mean():.2f} (target <= 0.55); "
+      f"per case {np.round(ratios, 2).tolist()}")
+    p(f"  against the oracle: max {vs_oracle.max():.2f} (target <= 1.30)")
+    p(f"  ukf-smoothed: max {smooth.max():.2f} (target <= 0.40)")
+    if res.get("realistic"):
+        rr = np.array([np.array(res["realistic"][c]["ukf"]["wind_rmse"]) / _paper_ukf(c) for c in CASES])
+        p(f"  realistic ukf: max {rr.max():.2f} (target <= 0.90), mean {rr.mean():.2f} (target <= 0.65); "
+          f"per case {np.round(rr, 2).tolist()}")
+    lo, hi = res["nees_band_95"]
+    nees = [res["cases"][c]["ukf"]["nees_wind"] for c in CASES]
+    cov = np.array([res["cases"][c]["ukf"]["coverage_2sigma"] for c in CASES])
+    p(f"  NEES per case {np.round(nees, 2).tolist()} (band [{lo:.2f}, {hi:.2f}]); inside 2 sigma "
+      f"min {cov.min():.1%} max {cov.max():.1%} (target 90% to 99%)")
 
 
 def to_jsonable(obj):

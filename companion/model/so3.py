@@ -6,7 +6,8 @@ Perturbations are on the right, in the body frame: ``R_perturbed = R exp(hat(xi)
 
 The single forms take shape (3,) / (3, 3) and use scalar arithmetic (they sit in the
 controller's loop). The batch forms take (N, 3) / (N, 3, 3) and never loop in Python; they are
-written independently so that a test comparing the two is a real check.
+computed independently of the single forms (exp_batch through scipy's quaternion conversion), so a
+test comparing the two is a real check.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 # Below this angle the series forms are used; their truncation error is below 1e-16 there.
 _SMALL_ANGLE_RAD = 1e-4
@@ -116,14 +118,15 @@ def vee_batch(W: np.ndarray) -> np.ndarray:
 
 
 def exp_batch(w: np.ndarray) -> np.ndarray:
-    """exp(hat(w)) for each row of w (N, 3) -> (N, 3, 3); Rodrigues with series near 0."""
-    t2 = np.einsum("...i,...i->...", w, w)
-    small = t2 < _SMALL_ANGLE_RAD**2
-    t = np.sqrt(np.where(small, 1.0, t2))
-    a = np.where(small, 1.0 - t2 / 6.0, np.sin(t) / t)
-    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / np.where(small, 1.0, t2))
-    W = hat_batch(w)
-    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+    """exp(hat(w)) for each row of w (..., 3) -> (..., 3, 3).
+
+    Through scipy's compiled rotation-vector conversion (a unit quaternion
+    ``[cos(t/2), sin(t/2) w/t]``, exact near 0), which costs half as much as Rodrigues in numpy
+    on the filter's 31 sigma points.
+    """
+    w = np.asarray(w, dtype=float)
+    flat = w.reshape(-1, 3)
+    return Rotation.from_rotvec(flat).as_matrix().reshape(w.shape[:-1] + (3, 3))
 
 
 def log_batch(R: np.ndarray) -> np.ndarray:
