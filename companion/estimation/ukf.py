@@ -42,7 +42,7 @@ from companion.model.state import RigidBodyState
 
 @dataclass(frozen=True)
 class UkfConfig:
-    wind: WindProcess = field(default_factory=lambda: WindProcess("constant_rate", q_wind=0.1, q_rate=1.0))
+    wind: WindProcess = field(default_factory=lambda: WindProcess("constant_rate", q_wind=0.1, q_rate=1.5))
     noise: NavNoise = field(default_factory=NavNoise)
     estimate_force_disturbance: bool = False
     kinematic: bool = False  # accelerometer as input, no drag model (identification only)
