@@ -1,0 +1,221 @@
+"""The production filter: retraction, gates, reset, health, delayed fusion, accuracy, smoother."""
+
+import json
+
+import numpy as np
+import pytest
+
+from companion.estimation.interface import GpsMeasurement, ImuMeasurement
+from companion.estimation.nav_state import NavLayout, NavState
+from companion.estimation.ukf import UkfConfig, WindUKF
+from companion.experiments.closed_loop import fly_with_estimator, pool_wind, wind_error_sums
+from companion.experiments.paper import nees_band, realistic, ukf_config
+from companion.model import so3
+from companion.model.airframe import Airframe
+from companion.model.state import RigidBodyState
+from sitl_stub.scenario import load_scenario
+from sitl_stub.simulation import fly
+
+PAPER_UKF_CASE3 = np.array([0.6694, 0.4964, 1.2463])
+
+
+@pytest.mark.parametrize("layout", [NavLayout(True, False), NavLayout(False, False), NavLayout(True, True),
+                                    NavLayout(False, True)])
+def test_retraction_contract(layout):
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x = NavState(rng.normal(size=3), rng.normal(size=3), so3.exp(rng.normal(size=3)), rng.normal(size=3),
+                     rng.normal(size=3), rng.normal(size=3), layout)
+        dx = rng.normal(size=layout.dof)
+        dx[6:9] *= 0.5
+        np.testing.assert_allclose(x.plus(dx).minus(x), dx, atol=1e-10)
+        # batch forms agree with the single ones
+        dxs = rng.normal(size=(5, layout.dof)) * 0.3
+        vec, rot = x.plus_batch(dxs)
+        np.testing.assert_allclose(x.minus_batch(vec, rot), dxs, atol=1e-10)
+        for i in range(5):
+            y = x.plus(dxs[i])
+            np.testing.assert_allclose(rot[i], y.rot_body_to_ned, atol=1e-12)
+            np.testing.assert_allclose(vec[i], y.vector(), atol=1e-12)
+
+
+def recorded(name="case3", seed=0, duration=6.0, **changes):
+    sc = load_scenario(name).copy(duration_s=duration, **changes)
+    return sc, fly(sc, seed)
+
+
+def replay(est, rec, k_from=0, k_to=None, gps_hook=None):
+    """Feed a recorded flight to the estimator, step by step (GPS at its arrival step)."""
+    k_to = len(rec.imu_accel) if k_to is None else k_to
+    arrivals = np.rint(rec.gps_t_arrival_s / rec.dt_s).astype(int)
+    for k in range(k_from, k_to):
+        est.predict(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+        for i in np.flatnonzero(arrivals == k + 1):
+            fix = GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i].copy())
+            if gps_hook is not None:
+                fix = gps_hook(fix)
+            est.update(fix)
+
+
+def make(sc, rec, config=None, **kw):
+    return WindUKF(sc.airframe, RigidBodyState.from_array(rec.state[0]), config or UkfConfig(),
+                   force_dist_ned_n=sc.force_dist_ned_n, **kw)
+
+
+def test_a_20_sigma_gps_outlier_is_rejected_and_counted():
+    sc, rec = recorded()
+    est = make(sc, rec)
+    replay(est, rec, 0, 600)
+    before = est.mean.pos_ned.copy()
+    sigma = np.sqrt(est.cov[0, 0] + 0.1**2)
+    t = rec.t_s[600]
+    est.update(GpsMeasurement(t, before + np.array([20 * sigma, 0.0, 0.0])))
+    assert est.counters["gps_gate"] == 1
+    np.testing.assert_array_equal(est.mean.pos_ned, before)  # the outlier moved nothing
+    # a fix near the truth at the same instant is still accepted
+    est.update(GpsMeasurement(t, rec.pos_ned[600].copy()))
+    assert est.counters["gps_gate"] == 1 and est.last_nis["gps"] < 16
+
+
+def test_forced_divergence_resets_cleanly_and_recovers():
+    sc, rec = recorded(duration=12.0)
+    est = make(sc, rec)
+    replay(est, rec, 0, 400)
+    est.mean.pos_ned += np.array([30.0, -20.0, 5.0])  # force the state far off
+    est.cov *= 1e-4  # and make the filter sure of it
+    replay(est, rec, 400, 800)
+    assert est.counters["reset_divergence"] >= 1
+    assert np.linalg.norm(est.mean.pos_ned - rec.pos_ned[800]) < 0.5
+    assert not est.wind_valid or est.t_s - est.t_reset_s >= est.config.settle_time_s
+    replay(est, rec, 800, len(rec.imu_accel))
+    assert est.wind_valid
+    assert np.all(np.abs(est.mean.wind_ned - rec.wind_ned[-1]) < 1.0)
+
+
+def test_bad_inputs_are_counted_not_fused():
+    sc, rec = recorded(duration=2.0)
+    est = make(sc, rec)
+    replay(est, rec, 0, 100)
+    mean = est.mean.copy()
+    est.update(ImuMeasurement(rec.t_s[101], np.array([np.nan, 0, -9.8]), np.zeros(3)))
+    est.update(ImuMeasurement(rec.t_s[50], rec.imu_accel[100], rec.imu_gyro[100]))  # time going back
+    est.update(GpsMeasurement(rec.t_s[100], np.array([np.inf, 0, 0])))
+    est.update(GpsMeasurement(rec.t_s[10], rec.pos_ned[10]))  # older than the filter: stale
+    assert est.counters["imu_nonfinite"] == 1 and est.counters["imu_not_newer"] == 1
+    assert est.counters["gps_nonfinite"] == 1 and est.counters["gps_stale"] == 1
+    np.testing.assert_array_equal(est.mean.pos_ned, mean.pos_ned)
+
+
+def test_wind_valid_only_after_settling_and_with_fresh_gps():
+    sc, rec = recorded(duration=8.0)
+    est = make(sc, rec)
+    replay(est, rec, 0, 200)
+    assert not est.wind_valid  # 1 s in: still settling
+    replay(est, rec, 200, 1000)
+    assert est.wind_valid
+    for k in range(1000, 1500):  # 2.5 s of IMU with no GPS
+        est.predict(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+    assert not est.wind_valid
+
+
+def test_delayed_gps_is_fused_at_its_own_time():
+    """100 ms latency, 120 ms horizon: no fix is stale and the filter runs 120 ms behind."""
+    from sitl_stub.sensors import GpsSpec
+
+    sc, rec = recorded(duration=4.0, gps=GpsSpec(rate_hz=10.0, latency_s=0.1))
+    est = make(sc, rec, UkfConfig(fusion_horizon_s=0.12))
+    replay(est, rec)
+    assert est.counters["gps_stale"] == 0
+    assert est.t_s == pytest.approx(rec.t_s[-1] - 0.12, abs=0.006)
+    # without the horizon, every fix arrives too late to be fused at its own time
+    late = make(sc, rec, UkfConfig(fusion_horizon_s=0.0))
+    replay(late, rec)
+    assert late.counters["gps_stale"] == len(rec.gps_t_sample_s)
+
+
+def test_case3_realistic_accuracy_one_seed():
+    """Case 3, realistic block (GPS 10 Hz + 100 ms latency, PWM 50 Hz, controller on truth), seed 0.
+
+    Bound: 0.9 x the paper's UKF figure on every axis, the issue's target for the 20-seed figure.
+    Measured on this seed: about [0.28, 0.34, 0.52] m/s against [0.60, 0.45, 1.12].
+    """
+    sc = realistic(load_scenario("case3"))
+    run = fly_with_estimator(sc, 0, lambda s, x0: WindUKF(s.airframe, x0, ukf_config(True),
+                                                          force_dist_ned_n=s.force_dist_ned_n),
+                             controller_on_truth=True, thrust_from="motors")
+    rmse = np.array(pool_wind([wind_error_sums(run, (1.0, 15.0))])["wind_rmse"])
+    assert np.all(rmse <= 0.9 * PAPER_UKF_CASE3), rmse
+
+
+def test_smoother_beats_the_filter():
+    sc = load_scenario("case3").copy(duration_s=8.0)
+    run = fly_with_estimator(sc, 1, lambda s, x0: WindUKF(s.airframe, x0, ukf_config(),
+                                                          force_dist_ned_n=s.force_dist_ned_n, record_history=True),
+                             smooth=True)
+    f = np.array(pool_wind([wind_error_sums(run, (1.0, 7.0))])["wind_rmse"])
+    s = np.array(pool_wind([wind_error_sums(run.smoothed, (1.0, 7.0))])["wind_rmse"])
+    assert np.all(s < 0.8 * f), (s, f)
+
+
+def test_nees_band():
+    lo, hi = nees_band(20)
+    assert lo == pytest.approx(2.02, abs=0.01) and hi == pytest.approx(4.17, abs=0.01)
+
+
+def test_companion_bench_json(tmp_path):
+    from companion.cli import main
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--duration", "1.5", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    for name in ("ukf", "paper-ukf", "paper-ekf"):
+        assert res[name]["step_us"]["median"] > 0 and res[name]["gps_update_us"]["p99"] > 0
+    if "filterpy-ukf" in res:
+        assert res["speedup_vs_filterpy"] > 1.0
+
+
+def test_identification_recovers_the_airframe():
+    """Figure-eight at 4 m/s, windless, with linear drag and a 5% weaker motor than the prior says."""
+    from companion.config_tables import parse_toml
+    from companion.estimation.identification import FlightData, identify_airframe, states_for_identification
+    from companion.experiments.paper import _companion_thrust
+    from sitl_stub.scenario import scenario_from_table
+
+    sc = scenario_from_table(parse_toml("""
+duration_s = 30.0
+[trajectory]
+kind = "figure_eight"
+half_width_m = 6.0
+mean_speed_mps = 4.0
+[disturbance]
+force_ned_n = [0.5, 0.8, -1.0]
+torque_body_nm = [0.2, 1.0, -0.1]
+[airframe.drag]
+linear_kgps = [0.10, 0.12, 0.2]
+[airframe.motors]
+thrust_max_n = 11.4
+[sensors.gps]
+rate_hz = 10.0
+[sensors.motors]
+rate_hz = 50.0
+realisation = "pwm"
+"""))
+    rec = fly(sc, 0)
+    prior = Airframe()  # T_max 12 N, no linear drag
+    thrust, moment = _companion_thrust(rec, sc.copy(airframe=prior), True)
+    data = FlightData(rec.t_s[1:], rec.imu_accel, rec.imu_gyro, thrust, moment, rec.gps_t_sample_s, rec.gps_pos_ned)
+    vel, rot = states_for_identification(data, prior, RigidBodyState.from_array(rec.state[0]))
+    res = identify_airframe(data, vel, rot, prior)
+    v, ok = res.values, res.identified
+    assert ok["thrust_scale"] and v["thrust_scale"] == pytest.approx(0.95, rel=0.02)
+    np.testing.assert_allclose(v["force_dist_ned_n"], [0.5, 0.8, -1.0], rtol=0.05)
+    np.testing.assert_allclose(v["torque_dist_body_nm"], [0.2, 1.0, -0.1], rtol=0.05)
+    np.testing.assert_allclose(v["drag_quadratic_m2"][:2], 0.03265, rtol=0.10)
+    np.testing.assert_allclose(v["drag_linear_kgps"][:2], [0.10, 0.12], rtol=0.10)
+    # a level flight does not excite the vertical quadratic drag: said, and the prior kept
+    assert not ok["drag_quadratic_m2"][2] and v["drag_quadratic_m2"][2] == prior.drag_quadratic_m2[2]
+    assert any("drag_quadratic_m2[z]" in m for m in res.messages)
+    calibrated = res.airframe(prior)
+    assert calibrated.motors.thrust_max_n == pytest.approx(11.4, rel=0.02)
