@@ -1,12 +1,18 @@
-"""The ``sitl-stub`` command.
+"""The ``sitl-stub`` command: the bundled SITL on a MAVLink link, or offline.
 
-Today it flies scenarios offline (``--list``, ``--scenario``, ``--save``). The MAVLink front end
-(``--connect``) is the subject of its own issue and refuses to start until it exists.
+    sitl-stub --connect URL [--scenario NAME | --config FILE] [--seed N] [--duration S] [--speed X]
+              [--truth FILE.mcap] [--sysid S] [--fault KIND[:key=value,...]]...
+
+URLs as pymavlink's mavutil spells them (udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT,
+tcpin:HOST:PORT), or a serial device /dev/ttyX:BAUD. Without --connect, --save FILE.npz flies the
+scenario offline and keeps the truth and sensor arrays.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import signal
 import sys
 
 import numpy as np
@@ -14,33 +20,58 @@ import numpy as np
 from companion.config_tables import ConfigError
 
 
+def parse_fault(text: str):
+    """``drop_stream:message=GPS_RAW_INT,start_s=5,duration_s=2`` -> Fault."""
+    from sitl_stub.scenario import fault_from_table
+
+    kind, _, rest = text.partition(":")
+    table: dict = {"kind": kind}
+    for item in filter(None, rest.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ConfigError(f"--fault {text}: expected key=value, got {item!r}")
+        try:
+            table[key] = float(value)
+        except ValueError:
+            table[key] = value
+    return fault_from_table(table, f"--fault {text}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="sitl-stub", description="Bundled SE(3) quadrotor SITL.")
-    parser.add_argument("--list", action="store_true", help="list the shipped scenarios")
-    parser.add_argument("--scenario", default="case3", help="shipped scenario name or TOML path")
+    parser = argparse.ArgumentParser(prog="sitl-stub", description="Bundled SE(3) quadrotor SITL speaking MAVLink.")
+    parser.add_argument("--connect", metavar="URL", help="MAVLink link (udpout:, udpin:, tcp:, tcpin:, /dev/ttyX:BAUD)")
+    parser.add_argument("--scenario", default="case3", help="shipped scenario name or TOML path (default case3)")
     parser.add_argument("--config", help="scenario TOML file (same as --scenario PATH)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--duration", type=float, help="override the scenario's duration, s")
-    parser.add_argument("--save", metavar="FILE.npz", help="fly offline and save truth and sensors")
-    parser.add_argument("--connect", metavar="URL", help="MAVLink link (not available yet)")
+    parser.add_argument("--duration", type=float, help="seconds of vehicle time (default: the scenario's; 0 = forever)")
+    parser.add_argument("--speed", type=float, default=1.0, help="vehicle time per wall time (default 1, realtime)")
+    parser.add_argument("--truth", metavar="FILE.mcap", help="write ground truth here (never on the link)")
+    parser.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    parser.add_argument("--fault", action="append", default=[], metavar="KIND[:k=v,...]",
+                        help="inject a fault (drop_stream, gps_fix_loss, reboot, corrupt, duplicate, reorder)")
+    parser.add_argument("--list", action="store_true", help="list the shipped scenarios and exit")
+    parser.add_argument("--save", metavar="FILE.npz", help="fly offline and save truth and sensor arrays")
     args = parser.parse_args(argv)
 
     from sitl_stub.scenario import load_scenario, shipped_scenarios
-    from sitl_stub.simulation import fly
 
     try:
         if args.list:
             for name in shipped_scenarios():
                 print(f"{name:18s} {load_scenario(name).description}")
             return 0
-        if args.connect:
-            print("sitl-stub: the MAVLink front end is not implemented yet; use --save to fly "
-                  "offline", file=sys.stderr)
-            return 2
+        if not 1 <= args.sysid <= 255:
+            raise ConfigError("--sysid: must be 1..255")
+        if args.speed <= 0 or not math.isfinite(args.speed):
+            raise ConfigError("--speed: must be a positive number")
         scenario = load_scenario(args.config or args.scenario)
-        if args.duration is not None:
-            scenario = scenario.copy(duration_s=args.duration)
-        rec = fly(scenario, args.seed)
+        faults = tuple(parse_fault(f) for f in args.fault)
+        duration = scenario.duration_s if args.duration is None else (math.inf if args.duration == 0 else args.duration)
+        if args.connect:
+            return _run_link(args, scenario, faults, duration)
+        from sitl_stub.simulation import fly
+
+        rec = fly(scenario.copy(duration_s=duration), args.seed)
     except ConfigError as exc:
         print(f"sitl-stub: configuration error: {exc}", file=sys.stderr)
         return 2
@@ -49,8 +80,36 @@ def main(argv: list[str] | None = None) -> int:
         np.savez_compressed(args.save, **fields, dt_s=rec.dt_s, seed=rec.seed)
         print(f"sitl-stub: {scenario.name} flown offline, {len(rec.t_s)} steps, saved to {args.save}")
     else:
-        print(f"sitl-stub: {scenario.name} flown offline, {len(rec.t_s)} steps (use --save FILE.npz "
-              "to keep the data)")
+        print(f"sitl-stub: {scenario.name} flown offline, {len(rec.t_s)} steps (--connect URL to fly on a link, "
+              "--save FILE.npz to keep the data)")
+    return 0
+
+
+def _run_link(args, scenario, faults, duration) -> int:
+    from sitl_stub.mavlink_vehicle import SitlVehicle, open_link
+
+    try:
+        link = open_link(args.connect, args.sysid)
+    except Exception as exc:  # pymavlink raises plain Exceptions for bad URLs and busy ports
+        print(f"sitl-stub: cannot open {args.connect}: {exc}", file=sys.stderr)
+        return 2
+    vehicle = SitlVehicle(scenario, args.seed, link, args.sysid, args.truth, faults)
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    print(f"sitl-stub: {scenario.name} on {args.connect} as system {args.sysid}, speed {args.speed:g}x"
+          + (f", truth to {args.truth}" if args.truth else ""), file=sys.stderr, flush=True)
+    try:
+        stats = vehicle.run(duration, args.speed)
+    except KeyboardInterrupt:
+        stats = vehicle.stats
+        if vehicle.truth:
+            vehicle.truth.close()
+    sent = ", ".join(f"{k} {v}" for k, v in sorted(stats.sent.items()))
+    print(f"sitl-stub: done; sent {sent}; {stats.late_steps} late steps (max lag {stats.max_lag_s * 1e3:.1f} ms)",
+          file=sys.stderr)
     return 0
 
 

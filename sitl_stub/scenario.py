@@ -18,11 +18,16 @@ a scenario file (all tables optional except [trajectory]; see sitl_stub/scenario
                         bias_sigma_m, bias_tau_s
     [sensors.motors]    rate_hz, realisation = "ideal" | "pwm"
     [controller]        bandwidths, dampings and integral times of ControllerGains.from_bandwidth
+    [home]              lat_deg, lon_deg, alt_m: the NED origin, for GPS_RAW_INT
+    [vehicle]           nav_pos_error_m, nav_vel_error_mps, nav_att_error_rad, nav_error_tau_s: the
+                        errors of the estimate the vehicle's own controller flies on (SITL)
+    [[faults]]          kind, start_s, duration_s, message, rate (see Fault)
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -34,10 +39,47 @@ import numpy as np
 from companion import config_tables as ct
 from companion.control.geometric import ControllerGains
 from companion.control.reference import FlatReference
+from companion.geo import GeoReference
 from companion.model.airframe import Airframe, airframe_from_table
 from sitl_stub import trajectories as tr
 from sitl_stub import wind as wf
 from sitl_stub.sensors import GpsSpec, ImuSpec, MotorSpec
+
+FAULT_KINDS = ("drop_stream", "gps_fix_loss", "reboot", "corrupt", "duplicate", "reorder")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A fault the SITL injects: a time window [start_s, start_s + duration_s) of vehicle time.
+
+    drop_stream: ``message`` (a MAVLink name, or "ALL") is not sent. gps_fix_loss: fix_type 1, no
+    position. reboot: at start_s the boot clock restarts at 0. corrupt: each outgoing byte is
+    flipped with probability ``rate``. duplicate / reorder: each outgoing datagram is sent twice / held
+    back behind the next with probability ``rate``.
+    """
+
+    kind: str
+    start_s: float = 0.0
+    duration_s: float = math.inf
+    message: str = "ALL"
+    rate: float = 0.0
+
+    def active(self, t_s: float) -> bool:
+        return self.start_s <= t_s < self.start_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class VehicleNavError:
+    """How far the vehicle's own estimate (what its controller flies on) is from truth: first-order
+    Gauss-Markov errors with these sigmas and time constant."""
+
+    pos_m: float = 0.02
+    vel_mps: float = 0.02
+    att_rad: float = 0.002
+    tau_s: float = 2.0
+
+
+DEFAULT_HOME = GeoReference(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
 
 
 @dataclass
@@ -58,6 +100,9 @@ class Scenario:
     gps: GpsSpec = field(default_factory=GpsSpec)
     motors: MotorSpec = field(default_factory=MotorSpec)
     controller_gains: ControllerGains | None = None
+    home: GeoReference = DEFAULT_HOME
+    faults: tuple[Fault, ...] = ()
+    nav_error: VehicleNavError = field(default_factory=VehicleNavError)
 
     def copy(self, **changes: Any) -> Scenario:
         """A deep copy with fields replaced (the wind field holds run state, so never share it)."""
@@ -70,7 +115,7 @@ class Scenario:
 
 
 _TOP_KEYS = ("name", "description", "duration_s", "dt_s", "trajectory", "initial", "wind",
-             "disturbance", "airframe", "sensors", "controller")
+             "disturbance", "airframe", "sensors", "controller", "home", "vehicle", "faults")
 
 
 def scenario_from_table(data: Mapping[str, Any], origin: str = "scenario") -> Scenario:
@@ -119,7 +164,50 @@ def _scenario_from_table(data: Mapping[str, Any]) -> Scenario:
         gps=gps,
         motors=motors,
         controller_gains=_controller(ct.subtable(data, "controller", ""), airframe),
+        home=_home(ct.subtable(data, "home", "")),
+        faults=_faults(data.get("faults", [])),
+        nav_error=_nav_error(ct.subtable(data, "vehicle", "")),
     )
+
+
+def _home(h: Mapping[str, Any]) -> GeoReference:
+    ct.reject_unknown(h, ("lat_deg", "lon_deg", "alt_m"), "home")
+    d = DEFAULT_HOME
+    return GeoReference(ct.number(h, "lat_deg", "home", d.lat_deg, minimum=-90.0, maximum=90.0),
+                        ct.number(h, "lon_deg", "home", d.lon_deg, minimum=-180.0, maximum=180.0),
+                        ct.number(h, "alt_m", "home", d.alt_m, minimum=-500.0, maximum=9000.0))
+
+
+def _nav_error(v: Mapping[str, Any]) -> VehicleNavError:
+    s, d = "vehicle", VehicleNavError()
+    ct.reject_unknown(v, ("nav_pos_error_m", "nav_vel_error_mps", "nav_att_error_rad", "nav_error_tau_s"), s)
+    return VehicleNavError(ct.number(v, "nav_pos_error_m", s, d.pos_m, minimum=0.0),
+                           ct.number(v, "nav_vel_error_mps", s, d.vel_mps, minimum=0.0),
+                           ct.number(v, "nav_att_error_rad", s, d.att_rad, minimum=0.0),
+                           ct.number(v, "nav_error_tau_s", s, d.tau_s, minimum=0.0, exclusive_minimum=True))
+
+
+def _faults(items) -> tuple[Fault, ...]:
+    if not isinstance(items, list):
+        raise ct.ConfigError("faults: must be an array of tables ([[faults]])")
+    out = []
+    for i, f in enumerate(items):
+        s = f"faults[{i}]"
+        if not isinstance(f, Mapping):
+            raise ct.ConfigError(f"{s}: must be a table")
+        out.append(fault_from_table(f, s))
+    return tuple(out)
+
+
+def fault_from_table(f: Mapping[str, Any], s: str = "fault") -> Fault:
+    ct.reject_unknown(f, ("kind", "start_s", "duration_s", "message", "rate"), s)
+    kind = ct.string(f, "kind", s, choices=FAULT_KINDS)
+    rate = ct.number(f, "rate", s, 0.0, minimum=0.0, maximum=1.0)
+    if kind in ("corrupt", "duplicate", "reorder") and rate <= 0.0:
+        raise ct.ConfigError(f"{s}.rate: a {kind} fault needs a rate in (0, 1]")
+    return Fault(kind, ct.number(f, "start_s", s, 0.0, minimum=0.0),
+                 ct.number(f, "duration_s", s, math.inf, minimum=0.0, exclusive_minimum=True),
+                 ct.string(f, "message", s, "ALL").upper(), rate)
 
 
 def _trajectory(t: Mapping[str, Any]) -> Callable[[float], FlatReference]:

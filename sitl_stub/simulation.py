@@ -15,15 +15,15 @@ One step of ``dt``:
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from companion.control.geometric import GeometricController, flat_state
 from companion.control.reference import FlatReference
-from companion.model import so3
 from companion.model.dynamics import RATE, ROT, RigidBodyModel
-from companion.model.integrators import rk4_step
+from companion.model.integrators import rk4_step_scalar
 from companion.model.state import RigidBodyState
 from sitl_stub.scenario import Scenario
 from sitl_stub.sensors import GpsReceiver
@@ -89,14 +89,19 @@ class FlightRecord:
 class Simulation:
     """A scenario being flown; see the module docstring for the step contract."""
 
-    def __init__(self, scenario: Scenario, seed: int = 0):
+    def __init__(self, scenario: Scenario, seed: int = 0, record: bool = True):
+        """``record=False`` keeps no history (a SITL that runs for hours); the duration may then be inf."""
         self.scenario = scenario
+        self.recording = record
         self.seed = seed
         self.airframe = scenario.airframe
         self.model = RigidBodyModel(scenario.airframe)
         self.motors = scenario.airframe.motors
         self.dt = scenario.dt_s
-        self.n_steps = int(round(scenario.duration_s / scenario.dt_s))
+        self.n_steps = int(round(scenario.duration_s / scenario.dt_s)) if math.isfinite(scenario.duration_s) \
+            else math.inf
+        if record and not math.isfinite(self.n_steps):
+            raise ValueError("a recorded simulation needs a finite duration")
         rng_wind, rng_imu, rng_gps = np.random.default_rng(seed).spawn(3)
         self.rng_imu = rng_imu
         self.wind = copy.deepcopy(scenario.wind)  # it holds run state (turbulence)
@@ -104,6 +109,8 @@ class Simulation:
         self.gps = GpsReceiver(scenario.gps, rng_gps)
         self.delta1 = np.asarray(scenario.force_dist_ned_n, dtype=float)
         self.delta2 = np.asarray(scenario.torque_dist_body_nm, dtype=float)
+        self._field = self.model.scalar_field()
+        self._d1, self._d2 = self.delta1.tolist(), self.delta2.tolist()
         self.k = 0
         if scenario.initial_pos_ned_m is None:
             # start in the state that flies the reference exactly (differential flatness)
@@ -112,7 +119,8 @@ class Simulation:
             start = RigidBodyState.at_rest(scenario.initial_pos_ned_m)
         self._state = start.to_array()[None, :]
         self._next_motor_s = 1.0 / scenario.motors.rate_hz
-        self._alloc_record()
+        if record:
+            self._alloc_record()
         self._record_truth(0)
 
     # ------------------------------------------------------------------ interface
@@ -137,7 +145,7 @@ class Simulation:
     def step(self, thrust_cmd_n: float, moment_cmd_nm: np.ndarray) -> StepSamples:
         """Advance the plant one step under the commanded (f, M); return the new sensor samples."""
         k, dt = self.k, self.dt
-        wind_now = self._wind[k]
+        wind_now = self.wind_ned
         rotor_cmd = self.motors.wrench_to_rotor_thrust(thrust_cmd_n, moment_cmd_nm)
         pwm = self.motors.thrust_to_pwm(rotor_cmd, quantize=True)
         if self.scenario.motors.realisation == "pwm":
@@ -148,15 +156,18 @@ class Simulation:
             rotor = rotor_cmd
             thrust, moment = float(thrust_cmd_n), np.asarray(moment_cmd_nm, dtype=float)
 
-        new = rk4_step(self.model.derivative, self._state, dt, thrust, moment, wind_now,
-                       self.delta1, self.delta2)
-        new[0, ROT] = so3.orthonormalize(new[0, ROT].reshape(3, 3)).reshape(9)
+        out = rk4_step_scalar(self._field, self._state[0].tolist(), dt, thrust, np.asarray(moment).tolist(),
+                              wind_now.tolist(), self._d1, self._d2)
+        new = np.array(out)[None, :]
+        # one Newton step of the polar decomposition keeps R on SO(3): R <- R (3 I - R^T R) / 2
+        R = new[0, ROT].reshape(3, 3)
+        new[0, ROT] = (R @ (1.5 * np.eye(3) - 0.5 * (R.T @ R))).reshape(9)
         self._state = new
         self.k = k + 1
         t = self.k * dt
         self._record_truth(self.k)
 
-        sf = self.model.specific_force_body(new, thrust, self._wind[self.k], self.delta1)[0]
+        sf = self.model.specific_force_body(new, thrust, self.wind_ned, self.delta1)[0]
         imu = self.scenario.imu
         noise = self.rng_imu.standard_normal(6)
         accel = sf + imu.accel_bias_mps2 + imu.accel_noise_mps2 * noise[:3]
@@ -169,8 +180,13 @@ class Simulation:
         if t + tol >= self._next_motor_s:
             pwm_out = pwm
             self._next_motor_s += 1.0 / self.scenario.motors.rate_hz
-            self._motor_t.append(t)
-            self._motor_pwm.append(pwm)
+            if self.recording:
+                self._motor_t.append(t)
+                self._motor_pwm.append(pwm)
+        self.rotor_thrust_n, self.thrust_n, self.moment_nm = rotor, thrust, moment
+        self.specific_force = sf
+        if not self.recording:
+            return StepSamples(t, accel, gyro, fixes, pwm_out)
 
         i = k
         self._thrust_cmd[i] = thrust_cmd_n
@@ -187,6 +203,11 @@ class Simulation:
     def record_thrust_n(self, k: int) -> float:
         """The thrust realised over step k (0-based), as the plant flew it."""
         return float(self._thrust[k])
+
+    @property
+    def state(self) -> np.ndarray:
+        """The current true state, (18,) in the companion.model.dynamics layout (a copy)."""
+        return self._state[0].copy()
 
     def record(self) -> FlightRecord:
         """The run so far as arrays (call once done)."""
@@ -227,9 +248,11 @@ class Simulation:
 
     def _record_truth(self, k: int) -> None:
         t = k * self.dt
-        self._truth[k] = self._state[0]
-        self._wind[k] = self.wind.sample(t)
-        self._ref[k] = self.scenario.trajectory(t).pos_ned
+        self.wind_ned = self.wind.sample(t)
+        if self.recording:
+            self._truth[k] = self._state[0]
+            self._wind[k] = self.wind_ned
+            self._ref[k] = self.scenario.trajectory(t).pos_ned
 
 
 def fly(scenario: Scenario, seed: int = 0) -> FlightRecord:

@@ -125,3 +125,29 @@ def test_rk4_is_fourth_order_on_the_quadrotor_dynamics(airframe):
     errors = [np.linalg.norm(integrate(dt) - exact) for dt in (T / 16, T / 32, T / 64)]
     ratios = [errors[0] / errors[1], errors[1] / errors[2]]
     assert all(14.0 < r < 18.0 for r in ratios), (errors, ratios)
+
+
+def test_scalar_field_matches_the_batch_derivative(airframe):
+    """The simulator's plant uses the float form; it must be the same vector field."""
+    rng = np.random.default_rng(7)
+    model = RigidBodyModel(airframe)
+    field = model.scalar_field()
+    s = random_batch(rng, 20)
+    for i in range(20):
+        f, M, w = rng.uniform(5, 30), rng.normal(size=3) * 0.1, rng.normal(size=3) * 4
+        d1, d2 = rng.normal(size=3), rng.normal(size=3) * 0.2
+        batch = model.derivative(s[i : i + 1], f, M, w, d1, d2)[0]
+        np.testing.assert_allclose(field(s[i].tolist(), f, M.tolist(), w.tolist(), d1.tolist(), d2.tolist()), batch,
+                                   rtol=1e-12, atol=1e-12)
+
+
+def test_scalar_rk4_matches_the_batch_rk4(airframe):
+    from companion.model.integrators import rk4_step_scalar
+
+    model = RigidBodyModel(airframe)
+    s = random_batch(np.random.default_rng(8), 1)
+    args = (19.0, np.array([0.01, -0.02, 0.003]), np.array([4.0, 5.0, 0.0]), np.array([0.5, 0.8, -1.0]),
+            np.array([0.2, 1.0, -0.1]))
+    batch = rk4_step(model.derivative, s, 0.005, *args)[0]
+    scalar = rk4_step_scalar(model.scalar_field(), s[0].tolist(), 0.005, args[0], *[a.tolist() for a in args[1:]])
+    np.testing.assert_allclose(scalar, batch, rtol=1e-12, atol=1e-13)

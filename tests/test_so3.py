@@ -114,3 +114,18 @@ def test_paper_attitude_error_small_angle():
     xi = np.array([1e-3, -2e-3, 5e-4])
     R = so3.exp(np.array([0.4, 0.1, -0.7]))
     np.testing.assert_allclose(so3.attitude_error(R, R @ so3.exp(xi)), xi, atol=1e-8)
+
+
+def test_quaternion_of_rotation_matches_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from sitl_stub.mavlink_vehicle import _quat_wxyz
+
+    rng = np.random.default_rng(9)
+    for w in list(random_vectors(rng, 100)) + [np.array([np.pi, 0, 0]), np.array([0, np.pi - 1e-9, 0])]:
+        R = so3.exp(w)
+        x, y, z, qw = Rotation.from_matrix(R).as_quat()
+        ref = np.array([qw, x, y, z]) * (1 if qw >= 0 else -1)
+        q = np.array(_quat_wxyz(R))
+        assert np.allclose(q, ref, atol=1e-9) or np.allclose(q, -ref, atol=1e-9)
+        assert q[0] >= 0

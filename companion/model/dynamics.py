@@ -27,6 +27,8 @@ one value for all rows, or one per row.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from companion.model.airframe import Airframe
@@ -74,7 +76,7 @@ class RigidBodyModel:
 
         v_rel_body: air-relative velocity in body FRD, (..., 3), m/s. Returns N.
         """
-        speed = np.sqrt(np.sum(v_rel_body * v_rel_body, axis=-1, keepdims=True))
+        speed = np.sqrt(np.einsum("...i,...i->...", v_rel_body, v_rel_body))[..., None]
         return -(self.half_rho_cd * speed + self.k_lin) * v_rel_body
 
     def air_relative_velocity_body(self, state: np.ndarray, wind_ned) -> np.ndarray:
@@ -145,3 +147,46 @@ class RigidBodyModel:
         """Same as derivative() for one state of shape (18,)."""
         return self.derivative(state[None, :], thrust_n, moment_body_nm, wind_ned, force_dist_ned,
                                torque_dist_body)[0]
+
+    def scalar_field(self):
+        """The same vector field (paper eqs. 1-5) for one state as a list of 18 floats, in plain float
+        arithmetic: a single vehicle (the simulator's plant) pays no per-call array overhead.
+
+        Returns ``f(s, thrust, M, wind, Delta1, Delta2) -> list`` with M, wind, Delta1, Delta2 3-sequences.
+        """
+        inv_m, g = self.inv_mass, self.gravity_mps2
+        (J00, J01, J02), (J10, J11, J12), (J20, J21, J22) = self.inertia.tolist()
+        (I00, I01, I02), (I10, I11, I12), (I20, I21, I22) = self.inertia_inv.tolist()
+        kx, ky, kz = self.half_rho_cd.tolist()
+        lx, ly, lz = np.broadcast_to(self.k_lin, 3).tolist()
+        sqrt = math.sqrt
+
+        def field(s, f, M, w, d1, d2):
+            vx, vy, vz = s[3], s[4], s[5]
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = s[6:15]
+            p, q, r = s[15], s[16], s[17]
+            ax, ay, az = vx - w[0], vy - w[1], vz - w[2]
+            bx = r00 * ax + r10 * ay + r20 * az  # v_r = R^T (v - v_w)
+            by = r01 * ax + r11 * ay + r21 * az
+            bz = r02 * ax + r12 * ay + r22 * az
+            sp = sqrt(bx * bx + by * by + bz * bz)
+            Dx = -(kx * sp + lx) * bx
+            Dy = -(ky * sp + ly) * by
+            Dz = -(kz * sp + lz) * bz - f  # thrust -f e3 joins the body force
+            acc_x = (r00 * Dx + r01 * Dy + r02 * Dz + d1[0]) * inv_m
+            acc_y = (r10 * Dx + r11 * Dy + r12 * Dz + d1[1]) * inv_m
+            acc_z = (r20 * Dx + r21 * Dy + r22 * Dz + d1[2]) * inv_m + g
+            # R' = R hat(Omega): row i is r_i x Omega
+            Jp = J00 * p + J01 * q + J02 * r
+            Jq = J10 * p + J11 * q + J12 * r
+            Jr = J20 * p + J21 * q + J22 * r
+            tx = Jq * r - Jr * q + M[0] + d2[0]  # -Omega x J Omega + M + Delta2
+            ty = Jr * p - Jp * r + M[1] + d2[1]
+            tz = Jp * q - Jq * p + M[2] + d2[2]
+            return [vx, vy, vz, acc_x, acc_y, acc_z,
+                    r01 * r - r02 * q, r02 * p - r00 * r, r00 * q - r01 * p,
+                    r11 * r - r12 * q, r12 * p - r10 * r, r10 * q - r11 * p,
+                    r21 * r - r22 * q, r22 * p - r20 * r, r20 * q - r21 * p,
+                    I00 * tx + I01 * ty + I02 * tz, I10 * tx + I11 * ty + I12 * tz, I20 * tx + I21 * ty + I22 * tz]
+
+        return field

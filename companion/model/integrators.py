@@ -28,3 +28,14 @@ def rk4_step(field: Callable[..., np.ndarray], state: np.ndarray, dt: float, *in
     k2 += k4
     k2 *= dt / 6.0
     return state + k2
+
+
+def rk4_step_scalar(field: Callable[..., list], state: list, dt: float, *inputs) -> list:
+    """rk4_step for one state held as a list of floats (no array overhead)."""
+    half = 0.5 * dt
+    k1 = field(state, *inputs)
+    k2 = field([s + half * k for s, k in zip(state, k1, strict=True)], *inputs)
+    k3 = field([s + half * k for s, k in zip(state, k2, strict=True)], *inputs)
+    k4 = field([s + dt * k for s, k in zip(state, k3, strict=True)], *inputs)
+    sixth = dt / 6.0
+    return [s + sixth * (a + 2.0 * (b + c) + d) for s, a, b, c, d in zip(state, k1, k2, k3, k4, strict=True)]

@@ -1,0 +1,76 @@
+"""A small MCAP writer for JSON channels (each with a JSON schema), shared by the SITL's truth file
+and the service's logs, so that both open in Foxglove and in any MCAP reader."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from mcap.writer import CompressionType, Writer
+
+
+class JsonMcapWriter:
+    def __init__(self, path: str | Path, profile: str = "", compression: str = "zstd",
+                 chunk_size: int = 256 * 1024):
+        self.path = Path(path)
+        self._fh: BinaryIO = self.path.open("wb")
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=comp)
+        self._writer.start(profile=profile, library="companion-wind")
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self.closed = False
+
+    def add_channel(self, topic: str, schema_name: str, schema: dict[str, Any],
+                    metadata: dict[str, str] | None = None) -> int:
+        sid = self._writer.register_schema(name=schema_name, encoding="jsonschema",
+                                           data=json.dumps(schema).encode())
+        cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid,
+                                            metadata=metadata or {})
+        self._channels[topic] = cid
+        self._seq[topic] = 0
+        return cid
+
+    def add_raw_channel(self, topic: str, message_encoding: str, schema_name: str = "",
+                        metadata: dict[str, str] | None = None) -> int:
+        """A channel without a schema (e.g. raw MAVLink bytes)."""
+        sid = self._writer.register_schema(name=schema_name, encoding="", data=b"") if schema_name else 0
+        cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid,
+                                            metadata=metadata or {})
+        self._channels[topic] = cid
+        self._seq[topic] = 0
+        return cid
+
+    def write(self, topic: str, log_time_ns: int, obj: Any, publish_time_ns: int | None = None) -> None:
+        self.write_bytes(topic, log_time_ns, json.dumps(obj, separators=(",", ":")).encode(), publish_time_ns)
+
+    def write_bytes(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
+        seq = self._seq[topic]
+        self._seq[topic] = seq + 1
+        self._writer.add_message(channel_id=self._channels[topic], log_time=int(log_time_ns), data=data,
+                                 publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+                                 sequence=seq & 0xFFFFFFFF)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    def close(self) -> None:
+        if not self.closed:
+            self._writer.finish()
+            self._fh.close()
+            self.closed = True
+
+    def __enter__(self) -> JsonMcapWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def vector_schema(title: str, fields: dict[str, str]) -> dict[str, Any]:
+    """A JSON schema for an object of named numeric fields or arrays ("number" or "array")."""
+    props = {}
+    for name, kind in fields.items():
+        props[name] = {"type": "number"} if kind == "number" else {"type": "array", "items": {"type": "number"}}
+    return {"title": title, "type": "object", "properties": props}

@@ -1,0 +1,364 @@
+"""The SITL vehicle on a MAVLink link: it plays a PX4 quadrotor to the spec/vehicle-interface.md contract.
+
+Each 5 ms step of vehicle time: the controller flies on the vehicle's own estimate (truth plus
+Gauss-Markov errors, as an autopilot flies on its EKF), the plant flies the thrust of the PWM it
+reports (motor saturation included), and the sensors sample. Then every stream that is due is sent,
+incoming commands are answered, and the loop sleeps until ``start + t / speed`` on the monotonic clock,
+so that pacing never drifts. Ground truth goes only to the truth MCAP file, never on the link.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing, before pymavlink picks its dialect
+from pymavlink import mavutil  # noqa: E402
+
+from companion.mcap_json import JsonMcapWriter, vector_schema  # noqa: E402
+from companion.model import so3  # noqa: E402
+from companion.model.state import RigidBodyState  # noqa: E402
+from sitl_stub.scenario import Fault, Scenario  # noqa: E402
+from sitl_stub.sensors import MotorSpec  # noqa: E402
+from sitl_stub.simulation import Simulation  # noqa: E402
+
+mavlink = mavutil.mavlink
+MSG_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+MSG_HIGHRES_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
+MSG_GPS_RAW_INT = mavlink.MAVLINK_MSG_ID_GPS_RAW_INT
+MSG_SERVO_OUTPUT_RAW = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
+MSG_ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+STREAMS = (MSG_HEARTBEAT, MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW, MSG_ATTITUDE_QUATERNION)
+NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW_INT: "GPS_RAW_INT",
+         MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION"}
+
+
+def open_link(url: str, sysid: int):
+    """A pymavlink connection for a mavutil-style URL, or ``/dev/ttyX:BAUD`` for a serial device."""
+    baud = 57600
+    device = url
+    if url.startswith("/dev/") and ":" in url:
+        device, baud_text = url.rsplit(":", 1)
+        baud = int(baud_text)
+    return mavutil.mavlink_connection(device, baud=baud, source_system=sysid, source_component=1,
+                                      dialect="common", autoreconnect=True)
+
+
+@dataclass
+class Stream:
+    default_interval_s: float | None  # None: one message per sample as it is produced
+    interval_s: float | None = None
+    next_due_s: float = 0.0
+    enabled: bool = True
+
+
+@dataclass
+class LinkStats:
+    sent: dict[str, int] = field(default_factory=dict)
+    bytes_sent: int = 0
+    received: int = 0
+    commands: int = 0
+    late_steps: int = 0
+    max_lag_s: float = 0.0
+
+
+class SitlVehicle:
+    def __init__(self, scenario: Scenario, seed: int, link, sysid: int = 1, truth_path: str | None = None,
+                 extra_faults: tuple[Fault, ...] = ()):
+        # the SITL's plant is physical: it flies the thrust of the PWM it reports
+        scenario = scenario.copy(duration_s=math.inf,
+                                 motors=MotorSpec(rate_hz=scenario.motors.rate_hz, realisation="pwm"))
+        self.scenario = scenario
+        self.sim = Simulation(scenario, seed, record=False)
+        self.controller = self.sim.make_controller()
+        self.link = link
+        self.mav = link.mav
+        self.sysid = sysid
+        self.faults = tuple(scenario.faults) + tuple(extra_faults)
+        self.rng = np.random.default_rng([seed, 0xFA17])
+        self.nav_rng = np.random.default_rng([seed, 0x5A7E])
+        self.nav_err = np.zeros(9)
+        self.stats = LinkStats()
+        self.boot_origin_s = 0.0
+        self._held: bytes | None = None
+        self._last_fix = None
+        self._last_pwm = np.full(4, 1000.0)
+        self._last_imu = None
+        gps_period = 1.0 / scenario.gps.rate_hz
+        motor_period = 1.0 / scenario.motors.rate_hz
+        self.streams = {
+            MSG_HEARTBEAT: Stream(1.0),
+            MSG_HIGHRES_IMU: Stream(None),
+            MSG_GPS_RAW_INT: Stream(None),
+            MSG_SERVO_OUTPUT_RAW: Stream(None),
+            MSG_ATTITUDE_QUATERNION: Stream(0.02),
+        }
+        self._native_period = {MSG_HIGHRES_IMU: scenario.dt_s, MSG_GPS_RAW_INT: gps_period,
+                               MSG_SERVO_OUTPUT_RAW: motor_period}
+        self.truth = JsonMcapWriter(truth_path, profile="sitl-truth") if truth_path else None
+        if self.truth:
+            self._open_truth()
+
+    # ------------------------------------------------------------------ truth
+    def _open_truth(self) -> None:
+        w = self.truth
+        w.add_channel("/truth/state", "sitl.TruthState", vector_schema("TruthState", {
+            "t_s": "number", "boot_us": "number", "pos_ned": "array", "vel_ned": "array", "quat_wxyz": "array",
+            "rate_body": "array", "wind_ned": "array", "thrust_n": "number", "moment_body_nm": "array",
+            "rotor_thrust_n": "array", "specific_force_body": "array"}))
+        w.add_channel("/truth/imu", "sitl.ImuSample", vector_schema("ImuSample", {
+            "t_s": "number", "boot_us": "number", "accel_body": "array", "gyro_body": "array"}))
+        w.add_channel("/truth/gps", "sitl.GpsFix", vector_schema("GpsFix", {
+            "t_sample_s": "number", "t_arrival_s": "number", "boot_us": "number", "pos_ned": "array",
+            "vel_ned": "array", "lat_deg": "number", "lon_deg": "number", "alt_m": "number"}))
+        w.add_channel("/truth/motors", "sitl.MotorOutput", vector_schema("MotorOutput", {
+            "t_s": "number", "boot_us": "number", "pwm_us": "array"}))
+        w.add_channel("/truth/disturbance", "sitl.Disturbance", vector_schema("Disturbance", {
+            "force_ned_n": "array", "torque_body_nm": "array"}))
+        w.add_metadata("scenario", {"name": self.scenario.name, "description": self.scenario.description,
+                                    "home": f"{self.scenario.home}", "sysid": str(self.sysid)})
+        w.write("/truth/disturbance", 0, {"force_ned_n": self.sim.delta1.tolist(),
+                                          "torque_body_nm": self.sim.delta2.tolist()})
+
+    # ------------------------------------------------------------------ time
+    def boot_us(self, t_s: float) -> int:
+        return int(round((t_s - self.boot_origin_s) * 1e6))
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, duration_s: float, speed: float = 1.0) -> LinkStats:
+        sim, dt = self.sim, self.sim.dt
+        n = math.inf if not math.isfinite(duration_s) else int(round(duration_s / dt))
+        wall0 = time.monotonic()
+        k = 0
+        try:
+            while k < n:
+                self._step()
+                k += 1
+                self._poll()
+                target = wall0 + sim.t_s / speed
+                lag = time.monotonic() - target
+                if lag < 0:
+                    time.sleep(-lag)
+                elif lag > dt:
+                    self.stats.late_steps += 1
+                    self.stats.max_lag_s = max(self.stats.max_lag_s, lag)
+        finally:
+            if self._held is not None:
+                self._write(self._held)
+                self._held = None
+            if self.truth:
+                self.truth.close()
+        return self.stats
+
+    def _nav_state(self) -> RigidBodyState:
+        """Truth plus first-order Gauss-Markov errors: what the vehicle's own EKF would give."""
+        e = self.scenario.nav_error
+        phi = math.exp(-self.sim.dt / e.tau_s)
+        sig = np.repeat([e.pos_m, e.vel_mps, e.att_rad], 3)
+        self.nav_err = phi * self.nav_err + sig * math.sqrt(1 - phi * phi) * self.nav_rng.standard_normal(9)
+        x = self.sim.truth()
+        return RigidBodyState(x.pos_ned + self.nav_err[0:3], x.vel_ned + self.nav_err[3:6],
+                              x.rot_body_to_ned @ so3.exp(self.nav_err[6:9]), x.rate_body)
+
+    def _step(self) -> None:
+        sim = self.sim
+        cmd = self.controller.update(self._nav_state(), sim.reference(), sim.dt)
+        samples = sim.step(cmd.thrust_n, cmd.moment_body_nm)
+        t = samples.t_s
+        for f in self.faults:
+            if f.kind == "reboot" and f.start_s <= t < f.start_s + sim.dt - 1e-9:
+                self.boot_origin_s = t  # the boot clock restarts at 0
+        boot = self.boot_us(t)
+        self._last_imu = (boot, samples.accel_body_mps2, samples.gyro_body_rps)
+        if samples.pwm_us is not None:
+            self._last_pwm = samples.pwm_us
+        truth = self.truth
+        if truth:
+            x = sim.state
+            q = _quat_wxyz(x[6:15].reshape(3, 3))
+            ns = int(round(t * 1e9))
+            truth.write("/truth/state", ns, {
+                "t_s": t, "boot_us": boot, "pos_ned": x[0:3].tolist(), "vel_ned": x[3:6].tolist(), "quat_wxyz": q,
+                "rate_body": x[15:18].tolist(), "wind_ned": sim.wind_ned.tolist(), "thrust_n": float(sim.thrust_n),
+                "moment_body_nm": np.asarray(sim.moment_nm).tolist(), "rotor_thrust_n": np.asarray(
+                    sim.rotor_thrust_n).tolist(), "specific_force_body": sim.specific_force.tolist()})
+            truth.write("/truth/imu", ns, {"t_s": t, "boot_us": boot, "accel_body": samples.accel_body_mps2.tolist(),
+                                           "gyro_body": samples.gyro_body_rps.tolist()})
+            if samples.pwm_us is not None:
+                truth.write("/truth/motors", ns, {"t_s": t, "boot_us": boot, "pwm_us": samples.pwm_us.tolist()})
+        for t_fix, t_arr, pos, vel in samples.gps:
+            lat, lon, alt = self.scenario.home.to_geodetic(*pos)
+            self._last_fix = (self.boot_us(t_fix), pos, vel, lat, lon, alt)
+            if truth:
+                truth.write("/truth/gps", int(round(t * 1e9)), {
+                    "t_sample_s": t_fix, "t_arrival_s": t_arr, "boot_us": self.boot_us(t_fix), "pos_ned": pos.tolist(),
+                    "vel_ned": vel.tolist(), "lat_deg": lat, "lon_deg": lon, "alt_m": alt})
+            if self.streams[MSG_GPS_RAW_INT].interval_s is None:
+                self._send_gps()
+        self._send_due(t, samples)
+
+    # ------------------------------------------------------------------ streams
+    def _send_due(self, t: float, samples) -> None:
+        tol = 0.5 * self.sim.dt
+        for mid, st in self.streams.items():
+            if not st.enabled:
+                continue
+            interval = st.interval_s if st.interval_s is not None else st.default_interval_s
+            if interval is None:  # per sample
+                if mid == MSG_HIGHRES_IMU:
+                    self._send_imu()
+                elif mid == MSG_SERVO_OUTPUT_RAW and samples.pwm_us is not None:
+                    self._send_servo()
+                continue
+            if t + tol >= st.next_due_s:
+                self._send_now(mid)
+                st.next_due_s += interval
+                if st.next_due_s <= t + tol:  # fell behind (a rate change): restart the schedule
+                    st.next_due_s = t + interval
+
+    def _send_now(self, mid: int) -> bool:
+        if mid == MSG_HEARTBEAT:
+            self._send(self.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                mavlink.MAV_STATE_ACTIVE), mid)
+        elif mid == MSG_HIGHRES_IMU:
+            self._send_imu()
+        elif mid == MSG_GPS_RAW_INT:
+            self._send_gps()
+        elif mid == MSG_SERVO_OUTPUT_RAW:
+            self._send_servo()
+        elif mid == MSG_ATTITUDE_QUATERNION:
+            x = self.sim.truth()
+            q = _quat_wxyz(x.rot_body_to_ned)
+            w = x.rate_body
+            self._send(self.mav.attitude_quaternion_encode(
+                self.boot_us(self.sim.t_s) // 1000 & 0xFFFFFFFF, q[0], q[1], q[2], q[3], w[0], w[1], w[2]), mid)
+        else:
+            return False
+        return True
+
+    def _send_imu(self) -> None:
+        if self._last_imu is None:
+            return
+        boot, a, g = self._last_imu
+        self._send(self.mav.highres_imu_encode(boot, a[0], a[1], a[2], g[0], g[1], g[2], 0.0, 0.0, 0.0,
+                                               1013.25, 0.0, 0.0, 20.0, 0x3F), MSG_HIGHRES_IMU)
+
+    def _send_servo(self) -> None:
+        p = [int(v) for v in self._last_pwm]
+        self._send(self.mav.servo_output_raw_encode(self.boot_us(self.sim.t_s) & 0xFFFFFFFF, 0,
+                                                    p[0], p[1], p[2], p[3], 0, 0, 0, 0), MSG_SERVO_OUTPUT_RAW)
+
+    def _send_gps(self) -> None:
+        if self._last_fix is None:
+            return
+        boot, pos, vel, lat, lon, alt = self._last_fix
+        t = self.sim.t_s
+        if any(f.kind == "gps_fix_loss" and f.active(t) for f in self.faults):
+            msg = self.mav.gps_raw_int_encode(boot, mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 0, 0, 0)
+        else:
+            ground = math.hypot(vel[0], vel[1])
+            cog = (math.degrees(math.atan2(vel[1], vel[0])) % 360.0) * 100.0
+            gps = self.scenario.gps
+            msg = self.mav.gps_raw_int_encode(
+                boot, mavlink.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                int(round(alt * 1000.0)), 80, 120, int(round(ground * 100.0)), int(round(cog)) % 36000, 14,
+                alt_ellipsoid=int(round(alt * 1000.0)), h_acc=int(round(gps.pos_noise_m * 1000)),
+                v_acc=int(round(gps.alt_noise_m * 1000)), vel_acc=int(round(gps.vel_noise_mps * 1000)))
+        self._send(msg, MSG_GPS_RAW_INT)
+
+    # ------------------------------------------------------------------ sending, with faults
+    def _send(self, msg, mid: int) -> None:
+        t = self.sim.t_s
+        name = NAMES.get(mid, str(mid))
+        for f in self.faults:
+            if f.kind == "drop_stream" and f.active(t) and f.message in ("ALL", name):
+                return
+        buf = bytearray(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.stats.sent[name] = self.stats.sent.get(name, 0) + 1
+        for f in self.faults:
+            if not f.active(t):
+                continue
+            if f.kind == "corrupt":
+                flips = self.rng.random(len(buf)) < f.rate
+                for i in np.flatnonzero(flips):
+                    buf[i] ^= int(self.rng.integers(1, 256))
+            elif f.kind == "duplicate" and self.rng.random() < f.rate:
+                self._write(bytes(buf))
+            elif f.kind == "reorder" and self._held is None and self.rng.random() < f.rate:
+                self._held = bytes(buf)
+                return
+        self._write(bytes(buf))
+        if self._held is not None:
+            self._write(self._held)
+            self._held = None
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self.link.write(data)
+            self.stats.bytes_sent += len(data)
+        except OSError:
+            pass  # a peer that is not there yet (udpin before the first datagram), or a link that dropped
+
+    # ------------------------------------------------------------------ incoming
+    def _poll(self) -> None:
+        for _ in range(20):
+            try:
+                msg = self.link.recv_match(blocking=False)
+            except (OSError, ValueError):
+                return
+            if msg is None:
+                return
+            self.stats.received += 1
+            if msg.get_type() == "COMMAND_LONG":
+                self._on_command(msg)
+
+    def _on_command(self, m) -> None:
+        if m.target_system not in (0, self.sysid) or m.target_component not in (0, 1):
+            return
+        self.stats.commands += 1
+        result = mavlink.MAV_RESULT_UNSUPPORTED
+        if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid, interval_us = int(m.param1), m.param2
+            st = self.streams.get(mid)
+            if st is None:
+                result = mavlink.MAV_RESULT_DENIED
+            else:
+                if interval_us < 0:
+                    st.enabled = False
+                elif interval_us == 0:
+                    st.enabled, st.interval_s = True, None
+                else:
+                    native = self._native_period.get(mid, 0.0)
+                    st.enabled, st.interval_s = True, max(interval_us * 1e-6, native)
+                    st.next_due_s = self.sim.t_s
+                result = mavlink.MAV_RESULT_ACCEPTED
+        elif m.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            result = mavlink.MAV_RESULT_ACCEPTED if self._send_now(int(m.param1)) else mavlink.MAV_RESULT_DENIED
+        ack = self.mav.command_ack_encode(m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+        self._send(ack, mavlink.MAVLINK_MSG_ID_COMMAND_ACK)
+
+
+def _quat_wxyz(R: np.ndarray) -> list[float]:
+    """Unit quaternion [w, x, y, z] of a rotation matrix (Shepperd's method, w >= 0)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s]
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = [(m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s]
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = [(m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = [(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s]
+    return [-c for c in q] if q[0] < 0 else q
