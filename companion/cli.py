@@ -116,6 +116,66 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_service_config(args):
+    from dataclasses import replace
+
+    from companion.config import load_config
+
+    cfg = load_config(args.config)
+    text = open(args.config).read() if args.config else ""
+    if args.connect:
+        from companion.link.transport import parse_url
+
+        parse_url(args.connect)
+        cfg = replace(cfg, link=replace(cfg.link, connect=args.connect))
+    if getattr(args, "estimator", None):
+        if args.estimator != "ukf":
+            raise ConfigError(f"--estimator: the service runs 'ukf', got {args.estimator!r}")
+    return cfg, text
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from companion.link.transport import parse_url
+    from companion.service import run_service
+
+    cfg, text = _load_service_config(args)
+    for url in args.out:
+        parse_url(url)
+    return run_service(cfg, args.log_dir, tuple(args.out), text)
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    from companion.config import DEFAULT_CONFIG_TOML, load_config
+
+    if args.print_default:
+        print(DEFAULT_CONFIG_TOML, end="")
+        return 0
+    if args.check:
+        cfg = load_config(args.check)
+        print(f"{args.check}: valid (link {cfg.link.connect}, estimator {cfg.estimator.name})")
+        return 0
+    print("companion config: give --print-default or --check FILE", file=sys.stderr)
+    return 2
+
+
+def _cmd_log(args: argparse.Namespace) -> int:
+    from companion import logtools
+
+    if args.action == "recover":
+        out = logtools.recover(args.file, args.out)
+        print(f"recovered {out['messages']} messages on {out['channels']} channels into {out['path']}"
+              + (f" (stopped at: {out['stopped']})" if out["stopped"] else ""))
+        return 0
+    logtools.print_info(args.file)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from companion.experiments.demo import run_demo
+
+    return run_demo(args.scenario, args.speed, args.out, args.seed, args.duration)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="companion",
@@ -147,6 +207,34 @@ def build_parser() -> argparse.ArgumentParser:
     ben.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     ben.add_argument("--duration", type=float, default=15.0, help="length of the recorded flight, s")
     ben.set_defaults(func=_cmd_bench)
+
+    run = sub.add_parser("run", help="run the wind service on a MAVLink link (the daemon)")
+    run.add_argument("--config", metavar="FILE", help="service TOML (see `companion config --print-default`)")
+    run.add_argument("--connect", metavar="URL", help="udpin:, udpout:, tcp:, tcpin: or /dev/ttyX:BAUD")
+    run.add_argument("--log-dir", metavar="DIR", help="where MCAP logs go (overrides [logging] dir)")
+    run.add_argument("--estimator", default=None, help="estimator name (ukf)")
+    run.add_argument("--out", action="append", default=[], metavar="URL",
+                     help="also send everything the service sends here (a ground station); repeatable")
+    run.set_defaults(func=_cmd_run)
+
+    cfg = sub.add_parser("config", help="print the default configuration, or check a file")
+    cfg.add_argument("--print-default", action="store_true")
+    cfg.add_argument("--check", metavar="FILE")
+    cfg.set_defaults(func=_cmd_config)
+
+    log = sub.add_parser("log", help="inspect or recover an MCAP log")
+    log.add_argument("action", choices=("info", "recover"))
+    log.add_argument("file")
+    log.add_argument("--out", help="recover: where the repaired file goes (default FILE.recovered.mcap)")
+    log.set_defaults(func=_cmd_log)
+
+    demo = sub.add_parser("demo", help="fly the SITL with the service on loopback and compare with truth")
+    demo.add_argument("--scenario", default="case3")
+    demo.add_argument("--speed", type=float, default=2.0)
+    demo.add_argument("--out", default="demo-out", metavar="DIR", help="logs and truth go here")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--duration", type=float, help="vehicle seconds (default: the scenario's)")
+    demo.set_defaults(func=_cmd_demo)
     return parser
 
 

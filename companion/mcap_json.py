@@ -4,6 +4,7 @@ and the service's logs, so that both open in Foxglove and in any MCAP reader."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -51,6 +52,16 @@ class JsonMcapWriter:
         self._writer.add_message(channel_id=self._channels[topic], log_time=int(log_time_ns), data=data,
                                  publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
                                  sequence=seq & 0xFFFFFFFF)
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to the disk: a crash after this loses nothing before it."""
+        self._writer.flush()
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    @property
+    def bytes_written(self) -> int:
+        return self._fh.tell()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})

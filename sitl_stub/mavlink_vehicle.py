@@ -197,23 +197,32 @@ class SitlVehicle:
                 truth.write("/truth/gps", int(round(t * 1e9)), {
                     "t_sample_s": t_fix, "t_arrival_s": t_arr, "boot_us": self.boot_us(t_fix), "pos_ned": pos.tolist(),
                     "vel_ned": vel.tolist(), "lat_deg": lat, "lon_deg": lon, "alt_m": alt})
-            if self.streams[MSG_GPS_RAW_INT].interval_s is None:
-                self._send_gps()
+            self._send_sampled(MSG_GPS_RAW_INT, t)
         self._send_due(t, samples)
 
     # ------------------------------------------------------------------ streams
+    def _send_sampled(self, mid: int, t: float) -> None:
+        """A sensor stream sends each sample as it is produced, decimated to the requested interval
+        (never a stale sample on a clock of its own: that would add latency)."""
+        st = self.streams[mid]
+        if not st.enabled:
+            return
+        if st.interval_s is not None and t + 0.5 * self.sim.dt < st.next_due_s:
+            return
+        if st.interval_s is not None:
+            st.next_due_s = max(st.next_due_s + st.interval_s, t + 0.5 * self.sim.dt)
+        self._send_now(mid)
+
     def _send_due(self, t: float, samples) -> None:
         tol = 0.5 * self.sim.dt
-        for mid, st in self.streams.items():
+        self._send_sampled(MSG_HIGHRES_IMU, t)
+        if samples.pwm_us is not None:
+            self._send_sampled(MSG_SERVO_OUTPUT_RAW, t)
+        for mid in (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION):  # on the vehicle's clock
+            st = self.streams[mid]
             if not st.enabled:
                 continue
             interval = st.interval_s if st.interval_s is not None else st.default_interval_s
-            if interval is None:  # per sample
-                if mid == MSG_HIGHRES_IMU:
-                    self._send_imu()
-                elif mid == MSG_SERVO_OUTPUT_RAW and samples.pwm_us is not None:
-                    self._send_servo()
-                continue
             if t + tol >= st.next_due_s:
                 self._send_now(mid)
                 st.next_due_s += interval
@@ -250,7 +259,8 @@ class SitlVehicle:
                                                1013.25, 0.0, 0.0, 20.0, 0x3F), MSG_HIGHRES_IMU)
 
     def _send_servo(self) -> None:
-        p = [int(v) for v in self._last_pwm]
+        # the outputs at the instant of the stamp, as an autopilot reports them (not the last sample's)
+        p = [int(v) for v in getattr(self.sim, "pwm_us", self._last_pwm)]
         self._send(self.mav.servo_output_raw_encode(self.boot_us(self.sim.t_s) & 0xFFFFFFFF, 0,
                                                     p[0], p[1], p[2], p[3], 0, 0, 0, 0), MSG_SERVO_OUTPUT_RAW)
 
@@ -336,7 +346,10 @@ class SitlVehicle:
                     st.enabled, st.interval_s = True, None
                 else:
                     native = self._native_period.get(mid, 0.0)
-                    st.enabled, st.interval_s = True, max(interval_us * 1e-6, native)
+                    st.enabled = True
+                    # a sensor cannot stream faster than it samples; at its own rate it sends every sample
+                    st.interval_s = None if interval_us * 1e-6 <= native + 1e-9 and mid in self._native_period \
+                        else max(interval_us * 1e-6, native)
                     st.next_due_s = self.sim.t_s
                 result = mavlink.MAV_RESULT_ACCEPTED
         elif m.command == mavlink.MAV_CMD_REQUEST_MESSAGE:

@@ -184,6 +184,7 @@ class Simulation:
                 self._motor_t.append(t)
                 self._motor_pwm.append(pwm)
         self.rotor_thrust_n, self.thrust_n, self.moment_nm = rotor, thrust, moment
+        self.pwm_us = pwm  # what the motors are driven with now (reported at the motor rate)
         self.specific_force = sf
         if not self.recording:
             return StepSamples(t, accel, gyro, fixes, pwm_out)

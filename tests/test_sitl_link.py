@@ -191,9 +191,13 @@ def test_faults_reboot_gps_loss_and_corruption():
     assert restart < 20000
     fix = [m.fix_type for _, m in by_type(msgs, "GPS_RAW_INT")]
     assert fix.count(1) == pytest.approx(200, abs=3) and fix.count(3) > 600
-    servo_t = [m.time_usec for _, m in by_type(msgs, "SERVO_OUTPUT_RAW")]
     # no servo output during vehicle time [4, 5) s, i.e. boot time [1, 2) s after the reboot at 3 s
-    assert not [t for t in servo_t if 1.0e6 + 5000 < t < 2.0e6 - 5000]
+    types = [m.get_type() for _, m in msgs]
+    first_after = next(i for i, (_, m) in enumerate(msgs) if m.get_type() == "HIGHRES_IMU" and m.time_usec < 20000
+                       and i > len(msgs) // 4)
+    servo_after = [m.time_usec for _, m in msgs[first_after:] if m.get_type() == "SERVO_OUTPUT_RAW"]
+    assert servo_after and not [t for t in servo_after if 1.0e6 + 5000 < t < 2.0e6 - 5000]
+    assert types.count("SERVO_OUTPUT_RAW") > 900
     # corruption from t = 5 s: the parser saw bad frames (pymavlink counts them)
     assert conn.mav.total_receive_errors > 0
 

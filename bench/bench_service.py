@@ -1,0 +1,65 @@
+"""Benchmark: the service's CPU share, IMU-to-estimate latency, and frame loss, against sitl-stub at realtime.
+
+sitl-stub flies gusty-figure8 at --speed 1 (IMU 200 Hz, motors 50 Hz, GPS 10 Hz) to `companion run`
+over UDP loopback, with logging on. The service's CPU share is its process CPU time over its wall time
+(start-up included). The latency is measured inside the service, from the arrival of the datagram
+holding an IMU frame to the end of the estimator step on it (p99 over all samples). Frames lost are the
+SITL's sent count minus the service's received count. Both processes print their counts when they stop.
+
+    python bench/bench_service.py [--minutes 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=10.0)
+    args = parser.parse_args(argv)
+    env = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    logs = tempfile.mkdtemp(prefix="bench-service-")
+    t0 = time.monotonic()
+    svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
+                            "--log-dir", logs], env=env, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    seconds = args.minutes * 60.0
+    sitl = subprocess.run([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}", "--scenario",
+                           "gusty-figure8", "--duration", str(seconds), "--speed", "1"], env=env,
+                          stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    svc.send_signal(signal.SIGTERM)
+    _, status, usage = os.wait4(svc.pid, 0)
+    wall = time.monotonic() - t0
+    err = svc.stderr.read()
+    summary = [line for line in err.splitlines() if "stopped" in line]
+    sent = sum(int(n) for n in re.findall(r"(?:HIGHRES_IMU|GPS_RAW_INT|SERVO_OUTPUT_RAW|ATTITUDE_QUATERNION|HEARTBEAT|"
+                                          r"\b77) (\d+)", sitl.stderr))
+    received = int(re.search(r"(\d+) frames in", summary[-1]).group(1)) if summary else -1
+    lat = re.search(r"p99 (\d+) us", summary[-1]) if summary else None
+    cpu = usage.ru_utime + usage.ru_stime
+    print(f"command: python bench/bench_service.py --minutes {args.minutes:g}")
+    print(f"service CPU {cpu:.1f} s over {wall:.1f} s wall = {100 * cpu / wall:.1f}% of one core "
+          "(IMU 200 Hz, motors 50 Hz, GPS 10 Hz, attitude 50 Hz, logging on)")
+    print(f"IMU arrival to estimate p99: {lat.group(1) if lat else '?'} us")
+    print(f"frames: SITL sent {sent} (including command acks), service received {received}; lost {sent - received}")
+    print(summary[-1] if summary else err[-2000:])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""The service's configuration: one TOML file; unknown keys and bad values are rejected, key named.
+
+Sections: [airframe] (companion.model.airframe, motors included), [link], [estimator], [output],
+[logging]. Command-line flags override the file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from companion import config_tables as ct
+from companion.estimation.nav_models import NavNoise
+from companion.estimation.ukf import UkfConfig
+from companion.estimation.wind_process import WindProcess
+from companion.model.airframe import Airframe, airframe_from_table
+
+DEFAULT_CONFIG_TOML = """\
+# companion-wind service configuration. Every key is optional; these are the defaults.
+
+[link]
+connect = "udpin:0.0.0.0:14550"   # udpin:, udpout:, tcp:, tcpin:, or /dev/ttyX:BAUD
+vehicle_sysid = 0                  # 0: learn it from the first vehicle HEARTBEAT
+vehicle_compid = 1
+imu_rate_hz = 200.0                # requested with MAV_CMD_SET_MESSAGE_INTERVAL
+gps_rate_hz = 10.0
+motor_rate_hz = 50.0
+attitude_rate_hz = 50.0
+stream_timeout_s = 2.0             # a stream quiet this long is requested again, and flagged
+
+[estimator]
+name = "ukf"
+fusion_horizon_s = 0.12            # at least the GPS latency of the receiver (PX4 EKF2_GPS_DELAY)
+reorder_window_s = 0.02
+q_wind = 0.1                       # m/s/sqrt(s)
+q_wind_rate = 1.5                  # m/s^2/sqrt(s)
+accel_noise_mps2 = 0.097
+gyro_noise_rps = 0.009
+gps_pos_noise_m = 0.3
+gps_alt_noise_m = 0.5
+estimate_force_disturbance = false
+
+[output]
+wind_cov_rate_hz = 10.0
+gustiness_window_s = 10.0
+
+[logging]
+dir = "logs"
+rotate_mb = 512.0
+rotate_s = 3600.0
+queue_size = 20000
+
+[airframe]
+mass_kg = 2.0
+inertia_kgm2 = [0.02, 0.02, 0.04]
+gravity_mps2 = 9.81
+air_density_kgm3 = 1.225
+
+[airframe.drag]
+quadratic_m2 = [0.03265, 0.03265, 0.01633]
+linear_kgps = [0.0, 0.0, 0.0]
+
+[airframe.motors]
+arm_length_m = 0.169
+thrust_max_n = 12.0
+yaw_moment_coeff_m = 0.0135
+pwm_min_us = 1000.0
+pwm_max_us = 2000.0
+
+[airframe.disturbance]
+force_ned_n = [0.0, 0.0, 0.0]
+torque_body_nm = [0.0, 0.0, 0.0]
+"""
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    connect: str = "udpin:0.0.0.0:14550"
+    vehicle_sysid: int = 0
+    vehicle_compid: int = 1
+    imu_rate_hz: float = 200.0
+    gps_rate_hz: float = 10.0
+    motor_rate_hz: float = 50.0
+    attitude_rate_hz: float = 50.0
+    stream_timeout_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    name: str = "ukf"
+    fusion_horizon_s: float = 0.12
+    reorder_window_s: float = 0.02
+    q_wind: float = 0.1
+    q_wind_rate: float = 1.5
+    accel_noise_mps2: float = 0.097
+    gyro_noise_rps: float = 0.009
+    gps_pos_noise_m: float = 0.3
+    gps_alt_noise_m: float = 0.5
+    estimate_force_disturbance: bool = False
+
+    def ukf_config(self) -> UkfConfig:
+        return UkfConfig(wind=WindProcess("constant_rate", q_wind=self.q_wind, q_rate=self.q_wind_rate),
+                         noise=NavNoise(accel_noise_mps2=self.accel_noise_mps2, gyro_noise_rps=self.gyro_noise_rps,
+                                        gps_pos_noise_m=self.gps_pos_noise_m, gps_alt_noise_m=self.gps_alt_noise_m),
+                         estimate_force_disturbance=self.estimate_force_disturbance,
+                         fusion_horizon_s=self.fusion_horizon_s)
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    wind_cov_rate_hz: float = 10.0
+    gustiness_window_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    dir: str = "logs"
+    rotate_mb: float = 512.0
+    rotate_s: float = 3600.0
+    queue_size: int = 20000
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    link: LinkConfig = field(default_factory=LinkConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    airframe: Airframe = field(default_factory=Airframe)
+    source: str = "<defaults>"
+
+
+def _section(data: Mapping[str, Any], name: str, cls, fields: dict[str, tuple]) -> Any:
+    table = ct.subtable(data, name, "")
+    ct.reject_unknown(table, fields, name)
+    d = cls()
+    kwargs = {}
+    for key, spec in fields.items():
+        kind = spec[0]
+        default = getattr(d, key)
+        if kind == "str":
+            kwargs[key] = ct.string(table, key, name, default, choices=spec[1] if len(spec) > 1 else None)
+        elif kind == "bool":
+            kwargs[key] = ct.boolean(table, key, name, default)
+        elif kind == "int":
+            value = ct.number(table, key, name, default, minimum=spec[1], maximum=spec[2])
+            if value != int(value):
+                raise ct.ConfigError(f"{name}.{key}: must be a whole number, got {value}")
+            kwargs[key] = int(value)
+        else:
+            kwargs[key] = ct.number(table, key, name, default, minimum=spec[1], exclusive_minimum=spec[2])
+    return cls(**kwargs)
+
+
+POS = ("num", 0.0, True)
+NONNEG = ("num", 0.0, False)
+
+
+def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> ServiceConfig:
+    try:
+        ct.reject_unknown(data, ("link", "estimator", "output", "logging", "airframe"), "")
+        link = _section(data, "link", LinkConfig, {
+            "connect": ("str",), "vehicle_sysid": ("int", 0, 255), "vehicle_compid": ("int", 0, 255),
+            "imu_rate_hz": POS, "gps_rate_hz": POS, "motor_rate_hz": POS, "attitude_rate_hz": POS,
+            "stream_timeout_s": POS})
+        est = _section(data, "estimator", EstimatorConfig, {
+            "name": ("str", ("ukf",)), "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
+            "q_wind_rate": POS, "accel_noise_mps2": POS, "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
+            "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",)})
+        out = _section(data, "output", OutputConfig, {"wind_cov_rate_hz": POS, "gustiness_window_s": POS})
+        if out.wind_cov_rate_hz > 200.0:
+            raise ct.ConfigError(f"output.wind_cov_rate_hz: at most 200 Hz, got {out.wind_cov_rate_hz}")
+        log = _section(data, "logging", LoggingConfig, {"dir": ("str",), "rotate_mb": POS, "rotate_s": POS,
+                                                         "queue_size": ("int", 100, 10_000_000)})
+        airframe = airframe_from_table(ct.subtable(data, "airframe", ""), "airframe")
+    except ct.ConfigError as exc:
+        raise ct.ConfigError(f"{source}: {exc}") from exc
+    return ServiceConfig(link, est, out, log, airframe, source)
+
+
+def load_config(path: str | Path | None) -> ServiceConfig:
+    if path is None:
+        return ServiceConfig()
+    return config_from_table(ct.read_toml(path), str(path))

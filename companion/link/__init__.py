@@ -1,0 +1,1 @@
+"""The MAVLink side of the service: transports, framing, validation. Nothing here knows the filter."""

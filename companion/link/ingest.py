@@ -1,0 +1,198 @@
+"""From MAVLink frames to checked, timestamped measurements on the vehicle clock.
+
+Every frame is checked before anything reaches an estimator, and every rejection is counted under
+its reason (``Ingest.rejections``):
+
+- framing: corrupt bytes and CRC errors (pymavlink's robust parser);
+- source: only the vehicle's system id (learned from its HEARTBEAT when not configured) and component;
+- values: finite and in range in every field the service reads;
+- time: per-stream timestamps must increase. SERVO_OUTPUT_RAW's uint32 is unwrapped; the vehicle
+  clock going back by more than a second is a reboot, reported as an event;
+- GPS: fix_type >= 3 for a position.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from companion.estimation.interface import GpsMeasurement, ImuMeasurement  # noqa: E402
+from companion.geo import GeoReference  # noqa: E402
+from companion.model.motors import MotorModel  # noqa: E402
+
+ACCEL_LIMIT_MPS2 = 160.0  # 16 g
+GYRO_LIMIT_RPS = 35.0  # 2000 deg/s
+PWM_RANGE_US = (800, 2200)
+REBOOT_BACKSTEP_S = 1.0
+_U32 = 1 << 32
+
+
+@dataclass(frozen=True)
+class MotorMeasurement:
+    t_s: float
+    pwm_us: np.ndarray
+    thrust_n: float
+    moment_body_nm: np.ndarray
+
+
+@dataclass(frozen=True)
+class AttitudeMeasurement:
+    t_s: float
+    quat_wxyz: np.ndarray
+
+
+@dataclass(frozen=True)
+class VehicleEvent:
+    kind: str  # "sysid", "reboot", "origin"
+    text: str
+
+
+class FrameParser:
+    """MAVLink 2 (and 1) framing; one datagram may hold several frames, a frame may span reads."""
+
+    def __init__(self):
+        self.mav = mavlink.MAVLink(None)
+        self.mav.robust_parsing = True
+
+    def feed(self, data: bytes) -> list:
+        try:
+            return self.mav.parse_buffer(data) or []
+        except Exception as exc:  # pymavlink raises plain exceptions on some malformed input
+            bad = mavlink.MAVLink_bad_data(bytearray(data), f"parser: {exc}")
+            return [bad]
+
+
+class Ingest:
+    def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1):
+        self.motors = motors
+        self.sysid = vehicle_sysid
+        self.compid = vehicle_compid
+        self.rejections: Counter[str] = Counter()
+        self.accepted: Counter[str] = Counter()
+        self.origin: GeoReference | None = None
+        self.last_gps_alt_m = math.nan
+        self._last_t: dict[str, float] = {}
+        self._servo_wraps = 0
+        self._servo_last32: int | None = None
+
+    def reject(self, reason: str) -> list:
+        self.rejections[reason] += 1
+        return []
+
+    def handle(self, msg) -> list:
+        """Measurements and events from one decoded frame (possibly none)."""
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            reason = str(getattr(msg, "reason", ""))
+            return self.reject("crc_error" if "CRC" in reason else "corrupt_frame")
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        out: list = []
+        if kind == "HEARTBEAT":
+            if self.sysid == 0 and src_comp == self.compid and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID \
+                    and msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
+                self.sysid = src_sys
+                out.append(VehicleEvent("sysid", f"vehicle is system {src_sys}"))
+            if src_sys != self.sysid:
+                return self.reject("wrong_source")
+            self.accepted[kind] += 1
+            return out
+        if kind not in ("HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_QUATERNION"):
+            return out  # not ours to act on
+        if self.sysid == 0:
+            return self.reject("before_vehicle_heartbeat")
+        if src_sys != self.sysid or src_comp != self.compid:
+            return self.reject("wrong_source")
+        try:
+            handler = getattr(self, "_" + kind.lower())
+            out.extend(handler(msg))
+        except (TypeError, ValueError, OverflowError):
+            return self.reject("bad_value")
+        return out
+
+    # -------------------------------------------------------------- time
+    def _check_time(self, stream: str, t_s: float) -> tuple[bool, list]:
+        """(accept, events): time must increase; a big step back is a reboot (clocks reset)."""
+        last = self._last_t.get(stream)
+        if last is not None and t_s <= last:
+            if stream == "imu" and last - t_s > REBOOT_BACKSTEP_S:
+                self._last_t.clear()
+                self._servo_wraps, self._servo_last32 = 0, None
+                self._last_t[stream] = t_s
+                return True, [VehicleEvent("reboot", f"vehicle clock went back {last - t_s:.1f} s: reboot")]
+            self.rejections[f"{stream}_time_not_increasing"] += 1
+            return False, []
+        self._last_t[stream] = t_s
+        return True, []
+
+    # -------------------------------------------------------------- messages
+    def _highres_imu(self, m) -> list:
+        acc = np.array([m.xacc, m.yacc, m.zacc], dtype=float)
+        gyro = np.array([m.xgyro, m.ygyro, m.zgyro], dtype=float)
+        if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro))):
+            return self.reject("imu_nonfinite")
+        if np.max(np.abs(acc)) > ACCEL_LIMIT_MPS2 or np.max(np.abs(gyro)) > GYRO_LIMIT_RPS:
+            return self.reject("imu_out_of_range")
+        if m.fields_updated & 0x3F != 0x3F:
+            return self.reject("imu_fields_missing")
+        t = m.time_usec * 1e-6
+        ok, events = self._check_time("imu", t)
+        if not ok:
+            return []
+        self.accepted["HIGHRES_IMU"] += 1
+        return events + [ImuMeasurement(t, acc, gyro)]
+
+    def _gps_raw_int(self, m) -> list:
+        if m.fix_type < mavlink.GPS_FIX_TYPE_3D_FIX:
+            return self.reject("gps_no_fix")
+        lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 20000.0) or \
+                (m.lat == 0 and m.lon == 0):
+            return self.reject("gps_out_of_range")
+        t = m.time_usec * 1e-6
+        ok, events = self._check_time("gps", t)
+        if not ok:
+            return []
+        if self.origin is None:
+            self.origin = GeoReference(lat, lon, alt)
+            events.append(VehicleEvent("origin", f"NED origin at {lat:.7f}, {lon:.7f}, {alt:.1f} m"))
+        self.last_gps_alt_m = alt
+        n, e, d = self.origin.to_ned(lat, lon, alt)
+        vel = None
+        if m.vel != 65535 and m.cog != 65535:
+            speed, course = m.vel * 0.01, math.radians(m.cog * 0.01)
+            vel = np.array([speed * math.cos(course), speed * math.sin(course), math.nan])
+        self.accepted["GPS_RAW_INT"] += 1
+        return events + [GpsMeasurement(t, np.array([n, e, d]), vel)]
+
+    def _servo_output_raw(self, m) -> list:
+        pwm = np.array([m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw], dtype=float)
+        if np.any(pwm < PWM_RANGE_US[0]) or np.any(pwm > PWM_RANGE_US[1]):
+            return self.reject("motor_out_of_range")
+        t32 = int(m.time_usec)
+        if self._servo_last32 is not None and t32 < self._servo_last32 and self._servo_last32 - t32 > _U32 // 2:
+            self._servo_wraps += 1  # uint32 microseconds wrap after 71.6 min
+        self._servo_last32 = t32
+        t = (self._servo_wraps * _U32 + t32) * 1e-6
+        imu_t = self._last_t.get("imu")
+        if imu_t is not None and imu_t - t > _U32 * 1e-6 / 2:  # joined after a wrap: align to the IMU clock
+            t += round((imu_t - t) / (_U32 * 1e-6)) * _U32 * 1e-6
+        ok, events = self._check_time("motors", t)
+        if not ok:
+            return []
+        f, M = self.motors.pwm_to_wrench(pwm)
+        self.accepted["SERVO_OUTPUT_RAW"] += 1
+        return events + [MotorMeasurement(t, pwm, float(f), np.asarray(M))]
+
+    def _attitude_quaternion(self, m) -> list:
+        q = np.array([m.q1, m.q2, m.q3, m.q4], dtype=float)
+        if not np.all(np.isfinite(q)) or abs(float(q @ q) - 1.0) > 0.1:
+            return self.reject("attitude_invalid")
+        self.accepted["ATTITUDE_QUATERNION"] += 1
+        return [AttitudeMeasurement(m.time_boot_ms * 1e-3, q / math.sqrt(float(q @ q)))]

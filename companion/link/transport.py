@@ -1,0 +1,220 @@
+"""Bytes over UDP, TCP or serial on asyncio, without blocking the loop and without polling.
+
+URLs as pymavlink's mavutil spells them: ``udpin:HOST:PORT`` (listen; reply to the last sender),
+``udpout:HOST:PORT`` (send there; receive the replies), ``tcp:HOST:PORT`` (connect, reconnect when it
+drops), ``tcpin:HOST:PORT`` (listen; send to every client), ``/dev/ttyX:BAUD`` (serial through pyserial,
+read on the loop's reader callback, reopened when the device disappears).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from companion.config_tables import ConfigError
+
+
+@dataclass
+class LinkStats:
+    bytes_in: int = 0
+    bytes_out: int = 0
+    datagrams_in: int = 0
+    send_errors: int = 0
+    reconnects: int = 0
+    connected: bool = False
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """(kind, host or device, port or baud); a ConfigError names what is wrong."""
+    if url.startswith("/dev/"):
+        device, sep, baud = url.rpartition(":")
+        if not sep or not baud.isdigit():
+            raise ConfigError(f"link {url!r}: a serial device is written /dev/ttyX:BAUD")
+        return "serial", device, int(baud)
+    kind, sep, rest = url.partition(":")
+    host, sep2, port = rest.rpartition(":")
+    if not sep or not sep2 or kind not in ("udpin", "udpout", "tcp", "tcpin") or not port.isdigit():
+        raise ConfigError(f"link {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                          "tcpin:HOST:PORT or /dev/ttyX:BAUD")
+    if not 0 < int(port) < 65536:
+        raise ConfigError(f"link {url!r}: port out of range")
+    return kind, host or "0.0.0.0", int(port)
+
+
+class Link:
+    """One link: ``on_bytes(data)`` is called for what arrives; ``send(data)`` never blocks."""
+
+    def __init__(self, url: str, on_bytes: Callable[[bytes], None], on_event: Callable[[str], None] | None = None,
+                 reconnect_s: float = 1.0):
+        self.url = url
+        self.kind, self.host, self.port = parse_url(url)
+        self.on_bytes = on_bytes
+        self.on_event = on_event or (lambda text: None)
+        self.reconnect_s = reconnect_s
+        self.stats = LinkStats()
+        self._udp = None
+        self._peer = None
+        self._tcp_transports: list[asyncio.Transport] = []
+        self._serial = None
+        self._task: asyncio.Task | None = None
+        self._closing = False
+        self._server = None
+        self._serial_done: asyncio.Future | None = None
+
+    # -------------------------------------------------------------- start / stop
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        if self.kind in ("udpin", "udpout"):
+            proto = _Datagram(self)
+            if self.kind == "udpin":
+                self._udp, _ = await loop.create_datagram_endpoint(lambda: proto, local_addr=(self.host, self.port))
+            else:
+                self._peer = (self.host, self.port)
+                self._udp, _ = await loop.create_datagram_endpoint(lambda: proto, remote_addr=self._peer)
+            self.stats.connected = True
+        elif self.kind == "tcpin":
+            self._server = await loop.create_server(lambda: _Stream(self), self.host, self.port)
+        else:
+            self._task = asyncio.create_task(self._keep_connected())
+
+    async def close(self) -> None:
+        self._closing = True
+        if self._task:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._task
+        if self._udp:
+            self._udp.close()
+        for tr in self._tcp_transports:
+            tr.close()
+        if self._server:
+            self._server.close()
+        self._close_serial()
+
+    async def _keep_connected(self) -> None:
+        loop = asyncio.get_running_loop()
+        first = True
+        while not self._closing:
+            try:
+                if self.kind == "tcp":
+                    done = loop.create_future()
+                    await loop.create_connection(lambda done=done: _Stream(self, done), self.host, self.port)
+                    self._connected(first)
+                    await done
+                else:
+                    await self._open_serial(loop)
+                    self._connected(first)
+                    await self._serial_done
+                first = False
+            except (OSError, asyncio.TimeoutError, ImportError) as exc:
+                if first:
+                    self.on_event(f"link {self.url}: cannot open ({exc}); retrying every {self.reconnect_s:g} s")
+                    first = False
+            self.stats.connected = False
+            self._close_serial()
+            if not self._closing:
+                await asyncio.sleep(self.reconnect_s)
+
+    def _connected(self, first: bool) -> None:
+        self.stats.connected = True
+        if not first:
+            self.stats.reconnects += 1
+            self.on_event(f"link {self.url}: reconnected")
+
+    # -------------------------------------------------------------- serial
+    async def _open_serial(self, loop) -> None:
+        import serial  # pyserial
+
+        self._serial = serial.Serial(self.host, self.port, timeout=0, write_timeout=0, exclusive=True)
+        self._serial_done = loop.create_future()
+        fd = self._serial.fileno()
+        loop.add_reader(fd, self._serial_readable)
+
+    def _serial_readable(self) -> None:
+        try:
+            data = os.read(self._serial.fileno(), 4096)
+        except OSError as exc:
+            self._serial_lost(exc)
+            return
+        if not data:
+            self._serial_lost(None)
+            return
+        self._received(data)
+
+    def _serial_lost(self, exc) -> None:
+        self.on_event(f"link {self.url}: device lost ({exc or 'end of file'})")
+        if self._serial_done and not self._serial_done.done():
+            self._serial_done.set_result(None)
+
+    def _close_serial(self) -> None:
+        if self._serial is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(self._serial.fileno())
+            with contextlib.suppress(Exception):
+                self._serial.close()
+            self._serial = None
+
+    # -------------------------------------------------------------- data
+    def _received(self, data: bytes, addr=None) -> None:
+        self.stats.bytes_in += len(data)
+        if addr is not None:
+            self.stats.datagrams_in += 1
+            if self.kind == "udpin":
+                self._peer = addr
+        self.on_bytes(data)
+
+    def send(self, data: bytes) -> None:
+        try:
+            if self._udp is not None:
+                if self.kind == "udpout":
+                    self._udp.sendto(data)
+                elif self._peer is not None:
+                    self._udp.sendto(data, self._peer)
+                else:
+                    return  # udpin before anyone spoke: nobody to send to
+            elif self._tcp_transports:
+                for tr in self._tcp_transports:
+                    tr.write(data)
+            elif self._serial is not None:
+                os.write(self._serial.fileno(), data)
+            else:
+                return
+            self.stats.bytes_out += len(data)
+        except (OSError, BlockingIOError):
+            self.stats.send_errors += 1
+
+
+class _Datagram(asyncio.DatagramProtocol):
+    def __init__(self, link: Link):
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.link._received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        self.link.stats.send_errors += 1  # e.g. ICMP port unreachable: the peer is not up yet
+
+
+class _Stream(asyncio.Protocol):
+    def __init__(self, link: Link, done: asyncio.Future | None = None):
+        self.link = link
+        self.done = done
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+        self.link._tcp_transports.append(transport)
+        self.link.stats.connected = True
+
+    def data_received(self, data: bytes) -> None:
+        self.link._received(data)
+
+    def connection_lost(self, exc) -> None:
+        if self.transport in self.link._tcp_transports:
+            self.link._tcp_transports.remove(self.transport)
+        if self.link.kind == "tcp":
+            self.link.on_event(f"link {self.link.url}: connection lost")
+        if self.done is not None and not self.done.done():
+            self.done.set_result(None)

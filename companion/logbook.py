@@ -1,0 +1,118 @@
+"""The service's flight log: MCAP files written by a thread behind a bounded queue.
+
+Writing never blocks the estimator. If the disk cannot keep up, the queue fills. Every record that
+then cannot be queued is counted (``dropped``) and reported loudly on stderr, at most once a
+second, never silently. Chunks are flushed to the disk at least once a second, so a crash loses at
+most the last second. Files are rotated by size and time and named by their start time
+(``wind-YYYYmmdd-HHMMSS.mcap``). Each file repeats the channels and carries the config and the
+software version as metadata.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+from companion.mcap_json import JsonMcapWriter
+
+_STOP = object()
+
+
+class Logbook:
+    def __init__(self, directory: str | Path, channels: dict[str, tuple[str, dict | None]],
+                 metadata: dict[str, dict[str, str]], rotate_bytes: float = 512e6, rotate_s: float = 3600.0,
+                 queue_size: int = 20000, flush_interval_s: float = 1.0):
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.channels = channels  # topic -> (schema name, JSON schema, or None for raw MAVLink bytes)
+        self.metadata = metadata
+        self.rotate_bytes, self.rotate_s = rotate_bytes, rotate_s
+        self.flush_interval_s = flush_interval_s
+        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.dropped = 0
+        self.written = 0
+        self.files: list[Path] = []
+        self.error: str | None = None
+        self._last_warning = 0.0
+        self._thread = threading.Thread(target=self._run, name="logbook", daemon=True)
+        self._writer: JsonMcapWriter | None = None
+        self._opened_at = 0.0
+        self._thread.start()
+
+    # -------------------------------------------------------------- producer side (event loop)
+    def put(self, topic: str, log_time_ns: int, payload) -> None:
+        """Queue a JSON object (dict) or raw bytes for ``topic``; never blocks."""
+        try:
+            self.queue.put_nowait((topic, log_time_ns, payload))
+        except queue.Full:
+            self.dropped += 1
+            now = time.monotonic()
+            if now - self._last_warning > 1.0:
+                self._last_warning = now
+                print(f"companion: LOG QUEUE FULL: the disk is not keeping up; {self.dropped} records not logged",
+                      file=sys.stderr, flush=True)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        self.queue.put(_STOP)
+        self._thread.join(timeout_s)
+
+    # -------------------------------------------------------------- writer thread
+    def _open(self) -> None:
+        name = time.strftime("wind-%Y%m%d-%H%M%S", time.localtime())
+        path = self.dir / f"{name}.mcap"
+        n = 1
+        while path.exists():
+            path = self.dir / f"{name}-{n}.mcap"
+            n += 1
+        w = JsonMcapWriter(path, profile="companion-wind")
+        for topic, (schema_name, schema) in self.channels.items():
+            if schema is None:
+                w.add_raw_channel(topic, "mavlink2", schema_name)
+            else:
+                w.add_channel(topic, schema_name, schema)
+        for name_, data in self.metadata.items():
+            w.add_metadata(name_, data)
+        self._writer = w
+        self._opened_at = time.monotonic()
+        self.files.append(path)
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        try:
+            self._open()
+            while True:
+                try:
+                    item = self.queue.get(timeout=0.2)
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    break
+                w = self._writer
+                if item is not None:
+                    topic, t_ns, payload = item
+                    if isinstance(payload, (bytes, bytearray)):
+                        w.write_bytes(topic, t_ns, bytes(payload))
+                    else:
+                        w.write(topic, t_ns, payload)
+                    self.written += 1
+                now = time.monotonic()
+                if now - last_flush >= self.flush_interval_s:
+                    w.flush()
+                    last_flush = now
+                    if w.bytes_written >= self.rotate_bytes or now - self._opened_at >= self.rotate_s:
+                        w.close()
+                        self._open()
+        except OSError as exc:  # disk full, removed directory: say so, keep the service alive
+            self.error = f"{type(exc).__name__}: {exc}"
+            print(f"companion: LOG WRITE FAILED ({self.error}); logging stopped", file=sys.stderr, flush=True)
+            while self.queue.get() is not _STOP:
+                self.dropped += 1
+        finally:
+            if self._writer is not None:
+                try:
+                    self._writer.close()
+                except OSError as exc:
+                    self.error = self.error or f"{type(exc).__name__}: {exc}"

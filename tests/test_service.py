@@ -1,0 +1,224 @@
+"""companion run: ingestion checks, and the whole chain against sitl-stub over UDP (issue 6)."""
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from companion.config import ServiceConfig, config_from_table  # noqa: E402
+from companion.config_tables import ConfigError, parse_toml  # noqa: E402
+from companion.experiments.demo import score  # noqa: E402
+from companion.logtools import read_messages, recover  # noqa: E402
+from companion.service import WindService  # noqa: E402
+from sitl_stub.mavlink_vehicle import SitlVehicle  # noqa: E402
+from sitl_stub.scenario import load_scenario  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
+PAPER_UKF_CASE3 = np.array([0.6694, 0.4964, 1.2463])
+
+
+class Capture:
+    """A link that keeps what the SITL sends, as datagrams."""
+
+    def __init__(self):
+        self.mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.datagrams = []
+
+    def write(self, b):
+        self.datagrams.append(bytes(b))
+
+    def recv_match(self, blocking=False):
+        return None
+
+
+def recorded_datagrams(seconds=4.0, scenario="case3"):
+    cap = Capture()
+    SitlVehicle(load_scenario(scenario), 0, cap).run(seconds, speed=1e9)
+    return cap.datagrams
+
+
+def frame(msg, sysid=1, compid=1, seq=0):
+    mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    mav.seq = seq
+    return bytes(msg.pack(mav))
+
+
+def calibrated_config(**link):
+    sc = load_scenario("case3")
+    return ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
+
+
+def test_bad_frames_are_counted_by_reason_and_the_estimate_carries_on(tmp_path):
+    svc = WindService(calibrated_config(), str(tmp_path))
+    data = recorded_datagrams(6.0)
+    half = len(data) // 2
+    for d in data[:half]:
+        svc.on_bytes(d)
+    assert svc.estimator is not None and svc.estimator.wind_valid
+    t_last = svc._newest_imu_s
+    nan = float("nan")
+    bad = [
+        frame(mavlink.MAVLink_highres_imu_message(int((t_last + 0.001) * 1e6), nan, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                  0, 0x3F, 0)),
+        frame(mavlink.MAVLink_highres_imu_message(int((t_last + 0.002) * 1e6), 500.0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                  0, 0, 0x3F, 0)),
+        frame(mavlink.MAVLink_highres_imu_message(int((t_last + 0.003) * 1e6), 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                  0x3F, 0), sysid=42),
+        frame(mavlink.MAVLink_highres_imu_message(int((t_last - 0.5) * 1e6), 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                  0x3F, 0)),
+        frame(mavlink.MAVLink_gps_raw_int_message(int(t_last * 1e6), 1, 0, 0, 0, 65535, 65535, 0, 0, 0)),
+        frame(mavlink.MAVLink_servo_output_raw_message(int(t_last * 1e6) & 0xFFFFFFFF, 0, 5000, 1500, 1500, 1500,
+                                                       0, 0, 0, 0)),
+    ]
+    corrupt = bytearray(bad[0])
+    corrupt[-3] ^= 0xFF  # breaks the CRC
+    for b in bad + [bytes(corrupt), b"\xfd\x09garbage-that-is-not-a-frame"]:
+        svc.on_bytes(b)
+    rej = svc.ingest.rejections
+    for reason in ("imu_nonfinite", "imu_out_of_range", "wrong_source", "imu_time_not_increasing", "gps_no_fix",
+                   "motor_out_of_range"):
+        assert rej[reason] >= 1, (reason, dict(rej))
+    assert rej["crc_error"] + rej["corrupt_frame"] >= 1
+    for d in data[half:]:
+        svc.on_bytes(d)
+    assert svc.estimator.wind_valid
+    assert np.all(np.isfinite(svc.estimator.mean.wind_ned))
+    svc.log.close()
+
+
+def test_several_frames_in_one_datagram_and_frames_split_across_reads(tmp_path):
+    data = recorded_datagrams(2.0)
+    joined = b"".join(data)
+    a = WindService(calibrated_config(), str(tmp_path / "a"))
+    for d in data:
+        a.on_bytes(d)
+    b = WindService(calibrated_config(), str(tmp_path / "b"))
+    for i in range(0, len(joined), 777):  # arbitrary cuts through frames
+        b.on_bytes(joined[i : i + 777])
+    assert a.frames_in == b.frames_in > 1000
+    np.testing.assert_array_equal(a.estimator.mean.wind_ned, b.estimator.mean.wind_ned)
+    a.log.close()
+    b.log.close()
+
+
+def test_wind_cov_is_filled_as_the_contract_says(tmp_path):
+    svc = WindService(calibrated_config(), str(tmp_path))
+    data = recorded_datagrams(1.0)
+    for d in data[: len(data) // 4]:
+        svc.on_bytes(d)
+    m = svc.wind_cov_message()  # still settling: NaN wind, zero accuracies
+    assert math.isnan(m.wind_x) and math.isnan(m.var_horiz) and m.horiz_accuracy == 0.0
+    for d in data[len(data) // 4 :]:
+        svc.on_bytes(d)
+    svc.estimator.t_reset_s = -10.0  # as if settled long ago
+    m = svc.wind_cov_message()
+    est = svc.estimator
+    assert m.time_usec == round(est.t_s * 1e6)
+    np.testing.assert_allclose([m.wind_x, m.wind_y, m.wind_z], est.mean.wind_ned, rtol=1e-6)
+    P = est.cov[9:12, 9:12]
+    assert m.horiz_accuracy == pytest.approx(math.sqrt(P[0, 0] + P[1, 1]), rel=1e-6)
+    assert m.vert_accuracy == pytest.approx(math.sqrt(P[2, 2]), rel=1e-6)
+    assert m.wind_alt == pytest.approx(svc.ingest.origin.alt_m - est.mean.pos_ned[2], abs=1e-3)
+    svc.log.close()
+
+
+def test_config_rejects_bad_values_naming_the_key():
+    for text, key in [("[link]\nconnect = 3", "link.connect"), ("[output]\nwind_cov_rate_hz = 500", "output.wind_cov"),
+                      ("[estimator]\nname = 'kalman'", "estimator.name"), ("[logging]\nrotate_mb = -1", "logging"),
+                      ("[airframe]\nmass_kg = 0", "airframe.mass_kg"), ("[wind]\nx = 1", "wind")]:
+        with pytest.raises(ConfigError) as info:
+            config_from_table(parse_toml(text), "svc.toml")
+        assert str(info.value).startswith(f"svc.toml: {key}"), str(info.value)
+
+
+def free_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
+    """sitl-stub (case 3, GPS 10 Hz, motors 50 Hz) -> companion run -> a plain pymavlink listener."""
+    sc_text = (load_scenario.__globals__["resources"].files("sitl_stub") / "scenarios" / "case3.toml").read_text()
+    sc_text = sc_text.replace("rate_hz = 200.0\npos_noise_m", "rate_hz = 10.0\npos_noise_m")
+    sc_text = sc_text.replace('[sensors.motors]\nrate_hz = 200.0', '[sensors.motors]\nrate_hz = 50.0')
+    scenario = tmp_path / "case3-realistic.toml"
+    scenario.write_text(sc_text)
+    cfg = tmp_path / "service.toml"
+    cfg.write_text('[estimator]\ngps_pos_noise_m = 0.1\ngps_alt_noise_m = 0.1\nfusion_horizon_s = 0.02\n'
+                   '[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n')
+    p_vehicle, p_ground = free_port(), free_port()
+    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{p_ground}", dialect="common")
+    service = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
+                                f"udpin:127.0.0.1:{p_vehicle}", "--log-dir", str(tmp_path / "logs"), "--out",
+                                f"udpout:127.0.0.1:{p_ground}"], env=ENV, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    truth = tmp_path / "truth.mcap"
+    sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{p_vehicle}",
+                             "--config", str(scenario), "--speed", "2", "--truth", str(truth)], env=ENV,
+                            stderr=subprocess.PIPE, text=True)
+    got = []
+    t_end = time.monotonic() + 40
+    while time.monotonic() < t_end and (sitl.poll() is None or len(got) == 0):
+        m = listener.recv_match(type="WIND_COV", blocking=True, timeout=1.0)
+        if m is not None:
+            got.append((time.monotonic(), m))
+    sitl.wait(timeout=30)
+    sitl_err = sitl.stderr.read()
+    time.sleep(0.5)
+    service.send_signal(signal.SIGTERM)
+    service.wait(timeout=20)
+    assert service.returncode == 0, service.stderr.read()[-3000:]
+
+    # WIND_COV at 10 Hz of wall time, within 5%, over the middle of the flight
+    t = np.array([g[0] for g in got])
+    mid = (t > t[0] + 1.0) & (t < t[-1] - 1.0)
+    rate = (mid.sum() - 1) / (t[mid][-1] - t[mid][0])
+    assert rate == pytest.approx(10.0, rel=0.05)
+    valid = [m for _, m in got if math.isfinite(m.wind_x)]
+    assert len(valid) > 0.8 * len(got)
+    for m in valid:
+        assert m.horiz_accuracy > 0 and m.vert_accuracy > 0 and 400 < m.wind_alt < 600
+    logs = sorted((tmp_path / "logs").glob("*.mcap"))
+    res = score(logs, truth)
+    assert np.all(np.array(res["rmse"]) <= PAPER_UKF_CASE3), res
+
+    # after SIGTERM the MCAP is complete: every frame the SITL sent was received and logged
+    sent = sum(int(n) for n in __import__("re").findall(r"(?:HIGHRES_IMU|GPS_RAW_INT|SERVO_OUTPUT_RAW|"
+                                                         r"ATTITUDE_QUATERNION|HEARTBEAT) (\d+)", sitl_err))
+    logged = sum(1 for _ in read_messages(str(logs[0]), ("/mavlink/in",)))
+    acks = sum(1 for line in sitl_err.splitlines() if "COMMAND_ACK" in line)
+    assert sent > 4500 and logged >= sent - acks, (sent, logged)
+    topics = {t for t, _, _ in read_messages(str(logs[0]))}
+    assert {"/mavlink/in", "/mavlink/out", "/imu", "/gps", "/motors", "/wind", "/estimator", "/health"} <= topics
+
+
+def test_recover_a_log_cut_short(tmp_path):
+    svc = WindService(calibrated_config(), str(tmp_path / "logs"))
+    for d in recorded_datagrams(3.0):
+        svc.on_bytes(d)
+    time.sleep(1.5)  # the logbook flushes every second
+    path = svc.log.files[0]
+    size = path.stat().st_size
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: size])  # a copy taken while the writer still runs: no footer
+    svc.log.close()
+    res = recover(str(cut))
+    assert res["messages"] > 1000
+    n = sum(1 for _ in read_messages(res["path"]))
+    assert n == res["messages"]
+    full = sum(1 for _ in read_messages(str(path)))
+    assert res["messages"] >= 0.5 * full
+    json.dumps(res)
