@@ -40,6 +40,7 @@ from companion.link.ingest import (  # noqa: E402
 )
 from companion.link.transport import Link  # noqa: E402
 from companion.logbook import Logbook  # noqa: E402
+from companion.model import so3  # noqa: E402
 from companion.model.state import RigidBodyState  # noqa: E402
 
 COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -244,13 +245,7 @@ class WindService:
         fix = self._last_fix
         if fix is None:
             return
-        if self._attitude is not None:
-            w, x, y, z = self._attitude
-            rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-        else:
-            rot = np.eye(3)
+        rot = so3.from_quaternion_wxyz(self._attitude) if self._attitude is not None else np.eye(3)
         vel = np.zeros(3)
         if fix.vel_ned_mps is not None and np.all(np.isfinite(fix.vel_ned_mps[:2])):
             vel[:2] = fix.vel_ned_mps[:2]
@@ -270,7 +265,7 @@ class WindService:
             "valid": est.wind_valid, "sigma_ned_mps": np.sqrt(np.maximum(np.diag(P), 0.0)).tolist(),
             "speed_horizontal_mps": float(math.hypot(m.wind_ned[0], m.wind_ned[1])),
             "direction_from_deg": wind_from_direction_deg(m.wind_ned)})
-        q = _quat(m.rot_body_to_ned)
+        q = so3.to_quaternion_wxyz(m.rot_body_to_ned)
         self.log.put("/estimator", t_ns, {
             "timestamp": _ts(est.t_s), "pos_ned_m": m.pos_ned.tolist(), "vel_ned_mps": m.vel_ned.tolist(),
             "quat_wxyz": q, "wind_rate_ned_mps2": m.wind_rate_ned.tolist(),
@@ -380,13 +375,6 @@ class WindService:
                 "timestamp": _ts(t), "status": {3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL"}.get(self.status, "?"),
                 "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
                 "link": {link.url: asdict(link.stats) for link in self.links}, "log_dropped": self.log.dropped})
-
-
-def _quat(R: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return [float(w), float(x), float(y), float(z)] if w >= 0 else [float(-w), float(-x), float(-y), float(-z)]
 
 
 def sd_notify(state: str) -> None:

@@ -179,7 +179,7 @@ class SitlVehicle:
         truth = self.truth
         if truth:
             x = sim.state
-            q = _quat_wxyz(x[6:15].reshape(3, 3))
+            q = so3.to_quaternion_wxyz(x[6:15].reshape(3, 3))
             ns = int(round(t * 1e9))
             truth.write("/truth/state", ns, {
                 "t_s": t, "boot_us": boot, "pos_ned": x[0:3].tolist(), "vel_ned": x[3:6].tolist(), "quat_wxyz": q,
@@ -243,7 +243,7 @@ class SitlVehicle:
             self._send_servo()
         elif mid == MSG_ATTITUDE_QUATERNION:
             x = self.sim.truth()
-            q = _quat_wxyz(x.rot_body_to_ned)
+            q = so3.to_quaternion_wxyz(x.rot_body_to_ned)
             w = x.rate_body
             self._send(self.mav.attitude_quaternion_encode(
                 self.boot_us(self.sim.t_s) // 1000 & 0xFFFFFFFF, q[0], q[1], q[2], q[3], w[0], w[1], w[2]), mid)
@@ -356,22 +356,3 @@ class SitlVehicle:
             result = mavlink.MAV_RESULT_ACCEPTED if self._send_now(int(m.param1)) else mavlink.MAV_RESULT_DENIED
         ack = self.mav.command_ack_encode(m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
         self._send(ack, mavlink.MAVLINK_MSG_ID_COMMAND_ACK)
-
-
-def _quat_wxyz(R: np.ndarray) -> list[float]:
-    """Unit quaternion [w, x, y, z] of a rotation matrix (Shepperd's method, w >= 0)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
-    tr = m00 + m11 + m22
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s]
-    elif m00 > m11 and m00 > m22:
-        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
-        q = [(m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s]
-    elif m11 > m22:
-        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
-        q = [(m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
-        q = [(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s]
-    return [-c for c in q] if q[0] < 0 else q

@@ -151,7 +151,9 @@ def free_port():
 
 def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
     """sitl-stub (case 3, GPS 10 Hz, motors 50 Hz) -> companion run -> a plain pymavlink listener."""
-    sc_text = (load_scenario.__globals__["resources"].files("sitl_stub") / "scenarios" / "case3.toml").read_text()
+    from importlib import resources
+
+    sc_text = (resources.files("sitl_stub") / "scenarios" / "case3.toml").read_text()
     sc_text = sc_text.replace("rate_hz = 200.0\npos_noise_m", "rate_hz = 10.0\npos_noise_m")
     sc_text = sc_text.replace('[sensors.motors]\nrate_hz = 200.0', '[sensors.motors]\nrate_hz = 50.0')
     scenario = tmp_path / "case3-realistic.toml"
@@ -222,3 +224,100 @@ def test_recover_a_log_cut_short(tmp_path):
     full = sum(1 for _ in read_messages(str(path)))
     assert res["messages"] >= 0.5 * full
     json.dumps(res)
+
+
+def _sitl_and_service(tmp_path, service_connect, sitl_connect, duration="6", speed="2", extra=()):
+    svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", service_connect, "--log-dir",
+                            str(tmp_path / "logs"), *extra], env=ENV, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", sitl_connect, "--scenario", "case3",
+                             "--duration", duration, "--speed", speed], env=ENV, stderr=subprocess.PIPE, text=True)
+    return svc, sitl
+
+
+def test_after_sigkill_the_log_up_to_the_last_second_reads_back(tmp_path):
+    p = free_port()
+    svc, sitl = _sitl_and_service(tmp_path, f"udpin:127.0.0.1:{p}", f"udpout:127.0.0.1:{p}", duration="8", speed="1")
+    time.sleep(5.0)
+    t_kill = time.time_ns()
+    svc.send_signal(signal.SIGKILL)
+    svc.wait(timeout=10)
+    sitl.kill()
+    sitl.wait(timeout=10)
+    log = sorted((tmp_path / "logs").glob("*.mcap"))[0]
+    res = recover(str(log))
+    assert res["messages"] > 1000, res
+    times = [t for _, t, _ in read_messages(res["path"])]
+    # chunks are flushed every second: what was logged up to about a second before the kill is there
+    assert (t_kill - max(times)) / 1e9 < 2.0
+    assert {"/mavlink/in", "/imu", "/wind"} <= {t for t, _, _ in read_messages(res["path"])}
+
+
+def _wind_cov_through(listener, sitl, seconds=25):
+    got = []
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end and (sitl.poll() is None or not got):
+        m = listener.recv_match(type="WIND_COV", blocking=True, timeout=1.0)
+        if m is not None:
+            got.append(m)
+    return got
+
+
+@pytest.mark.skipif(__import__("shutil").which("mavproxy.py") is None, reason="MAVProxy is not installed")
+def test_service_behind_mavproxy_router(tmp_path):
+    """sitl-stub -> MAVProxy -> companion run; MAVProxy also carries WIND_COV back out to a listener."""
+    a, b, c = free_port(), free_port(), free_port()
+    router = subprocess.Popen(["mavproxy.py", "--master", f"udpin:127.0.0.1:{a}", "--out", f"udpout:127.0.0.1:{b}",
+                               "--out", f"udpout:127.0.0.1:{c}", "--daemon", "--non-interactive", "--nowait",
+                               "--dialect", "common"], env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(2.0)
+    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{c}", dialect="common")
+    svc, sitl = _sitl_and_service(tmp_path, f"udpin:127.0.0.1:{b}", f"udpout:127.0.0.1:{a}", duration="8",
+                                  extra=("--out", f"udpout:127.0.0.1:{c}"))
+    got = _wind_cov_through(listener, sitl)
+    sitl.wait(timeout=30)
+    svc.send_signal(signal.SIGTERM)
+    svc.wait(timeout=20)
+    router.terminate()
+    router.wait(timeout=10)
+    valid = [m for m in got if math.isfinite(m.wind_x)]
+    assert len(got) > 20 and len(valid) > 5, (len(got), len(valid))
+
+
+def test_service_over_a_pty_serial_link(tmp_path):
+    """sitl-stub on one end of a pty pair, the service on the other (a relay joins the two masters)."""
+    import pty
+    import select
+    import threading
+
+    m1, s1 = pty.openpty()
+    m2, s2 = pty.openpty()
+    for fd in (m1, m2):
+        __import__("tty").setraw(fd)
+    stop = threading.Event()
+
+    def relay():
+        while not stop.is_set():
+            r, _, _ = select.select([m1, m2], [], [], 0.1)
+            for fd in r:
+                try:
+                    data = os.read(fd, 65536)
+                except OSError:
+                    continue
+                os.write(m2 if fd == m1 else m1, data)
+
+    th = threading.Thread(target=relay, daemon=True)
+    th.start()
+    svc, sitl = _sitl_and_service(tmp_path, f"{os.ttyname(s2)}:921600", f"{os.ttyname(s1)}:921600", duration="6")
+    sitl.wait(timeout=40)
+    time.sleep(0.5)
+    svc.send_signal(signal.SIGTERM)
+    svc.wait(timeout=20)
+    stop.set()
+    th.join(timeout=2)
+    err = svc.stderr.read()
+    assert "estimator started" in err, err[-2000:]
+    log = sorted((tmp_path / "logs").glob("*.mcap"))[0]
+    wind = [p for _, _, p in read_messages(str(log), ("/wind",))]
+    assert len(wind) > 500 and any(w["valid"] for w in wind)

@@ -119,13 +119,12 @@ def test_paper_attitude_error_small_angle():
 def test_quaternion_of_rotation_matches_scipy():
     from scipy.spatial.transform import Rotation
 
-    from sitl_stub.mavlink_vehicle import _quat_wxyz
-
     rng = np.random.default_rng(9)
     for w in list(random_vectors(rng, 100)) + [np.array([np.pi, 0, 0]), np.array([0, np.pi - 1e-9, 0])]:
         R = so3.exp(w)
         x, y, z, qw = Rotation.from_matrix(R).as_quat()
         ref = np.array([qw, x, y, z]) * (1 if qw >= 0 else -1)
-        q = np.array(_quat_wxyz(R))
+        q = np.array(so3.to_quaternion_wxyz(R))
+        np.testing.assert_allclose(so3.from_quaternion_wxyz(q), R, atol=1e-12)
         assert np.allclose(q, ref, atol=1e-9) or np.allclose(q, -ref, atol=1e-9)
         assert q[0] >= 0

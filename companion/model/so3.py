@@ -174,3 +174,30 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
     U = U.copy()
     U[..., :, 2] *= d[..., None] if np.ndim(d) else d
     return U @ Vt
+
+
+def to_quaternion_wxyz(R: np.ndarray) -> list[float]:
+    """Unit quaternion [w, x, y, z] (w >= 0) of a rotation matrix, by Shepperd's method."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(R, dtype=float).tolist()
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s]
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = [(m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s]
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = [(m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = [(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s]
+    return [-c for c in q] if q[0] < 0 else q
+
+
+def from_quaternion_wxyz(q) -> np.ndarray:
+    """Rotation matrix of a quaternion [w, x, y, z] (normalised first)."""
+    w, x, y, z = np.asarray(q, dtype=float) / math.sqrt(float(np.dot(q, q)))
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
