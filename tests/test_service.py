@@ -4,7 +4,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
+from _peer import free_port, udp_listener  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
@@ -143,12 +143,6 @@ def test_config_rejects_bad_values_naming_the_key():
         assert str(info.value).startswith(f"svc.toml: {key}"), str(info.value)
 
 
-def free_port():
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
     """sitl-stub (case 3, GPS 10 Hz, motors 50 Hz) -> companion run -> a plain pymavlink listener."""
     from importlib import resources
@@ -162,7 +156,7 @@ def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
     cfg.write_text('[estimator]\ngps_pos_noise_m = 0.1\ngps_alt_noise_m = 0.1\nfusion_horizon_s = 0.02\n'
                    '[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n')
     p_vehicle, p_ground = free_port(), free_port()
-    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{p_ground}", dialect="common")
+    listener = udp_listener(p_ground)
     service = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
                                 f"udpin:127.0.0.1:{p_vehicle}", "--log-dir", str(tmp_path / "logs"), "--out",
                                 f"udpout:127.0.0.1:{p_ground}"], env=ENV, stderr=subprocess.PIPE, text=True)
@@ -272,7 +266,7 @@ def test_service_behind_mavproxy_router(tmp_path):
                                "--dialect", "common"], env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(2.0)
-    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{c}", dialect="common")
+    listener = udp_listener(c)
     svc, sitl = _sitl_and_service(tmp_path, f"udpin:127.0.0.1:{b}", f"udpout:127.0.0.1:{a}", duration="8",
                                   extra=("--out", f"udpout:127.0.0.1:{c}"))
     got = _wind_cov_through(listener, sitl)

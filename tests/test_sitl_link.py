@@ -3,7 +3,6 @@
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
+from _peer import free_port, udp_listener  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
@@ -20,12 +20,6 @@ from sitl_stub.scenario import DEFAULT_HOME  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), "MAVLINK20": "1"}
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_sitl(connect, *args):
@@ -79,7 +73,7 @@ def check_rates(msgs, speed, tol=0.05):
 def realtime_flight(tmp_path_factory):
     truth = tmp_path_factory.mktemp("sitl") / "truth.mcap"
     port = free_port()
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
+    conn = udp_listener(port)
     proc = start_sitl(f"udpout:127.0.0.1:{port}", "--scenario", "case3", "--duration", "10.5", "--speed", "1",
                       "--truth", str(truth), "--seed", "3")
     msgs = collect(conn)
@@ -96,7 +90,7 @@ def test_rates_at_realtime(realtime_flight):
 
 def test_rates_at_five_times_realtime(tmp_path):
     port = free_port()
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
+    conn = udp_listener(port)
     proc = start_sitl(f"udpout:127.0.0.1:{port}", "--scenario", "case1", "--duration", "30.5", "--speed", "5")
     msgs = collect(conn)
     proc.wait(timeout=30)
@@ -141,8 +135,7 @@ def test_decoded_messages_match_the_truth_file(realtime_flight):
 
 def test_set_message_interval_changes_a_rate_and_is_acknowledged():
     port = free_port()
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common", source_system=255,
-                                      source_component=191)
+    conn = udp_listener(port, source_system=255, source_component=191)
     proc = start_sitl(f"udpout:127.0.0.1:{port}", "--scenario", "case3", "--duration", "8", "--speed", "2")
     sent = {"done": False}
 
@@ -177,7 +170,7 @@ def test_set_message_interval_changes_a_rate_and_is_acknowledged():
 
 def test_faults_reboot_gps_loss_and_corruption():
     port = free_port()
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
+    conn = udp_listener(port)
     proc = start_sitl(f"udpout:127.0.0.1:{port}", "--scenario", "case2", "--duration", "6", "--speed", "4",
                       "--fault", "reboot:start_s=3", "--fault", "gps_fix_loss:start_s=1,duration_s=1",
                       "--fault", "drop_stream:message=SERVO_OUTPUT_RAW,start_s=4,duration_s=1",
@@ -235,7 +228,7 @@ def test_serial_over_a_pty_pair():
 def test_stream_arrives_intact_through_mavproxy(tmp_path):
     truth = tmp_path / "truth.mcap"
     a, b = free_port(), free_port()
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{b}", dialect="common")
+    conn = udp_listener(b)
     router = subprocess.Popen(["mavproxy.py", "--master", f"udpin:127.0.0.1:{a}", "--out", f"udpout:127.0.0.1:{b}",
                                "--daemon", "--non-interactive", "--nowait", "--dialect", "common"],
                               env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path, stdout=subprocess.DEVNULL,

@@ -220,7 +220,9 @@ def nees_band(seeds: int, dof: int = 3, probability: float = 0.95) -> tuple[floa
     return (float(chi2.ppf(lo, dof * seeds) / seeds), float(chi2.ppf(1.0 - lo, dof * seeds) / seeds))
 
 
-def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress=sys.stderr) -> dict:
+def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress="stderr") -> dict:
+    if progress == "stderr":
+        progress = sys.stderr
     units = [(s, e) for s in range(settings.first_seed, settings.first_seed + settings.seeds)
              for e in settings.estimators]
     results: list[dict] = []
@@ -322,7 +324,8 @@ def _fmt(rmse, std=None) -> str:
     return "   ".join(f"{r:6.3f} (±{s:5.3f})" for r, s in zip(rmse, std, strict=True))
 
 
-def print_tables(res: dict, out=sys.stdout) -> None:
+def print_tables(res: dict, out=None) -> None:
+    out = out or sys.stdout  # resolved now, not at import (stdout may have been redirected since)
     ref = paper_reference()
     p = lambda *a: print(*a, file=out)  # noqa: E731
     ests = [e for e in ESTIMATORS if e in res["step_time_us"]]
