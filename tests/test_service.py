@@ -315,3 +315,18 @@ def test_service_over_a_pty_serial_link(tmp_path):
     log = sorted((tmp_path / "logs").glob("*.mcap"))[0]
     wind = [p for _, _, p in read_messages(str(log), ("/wind",))]
     assert len(wind) > 500 and any(w["valid"] for w in wind)
+
+
+def test_shipped_example_configs_load():
+    from importlib import resources
+
+    from companion.config import DEFAULT_CONFIG_TOML, load_config
+
+    for name in ("sitl.toml", "px4-quad.toml"):
+        cfg = load_config(str(resources.files("companion") / "data" / name))
+        assert cfg.estimator.name == "ukf"
+    printed, default = config_from_table(parse_toml(DEFAULT_CONFIG_TOML)), config_from_table({})
+    for section in ("link", "estimator", "output", "logging"):
+        assert getattr(printed, section) == getattr(default, section)  # the printed defaults are the defaults
+    np.testing.assert_array_equal(printed.airframe.drag_quadratic_m2, default.airframe.drag_quadratic_m2)
+    assert printed.airframe.motors == default.airframe.motors
