@@ -44,6 +44,7 @@ from companion.model import so3  # noqa: E402
 from companion.model.state import RigidBodyState  # noqa: E402
 
 COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+ESTIMATOR_LOG_DECIMATION = 4  # /estimator at a quarter of the IMU rate
 _STREAMS = {"imu": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, "gps": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
             "motors": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "attitude": mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
 _PRIORITY = {MotorMeasurement: 0, AttitudeMeasurement: 1, ImuMeasurement: 2, GpsMeasurement: 3}
@@ -119,6 +120,7 @@ class WindService:
             if config.output.wind_cov_rate_hz > 2.0 else None
         self._gust: deque = deque()
         self.last_wind_cov = None
+        self._estimator_logs = 0
         self.log = Logbook(log_dir or config.logging.dir, CHANNELS, {
             "software": {"name": "companion-wind", "version": __version__},
             "config": {"source": config.source, "toml": config_text or "(defaults)"},
@@ -265,6 +267,9 @@ class WindService:
             "valid": est.wind_valid, "sigma_ned_mps": np.sqrt(np.maximum(np.diag(P), 0.0)).tolist(),
             "speed_horizontal_mps": float(math.hypot(m.wind_ned[0], m.wind_ned[1])),
             "direction_from_deg": wind_from_direction_deg(m.wind_ned)})
+        self._estimator_logs += 1
+        if self._estimator_logs % ESTIMATOR_LOG_DECIMATION:
+            return  # the full state at 50 Hz; the wind (above) and every raw frame at full rate
         q = so3.to_quaternion_wxyz(m.rot_body_to_ned)
         self.log.put("/estimator", t_ns, {
             "timestamp": _ts(est.t_s), "pos_ned_m": m.pos_ned.tolist(), "vel_ned_mps": m.vel_ned.tolist(),
