@@ -170,6 +170,16 @@ def _cmd_log(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from companion.replay import replay
+
+    cfg, text = _load_service_config(args)
+    res = replay(args.log, args.out, cfg, text)
+    print(f"replayed {res['frames']} frames in {res['elapsed_s']:.1f} s into {res['out']}; "
+          f"rejections {res['rejections'] or 'none'}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from companion.experiments.demo import run_demo
 
@@ -227,6 +237,13 @@ def build_parser() -> argparse.ArgumentParser:
     log.add_argument("file")
     log.add_argument("--out", help="recover: where the repaired file goes (default FILE.recovered.mcap)")
     log.set_defaults(func=_cmd_log)
+
+    rep = sub.add_parser("replay", help="re-run the estimator on a log's raw frames, into a new log")
+    rep.add_argument("log", metavar="LOG.mcap")
+    rep.add_argument("--config", metavar="FILE", help="the service config to replay with")
+    rep.add_argument("--estimator", default=None, help="estimator name (ukf)")
+    rep.add_argument("--out", required=True, metavar="NEW.mcap")
+    rep.set_defaults(func=_cmd_replay, connect=None)
 
     demo = sub.add_parser("demo", help="fly the SITL with the service on loopback and compare with truth")
     demo.add_argument("--scenario", default="case3")

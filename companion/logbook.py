@@ -24,7 +24,12 @@ _STOP = object()
 class Logbook:
     def __init__(self, directory: str | Path, channels: dict[str, tuple[str, dict | None]],
                  metadata: dict[str, dict[str, str]], rotate_bytes: float = 512e6, rotate_s: float = 3600.0,
-                 queue_size: int = 20000, flush_interval_s: float = 1.0):
+                 queue_size: int = 20000, flush_interval_s: float = 1.0, file_path: str | Path | None = None):
+        """``file_path``: write exactly this file (replay), with no rotation."""
+        self.file_path = Path(file_path) if file_path else None
+        if self.file_path:
+            directory = self.file_path.parent
+            rotate_bytes, rotate_s = float("inf"), float("inf")
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.channels = channels  # topic -> (schema name, JSON schema, or None for raw MAVLink bytes)
@@ -43,9 +48,13 @@ class Logbook:
         self._thread.start()
 
     # -------------------------------------------------------------- producer side (event loop)
-    def put(self, topic: str, log_time_ns: int, payload) -> None:
-        """Queue a JSON object (dict) or raw bytes for ``topic``; never blocks."""
+    def put(self, topic: str, log_time_ns: int, payload, block: bool = False) -> None:
+        """Queue a JSON object (dict) or raw bytes for ``topic``; never blocks unless ``block`` (replay, where
+        nothing is live and every record must be kept)."""
         try:
+            if block:
+                self.queue.put((topic, log_time_ns, payload))
+                return
             self.queue.put_nowait((topic, log_time_ns, payload))
         except queue.Full:
             self.dropped += 1
@@ -62,9 +71,9 @@ class Logbook:
     # -------------------------------------------------------------- writer thread
     def _open(self) -> None:
         name = time.strftime("wind-%Y%m%d-%H%M%S", time.localtime())
-        path = self.dir / f"{name}.mcap"
+        path = self.file_path or self.dir / f"{name}.mcap"
         n = 1
-        while path.exists():
+        while path.exists() and not self.file_path:
             path = self.dir / f"{name}-{n}.mcap"
             n += 1
         w = JsonMcapWriter(path, profile="companion-wind")

@@ -94,7 +94,9 @@ def wind_from_direction_deg(wind_ned: np.ndarray) -> float:
 
 class WindService:
     def __init__(self, config: ServiceConfig, log_dir: str | None = None, outputs: tuple[str, ...] = (),
-                 config_text: str = ""):
+                 config_text: str = "", log_file: str | None = None, clock_ns=None):
+        """``log_file`` and ``clock_ns``: for replay, one output file, and log times from the replayed log
+        instead of the wall clock (so a replay's log lines up with the original)."""
         self.cfg = config
         self.parser = FrameParser()
         self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid)
@@ -125,7 +127,12 @@ class WindService:
             "software": {"name": "companion-wind", "version": __version__},
             "config": {"source": config.source, "toml": config_text or "(defaults)"},
         }, rotate_bytes=config.logging.rotate_mb * 1e6, rotate_s=config.logging.rotate_s,
-            queue_size=config.logging.queue_size)
+            queue_size=config.logging.queue_size, file_path=log_file)
+        self._clock_ns = clock_ns or time.time_ns
+        self._replay = clock_ns is not None
+
+    def _put(self, topic: str, t_ns: int, payload) -> None:
+        self.log.put(topic, t_ns, payload, block=self._replay)
 
     # ------------------------------------------------------------------ lifecycle
     async def run(self, stop: asyncio.Event) -> None:
@@ -154,18 +161,18 @@ class WindService:
         self.events.append(text)
         print(f"companion: {text}", file=sys.stderr, flush=True)
         t = self._newest_imu_s if math.isfinite(self._newest_imu_s) else 0.0
-        self.log.put("/events", time.time_ns(), {"timestamp": _ts(t), "severity": severity, "text": text})
+        self._put("/events", self._clock_ns(), {"timestamp": _ts(t), "severity": severity, "text": text})
         if self.links:
             self.send(self.out.statustext_encode(severity, text[:50].encode()))
 
     # ------------------------------------------------------------------ incoming
     def on_bytes(self, data: bytes) -> None:
         arrival = time.perf_counter_ns()
-        now_ns = time.time_ns()
+        now_ns = self._clock_ns()
         for msg in self.parser.feed(data):
             raw = msg.get_msgbuf() if msg.get_type() != "BAD_DATA" else bytes(getattr(msg, "data", b""))
             self.frames_in += 1
-            self.log.put("/mavlink/in", now_ns, bytes(raw))
+            self._put("/mavlink/in", now_ns, bytes(raw))
             for item in self.ingest.handle(msg):
                 if isinstance(item, VehicleEvent):
                     self._on_vehicle_event(item)
@@ -209,10 +216,10 @@ class WindService:
 
     # ------------------------------------------------------------------ estimation
     def _process(self, item, arrival_ns: int) -> None:
-        t_ns = time.time_ns()
+        t_ns = self._clock_ns()
         if isinstance(item, MotorMeasurement):
             self._held_thrust = (item.thrust_n, item.moment_body_nm)
-            self.log.put("/motors", t_ns, {"timestamp": _ts(item.t_s), "pwm_us": item.pwm_us.tolist(),
+            self._put("/motors", t_ns, {"timestamp": _ts(item.t_s), "pwm_us": item.pwm_us.tolist(),
                                            "thrust_n": item.thrust_n, "moment_body_nm": item.moment_body_nm.tolist()})
         elif isinstance(item, AttitudeMeasurement):
             self._attitude = item.quat_wxyz
@@ -221,7 +228,7 @@ class WindService:
             o = self.ingest.origin
             lat, lon, alt = o.to_geodetic(*item.pos_ned_m)
             sn = self.cfg.estimator.gps_pos_noise_m ** 2
-            self.log.put("/gps", t_ns, {"timestamp": _ts(item.t_s), "frame_id": "wgs84", "latitude": lat,
+            self._put("/gps", t_ns, {"timestamp": _ts(item.t_s), "frame_id": "wgs84", "latitude": lat,
                                         "longitude": lon, "altitude": alt,
                                         "position_covariance": [sn, 0, 0, 0, sn, 0, 0, 0,
                                                                 self.cfg.estimator.gps_alt_noise_m ** 2],
@@ -229,7 +236,7 @@ class WindService:
             if self.estimator is not None:
                 self.estimator.update(item)
         elif isinstance(item, ImuMeasurement):
-            self.log.put("/imu", t_ns, {"timestamp": _ts(item.t_s), "accel_body_mps2": item.accel_body_mps2.tolist(),
+            self._put("/imu", t_ns, {"timestamp": _ts(item.t_s), "accel_body_mps2": item.accel_body_mps2.tolist(),
                                         "gyro_body_rps": item.gyro_body_rps.tolist()})
             if self.estimator is None:
                 self._maybe_start(item.t_s)
@@ -262,7 +269,7 @@ class WindService:
         est = self.estimator
         m = est.mean
         P = est.cov[9:12, 9:12]
-        self.log.put("/wind", t_ns, {
+        self._put("/wind", t_ns, {
             "timestamp": _ts(est.t_s), "wind_ned_mps": m.wind_ned.tolist(), "covariance": P.reshape(9).tolist(),
             "valid": est.wind_valid, "sigma_ned_mps": np.sqrt(np.maximum(np.diag(P), 0.0)).tolist(),
             "speed_horizontal_mps": float(math.hypot(m.wind_ned[0], m.wind_ned[1])),
@@ -271,7 +278,7 @@ class WindService:
         if self._estimator_logs % ESTIMATOR_LOG_DECIMATION:
             return  # the full state at 50 Hz; the wind (above) and every raw frame at full rate
         q = so3.to_quaternion_wxyz(m.rot_body_to_ned)
-        self.log.put("/estimator", t_ns, {
+        self._put("/estimator", t_ns, {
             "timestamp": _ts(est.t_s), "pos_ned_m": m.pos_ned.tolist(), "vel_ned_mps": m.vel_ned.tolist(),
             "quat_wxyz": q, "wind_rate_ned_mps2": m.wind_rate_ned.tolist(),
             "nis_accel": est.last_nis.get("accel", math.nan), "nis_gps": est.last_nis.get("gps", math.nan),
@@ -282,7 +289,7 @@ class WindService:
         buf = msg.pack(self.out)
         self.out.seq = (self.out.seq + 1) % 256
         self.frames_out += 1
-        self.log.put("/mavlink/out", time.time_ns(), bytes(buf))
+        self._put("/mavlink/out", self._clock_ns(), bytes(buf))
         for link in self.links:
             link.send(bytes(buf))
 
@@ -376,7 +383,7 @@ class WindService:
             await asyncio.sleep(1.0)
             est = self.estimator
             t = est.t_s if est else max(self._newest_imu_s, 0.0)
-            self.log.put("/health", time.time_ns(), {
+            self._put("/health", self._clock_ns(), {
                 "timestamp": _ts(t), "status": {3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL"}.get(self.status, "?"),
                 "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
                 "link": {link.url: asdict(link.stats) for link in self.links}, "log_dropped": self.log.dropped})
