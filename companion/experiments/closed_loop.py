@@ -144,6 +144,13 @@ def fly_with_oracle(scenario: Scenario, seed: int, tuning: OracleTuning | None =
 # ------------------------------------------------------------------------------------- metrics
 
 
+def wind_nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """``e^T P^-1 e`` per sample; NaN where the estimator gives no usable covariance (all zero or non-finite)."""
+    if not (np.all(np.isfinite(cov)) and np.any(cov)):
+        return np.full(len(err), np.nan)
+    return np.einsum("ni,ni->n", err, np.linalg.solve(cov + 1e-12 * np.eye(3), err[..., None])[..., 0])
+
+
 def window_mask(t_s: np.ndarray, window_s: tuple[float, float]) -> np.ndarray:
     return (t_s >= window_s[0] - 1e-9) & (t_s <= window_s[1] + 1e-9)
 
@@ -159,8 +166,7 @@ def wind_error_sums(run: RunResult, window_s, cutoff_hz: float = DEFAULT_CUTOFF_
     causal = causal_lowpass(run.wind_est, cutoff_hz, fs) - run.wind_true
     var = np.diagonal(run.wind_cov, axis1=1, axis2=2)
     e, P = err[m], run.wind_cov[m]
-    nees = np.einsum("ni,ni->n", e, np.linalg.solve(P + 1e-12 * np.eye(3), e[..., None])[..., 0]) \
-        if np.all(np.isfinite(P)) and np.any(P) else np.full(len(e), np.nan)
+    nees = wind_nees(e, P)
     inside = np.abs(err[m]) <= 2.0 * np.sqrt(var[m])
     return {
         "n": int(m.sum()),

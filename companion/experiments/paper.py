@@ -31,6 +31,7 @@ from companion.experiments.closed_loop import (
     pool_wind,
     state_error_sums,
     wind_error_sums,
+    wind_nees,
     window_mask,
 )
 from companion.model.state import RigidBodyState
@@ -176,7 +177,7 @@ def _run_ukf_unit(seed: int, is_realistic: bool, settings: PaperSettings, out: d
                                  controller_on_truth=is_realistic, thrust_from=thrust_from,
                                  smooth=not is_realistic)
         entry = {"window": wind_error_sums(run, win, cut), "full": wind_error_sums(run, full, cut),
-                 "nees_series": _nees_series(run)[window_mask(run.t_s, win)]}
+                 "nees_series": wind_nees(run.wind_est - run.wind_true, run.wind_cov)[window_mask(run.t_s, win)]}
         if run.smoothed is not None:
             entry["smoothed"] = wind_error_sums(run.smoothed, win, cut)
         if run.at_present is not None:
@@ -205,11 +206,6 @@ def _scaled_motors(motors, factor: float):
     from dataclasses import replace
 
     return replace(motors, thrust_max_n=motors.thrust_max_n * factor)
-
-
-def _nees_series(run) -> np.ndarray:
-    e = run.wind_est - run.wind_true
-    return np.einsum("ni,ni->n", e, np.linalg.solve(run.wind_cov + 1e-12 * np.eye(3), e[..., None])[..., 0])
 
 
 def nees_band(seeds: int, dof: int = 3, probability: float = 0.95) -> tuple[float, float]:
