@@ -113,6 +113,7 @@ class WindUKF(WindEstimator):
         self._pending_thrust = airframe.mass_kg * airframe.gravity_mps2
         self._last_gyro: np.ndarray | None = None
         self._last_accel: np.ndarray | None = None
+        self._dt: float | None = None  # the last IMU interval
         self._last_gps: GpsMeasurement | None = None
         self._last_gps_fused_s = -math.inf
         self._gps_rejections_in_row = 0
@@ -218,7 +219,8 @@ class WindUKF(WindEstimator):
 
     # ------------------------------------------------------------------ the filter
     def _half_step(self) -> float:
-        return 0.5 * self._dt if getattr(self, "_dt", None) else 1e-3
+        """Half an IMU interval: how far a GPS stamp may sit from the filter's time (1 ms before the first)."""
+        return 0.5 * self._dt if self._dt else 1e-3
 
     def _advance(self, until_s: float) -> None:
         while self._imu_queue and self._imu_queue[0].t_s <= until_s + 1e-9:
