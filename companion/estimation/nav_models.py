@@ -11,6 +11,11 @@ so no torque model and no Delta2 are needed):
     [v_w, w_dot]+ = F_w [v_w, w_dot]                              (wind_process.WindProcess)
     Delta1+ = Delta1
 
+The drag at the start of the interval is the accelerometer model's: with ``s`` the specific force
+predicted there for a thrust f_s, ``a = R (s + (f_s e3 - f E_half e3) / m) + g e3``, since
+``R R^T Delta1 = Delta1``. The filter passes the ``s`` it has already computed for the accelerometer
+update, so the drag law is evaluated once per sigma point and interval.
+
 The attitude deviation of a propagated point from the propagated mean is exactly ``E^T dtheta``:
 every point shares the gyro input, ``(R E)^T R exp(dtheta) E = exp(E^T dtheta)``.
 
@@ -51,9 +56,9 @@ class NavNoise:
 
 class NavProcessModel:
     def __init__(self, airframe: Airframe, layout: NavLayout, wind: WindProcess, noise: NavNoise,
-                 kinematic: bool = False):
+                 kinematic: bool = False, specific_force: AccelerometerModel | None = None):
         self.kinematic = kinematic
-        self.body = RigidBodyModel(airframe)
+        self.specific_force = specific_force or AccelerometerModel(airframe, layout, noise)
         self.layout = layout
         self.wind = wind
         self.noise = noise
@@ -62,13 +67,11 @@ class NavProcessModel:
         if layout.wind_rate != (wind.kind == "constant_rate"):
             raise ValueError("the layout's wind-rate block must match the wind process model")
         self._cache_dt: float | None = None
-        self._force_dist = np.zeros(3)
-        self._dist = slice(12, 15) if layout.wind_rate else slice(9, 12)
 
     def _transition(self, dt: float):
         # IMU intervals differ in the last bits; a microsecond is the vehicle clock's resolution
         if self._cache_dt is None or abs(dt - self._cache_dt) > 5e-7:
-            self._Fw, Qw = self.wind.transition(dt)
+            Fw, Qw = self.wind.transition(dt)
             L, nz = self.layout, self.noise
             Q = np.zeros((L.dof, L.dof))
             Q[0:3, 0:3] = np.eye(3) * nz.q_pos**2 * dt
@@ -82,12 +85,21 @@ class NavProcessModel:
             Q[9 : 9 + k, 9 : 9 + k] = Qw
             if L.force_disturbance:
                 Q[L.dist_slice, L.dist_slice] = np.eye(3) * nz.q_force_dist**2 * dt
-            self._Q = Q
+            # the linear part of the model on the Euclidean vector, as right-multiplied matrices:
+            # X+ = X Phi^T + a G^T (position by velocity, wind by its rate, the rate by F_w)
+            m = L.dof - 3
+            Phi = np.eye(m)
+            Phi[0:3, 3:6] = np.eye(3) * dt
+            Phi[6 : 6 + k, 6 : 6 + k] = Fw
+            G = np.zeros((m, 3))
+            G[0:3] = np.eye(3) * (0.5 * dt * dt)
+            G[3:6] = np.eye(3) * dt
+            self._PhiT, self._GT, self._Q = Phi.T.copy(), G.T.copy(), Q
             self._cache_dt = dt
-        return self._Fw, self._Q
+        return self._PhiT, self._GT, self._Q
 
     def noise_covariance(self, dt: float) -> np.ndarray:
-        return self._transition(dt)[1]
+        return self._transition(dt)[2]
 
     def propagate(self, X: np.ndarray, rot: np.ndarray, thrust_n: float, gyro_rps: np.ndarray, dt: float,
                   accel_input_body: np.ndarray | None = None):
@@ -99,35 +111,40 @@ class NavProcessModel:
         estimates cannot bias the states it regresses on.
         Returns (X+, rot+, E) with E = exp(hat(omega dt)).
         """
-        Fw, _ = self._transition(dt)
+        if accel_input_body is None:
+            s = self.specific_force.predict(X, rot, thrust_n)
+            return self.propagate_from_specific_force(X, rot, s, thrust_n, thrust_n, gyro_rps, dt)
+        PhiT, GT, _ = self._transition(dt)
         E_half = so3.exp(0.5 * gyro_rps * dt)
-        E = E_half @ E_half
-        v = X[:, 3:6]
-        if accel_input_body is not None:
-            acc = rot @ (E_half @ accel_input_body)
-        else:
-            thrust_dir = E_half[:, 2]  # body thrust axis at mid-interval
-            v_rel_body = np.matmul((v - X[:, 6:9])[:, None, :], rot)[:, 0, :]
-            drag = self.body.drag_body(v_rel_body)
-            drag -= thrust_n * thrust_dir
-            acc = np.matmul(rot, drag[:, :, None])[:, :, 0]
-            if self.layout.force_disturbance:
-                acc += X[:, self._dist]
-            else:
-                acc += self._force_dist
-            acc *= self.inv_mass
+        acc = rot @ (E_half @ accel_input_body)
         acc[:, 2] += self.g
-        Xn = X.copy()
-        Xn[:, 3:6] += acc * dt
-        Xn[:, 0:3] += (v + (0.5 * dt) * acc) * dt
-        if self.layout.wind_rate:
-            Xn[:, 6:9] += Fw[0, 3] * X[:, 9:12]
-            Xn[:, 9:12] *= Fw[3, 3]
+        Xn = X @ PhiT
+        Xn += acc @ GT
+        return Xn, rot @ (E_half @ E_half), E_half @ E_half
+
+    def propagate_from_specific_force(self, X: np.ndarray, rot: np.ndarray, specific_force_body: np.ndarray,
+                                      specific_force_thrust_n: float, thrust_n: float, gyro_rps: np.ndarray,
+                                      dt: float):
+        """The full model (module docstring) from each point's specific force ``s`` at the start of the
+        interval, predicted for the thrust ``f_s``: ``a = R (s + (f_s e3 - f E_half e3) / m) + g e3``.
+
+        Returns (X+, rot+, E) with E = exp(hat(omega dt)).
+        """
+        PhiT, GT, _ = self._transition(dt)
+        E_half = so3.exp(0.5 * gyro_rps * dt)
+        tx, ty, tz = E_half[:, 2].tolist()
+        f = thrust_n * self.inv_mass
+        offset = np.array([-f * tx, -f * ty, specific_force_thrust_n * self.inv_mass - f * tz])
+        acc = np.einsum("nij,nj->ni", rot, specific_force_body + offset)
+        acc[:, 2] += self.g
+        Xn = X @ PhiT
+        Xn += acc @ GT
+        E = E_half @ E_half
         return Xn, rot @ E, E
 
     def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
         """Delta1 used when it is not a state (from calibration)."""
-        self._force_dist = np.asarray(force_dist_ned, float)
+        self.specific_force.set_force_disturbance(force_dist_ned)
 
 
 class AccelerometerModel:
@@ -145,11 +162,11 @@ class AccelerometerModel:
         self._force_dist = np.asarray(force_dist_ned, float)
 
     def predict(self, X: np.ndarray, rot: np.ndarray, thrust_n: float) -> np.ndarray:
-        a = self.body.drag_body(np.matmul((X[:, 3:6] - X[:, 6:9])[:, None, :], rot)[:, 0, :])
+        a = self.body.drag_body(np.einsum("ni,nij->nj", X[:, 3:6] - X[:, 6:9], rot))
         if self.layout.force_disturbance:
-            a += np.matmul(X[:, self._dist][:, None, :], rot)[:, 0, :]
+            a += np.einsum("ni,nij->nj", X[:, self._dist], rot)
         else:
-            a += np.matmul(self._force_dist, rot)  # rows: (R_i^T Delta1)^T
+            a += self._force_dist @ rot  # rows: (R_i^T Delta1)^T
         a[:, 2] -= thrust_n
         a *= self.inv_mass
         return a

@@ -3,9 +3,10 @@
 Design (docs/estimator.md has the reasons and the figures):
 
 - state and retraction: nav_state (15 dof by default: x, v, R, v_w, v_w'); models: nav_models;
-- sigma points from ``P + Q`` (process noise applied at the start of the interval, so one set of
-  points serves both the prediction and the accelerometer update); scaled weights alpha = 1,
-  beta = 2, kappa = 0 (paper-notes item 3) and ``P+ = P- - K Pyy K^T`` (item 4);
+- one set of sigma points of x_k per IMU interval serves both the accelerometer sample of t_k and
+  the propagation to t_k+1 (the drag is evaluated once per point; ``_imu_step``); process noise is
+  added at the end of the interval; scaled weights alpha = 1, beta = 2, kappa = 0 (paper-notes
+  item 3) and ``P+ = P- - K Pyy K^T`` (item 4);
 - all 2n + 1 sigma points go through the process and measurement models as one batch;
 - the accelerometer is fused as a measurement of the drag at every IMU sample, so all three wind
   components are estimated, vertical included (paper-notes item 6);
@@ -29,13 +30,15 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf
 from scipy.stats import chi2
 
 from companion.estimation.interface import Estimate, GpsMeasurement, ImuMeasurement, WindEstimator
 from companion.estimation.nav_models import AccelerometerModel, NavNoise, NavProcessModel
 from companion.estimation.nav_state import ATT, POS, NavLayout, NavState, vector_index
-from companion.estimation.unscented import UnscentedWeights, robust_cholesky
+from companion.estimation.unscented import UnscentedWeights, inverse_sym3, robust_cholesky
 from companion.estimation.wind_process import WindProcess
+from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.state import RigidBodyState
 
@@ -64,7 +67,7 @@ class UkfConfig:
     gps_timeout_s: float = 2.0
 
 
-@dataclass
+@dataclass(slots=True)
 class _Event:
     t_s: float
     accel: np.ndarray
@@ -104,6 +107,17 @@ class WindUKF(WindEstimator):
         self.process.set_force_disturbance(self.calibrated_force_dist)
         self.accel_model.set_force_disturbance(self.calibrated_force_dist)
         self._vec_idx = vector_index(self.layout)
+        n = self.layout.dof
+        # pivot order for the sigma points (see _imu_step): attitude first, then NavState.vector()
+        self._perm = np.r_[ATT, self._vec_idx]
+        self._unperm = np.argsort(self._perm)
+        self._perm_flat = (self._perm[:, None] * n + self._perm[None, :]).ravel()
+        self._unperm_flat = (self._unperm[:, None] * n + self._unperm[None, :]).ravel()
+        self._q_source: np.ndarray | None = None
+        self._q_perm = np.zeros((n, n))
+        self._X = np.empty((2 * n + 1, n - 3))  # sigma points, Euclidean parts
+        self._rot_pts = np.empty((2 * n + 1, 3, 3))  # sigma points, rotations
+        self._Z = np.zeros((2 * n + 1, n + 3))  # deviations of (x_k+1, y_k), pivot order
         self.counters: Counter[str] = Counter()
         self.last_nis: dict[str, float] = {}
         self.record_history = record_history
@@ -112,7 +126,8 @@ class WindUKF(WindEstimator):
         self._gps_queue: list[GpsMeasurement] = []
         self._pending_thrust = airframe.mass_kg * airframe.gravity_mps2
         self._last_gyro: np.ndarray | None = None
-        self._last_accel: np.ndarray | None = None
+        self._last_accel: np.ndarray | None = None  # the sample fused at the next interval
+        self._last_accel_thrust = self._pending_thrust
         self._dt: float | None = None  # the last IMU interval
         self._last_gps: GpsMeasurement | None = None
         self._last_gps_fused_s = -math.inf
@@ -121,6 +136,21 @@ class WindUKF(WindEstimator):
         self._reset(initial.pos_ned, initial.vel_ned, initial.rot_body_to_ned, t0_s, first=True)
 
     # ------------------------------------------------------------------ state and reset
+    @property
+    def mean(self) -> NavState:
+        """The state estimate; built from the flat parts the hot path keeps only when asked for."""
+        if self._mean is None:
+            self._mean = NavState.from_vector(self._vec, self._rot, self.layout, self._template)
+        return self._mean
+
+    @mean.setter
+    def mean(self, state: NavState) -> None:
+        self._mean = self._template = state
+        self._vec, self._rot = state.vector(), state.rot_body_to_ned
+
+    def _set_mean_flat(self, vec: np.ndarray, rot: np.ndarray) -> None:
+        self._vec, self._rot, self._mean = vec, rot, None
+
     def _initial_cov(self) -> np.ndarray:
         c, L = self.config, self.layout
         sd = [c.init_pos_std_m] * 3 + [c.init_vel_std_mps] * 3 + [c.init_att_std_rad] * 3 \
@@ -166,6 +196,15 @@ class WindUKF(WindEstimator):
                 self.counters["imu_not_newer"] += 1
                 return
             self._newest_imu_s = measurement.t_s
+            if self._dt is not None and not self._imu_queue and self.config.fusion_horizon_s == 0.0:
+                # nothing is held back: run the interval at once (the same as _advance)
+                ev = _Event(measurement.t_s, np.asarray(accel, float), np.asarray(gyro, float), self._pending_thrust)
+                dt = ev.t_s - self.t_s
+                self._dt = dt
+                self._imu_step(ev, dt)
+                if self._gps_queue:
+                    self._fuse_due_gps()
+                return
             self._imu_queue.append(_Event(measurement.t_s, np.asarray(measurement.accel_body_mps2, float),
                                           np.asarray(measurement.gyro_body_rps, float), self._pending_thrust))
             self._advance(measurement.t_s - self.config.fusion_horizon_s)
@@ -191,8 +230,8 @@ class WindUKF(WindEstimator):
     def wind_at(self, t_s: float) -> np.ndarray:
         """The wind extrapolated by its estimated rate from the filter's time to ``t_s``."""
         if not self.layout.wind_rate:
-            return self.mean.wind_ned.copy()
-        return self.mean.wind_ned + self.mean.wind_rate_ned * (t_s - self.t_s)
+            return self._vec[6:9].copy()
+        return self._vec[6:9] + self._vec[9:12] * (t_s - self.t_s)
 
     def wind_cov_at(self, t_s: float) -> np.ndarray:
         """Covariance of wind_at(t_s): ``P_ww + tau (P_wr + P_rw) + tau^2 P_rr + Q_w(tau)``."""
@@ -214,7 +253,7 @@ class WindUKF(WindEstimator):
         P = self.cov[9:12, 9:12]
         return bool(self.t_s - self.t_reset_s >= c.settle_time_s
                     and self.t_s - self._last_gps_fused_s <= c.gps_timeout_s
-                    and np.all(np.isfinite(self.mean.wind_ned))
+                    and np.all(np.isfinite(self._vec[6:9]))
                     and math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) <= c.wind_valid_max_std_mps)
 
     # ------------------------------------------------------------------ the filter
@@ -226,7 +265,8 @@ class WindUKF(WindEstimator):
         while self._imu_queue and self._imu_queue[0].t_s <= until_s + 1e-9:
             ev = self._imu_queue.popleft()
             if self._last_gyro is None:
-                self._last_gyro = ev.gyro  # first sample: it only starts the clock
+                self._last_gyro = ev.gyro  # first sample: it starts the clock, fused at the next
+                self._last_accel, self._last_accel_thrust = ev.accel, ev.thrust_n
                 self.t_s = ev.t_s
                 continue
             dt = ev.t_s - self.t_s
@@ -244,90 +284,146 @@ class WindUKF(WindEstimator):
             self._gps_update(fix)
 
     def _imu_step(self, ev: _Event, dt: float) -> None:
+        """One IMU interval t_k -> t_k+1, fusing the accelerometer sample of t_k.
+
+        One set of sigma points of x_k gives both the accelerometer prediction ``y_k = h(x_k)`` (the
+        specific force, with the thrust acting at t_k) and the propagated points ``f(x_k)``, which
+        reuse that specific force (nav_models), so the drag law is evaluated once per point. The joint
+        Gaussian of (x_k+1, y_k) is conditioned on the sample, giving x_k+1 given every sample up to
+        t_k: a sample's information enters one interval (5 ms) after it was taken. Process noise is
+        added at the end of the interval, ``x_k+1 = f(x_k) (+) w_k``.
+
+        The work is done in the pivot order [dtheta, x, v, v_w, ...] (``self._perm``). The lower
+        Cholesky factor of the covariance in that order has attitude entries in its first three
+        columns only, so 2 n - 6 of the 2 n + 1 sigma points keep the mean's rotation and just three
+        exponentials are needed (each point's negative twin is its transpose).
+        """
         w = self.weights
+        n = self.layout.dof
+        t_k = self.t_s
         gyro_mid = 0.5 * (ev.gyro + self._last_gyro)
         self._last_gyro = ev.gyro
-        accel_input = None
-        if self.config.kinematic:
-            accel_input = ev.accel if self._last_accel is None else 0.5 * (ev.accel + self._last_accel)
-            self._last_accel = ev.accel
-        Pz = self.cov + self.process.noise_covariance(dt)
-        try:
-            S = np.linalg.cholesky(Pz)
-        except np.linalg.LinAlgError:
+        accel_k, thrust_k = self._last_accel, self._last_accel_thrust
+        self._last_accel, self._last_accel_thrust = ev.accel, ev.thrust_n
+        Q = self.process.noise_covariance(dt)
+        if Q is not self._q_source:
+            self._q_source, self._q_perm = Q, Q.take(self._perm_flat).reshape(n, n)
+        P_k = self.cov.take(self._perm_flat).reshape(n, n)
+        S, info = dpotrf(P_k, lower=1, clean=1)
+        if info != 0:
             self.counters["covariance_repair"] += 1
-            S = robust_cholesky(Pz)
-        n = self.layout.dof
-        A = S.T * w.scale
-        dx = np.empty((2 * n + 1, n))
-        dx[0] = 0.0
-        dx[1 : n + 1] = A
-        np.negative(A, out=dx[n + 1 :])
-        prior = self.mean
-        X, rot = prior.plus_batch(dx)
-        Xn, rot_n, E = self.process.propagate(X, rot, ev.thrust_n, gyro_mid, dt, accel_input)
+            S = robust_cholesky(P_k)
+        S *= w.scale
+        vec0, rot0 = self._vec, self._rot
+        X = self._X
+        X[0] = vec0
+        np.add(vec0, S[3:].T, out=X[1 : n + 1])
+        np.subtract(vec0, S[3:].T, out=X[n + 1 :])
+        att = S[0:3, 0:3]  # column j: the attitude deviation of point 1 + j (and minus it, of n + 1 + j)
+        E_att = so3.exp_few(att.T)
+        rot = self._rot_pts
+        rot[:] = rot0
+        np.matmul(rot0, E_att, out=rot[1:4])
+        np.matmul(rot0, E_att.transpose(0, 2, 1), out=rot[n + 1 : n + 4])
+        kinematic = self.config.kinematic
+        if kinematic:  # the accelerometer is the input (identification)
+            Xn, _, E = self.process.propagate(X, rot, ev.thrust_n, gyro_mid, dt, 0.5 * (ev.accel + accel_k))
+        else:
+            Y = self.accel_model.predict(X, rot, thrust_k)
+            Xn, _, E = self.process.propagate_from_specific_force(X, rot, Y, thrust_k, ev.thrust_n, gyro_mid, dt)
 
-        # mean: weighted for the Euclidean parts; the attitude of the central point, since the
-        # propagated attitude deviations E^T dtheta_i are exact and average to zero
+        # Mean: weighted for the Euclidean parts; for the attitude, the central point's, since the
+        # propagated attitude deviations E^T dtheta_i are exact and average to zero.
+        # Z holds the deviations [dtheta, Euclidean, y] of every point; its attitude columns are
+        # zero outside the six rows set here. One product gives P-, Pxy and Pyy.
         vec_mean = w.mean @ Xn
-        rot_mean = prior.rot_body_to_ned @ E
-        D = np.empty_like(dx)
-        D[:, self._vec_idx] = Xn - vec_mean
-        D[:, ATT] = dx[:, ATT] @ E
-        Dw = D.T * w.cov
-        P_pred = Dw @ D
-        mean = NavState.from_vector(vec_mean, rot_mean, self.layout, prior)
-
-        if self.record_history:
-            # smoother gain: Cov(x_k, x_k+1) = P_k (P_k + Q)^-1 Cov(z_k, x_k+1), z_k = x_k + w_k
-            C = self.cov @ np.linalg.solve(Pz, (dx.T * w.cov) @ D)
-            G = np.linalg.solve(P_pred.T, C.T).T
-            self.history.append(StepRecord(self.t_s, prior.copy(), self.cov.copy(), mean.copy(),
-                                           P_pred.copy(), G))
-
-        if self.config.kinematic:  # the accelerometer was the input
-            self.t_s = ev.t_s
-            self.mean, self.cov = mean, 0.5 * (P_pred + P_pred.T)
+        rot_mean = rot0 @ E
+        Z = self._Z
+        np.subtract(Xn, vec_mean, out=Z[:, 3:n])
+        att_dev = att.T @ E
+        Z[1:4, 0:3] = att_dev
+        np.negative(att_dev, out=Z[n + 1 : n + 4, 0:3])
+        if not kinematic:
+            y_mean = w.mean @ Y
+            np.subtract(Y, y_mean, out=Z[:, n:])
+        C = (Z.T * w.cov) @ Z
+        P_pred = C[:n, :n] + self._q_perm
+        self.t_s = ev.t_s
+        if kinematic:
+            self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
             return
 
-        # accelerometer: a measurement of the drag
-        Y = self.accel_model.predict(Xn, rot_n, ev.thrust_n)
-        y_mean = w.mean @ Y
-        dY = Y - y_mean
-        Pyy = (dY.T * w.cov) @ dY + self.accel_model.R
-        Pxy = Dw @ dY
-        nu = ev.accel - y_mean
-        self.t_s = ev.t_s
-        Pyy_inv = np.linalg.inv(Pyy)
+        Pyy = C[n:, n:] + self.accel_model.R
+        Pxy = C[:n, n:]
+        nu = accel_k - y_mean
+        Pyy_inv = inverse_sym3(Pyy)
         nis = float(nu @ Pyy_inv @ nu)
         self.last_nis["accel"] = nis
         if not nis <= self.gate_accel:  # also catches NaN
             self.counters["accel_gate"] += 1
-            self.mean, self.cov = mean, P_pred
+            self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
             return
         K = Pxy @ Pyy_inv
-        P = P_pred - K @ Pxy.T
+        P_pred -= K @ Pxy.T
         correction = K @ nu
-        if not math.isfinite(float(correction @ correction) + float(P.trace())):
+        if not math.isfinite(float(correction @ correction) + float(P_pred.trace())):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
             return
-        self.mean = mean.plus(correction)
-        self.cov = 0.5 * (P + P.T)
+        vec_mean += correction[3:]
+        self._finish(vec_mean, rot_mean @ so3.exp(correction[0:3]), P_pred, t_k, P_k, S, Z, (Pyy_inv, nu, Pxy))
+
+    def _finish(self, vec, rot, P_pivot, t_k, P_k, S, Z, update=None) -> None:
+        """New mean from its flat parts and the covariance from pivot order, symmetrised; the
+        smoother's record first, when one is kept."""
+        P_pivot += P_pivot.T
+        P_pivot *= 0.5
+        if self.record_history:
+            self._record(t_k, P_k, S, Z, vec, rot, P_pivot, update)
+        self._set_mean_flat(vec, rot)
+        self.cov = P_pivot.take(self._unperm_flat).reshape(P_pivot.shape)
+
+    def _record(self, t_k, P_k, S, Z, vec, rot, P_next, update) -> None:
+        """What the smoother needs of the interval, in tangent order.
+
+        With dx_i the sigma deviations of x_k (columns of S, plus and minus) and Z those of
+        (x_k+1, y_k): ``Cov(x_k, x_k+1) = sum W_i dx_i Z_i^T``. Conditioning on y_k (gain K_y =
+        Cov(x_k, y) Pyy^-1) gives x_k|k = x_k (+) K_y nu, ``P_k|k = P_k - K_y Cov(y, x_k)`` and
+        ``C = Cov(x_k, x_k+1) - K_y Cov(y, x_k+1)``; the RTS gain is ``G = C P_k+1^-1``.
+        """
+        n = self.layout.dof
+        w = self.weights
+        dx = np.zeros((2 * n + 1, n))
+        dx[1 : n + 1] = S.T
+        dx[n + 1 :] = -S.T
+        cross = (dx.T * w.cov) @ Z
+        C = cross[:, :n]
+        P_filt = P_k.copy()
+        corr = np.zeros(n)
+        if update is not None:
+            Pyy_inv, nu, Pxy = update
+            K_y = cross[:, n:] @ Pyy_inv
+            corr = K_y @ nu
+            P_filt -= K_y @ cross[:, n:].T
+            C = C - K_y @ Pxy.T
+        G = np.linalg.solve(P_next.T, C.T).T
+        un = self._unperm
+        filtered = self.mean.plus(corr[un])
+        predicted = NavState.from_vector(vec.copy(), rot.copy(), self.layout, self._template)
+        self.history.append(StepRecord(t_k, filtered, P_filt[np.ix_(un, un)], predicted,
+                                       P_next[np.ix_(un, un)], G[np.ix_(un, un)]))
 
     def _gps_update(self, fix: GpsMeasurement) -> None:
         self._last_gps = fix
         P = self.cov
         S = P[POS, POS] + self.R_gps
-        nu = np.asarray(fix.pos_ned_m, float) - self.mean.pos_ned
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
+        nu = np.asarray(fix.pos_ned_m, float) - self._vec[0:3]
+        if dpotrf(S, lower=1)[1] != 0:
             self.counters["covariance_repair"] += 1
             self.reset("covariance")
             return
-        z = np.linalg.solve(L, nu)
-        nis = float(z @ z)
+        S_inv = inverse_sym3(S)
+        nis = float(nu @ S_inv @ nu)
         self.last_nis["gps"] = nis
         if not nis <= self.gate_gps:
             self.counters["gps_gate"] += 1
@@ -336,15 +432,18 @@ class WindUKF(WindEstimator):
                 self.reset("divergence")
             return
         self._gps_rejections_in_row = 0
-        K = np.linalg.solve(L.T, np.linalg.solve(L, P[POS, :])).T
-        Pn = P - K @ S @ K.T
+        K = P[:, POS] @ S_inv
+        Pn = P - K @ P[POS, :]
         correction = K @ nu
         if not math.isfinite(float(correction @ correction) + float(Pn.trace())):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
             return
-        self.mean = self.mean.plus(correction)
-        self.cov = 0.5 * (Pn + Pn.T)
+        vec = self._vec + correction[self._vec_idx]
+        self._set_mean_flat(vec, self._rot @ so3.exp(correction[ATT]))
+        Pn += Pn.T
+        Pn *= 0.5
+        self.cov = Pn
         self._last_gps_fused_s = self.t_s
 
     # ------------------------------------------------------------------ smoothing

@@ -14,6 +14,7 @@ and the update with the corrected sign (paper-notes item 4): ``P+ = P- - K Pyy K
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,19 @@ def robust_cholesky(P: np.ndarray, jitter: float = 1e-12) -> np.ndarray:
         w, V = np.linalg.eigh(Ps)
         floor = jitter * max(float(np.max(np.abs(w))), 1.0)
         return np.linalg.cholesky((V * np.maximum(w, floor)) @ V.T)
+
+
+def inverse_sym3(M: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric 3x3 matrix by its adjugate, ``adj(M) / det(M)`` (read from the upper
+    triangle). A third of numpy's general inverse on this size; the caller gates on the result, so a
+    singular M gives non-finite entries rather than an exception."""
+    a, b, c, _, d, e, _, _, f = M.ravel().tolist()
+    c11, c12, c13 = d * f - e * e, c * e - b * f, b * e - c * d
+    c22, c23, c33 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c11 + b * c12 + c * c13
+    if det == 0.0:
+        return np.full((3, 3), math.nan)
+    return np.array([c11, c12, c13, c12, c22, c23, c13, c23, c33]).reshape(3, 3) * (1.0 / det)
 
 
 def sigma_points(mean: np.ndarray, cov: np.ndarray, weights: UnscentedWeights) -> np.ndarray:

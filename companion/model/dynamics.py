@@ -69,6 +69,7 @@ class RigidBodyModel:
         self.inertia_inv = np.linalg.inv(self.inertia)
         self.half_rho_cd = 0.5 * airframe.air_density_kgm3 * np.asarray(airframe.drag_quadratic_m2)
         self.k_lin = np.asarray(airframe.drag_linear_kgps, dtype=float)
+        self._neg_half_rho_cd = -self.half_rho_cd
 
     # -- drag and specific force ---------------------------------------------------------------
     def drag_body(self, v_rel_body: np.ndarray) -> np.ndarray:
@@ -77,7 +78,7 @@ class RigidBodyModel:
         v_rel_body: air-relative velocity in body FRD, (..., 3), m/s. Returns N.
         """
         speed = np.sqrt(np.einsum("...i,...i->...", v_rel_body, v_rel_body))[..., None]
-        return -(self.half_rho_cd * speed + self.k_lin) * v_rel_body
+        return (self._neg_half_rho_cd * speed - self.k_lin) * v_rel_body
 
     def air_relative_velocity_body(self, state: np.ndarray, wind_ned) -> np.ndarray:
         """``v_r = R^T (v - v_w)`` (paper, below eq. 6), body FRD, (N, 3)."""

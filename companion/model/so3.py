@@ -39,7 +39,7 @@ def exp(w: np.ndarray) -> np.ndarray:
     ``exp(hat(w)) = I + (sin t / t) hat(w) + ((1 - cos t) / t^2) hat(w)^2``, t = |w|, with Taylor
     series of both coefficients below 1e-4 rad.
     """
-    wx, wy, wz = float(w[0]), float(w[1]), float(w[2])
+    wx, wy, wz = w.tolist() if isinstance(w, np.ndarray) else (float(w[0]), float(w[1]), float(w[2]))
     t2 = wx * wx + wy * wy + wz * wz
     if t2 < _SMALL_ANGLE_RAD**2:
         a = 1.0 - t2 / 6.0
@@ -48,13 +48,30 @@ def exp(w: np.ndarray) -> np.ndarray:
         t = math.sqrt(t2)
         a = math.sin(t) / t
         b = (1.0 - math.cos(t)) / t2
-    return np.array(
-        [
-            [1.0 - b * (wy * wy + wz * wz), b * wx * wy - a * wz, b * wx * wz + a * wy],
-            [b * wx * wy + a * wz, 1.0 - b * (wx * wx + wz * wz), b * wy * wz - a * wx],
-            [b * wx * wz - a * wy, b * wy * wz + a * wx, 1.0 - b * (wx * wx + wy * wy)],
-        ]
-    )
+    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
+    return np.array([1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
+                     bxy + a * wz, 1.0 - b * (wx * wx + wz * wz), byz - a * wx,
+                     bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy)]).reshape(3, 3)
+
+
+def exp_few(w: np.ndarray) -> np.ndarray:
+    """exp(hat(w_i)) for a handful of rows w (k, 3) -> (k, 3, 3), by the same Rodrigues formula as
+    ``exp`` in scalar arithmetic: for k below about 8 this is cheaper than the numpy batch form."""
+    out = []
+    for wx, wy, wz in w.tolist():
+        t2 = wx * wx + wy * wy + wz * wz
+        if t2 < _SMALL_ANGLE_RAD**2:
+            a = 1.0 - t2 / 6.0
+            b = 0.5 - t2 / 24.0
+        else:
+            t = math.sqrt(t2)
+            a = math.sin(t) / t
+            b = (1.0 - math.cos(t)) / t2
+        bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
+        out += [1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
+                bxy + a * wz, 1.0 - b * (wx * wx + wz * wz), byz - a * wx,
+                bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy)]
+    return np.array(out).reshape(-1, 3, 3)
 
 
 def log(R: np.ndarray) -> np.ndarray:
