@@ -128,3 +128,13 @@ def test_quaternion_of_rotation_matches_scipy():
         np.testing.assert_allclose(so3.from_quaternion_wxyz(q), R, atol=1e-12)
         assert np.allclose(q, ref, atol=1e-9) or np.allclose(q, -ref, atol=1e-9)
         assert q[0] >= 0
+
+
+def test_exp_few_matches_exp_and_appends_inverses():
+    rng = np.random.default_rng(11)
+    w = np.vstack([rng.normal(size=(3, 3)), [[1e-6, 0.0, 0.0]]])
+    E = so3.exp_few(w, with_inverses=True)
+    assert E.shape == (8, 3, 3)
+    for i, wi in enumerate(w):
+        np.testing.assert_allclose(E[i], so3.exp(wi), atol=1e-15)
+        np.testing.assert_allclose(E[4 + i], so3.exp(-wi), atol=1e-15)

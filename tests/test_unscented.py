@@ -48,12 +48,16 @@ def test_robust_cholesky_on_a_singular_covariance():
     np.testing.assert_allclose(L @ L.T, P, atol=1e-9)
 
 
-def test_inverse_sym3_matches_numpy_and_flags_singular():
-    from companion.estimation.unscented import inverse_sym3
+def test_cholesky_inverse3_matches_numpy_and_refuses_indefinite():
+    from companion.estimation.unscented import cholesky_inverse3
 
     rng = np.random.default_rng(3)
     for _ in range(20):
         A = rng.normal(size=(3, 3))
         M = A @ A.T + 0.1 * np.eye(3)
-        np.testing.assert_allclose(inverse_sym3(M), np.linalg.inv(M), rtol=1e-9, atol=1e-12)
-    assert not np.all(np.isfinite(inverse_sym3(np.zeros((3, 3)))))
+        Li = cholesky_inverse3(M, 0.25)
+        np.testing.assert_allclose(Li, np.linalg.inv(np.linalg.cholesky(M + 0.25 * np.eye(3))), rtol=1e-9,
+                                   atol=1e-12)
+    assert cholesky_inverse3(np.zeros((3, 3))) is None
+    assert cholesky_inverse3(np.diag([1.0, -1.0, 1.0])) is None
+    assert cholesky_inverse3(np.full((3, 3), np.nan)) is None

@@ -113,7 +113,8 @@ class NavProcessModel:
         """
         if accel_input_body is None:
             s = self.specific_force.predict(X, rot, thrust_n)
-            return self.propagate_from_specific_force(X, rot, s, thrust_n, thrust_n, gyro_rps, dt)
+            Xn, E = self.propagate_from_specific_force(X, rot, s, thrust_n, thrust_n, gyro_rps, dt)
+            return Xn, rot @ E, E
         PhiT, GT, _ = self._transition(dt)
         E_half = so3.exp(0.5 * gyro_rps * dt)
         acc = rot @ (E_half @ accel_input_body)
@@ -124,23 +125,24 @@ class NavProcessModel:
 
     def propagate_from_specific_force(self, X: np.ndarray, rot: np.ndarray, specific_force_body: np.ndarray,
                                       specific_force_thrust_n: float, thrust_n: float, gyro_rps: np.ndarray,
-                                      dt: float):
+                                      dt: float, out: np.ndarray | None = None):
         """The full model (module docstring) from each point's specific force ``s`` at the start of the
         interval, predicted for the thrust ``f_s``: ``a = R (s + (f_s e3 - f E_half e3) / m) + g e3``.
 
-        Returns (X+, rot+, E) with E = exp(hat(omega dt)).
+        Returns (X+, E) with E = exp(hat(omega dt)); every point's rotation becomes ``R E``. X+ is
+        written to ``out`` when given.
         """
         PhiT, GT, _ = self._transition(dt)
-        E_half = so3.exp(0.5 * gyro_rps * dt)
+        h = 0.5 * dt
+        E_half = so3.exp([h * gyro_rps[0], h * gyro_rps[1], h * gyro_rps[2]])
         tx, ty, tz = E_half[:, 2].tolist()
         f = thrust_n * self.inv_mass
         offset = np.array([-f * tx, -f * ty, specific_force_thrust_n * self.inv_mass - f * tz])
         acc = np.einsum("nij,nj->ni", rot, specific_force_body + offset)
         acc[:, 2] += self.g
-        Xn = X @ PhiT
+        Xn = np.matmul(X, PhiT, out=out)
         Xn += acc @ GT
-        E = E_half @ E_half
-        return Xn, rot @ E, E
+        return Xn, E_half @ E_half
 
     def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
         """Delta1 used when it is not a state (from calibration)."""
@@ -157,16 +159,23 @@ class AccelerometerModel:
         self.R = np.eye(3) * noise.accel_noise_mps2**2
         self._force_dist = np.zeros(3)
         self._dist = slice(12, 15) if layout.wind_rate else slice(9, 12)
+        self._world = np.zeros((0, 2, 3))  # per point: [v - v_w, Delta1], rotated to body in one product
 
     def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
         self._force_dist = np.asarray(force_dist_ned, float)
+        self._world[:, 1] = self._force_dist
 
-    def predict(self, X: np.ndarray, rot: np.ndarray, thrust_n: float) -> np.ndarray:
-        a = self.body.drag_body(np.einsum("ni,nij->nj", X[:, 3:6] - X[:, 6:9], rot))
+    def predict(self, X: np.ndarray, rot: np.ndarray, thrust_n: float, out: np.ndarray | None = None) -> np.ndarray:
+        """Specific force of every point (N, 3), written to ``out`` when given."""
+        world = self._world
+        if world.shape[0] != X.shape[0]:
+            world = self._world = np.empty((X.shape[0], 2, 3))
+            world[:, 1] = self._force_dist
+        np.subtract(X[:, 3:6], X[:, 6:9], out=world[:, 0])
         if self.layout.force_disturbance:
-            a += np.einsum("ni,nij->nj", X[:, self._dist], rot)
-        else:
-            a += self._force_dist @ rot  # rows: (R_i^T Delta1)^T
+            world[:, 1] = X[:, self._dist]
+        body = np.matmul(world, rot)  # rows R_i^T (v_i - v_w,i) and R_i^T Delta1
+        a = self.body.drag_body(body[:, 0])
+        a += body[:, 1]
         a[:, 2] -= thrust_n
-        a *= self.inv_mass
-        return a
+        return np.multiply(a, self.inv_mass, out=out)

@@ -35,12 +35,14 @@ from scipy.stats import chi2
 
 from companion.estimation.interface import Estimate, GpsMeasurement, ImuMeasurement, WindEstimator
 from companion.estimation.nav_models import AccelerometerModel, NavNoise, NavProcessModel
-from companion.estimation.nav_state import ATT, POS, NavLayout, NavState, vector_index
-from companion.estimation.unscented import UnscentedWeights, inverse_sym3, robust_cholesky
+from companion.estimation.nav_state import ATT, WIND, NavLayout, NavState, vector_index
+from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
 from companion.estimation.wind_process import WindProcess
 from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.state import RigidBodyState
+
+_PIVOT_POS = slice(3, 6)  # position in the pivot order [dtheta, x, v, v_w, ...] (see WindUKF._imu_step)
 
 
 @dataclass(frozen=True)
@@ -115,9 +117,16 @@ class WindUKF(WindEstimator):
         self._unperm_flat = (self._unperm[:, None] * n + self._unperm[None, :]).ravel()
         self._q_source: np.ndarray | None = None
         self._q_perm = np.zeros((n, n))
-        self._X = np.empty((2 * n + 1, n - 3))  # sigma points, Euclidean parts
+        # sigma points as deviations in pivot order: [dtheta | the Euclidean parts themselves]
+        self._X = np.empty((2 * n + 1, n))
         self._rot_pts = np.empty((2 * n + 1, 3, 3))  # sigma points, rotations
-        self._Z = np.zeros((2 * n + 1, n + 3))  # deviations of (x_k+1, y_k), pivot order
+        self._Z = np.empty((2 * n + 1, n + 3))  # deviations of (x_k+1, y_k), pivot order
+        self._P = np.zeros((n, n))  # the covariance, kept in pivot order
+        self._X[0, 0:3] = 0.0
+        # square roots of the covariance weights, when none is negative (alpha = 1: W0 = 2)
+        self._sqrt_wc = np.sqrt(self.weights.cov)[:, None] if np.all(self.weights.cov >= 0) else None
+        self._Zs = np.empty_like(self._Z)
+        self._accel_var = c.noise.accel_noise_mps2**2
         self.counters: Counter[str] = Counter()
         self.last_nis: dict[str, float] = {}
         self.record_history = record_history
@@ -150,6 +159,15 @@ class WindUKF(WindEstimator):
 
     def _set_mean_flat(self, vec: np.ndarray, rot: np.ndarray) -> None:
         self._vec, self._rot, self._mean = vec, rot, None
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Covariance over the tangent space, in NavState's tangent order (a copy)."""
+        return self._P.take(self._unperm_flat).reshape(self._P.shape)
+
+    @cov.setter
+    def cov(self, P: np.ndarray) -> None:
+        self._P = np.asarray(P, float).take(self._perm_flat).reshape(self._P.shape)
 
     def _initial_cov(self) -> np.ndarray:
         c, L = self.config, self.layout
@@ -189,7 +207,7 @@ class WindUKF(WindEstimator):
     def update(self, measurement: ImuMeasurement | GpsMeasurement) -> None:
         if isinstance(measurement, ImuMeasurement):
             accel, gyro = measurement.accel_body_mps2, measurement.gyro_body_rps
-            if not math.isfinite(float(accel @ accel) + float(gyro @ gyro) + measurement.t_s):
+            if not math.isfinite(sum(accel.tolist()) + sum(gyro.tolist()) + measurement.t_s):
                 self.counters["imu_nonfinite"] += 1
                 return
             if measurement.t_s <= self._newest_imu_s and self._last_gyro is not None:
@@ -224,7 +242,7 @@ class WindUKF(WindEstimator):
         m = self.mean
         state = RigidBodyState(m.pos_ned.copy(), m.vel_ned.copy(), m.rot_body_to_ned.copy(),
                                self._last_gyro.copy() if self._last_gyro is not None else np.zeros(3))
-        return Estimate(state, m.wind_ned.copy(), self.cov[9:12, 9:12].copy(), m.force_dist_ned.copy(), None,
+        return Estimate(state, m.wind_ned.copy(), self._P[WIND, WIND].copy(), m.force_dist_ned.copy(), None,
                         t_s=self.t_s)
 
     def wind_at(self, t_s: float) -> np.ndarray:
@@ -235,7 +253,7 @@ class WindUKF(WindEstimator):
 
     def wind_cov_at(self, t_s: float) -> np.ndarray:
         """Covariance of wind_at(t_s): ``P_ww + tau (P_wr + P_rw) + tau^2 P_rr + Q_w(tau)``."""
-        P = self.cov
+        P = self._P  # the wind blocks sit at the same indices in pivot and tangent order
         if not self.layout.wind_rate:
             return P[9:12, 9:12].copy()
         tau = max(t_s - self.t_s, 0.0)
@@ -250,7 +268,7 @@ class WindUKF(WindEstimator):
     @property
     def wind_valid(self) -> bool:
         c = self.config
-        P = self.cov[9:12, 9:12]
+        P = self._P[WIND, WIND]
         return bool(self.t_s - self.t_reset_s >= c.settle_time_s
                     and self.t_s - self._last_gps_fused_s <= c.gps_timeout_s
                     and np.all(np.isfinite(self._vec[6:9]))
@@ -301,87 +319,98 @@ class WindUKF(WindEstimator):
         w = self.weights
         n = self.layout.dof
         t_k = self.t_s
-        gyro_mid = 0.5 * (ev.gyro + self._last_gyro)
+        (g1x, g1y, g1z), (g0x, g0y, g0z) = ev.gyro.tolist(), self._last_gyro.tolist()
+        gyro_mid = [0.5 * (g1x + g0x), 0.5 * (g1y + g0y), 0.5 * (g1z + g0z)]
         self._last_gyro = ev.gyro
         accel_k, thrust_k = self._last_accel, self._last_accel_thrust
         self._last_accel, self._last_accel_thrust = ev.accel, ev.thrust_n
         Q = self.process.noise_covariance(dt)
         if Q is not self._q_source:
             self._q_source, self._q_perm = Q, Q.take(self._perm_flat).reshape(n, n)
-        P_k = self.cov.take(self._perm_flat).reshape(n, n)
+        P_k = self._P
         S, info = dpotrf(P_k, lower=1, clean=1)
         if info != 0:
             self.counters["covariance_repair"] += 1
             S = robust_cholesky(P_k)
         S *= w.scale
-        vec0, rot0 = self._vec, self._rot
-        X = self._X
-        X[0] = vec0
-        np.add(vec0, S[3:].T, out=X[1 : n + 1])
-        np.subtract(vec0, S[3:].T, out=X[n + 1 :])
-        att = S[0:3, 0:3]  # column j: the attitude deviation of point 1 + j (and minus it, of n + 1 + j)
-        E_att = so3.exp_few(att.T)
+        rot0 = self._rot
+        Xd = self._X  # [dtheta | Euclidean parts] of every point; the central dtheta stays zero
+        Xd[0, 3:] = self._vec
+        np.add(Xd[0], S.T, out=Xd[1 : n + 1])
+        np.subtract(Xd[0], S.T, out=Xd[n + 1 :])
+        X = Xd[:, 3:]
+        # the only points off the mean's rotation: 1-3 and their twins n+1 - n+3
+        rot_att = rot0 @ so3.exp_few(Xd[1:4, 0:3], with_inverses=True)
         rot = self._rot_pts
         rot[:] = rot0
-        np.matmul(rot0, E_att, out=rot[1:4])
-        np.matmul(rot0, E_att.transpose(0, 2, 1), out=rot[n + 1 : n + 4])
+        rot[1:4] = rot_att[:3]
+        rot[n + 1 : n + 4] = rot_att[3:]
+
+        # Z: the deviations [dtheta, Euclidean, y] of every point, from one weighted mean of the
+        # propagated Euclidean parts and the predicted samples; one product gives P-, Pxy and Pyy.
+        # The attitude mean is the central point's: the propagated deviations E^T dtheta_i are exact
+        # and average to zero.
+        Z = self._Z
         kinematic = self.config.kinematic
         if kinematic:  # the accelerometer is the input (identification)
-            Xn, _, E = self.process.propagate(X, rot, ev.thrust_n, gyro_mid, dt, 0.5 * (ev.accel + accel_k))
+            Xn, _, E = self.process.propagate(X, rot, ev.thrust_n, np.array(gyro_mid), dt, 0.5 * (ev.accel + accel_k))
+            Z[:, 3:n] = Xn
+            Z[:, n:] = 0.0
         else:
-            Y = self.accel_model.predict(X, rot, thrust_k)
-            Xn, _, E = self.process.propagate_from_specific_force(X, rot, Y, thrust_k, ev.thrust_n, gyro_mid, dt)
-
-        # Mean: weighted for the Euclidean parts; for the attitude, the central point's, since the
-        # propagated attitude deviations E^T dtheta_i are exact and average to zero.
-        # Z holds the deviations [dtheta, Euclidean, y] of every point; its attitude columns are
-        # zero outside the six rows set here. One product gives P-, Pxy and Pyy.
-        vec_mean = w.mean @ Xn
+            Y = self.accel_model.predict(X, rot, thrust_k, out=Z[:, n:])
+            _, E = self.process.propagate_from_specific_force(X, rot, Y, thrust_k, ev.thrust_n, gyro_mid, dt,
+                                                                out=Z[:, 3:n])
+        means = w.mean @ Z[:, 3:]
+        Z[:, 3:] -= means
+        np.matmul(Xd[:, 0:3], E, out=Z[:, 0:3])
+        vec_mean = means[: n - 3]
         rot_mean = rot0 @ E
-        Z = self._Z
-        np.subtract(Xn, vec_mean, out=Z[:, 3:n])
-        att_dev = att.T @ E
-        Z[1:4, 0:3] = att_dev
-        np.negative(att_dev, out=Z[n + 1 : n + 4, 0:3])
-        if not kinematic:
-            y_mean = w.mean @ Y
-            np.subtract(Y, y_mean, out=Z[:, n:])
-        C = (Z.T * w.cov) @ Z
+        if self._sqrt_wc is not None:  # Zs^T Zs: exactly symmetric (numpy's syrk), so no symmetrising
+            Zs = np.multiply(Z, self._sqrt_wc, out=self._Zs)
+            C = Zs.T @ Zs
+        else:
+            C = (Z.T * w.cov) @ Z
+            C += C.T
+            C *= 0.5
         P_pred = C[:n, :n] + self._q_perm
         self.t_s = ev.t_s
         if kinematic:
             self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
             return
 
-        Pyy = C[n:, n:] + self.accel_model.R
+        # Pyy = L L^T: NIS = |L^-1 nu|^2, K Pyy K^T = Kh Kh^T with Kh = Pxy L^-T (exactly symmetric)
+        L_inv = cholesky_inverse3(C[n:, n:], self._accel_var)
+        if L_inv is None:  # not positive definite, or not finite
+            self.counters["covariance_repair"] += 1
+            self.reset("covariance")
+            return
         Pxy = C[:n, n:]
-        nu = accel_k - y_mean
-        Pyy_inv = inverse_sym3(Pyy)
-        nis = float(nu @ Pyy_inv @ nu)
+        nu = accel_k - means[n - 3 :]
+        z = L_inv @ nu
+        nis = float(z @ z)
         self.last_nis["accel"] = nis
         if not nis <= self.gate_accel:  # also catches NaN
             self.counters["accel_gate"] += 1
             self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
             return
-        K = Pxy @ Pyy_inv
-        P_pred -= K @ Pxy.T
-        correction = K @ nu
-        if not math.isfinite(float(correction @ correction) + float(P_pred.trace())):
+        Kh = Pxy @ L_inv.T
+        P_pred -= Kh @ Kh.T
+        correction = Kh @ z
+        if not math.isfinite(float(correction @ correction) + P_pred[0, 0] + P_pred[-1, -1]):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
             return
         vec_mean += correction[3:]
-        self._finish(vec_mean, rot_mean @ so3.exp(correction[0:3]), P_pred, t_k, P_k, S, Z, (Pyy_inv, nu, Pxy))
+        self._finish(vec_mean, rot_mean @ so3.exp(correction[0:3]), P_pred, t_k, P_k, S, Z,
+                     (L_inv.T @ L_inv, nu, Pxy))
 
     def _finish(self, vec, rot, P_pivot, t_k, P_k, S, Z, update=None) -> None:
-        """New mean from its flat parts and the covariance from pivot order, symmetrised; the
-        smoother's record first, when one is kept."""
-        P_pivot += P_pivot.T
-        P_pivot *= 0.5
+        """New mean from its flat parts and the covariance (pivot order, symmetric by construction);
+        the smoother's record first, when one is kept."""
         if self.record_history:
             self._record(t_k, P_k, S, Z, vec, rot, P_pivot, update)
         self._set_mean_flat(vec, rot)
-        self.cov = P_pivot.take(self._unperm_flat).reshape(P_pivot.shape)
+        self._P = P_pivot
 
     def _record(self, t_k, P_k, S, Z, vec, rot, P_next, update) -> None:
         """What the smoother needs of the interval, in tangent order.
@@ -398,7 +427,7 @@ class WindUKF(WindEstimator):
         dx[n + 1 :] = -S.T
         cross = (dx.T * w.cov) @ Z
         C = cross[:, :n]
-        P_filt = P_k.copy()
+        P_filt = P_k.copy()  # P_k is the interval's prior, not modified since
         corr = np.zeros(n)
         if update is not None:
             Pyy_inv, nu, Pxy = update
@@ -415,15 +444,15 @@ class WindUKF(WindEstimator):
 
     def _gps_update(self, fix: GpsMeasurement) -> None:
         self._last_gps = fix
-        P = self.cov
-        S = P[POS, POS] + self.R_gps
+        P = self._P
         nu = np.asarray(fix.pos_ned_m, float) - self._vec[0:3]
-        if dpotrf(S, lower=1)[1] != 0:
+        L_inv = cholesky_inverse3(P[_PIVOT_POS, _PIVOT_POS] + self.R_gps)
+        if L_inv is None:
             self.counters["covariance_repair"] += 1
             self.reset("covariance")
             return
-        S_inv = inverse_sym3(S)
-        nis = float(nu @ S_inv @ nu)
+        z = L_inv @ nu
+        nis = float(z @ z)
         self.last_nis["gps"] = nis
         if not nis <= self.gate_gps:
             self.counters["gps_gate"] += 1
@@ -432,18 +461,15 @@ class WindUKF(WindEstimator):
                 self.reset("divergence")
             return
         self._gps_rejections_in_row = 0
-        K = P[:, POS] @ S_inv
-        Pn = P - K @ P[POS, :]
-        correction = K @ nu
+        Kh = P[:, _PIVOT_POS] @ L_inv.T
+        Pn = P - Kh @ Kh.T  # exactly symmetric
+        correction = Kh @ z  # pivot order: [dtheta, Euclidean parts]
         if not math.isfinite(float(correction @ correction) + float(Pn.trace())):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
             return
-        vec = self._vec + correction[self._vec_idx]
-        self._set_mean_flat(vec, self._rot @ so3.exp(correction[ATT]))
-        Pn += Pn.T
-        Pn *= 0.5
-        self.cov = Pn
+        self._set_mean_flat(self._vec + correction[3:], self._rot @ so3.exp(correction[0:3]))
+        self._P = Pn
         self._last_gps_fused_s = self.t_s
 
     # ------------------------------------------------------------------ smoothing

@@ -50,17 +50,34 @@ def robust_cholesky(P: np.ndarray, jitter: float = 1e-12) -> np.ndarray:
         return np.linalg.cholesky((V * np.maximum(w, floor)) @ V.T)
 
 
-def inverse_sym3(M: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric 3x3 matrix by its adjugate, ``adj(M) / det(M)`` (read from the upper
-    triangle). A third of numpy's general inverse on this size; the caller gates on the result, so a
-    singular M gives non-finite entries rather than an exception."""
-    a, b, c, _, d, e, _, _, f = M.ravel().tolist()
-    c11, c12, c13 = d * f - e * e, c * e - b * f, b * e - c * d
-    c22, c23, c33 = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * c11 + b * c12 + c * c13
-    if det == 0.0:
-        return np.full((3, 3), math.nan)
-    return np.array([c11, c12, c13, c12, c22, c23, c13, c23, c33]).reshape(3, 3) * (1.0 / det)
+def cholesky_inverse3(M: np.ndarray, diag_add: float = 0.0) -> np.ndarray | None:
+    """``L^-1`` with ``L L^T = M + diag_add I``, M symmetric 3x3 (read from its lower triangle), in
+    scalar arithmetic; None when that matrix is not positive definite.
+
+    With it ``nu^T S^-1 nu = |L^-1 nu|^2`` and ``K S K^T = (P_xy L^-T)(P_xy L^-T)^T``: a product of a
+    matrix with its own transpose, which numpy computes exactly symmetric.
+    """
+    (a, _, _), (b, d, _), (c, e, f) = M.tolist()
+    a += diag_add
+    d += diag_add
+    f += diag_add
+    if not a > 0.0:
+        return None
+    l11 = math.sqrt(a)
+    l21, l31 = b / l11, c / l11
+    r22 = d - l21 * l21
+    if not r22 > 0.0:
+        return None
+    l22 = math.sqrt(r22)
+    l32 = (e - l31 * l21) / l22
+    r33 = f - l31 * l31 - l32 * l32
+    if not r33 > 0.0:
+        return None
+    i11, i22, i33 = 1.0 / l11, 1.0 / l22, 1.0 / math.sqrt(r33)
+    i21 = -l21 * i11 * i22
+    i32 = -l32 * i22 * i33
+    i31 = -(l31 * i11 + l32 * i21) * i33
+    return np.array([i11, 0.0, 0.0, i21, i22, 0.0, i31, i32, i33]).reshape(3, 3)
 
 
 def sigma_points(mean: np.ndarray, cov: np.ndarray, weights: UnscentedWeights) -> np.ndarray:

@@ -54,10 +54,12 @@ def exp(w: np.ndarray) -> np.ndarray:
                      bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy)]).reshape(3, 3)
 
 
-def exp_few(w: np.ndarray) -> np.ndarray:
+def exp_few(w: np.ndarray, with_inverses: bool = False) -> np.ndarray:
     """exp(hat(w_i)) for a handful of rows w (k, 3) -> (k, 3, 3), by the same Rodrigues formula as
-    ``exp`` in scalar arithmetic: for k below about 8 this is cheaper than the numpy batch form."""
+    ``exp`` in scalar arithmetic: for k below about 8 this is cheaper than the numpy batch form.
+    ``with_inverses`` appends exp(-hat(w_i)) = exp(hat(w_i))^T: (2k, 3, 3)."""
     out = []
+    inverses = []
     for wx, wy, wz in w.tolist():
         t2 = wx * wx + wy * wy + wz * wz
         if t2 < _SMALL_ANGLE_RAD**2:
@@ -68,10 +70,12 @@ def exp_few(w: np.ndarray) -> np.ndarray:
             a = math.sin(t) / t
             b = (1.0 - math.cos(t)) / t2
         bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
-        out += [1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
-                bxy + a * wz, 1.0 - b * (wx * wx + wz * wz), byz - a * wx,
-                bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy)]
-    return np.array(out).reshape(-1, 3, 3)
+        r00, r11, r22 = 1.0 - b * (wy * wy + wz * wz), 1.0 - b * (wx * wx + wz * wz), 1.0 - b * (wx * wx + wy * wy)
+        out += [r00, bxy - a * wz, bxz + a * wy, bxy + a * wz, r11, byz - a * wx, bxz - a * wy, byz + a * wx, r22]
+        if with_inverses:
+            inverses += [r00, bxy + a * wz, bxz - a * wy, bxy - a * wz, r11, byz + a * wx, bxz + a * wy,
+                         byz - a * wx, r22]
+    return np.array(out + inverses).reshape(-1, 3, 3)
 
 
 def log(R: np.ndarray) -> np.ndarray:
