@@ -1,11 +1,12 @@
 """Sweep the production filter's wind-process densities on the paper's cases: accuracy and consistency.
 
-Each argument is ``q_wind:q_rate:tau`` (tau in s, ``inf`` for the nearly-constant-rate model). For each, the
+Each argument is ``q_wind:q_rate:tau`` (tau in s, ``inf`` for the nearly-constant-rate model), optionally
+``:q_vel`` (the velocity's process-noise density, m/s/sqrt(s); default NavNoise's). For each, the
 three cases are flown closed loop with 3 seeds. It prints the mean and max ratio to the paper's UKF figures,
 and per case the wind NEES and the share of time inside 2 sigma. This is how q_rate = 1.5 was chosen
 (docs/estimator.md).
 
-    python bench/sweep_wind_process.py 0.1:1.0:inf 0.1:1.5:inf 0.1:2.0:inf [--seeds 3] [--jobs 2]
+    python bench/sweep_wind_process.py 0.1:1.0:inf 0.1:1.5:inf 0.1:2.0:inf 0.1:1.5:inf:0.02 [--seeds 3] [--jobs 2]
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from companion.estimation.nav_models import NavNoise
 from companion.estimation.ukf import UkfConfig, WindUKF
 from companion.estimation.wind_process import WindProcess
 from companion.experiments.closed_loop import fly_with_estimator, pool_wind, wind_error_sums
@@ -25,11 +27,13 @@ from sitl_stub.scenario import load_scenario
 
 
 def one(args):
-    qw, qr, tau, case, seed = args
-    cfg = UkfConfig(wind=WindProcess("constant_rate", q_wind=qw, q_rate=qr, rate_tau_s=tau))
+    setting, case, seed = args
+    qw, qr, tau, q_vel = setting
+    cfg = UkfConfig(wind=WindProcess("constant_rate", q_wind=qw, q_rate=qr, rate_tau_s=tau),
+                    noise=NavNoise(q_vel=q_vel))
     run = fly_with_estimator(load_scenario(case), seed,
                              lambda s, x0: WindUKF(s.airframe, x0, cfg, force_dist_ned_n=s.force_dist_ned_n))
-    return (qw, qr, tau, case), wind_error_sums(run, (1.0, 15.0))
+    return (setting, case), wind_error_sums(run, (1.0, 15.0))
 
 
 def main(argv=None) -> int:
@@ -40,20 +44,21 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     grid = []
     for text in args.settings:
-        qw, qr, tau = text.split(":")
-        grid.append((float(qw), float(qr), math.inf if tau == "inf" else float(tau)))
-    jobs = [(qw, qr, tau, c, s) for (qw, qr, tau) in grid for c in CASES for s in range(args.seeds)]
+        qw, qr, tau, *rest = text.split(":")
+        q_vel = float(rest[0]) if rest else NavNoise().q_vel
+        grid.append((float(qw), float(qr), math.inf if tau == "inf" else float(tau), q_vel))
+    jobs = [(g, c, s) for g in grid for c in CASES for s in range(args.seeds)]
     with ProcessPoolExecutor(args.jobs) as ex:
         res = list(ex.map(one, jobs))
     print(f"command: python bench/sweep_wind_process.py {' '.join(args.settings)} --seeds {args.seeds}")
-    for qw, qr, tau in grid:
+    for g in grid:
         ratios, parts = [], []
         for c in CASES:
-            w = pool_wind([s for k, s in res if k == (qw, qr, tau, c)])
+            w = pool_wind([s for k, s in res if k == (g, c)])
             ratios += list(np.array(w["wind_rmse"]) / _paper_ukf(c))
             parts.append(f"{c} NEES {w['nees_wind']:.2f} in 2 sigma {np.round(w['coverage_2sigma'], 3).tolist()}")
-        print(f"q_w {qw} q_r {qr} tau {tau}: mean ratio {np.mean(ratios):.3f} max {np.max(ratios):.3f} | "
-              + " | ".join(parts))
+        print(f"q_w {g[0]} q_r {g[1]} tau {g[2]} q_vel {g[3]}: mean ratio {np.mean(ratios):.3f} "
+              f"max {np.max(ratios):.3f} | " + " | ".join(parts))
     return 0
 
 

@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -180,6 +181,26 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_review(args: argparse.Namespace) -> int:
+    from mcap.exceptions import McapError
+
+    from companion.review import review
+
+    try:
+        s = review(args.logs, args.out, args.truth)
+    except (ValueError, OSError, McapError) as exc:
+        print(f"companion review: {exc}", file=sys.stderr)
+        return 2
+    w = s["wind"]
+    print(f"report: {Path(args.out) / 'report.html'}; figures: {Path(args.out) / 'summary.json'}")
+    print(f"  {s['duration_s']:.1f} s; mean wind {w['mean_speed_horizontal_mps']:.2f} m/s from "
+          f"{w['mean_direction_from_deg']:.0f} deg; valid {100 * w['valid_share']:.1f}% of the time")
+    if "truth" in s:
+        print("  RMSE of the streamed WIND_COV, N E D: "
+              + " ".join(f"{x:.3f}" for x in s["truth"]["streamed_wind_cov"]["rmse"]) + " m/s")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from companion.experiments.demo import run_demo
 
@@ -244,6 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--estimator", default=None, help="estimator name (ukf)")
     rep.add_argument("--out", required=True, metavar="NEW.mcap")
     rep.set_defaults(func=_cmd_replay, connect=None)
+
+    rev = sub.add_parser("review", help="write an HTML report and summary.json from a service log")
+    rev.add_argument("logs", nargs="+", metavar="LOG.mcap", help="one flight's log file(s), in order")
+    rev.add_argument("--truth", metavar="TRUTH.mcap", help="a SITL truth file: adds errors, RMSE and NEES")
+    rev.add_argument("--out", required=True, metavar="DIR")
+    rev.set_defaults(func=_cmd_review)
 
     demo = sub.add_parser("demo", help="fly the SITL with the service on loopback and compare with truth")
     demo.add_argument("--scenario", default="case3")

@@ -45,3 +45,8 @@ class GeoReference:
         n = k * (cos_lat0 * sin_lat - sin_lat0 * cos_lat * cos_dlon) * EARTH_RADIUS_M
         e = k * cos_lat * math.sin(lon - lon0) * EARTH_RADIUS_M
         return n, e, self.alt_m - alt_m
+
+
+def wind_from_direction_deg(wind_ned) -> float:
+    """Meteorological convention: the direction the wind comes FROM, degrees clockwise from north."""
+    return float((math.degrees(math.atan2(-wind_ned[1], -wind_ned[0])) + 360.0) % 360.0)

@@ -31,6 +31,7 @@ from companion.config import ServiceConfig  # noqa: E402
 from companion.estimation.interface import GpsMeasurement, ImuMeasurement  # noqa: E402
 from companion.estimation.postfilter import CausalButterworth  # noqa: E402
 from companion.estimation.ukf import WindUKF  # noqa: E402
+from companion.geo import wind_from_direction_deg  # noqa: E402
 from companion.link.ingest import (  # noqa: E402
     AttitudeMeasurement,
     FrameParser,
@@ -79,17 +80,16 @@ CHANNELS = {
         sigma_ned_mps=_ARR, speed_horizontal_mps={"type": "number"}, direction_from_deg={"type": "number"})),
     "/estimator": ("companion.EstimatorState", _schema(
         "companion.EstimatorState", pos_ned_m=_ARR, vel_ned_mps=_ARR, quat_wxyz=_ARR, wind_rate_ned_mps2=_ARR,
-        nis_accel={"type": "number"}, nis_gps={"type": "number"}, step_us={"type": "number"})),
+        nis_accel={"type": "number"}, nis_gps={"type": "number"}, step_us={"type": "number"},
+        innovation_accel_mps2=_ARR)),
+    "/innovation/gps": ("companion.GpsInnovation", _schema(
+        "companion.GpsInnovation", innovation_ned_m=_ARR, nis={"type": "number"}, fused={"type": "boolean"})),
     "/health": ("companion.Health", _schema(
         "companion.Health", status={"type": "string"}, rejections={"type": "object"},
         estimator={"type": "object"}, link={"type": "object"}, log_dropped={"type": "integer"})),
     "/events": ("companion.Event", _schema("companion.Event", severity={"type": "integer"}, text={"type": "string"})),
 }
 
-
-def wind_from_direction_deg(wind_ned: np.ndarray) -> float:
-    """Meteorological convention: the direction the wind comes FROM, degrees clockwise from north."""
-    return float((math.degrees(math.atan2(-wind_ned[1], -wind_ned[0])) + 360.0) % 360.0)
 
 
 class WindService:
@@ -267,8 +267,12 @@ class WindService:
 
     def _log_estimate(self, t_ns: int, step_us: float) -> None:
         est = self.estimator
+        while est.gps_innovations:
+            t_fix, nu, nis, fused = est.gps_innovations.popleft()
+            self._put("/innovation/gps", t_ns, {"timestamp": _ts(t_fix), "innovation_ned_m": nu.tolist(),
+                                                "nis": nis, "fused": bool(fused)})
         m = est.mean
-        P = est.cov[9:12, 9:12]
+        P = est.wind_cov
         self._put("/wind", t_ns, {
             "timestamp": _ts(est.t_s), "wind_ned_mps": m.wind_ned.tolist(), "covariance": P.reshape(9).tolist(),
             "valid": est.wind_valid, "sigma_ned_mps": np.sqrt(np.maximum(np.diag(P), 0.0)).tolist(),
@@ -282,7 +286,7 @@ class WindService:
             "timestamp": _ts(est.t_s), "pos_ned_m": m.pos_ned.tolist(), "vel_ned_mps": m.vel_ned.tolist(),
             "quat_wxyz": q, "wind_rate_ned_mps2": m.wind_rate_ned.tolist(),
             "nis_accel": est.last_nis.get("accel", math.nan), "nis_gps": est.last_nis.get("gps", math.nan),
-            "step_us": step_us})
+            "step_us": step_us, "innovation_accel_mps2": est.last_accel_innovation.tolist()})
 
     # ------------------------------------------------------------------ outgoing
     def send(self, msg) -> None:
@@ -313,7 +317,7 @@ class WindService:
             t_us = int(max(self._newest_imu_s, 0.0) * 1e6)
             return self.out.wind_cov_encode(t_us, nan, nan, nan, nan, nan, nan, 0.0, 0.0)
         t_us = int(round(est.t_s * 1e6))
-        m, P = est.mean, est.cov[9:12, 9:12]
+        m, P = est.mean, est.wind_cov
         alt = self.ingest.origin.alt_m - m.pos_ned[2] if self.ingest.origin else nan
         if not est.wind_valid:
             return self.out.wind_cov_encode(t_us, nan, nan, nan, nan, nan, alt, 0.0, 0.0)

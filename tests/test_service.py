@@ -18,8 +18,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion.config import ServiceConfig, config_from_table  # noqa: E402
 from companion.config_tables import ConfigError, parse_toml  # noqa: E402
-from companion.experiments.demo import score  # noqa: E402
 from companion.logtools import read_messages, recover  # noqa: E402
+from companion.scoring import score  # noqa: E402
 from companion.service import WindService  # noqa: E402
 from sitl_stub.mavlink_vehicle import SitlVehicle  # noqa: E402
 from sitl_stub.scenario import load_scenario  # noqa: E402

@@ -129,6 +129,9 @@ class WindUKF(WindEstimator):
         self._accel_var = c.noise.accel_noise_mps2**2
         self.counters: Counter[str] = Counter()
         self.last_nis: dict[str, float] = {}
+        self.last_accel_innovation = np.zeros(3)  # measured minus predicted specific force, m/s^2
+        # every GPS fix the filter has looked at: (t_s, innovation NED m, NIS, fused); a reader drains it
+        self.gps_innovations: deque[tuple[float, np.ndarray, float, bool]] = deque(maxlen=1000)
         self.record_history = record_history
         self.history: list[StepRecord] = []
         self._imu_queue: deque[_Event] = deque()
@@ -242,8 +245,13 @@ class WindUKF(WindEstimator):
         m = self.mean
         state = RigidBodyState(m.pos_ned.copy(), m.vel_ned.copy(), m.rot_body_to_ned.copy(),
                                self._last_gyro.copy() if self._last_gyro is not None else np.zeros(3))
-        return Estimate(state, m.wind_ned.copy(), self._P[WIND, WIND].copy(), m.force_dist_ned.copy(), None,
+        return Estimate(state, m.wind_ned.copy(), self.wind_cov, m.force_dist_ned.copy(), None,
                         t_s=self.t_s)
+
+    @property
+    def wind_cov(self) -> np.ndarray:
+        """Covariance of the wind estimate at the filter's time (NED, (m/s)^2), a copy."""
+        return self._P[WIND, WIND].copy()
 
     def wind_at(self, t_s: float) -> np.ndarray:
         """The wind extrapolated by its estimated rate from the filter's time to ``t_s``."""
@@ -389,6 +397,7 @@ class WindUKF(WindEstimator):
         z = L_inv @ nu
         nis = float(z @ z)
         self.last_nis["accel"] = nis
+        self.last_accel_innovation = nu
         if not nis <= self.gate_accel:  # also catches NaN
             self.counters["accel_gate"] += 1
             self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
@@ -454,6 +463,7 @@ class WindUKF(WindEstimator):
         z = L_inv @ nu
         nis = float(z @ z)
         self.last_nis["gps"] = nis
+        self.gps_innovations.append((fix.t_s, nu, nis, nis <= self.gate_gps))
         if not nis <= self.gate_gps:
             self.counters["gps_gate"] += 1
             self._gps_rejections_in_row += 1

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import ServiceConfig
-from companion.logtools import read_messages
+from companion.scoring import score
 from companion.service import WindService
 
 PAPER_UKF = {"case1": [0.6238, 0.8461, 1.2511], "case2": [0.4525, 0.6863, 1.0530], "case3": [0.6694, 0.4964, 1.2463]}
@@ -31,43 +31,6 @@ def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def streamed_wind(log_files: list[Path]) -> tuple[np.ndarray, np.ndarray]:
-    """(time_usec, wind NED) of every WIND_COV the service sent, from its /mavlink/out channel."""
-    from companion.link.ingest import FrameParser
-
-    parser = FrameParser()
-    t, w = [], []
-    for path in log_files:
-        for _, _, raw in read_messages(str(path), ("/mavlink/out",)):
-            for m in parser.feed(raw):
-                if m.get_type() == "WIND_COV":
-                    t.append(m.time_usec)
-                    w.append([m.wind_x, m.wind_y, m.wind_z])
-    return np.array(t, dtype=np.int64), np.array(w, dtype=float).reshape(-1, 3)
-
-
-def truth_wind(truth_path: Path) -> dict[int, np.ndarray]:
-    return {int(r["boot_us"]): np.array(r["wind_ned"]) for _, _, r in read_messages(str(truth_path), ("/truth/state",))}
-
-
-def score(log_files: list[Path], truth_path: Path, skip_s: float = 1.0) -> dict:
-    t, w = streamed_wind(log_files)
-    truth = truth_wind(truth_path)
-    valid = np.all(np.isfinite(w), axis=1)
-    keys = np.array(sorted(truth))
-    errs = []
-    for ti, wi in zip(t[valid], w[valid], strict=True):
-        if ti * 1e-6 < skip_s:
-            continue
-        k = keys[np.clip(np.searchsorted(keys, ti), 0, len(keys) - 1)]
-        if abs(int(k) - int(ti)) <= 2500:
-            errs.append(wi - truth[int(k)])
-    e = np.array(errs).reshape(-1, 3)
-    return {"messages": len(t), "valid": int(valid.sum()), "scored": len(e),
-            "rmse": np.sqrt(np.mean(e**2, axis=0)).tolist() if len(e) else [math.nan] * 3,
-            "duration_s": float((t[-1] - t[0]) * 1e-6) if len(t) > 1 else 0.0}
 
 
 def run_demo(scenario: str, speed: float, out_dir: str, seed: int = 0, duration: float | None = None) -> int:
@@ -133,8 +96,8 @@ def _live_line(service: WindService) -> None:
         print("  waiting for the vehicle (GPS fix and IMU)...", flush=True)
         return
     w = est.mean.wind_ned
-    sd = np.sqrt(np.maximum(np.diag(est.cov[9:12, 9:12]), 0.0))
-    from companion.service import wind_from_direction_deg
+    sd = np.sqrt(np.maximum(np.diag(est.wind_cov), 0.0))
+    from companion.geo import wind_from_direction_deg
 
     speed = math.hypot(w[0], w[1])
     flag = "valid" if est.wind_valid else "settling"

@@ -20,6 +20,7 @@ from importlib import resources
 import numpy as np
 
 from companion.estimation.identification import FlightData, identify_airframe, states_for_identification
+from companion.estimation.nav_models import NavNoise
 from companion.estimation.oracle import OracleTuning
 from companion.estimation.paper_ekf import PaperEKF
 from companion.estimation.paper_ukf import PaperUKF
@@ -48,9 +49,17 @@ PAPER_ROW = {"paper-ukf": "UKF", "paper-ekf": "EKF"}
 REALISTIC_HORIZON_S = 0.12  # fusion horizon for GPS with 100 ms latency
 
 
+# Unmodelled specific force (m/s/sqrt(s)). In the paper setting the filter is given the plant's realised
+# thrust, so only integration error and the calibration's Delta1 residual remain; the realistic block holds
+# 50 Hz PWM thrust for 20 ms and keeps NavNoise's default, as the service does (docs/estimator.md).
+PAPER_Q_VEL = 0.02
+
+
 def ukf_config(realistic: bool = False) -> UkfConfig:
     """The production filter as the experiments run it (the oracle shares its wind model and noise)."""
-    return UkfConfig(fusion_horizon_s=REALISTIC_HORIZON_S if realistic else 0.0)
+    if realistic:
+        return UkfConfig(fusion_horizon_s=REALISTIC_HORIZON_S)
+    return UkfConfig(noise=NavNoise(q_vel=PAPER_Q_VEL))
 
 
 def oracle_tuning() -> OracleTuning:

@@ -1,0 +1,97 @@
+"""companion review: the report of a SITL flight, its figures against the demo's, and a real browser."""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from companion.svgplot import line_chart, nice_ticks, thin
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """A 6 s case-3 demo flight: its printed RMSE, its log and its truth file."""
+    out = tmp_path_factory.mktemp("demo")
+    done = subprocess.run([sys.executable, "-m", "companion", "demo", "--scenario", "case3", "--speed", "2",
+                           "--duration", "6", "--out", str(out)], env=ENV, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = next(ln for ln in done.stdout.splitlines() if ln.strip().startswith("RMSE, m/s"))
+    rmse = [float(x) for x in line.split()[-3:]]
+    return {"rmse": rmse, "logs": sorted((out / "logs").glob("*.mcap")), "truth": out / "truth.mcap", "dir": out}
+
+
+@pytest.fixture(scope="module")
+def report(flight, tmp_path_factory):
+    out = tmp_path_factory.mktemp("review")
+    done = subprocess.run([sys.executable, "-m", "companion", "review", *map(str, flight["logs"]), "--truth",
+                           str(flight["truth"]), "--out", str(out)], env=ENV, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return out
+
+
+def test_review_rmse_table_matches_what_the_demo_printed(flight, report):
+    s = json.loads((report / "summary.json").read_text())
+    streamed = s["truth"]["streamed_wind_cov"]["rmse"]
+    assert [f"{x:.3f}" for x in streamed] == [f"{x:.3f}" for x in flight["rmse"]]
+    html = (report / "report.html").read_text()
+    row = re.search(r"RMSE, streamed WIND_COV, m/s</td>((?:<td>[^<]*</td>){3})", html)
+    assert row is not None
+    assert re.findall(r"<td>([^<]*)</td>", row.group(1)) == [f"{x:.3f}" for x in flight["rmse"]]
+    # the figures a reader checks first are there, as numbers
+    assert s["sensors"]["/imu"]["rate_hz"] == pytest.approx(200.0, rel=0.02)
+    assert s["sensors"]["/gps"]["gaps"] == 0
+    assert 0.0 <= s["truth"]["logged_wind"]["coverage_2sigma"][0] <= 1.0
+    assert s["nis"]["accel"]["samples"] > 100 and s["gps_fixes"]["fused"] > 0
+    assert np.isfinite(s["truth"]["logged_wind"]["nees_mean"])
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is not installed (.ci/run installs it)")
+def test_report_renders_in_headless_chromium_with_every_image_and_no_errors(report, tmp_path):
+    done = subprocess.run(["chromium", *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}",
+                           "--enable-logging=stderr", "--v=0", "--virtual-time-budget=10000", "--dump-dom",
+                           (report / "report.html").as_uri()], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    body = re.search(r"<body([^>]*)>", done.stdout)
+    assert body is not None, done.stdout[:500]
+    attrs = dict(re.findall(r'data-([a-z-]+)="([^"]*)"', body.group(1)))
+    assert int(attrs["images-total"]) >= 12
+    assert attrs["images-loaded"] == attrs["images-total"]
+    assert attrs["errors"] == "0"
+    console = [ln for ln in done.stderr.splitlines() if "CONSOLE" in ln]
+    assert console == []
+
+
+def test_review_without_truth_and_of_a_file_that_is_not_a_log(flight, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "companion", "review", str(flight["logs"][0]), "--out",
+                           str(tmp_path / "r")], env=ENV, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    s = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert "truth" not in s and s["wind"]["samples"] > 500
+    bad = subprocess.run([sys.executable, "-m", "companion", "review", str(flight["truth"]), "--out",
+                          str(tmp_path / "bad")], env=ENV, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2
+    assert "no /wind messages" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_nice_ticks_and_thinning_keep_what_matters():
+    assert nice_ticks(0.0, 10.0) == [0.0, 2.0, 4.0, 6.0, 8.0, 10.0]
+    assert nice_ticks(-0.3, 0.3) == [-0.2, 0.0, 0.2]
+    x = np.arange(100_000, dtype=float)
+    y = np.zeros_like(x)
+    y[54_321] = 9.0  # one spike, as a gap or an outlier
+    tx, ty = thin(x, y, 1000)
+    assert len(tx) <= 1000 and ty.max() == 9.0 and np.all(np.diff(tx) > 0)
+    svg = line_chart([("a", x, y)], "t", "x", "y", hlines=[(3.0, "red", "bound")])
+    assert svg.startswith("<svg") and svg.endswith("</svg>") and "bound" in svg
