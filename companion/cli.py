@@ -129,6 +129,10 @@ def _load_service_config(args):
 
         parse_url(args.connect)
         cfg = replace(cfg, link=replace(cfg.link, connect=args.connect))
+    if getattr(args, "airframe", None):
+        from companion.model.airframe import load_airframe
+
+        cfg = replace(cfg, airframe=load_airframe(args.airframe))
     if getattr(args, "estimator", None):
         if args.estimator != "ukf":
             raise ConfigError(f"--estimator: the service runs 'ukf', got {args.estimator!r}")
@@ -175,9 +179,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from companion.replay import replay
 
     cfg, text = _load_service_config(args)
-    res = replay(args.log, args.out, cfg, text)
+    res = replay(args.log, args.out, cfg, text, smooth=args.smooth)
     print(f"replayed {res['frames']} frames in {res['elapsed_s']:.1f} s into {res['out']}; "
-          f"rejections {res['rejections'] or 'none'}")
+          f"rejections {res['rejections'] or 'none'}"
+          + (f"; {res['smoothed']} smoothed wind estimates on /wind/smoothed" if args.smooth else ""))
     return 0
 
 
@@ -198,6 +203,25 @@ def _cmd_review(args: argparse.Namespace) -> int:
     if "truth" in s:
         print("  RMSE of the streamed WIND_COV, N E D: "
               + " ".join(f"{x:.3f}" for x in s["truth"]["streamed_wind_cov"]["rmse"]) + " m/s")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from mcap.exceptions import McapError
+
+    from companion import calibrate as cal
+
+    cfg, _ = _load_service_config(args)
+    try:
+        result, airframe, data = cal.calibrate(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise)
+    except (ValueError, OSError, McapError, np.linalg.LinAlgError) as exc:
+        print(f"companion calibrate: {exc}", file=sys.stderr)
+        return 2
+    for line in cal.report_lines(result, data):
+        print(line)
+    text = cal.airframe_toml(airframe, result, ", ".join(Path(p).name for p in args.logs))
+    cal.write_airframe(args.out, text)
+    print(f"airframe written to {args.out}: fly with `companion run --airframe {args.out}`")
     return 0
 
 
@@ -244,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--connect", metavar="URL", help="udpin:, udpout:, tcp:, tcpin: or /dev/ttyX:BAUD")
     run.add_argument("--log-dir", metavar="DIR", help="where MCAP logs go (overrides [logging] dir)")
     run.add_argument("--estimator", default=None, help="estimator name (ukf)")
+    run.add_argument("--airframe", metavar="FILE", help="airframe TOML (from `companion calibrate`); overrides "
+                                                        "the config's [airframe]")
     run.add_argument("--out", action="append", default=[], metavar="URL",
                      help="also send everything the service sends here (a ground station); repeatable")
     run.set_defaults(func=_cmd_run)
@@ -263,7 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("log", metavar="LOG.mcap")
     rep.add_argument("--config", metavar="FILE", help="the service config to replay with")
     rep.add_argument("--estimator", default=None, help="estimator name (ukf)")
+    rep.add_argument("--airframe", metavar="FILE", help="airframe TOML; overrides the config's [airframe]")
     rep.add_argument("--out", required=True, metavar="NEW.mcap")
+    rep.add_argument("--smooth", action="store_true",
+                     help="add the fixed-interval smoothed wind (ukf-smoothed) on /wind/smoothed")
     rep.set_defaults(func=_cmd_replay, connect=None)
 
     rev = sub.add_parser("review", help="write an HTML report and summary.json from a service log")
@@ -271,6 +300,13 @@ def build_parser() -> argparse.ArgumentParser:
     rev.add_argument("--truth", metavar="TRUTH.mcap", help="a SITL truth file: adds errors, RMSE and NEES")
     rev.add_argument("--out", required=True, metavar="DIR")
     rev.set_defaults(func=_cmd_review)
+
+    cal = sub.add_parser("calibrate", help="identify Delta1, Delta2, drag and thrust scale from a windless flight")
+    cal.add_argument("logs", nargs="+", metavar="LOG.mcap", help="one flight's service log file(s), in order")
+    cal.add_argument("--out", default="airframe.toml", metavar="FILE", help="where the airframe TOML goes")
+    cal.add_argument("--config", metavar="FILE", help="service config whose [airframe] is the prior")
+    cal.add_argument("--airframe", metavar="FILE", help="airframe TOML to use as the prior (overrides --config)")
+    cal.set_defaults(func=_cmd_calibrate, connect=None)
 
     demo = sub.add_parser("demo", help="fly the SITL with the service on loopback and compare with truth")
     demo.add_argument("--scenario", default="case3")

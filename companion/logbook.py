@@ -24,8 +24,11 @@ _STOP = object()
 class Logbook:
     def __init__(self, directory: str | Path, channels: dict[str, tuple[str, dict | None]],
                  metadata: dict[str, dict[str, str]], rotate_bytes: float = 512e6, rotate_s: float = 3600.0,
-                 queue_size: int = 20000, flush_interval_s: float = 1.0, file_path: str | Path | None = None):
-        """``file_path``: write exactly this file (replay), with no rotation."""
+                 queue_size: int = 20000, flush_interval_s: float = 1.0, file_path: str | Path | None = None,
+                 synchronous: bool = False):
+        """``file_path``: write exactly this file (replay), with no rotation. ``synchronous``: write in the
+        caller's thread, with no queue (replay: nothing is live, every record is kept, and handing records
+        to a thread costs more than writing them)."""
         self.file_path = Path(file_path) if file_path else None
         if self.file_path:
             directory = self.file_path.parent
@@ -42,15 +45,22 @@ class Logbook:
         self.files: list[Path] = []
         self.error: str | None = None
         self._last_warning = 0.0
-        self._thread = threading.Thread(target=self._run, name="logbook", daemon=True)
         self._writer: JsonMcapWriter | None = None
         self._opened_at = 0.0
+        self.synchronous = synchronous
+        if synchronous:
+            self._open()
+            return
+        self._thread = threading.Thread(target=self._run, name="logbook", daemon=True)
         self._thread.start()
 
     # -------------------------------------------------------------- producer side (event loop)
     def put(self, topic: str, log_time_ns: int, payload, block: bool = False) -> None:
         """Queue a JSON object (dict) or raw bytes for ``topic``; never blocks unless ``block`` (replay, where
         nothing is live and every record must be kept)."""
+        if self.synchronous:
+            self._write(topic, log_time_ns, payload)
+            return
         try:
             if block:
                 self.queue.put((topic, log_time_ns, payload))
@@ -65,8 +75,20 @@ class Logbook:
                       file=sys.stderr, flush=True)
 
     def close(self, timeout_s: float = 10.0) -> None:
+        if self.synchronous:
+            if self._writer is not None:
+                self._writer.close()
+                self._writer = None
+            return
         self.queue.put(_STOP)
         self._thread.join(timeout_s)
+
+    def _write(self, topic: str, t_ns: int, payload) -> None:
+        if isinstance(payload, (bytes, bytearray)):
+            self._writer.write_bytes(topic, t_ns, bytes(payload))
+        else:
+            self._writer.write(topic, t_ns, payload)
+        self.written += 1
 
     # -------------------------------------------------------------- writer thread
     def _open(self) -> None:
@@ -101,12 +123,7 @@ class Logbook:
                     break
                 w = self._writer
                 if item is not None:
-                    topic, t_ns, payload = item
-                    if isinstance(payload, (bytes, bytearray)):
-                        w.write_bytes(topic, t_ns, bytes(payload))
-                    else:
-                        w.write(topic, t_ns, payload)
-                    self.written += 1
+                    self._write(*item)
                 now = time.monotonic()
                 if now - last_flush >= self.flush_interval_s:
                     w.flush()

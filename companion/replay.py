@@ -5,6 +5,10 @@ window and estimator that ``companion run`` uses. The estimator runs on the vehi
 replaying a log with the config it was flown with reproduces the live estimates exactly (the same
 floats). The new log has the same channels as a live log, with the original log times. A live run
 sends WIND_COV on a wall-clock timer; a replay sends it at the configured rate of vehicle time.
+
+``smooth`` adds the fixed-interval smoothed wind (``ukf-smoothed``: RTS over the same filter) on
+``/wind/smoothed``, each record at the log time of the realtime estimate of the same vehicle time. The
+smoother keeps about 5.5 kB per IMU step (15 s: 16 MB; an hour: 4 GB), so smooth long logs in pieces.
 """
 
 from __future__ import annotations
@@ -12,13 +16,15 @@ from __future__ import annotations
 import sys
 import time
 
+import numpy as np
 from mcap.reader import make_reader
 
 from companion.config import ServiceConfig
-from companion.service import WindService
+from companion.service import WindService, wind_payload
 
 
-def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str = "", progress=True) -> dict:
+def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str = "", progress=True,
+           smooth: bool = False) -> dict:
     with open(log_path, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
@@ -27,7 +33,8 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
             ids = [cid for cid, ch in summary.channels.items() if ch.topic == "/mavlink/in"]
             total = sum(summary.statistics.channel_message_counts.get(cid, 0) for cid in ids)
         clock = [0]
-        service = WindService(config, config_text=config_text, log_file=out_path, clock_ns=lambda: clock[0])
+        service = WindService(config, config_text=config_text, log_file=out_path, clock_ns=lambda: clock[0],
+                              record_history=smooth)
         period = 1.0 / config.output.wind_cov_rate_hz
         next_out = None
         n = 0
@@ -49,8 +56,30 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
                 frac = n / max(total, 1)
                 bar = "#" * int(30 * min(frac, 1.0))
                 print(f"\rreplay [{bar:30s}] {n} frames", end="", file=sys.stderr, flush=True)
+    smoothed = _write_smoothed(service) if smooth else 0
     service.log.close()
     elapsed = time.monotonic() - t0
     if progress:
         print(f"\rreplay: {n} frames in {elapsed:.1f} s", file=sys.stderr)
-    return {"frames": n, "elapsed_s": elapsed, "out": out_path, "rejections": dict(service.ingest.rejections)}
+    return {"frames": n, "elapsed_s": elapsed, "out": out_path, "rejections": dict(service.ingest.rejections),
+            "smoothed": smoothed}
+
+
+def _write_smoothed(service: WindService) -> int:
+    """Smooth every estimator the replay ran, and log the smoothed wind at the realtime records' log times."""
+    times = service.wind_log_times
+    if not times:
+        return 0
+    t_s = np.array([t for t, _ in times])
+    log_ns = np.array([ns for _, ns in times], dtype=np.int64)
+    n = 0
+    estimators = service.finished_estimators + ([service.estimator] if service.estimator is not None else [])
+    for est in estimators:
+        est.flush()
+        for t, state, P in est.smooth():
+            k = int(np.clip(np.searchsorted(t_s, t - 1e-7), 0, len(t_s) - 1))
+            if abs(t_s[k] - t) > 1e-6:
+                continue  # a step the realtime run did not log (the first sample, or the flushed tail)
+            service._put("/wind/smoothed", int(log_ns[k]), wind_payload(t, state.wind_ned, P[9:12, 9:12], True))
+            n += 1
+    return n

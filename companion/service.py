@@ -84,6 +84,9 @@ CHANNELS = {
         innovation_accel_mps2=_ARR)),
     "/innovation/gps": ("companion.GpsInnovation", _schema(
         "companion.GpsInnovation", innovation_ned_m=_ARR, nis={"type": "number"}, fused={"type": "boolean"})),
+    "/wind/smoothed": ("companion.Wind", _schema(
+        "companion.Wind", wind_ned_mps=_ARR, covariance=_ARR, valid={"type": "boolean"},
+        sigma_ned_mps=_ARR, speed_horizontal_mps={"type": "number"}, direction_from_deg={"type": "number"})),
     "/health": ("companion.Health", _schema(
         "companion.Health", status={"type": "string"}, rejections={"type": "object"},
         estimator={"type": "object"}, link={"type": "object"}, log_dropped={"type": "integer"})),
@@ -92,11 +95,20 @@ CHANNELS = {
 
 
 
+def wind_payload(t_s: float, wind_ned: np.ndarray, cov: np.ndarray, valid: bool) -> dict:
+    """A /wind record: the estimate, its covariance and sigmas, and the horizontal speed and direction."""
+    return {"timestamp": _ts(t_s), "wind_ned_mps": wind_ned.tolist(), "covariance": cov.reshape(9).tolist(),
+            "valid": bool(valid), "sigma_ned_mps": np.sqrt(np.maximum(np.diag(cov), 0.0)).tolist(),
+            "speed_horizontal_mps": float(math.hypot(wind_ned[0], wind_ned[1])),
+            "direction_from_deg": wind_from_direction_deg(wind_ned)}
+
+
 class WindService:
     def __init__(self, config: ServiceConfig, log_dir: str | None = None, outputs: tuple[str, ...] = (),
-                 config_text: str = "", log_file: str | None = None, clock_ns=None):
-        """``log_file`` and ``clock_ns``: for replay, one output file, and log times from the replayed log
-        instead of the wall clock (so a replay's log lines up with the original)."""
+                 config_text: str = "", log_file: str | None = None, clock_ns=None, record_history: bool = False):
+        """``log_file`` and ``clock_ns``: for replay, one output file written synchronously, and log times
+        from the replayed log instead of the wall clock (so a replay's log lines up with the original).
+        ``record_history``: the estimators keep what the smoother needs (replay --smooth)."""
         self.cfg = config
         self.parser = FrameParser()
         self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid)
@@ -127,9 +139,12 @@ class WindService:
             "software": {"name": "companion-wind", "version": __version__},
             "config": {"source": config.source, "toml": config_text or "(defaults)"},
         }, rotate_bytes=config.logging.rotate_mb * 1e6, rotate_s=config.logging.rotate_s,
-            queue_size=config.logging.queue_size, file_path=log_file)
+            queue_size=config.logging.queue_size, file_path=log_file, synchronous=clock_ns is not None)
         self._clock_ns = clock_ns or time.time_ns
         self._replay = clock_ns is not None
+        self.record_history = record_history
+        self.finished_estimators: list[WindUKF] = []  # replaced after a vehicle reboot
+        self.wind_log_times: list[tuple[float, int]] = []  # (estimator t_s, log time ns), with record_history
 
     def _put(self, topic: str, t_ns: int, payload) -> None:
         self.log.put(topic, t_ns, payload, block=self._replay)
@@ -208,6 +223,7 @@ class WindService:
             self._heap.clear()
             self._newest_imu_s = -math.inf
             if self.estimator is not None:
+                self.finished_estimators.append(self.estimator)
                 self.estimator = None
                 self.status = mavlink.MAV_STATE_CRITICAL
             self.event(f"{ev.text}; estimator restarts", mavlink.MAV_SEVERITY_WARNING)
@@ -260,7 +276,8 @@ class WindService:
             vel[:2] = fix.vel_ned_mps[:2]
         init = RigidBodyState(np.asarray(fix.pos_ned_m, float), vel, rot, np.zeros(3))
         self.estimator = WindUKF(self.cfg.airframe, init, self.cfg.estimator.ukf_config(),
-                                 force_dist_ned_n=self.cfg.airframe.disturbance_force_ned_n, t0_s=t_s)
+                                 force_dist_ned_n=self.cfg.airframe.disturbance_force_ned_n, t0_s=t_s,
+                                 record_history=self.record_history)
         self.status = mavlink.MAV_STATE_ACTIVE
         how = "autopilot attitude" if self._attitude is not None else "LEVEL attitude (no ATTITUDE_QUATERNION yet)"
         self.event(f"estimator started at t={t_s:.2f} s from the GPS fix and {how}", mavlink.MAV_SEVERITY_INFO)
@@ -273,11 +290,9 @@ class WindService:
                                                 "nis": nis, "fused": bool(fused)})
         m = est.mean
         P = est.wind_cov
-        self._put("/wind", t_ns, {
-            "timestamp": _ts(est.t_s), "wind_ned_mps": m.wind_ned.tolist(), "covariance": P.reshape(9).tolist(),
-            "valid": est.wind_valid, "sigma_ned_mps": np.sqrt(np.maximum(np.diag(P), 0.0)).tolist(),
-            "speed_horizontal_mps": float(math.hypot(m.wind_ned[0], m.wind_ned[1])),
-            "direction_from_deg": wind_from_direction_deg(m.wind_ned)})
+        if self.record_history:
+            self.wind_log_times.append((est.t_s, t_ns))
+        self._put("/wind", t_ns, wind_payload(est.t_s, m.wind_ned, P, est.wind_valid))
         self._estimator_logs += 1
         if self._estimator_logs % ESTIMATOR_LOG_DECIMATION:
             return  # the full state at 50 Hz; the wind (above) and every raw frame at full rate

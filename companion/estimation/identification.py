@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.estimation.interface import GpsMeasurement, ImuMeasurement
+from companion.estimation.nav_models import NavNoise
 from companion.estimation.postfilter import zero_phase_lowpass
 from companion.estimation.ukf import UkfConfig, WindUKF
 from companion.estimation.wind_process import WindProcess
@@ -74,10 +75,15 @@ class IdentificationResult:
                                   disturbance_force_ned_n=d1, disturbance_torque_body_nm=d2)
 
 
-def states_for_identification(data: FlightData, airframe: Airframe, initial: RigidBodyState):
+def states_for_identification(data: FlightData, airframe: Airframe, initial: RigidBodyState,
+                              noise: NavNoise | None = None):
     """Smoothed velocity and attitude of the flight from the filter in kinematic mode (a GPS-aided INS:
-    the accelerometer is the input), so that no drag, thrust or disturbance model enters."""
-    config = UkfConfig(wind=WindProcess("random_walk", q_wind=1e-6), init_wind_std_mps=1e-3, kinematic=True)
+    the accelerometer is the input), so that no drag, thrust or disturbance model enters.
+
+    ``noise``: the sensors' noise; give the GPS's own (an INS that trusts a 0.3 m receiver as a 0.1 m
+    one has velocity errors ten times larger, and they bias the drag fit)."""
+    config = UkfConfig(wind=WindProcess("random_walk", q_wind=1e-6), init_wind_std_mps=1e-3, kinematic=True,
+                       noise=noise or NavNoise())
     est = WindUKF(airframe, initial, config, t0_s=data.t_s[0] - (data.t_s[1] - data.t_s[0]), record_history=True)
     g = 0
     for k in range(len(data.t_s)):
@@ -180,5 +186,22 @@ def _solve(cols, prior_values, free, target):
     theta, *_ = np.linalg.lstsq(A, y, rcond=None)
     resid = y - A @ theta
     sigma2 = float(resid @ resid) / max(len(y) - len(theta), 1)
-    std = np.sqrt(np.maximum(np.diag(sigma2 * np.linalg.pinv(A.T @ A)), 0.0))
+    std = np.sqrt(np.maximum(np.diag(sigma2 * np.linalg.pinv(A.T @ A)), 0.0) * _correlation_inflation(resid))
     return names, theta, std, sigma2
+
+
+def _correlation_inflation(resid: np.ndarray) -> float:
+    """Variance factor for time-correlated residuals: ``(1 + r) / (1 - r)`` with r the lag-one
+    autocorrelation of each body axis's residual sequence (an AR(1) approximation), the largest axis.
+    White residuals give 1; thrust known only at 50 Hz gives residuals correlated over a report
+    interval, and parameter standard deviations that ignored it would be too small."""
+    r3 = resid.reshape(-1, 3)
+    worst = 1.0
+    for i in range(3):
+        e = r3[:, i] - r3[:, i].mean()
+        denom = float(e @ e)
+        if denom <= 0.0:
+            continue
+        r = min(max(float(e[1:] @ e[:-1]) / denom, 0.0), 0.99)
+        worst = max(worst, (1.0 + r) / (1.0 - r))
+    return worst

@@ -1,0 +1,173 @@
+"""``companion calibrate``: an airframe file from a windless (or low-wind) flight's service log.
+
+The log's IMU, motor outputs and GPS go through the identification of
+companion.estimation.identification (a kinematic GPS-aided INS, smoothed, then least squares on the
+accelerometer model): Delta1, Delta2, the quadratic and linear drag per body axis and a thrust scale,
+each with its standard deviation. Thrust and moments are recomputed from the logged PWM with the prior
+airframe's motor model, so the thrust scale is relative to the airframe the file is written for. A
+parameter the flight did not excite keeps its prior value and is reported as such. The output is a
+TOML file with one [airframe] table: ``companion run --airframe FILE`` loads it, and it is also a valid
+service config on its own.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from companion.estimation.identification import (
+    FlightData,
+    IdentificationResult,
+    identify_airframe,
+    states_for_identification,
+)
+from companion.estimation.nav_models import NavNoise
+from companion.geo import GeoReference
+from companion.logtools import read_messages
+from companion.model import so3
+from companion.model.airframe import Airframe
+from companion.model.state import RigidBodyState
+
+
+def _t(p: dict) -> float:
+    return p["timestamp"]["sec"] + p["timestamp"]["nsec"] * 1e-9
+
+
+def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData, RigidBodyState]:
+    """The flight on the IMU grid, and the state to start the INS from (first estimator record)."""
+    imu_t, accel, gyro, mot_t, pwm, gps_t, geo = [], [], [], [], [], [], []
+    first_state = None
+    for path in paths:
+        for topic, _, p in read_messages(str(path), ("/imu", "/motors", "/gps", "/estimator")):
+            if topic == "/imu":
+                imu_t.append(_t(p))
+                accel.append(p["accel_body_mps2"])
+                gyro.append(p["gyro_body_rps"])
+            elif topic == "/motors":
+                mot_t.append(_t(p))
+                pwm.append(p["pwm_us"])
+            elif topic == "/gps":
+                gps_t.append(_t(p))
+                geo.append((p["latitude"], p["longitude"], p["altitude"]))
+            elif first_state is None:
+                first_state = p
+    if len(imu_t) < 1000 or len(mot_t) < 10 or len(gps_t) < 10 or first_state is None:
+        raise ValueError(f"{', '.join(map(str, paths))}: too little to calibrate from ({len(imu_t)} IMU samples, "
+                         f"{len(mot_t)} motor outputs, {len(gps_t)} GPS fixes, estimator "
+                         f"{'running' if first_state else 'never started'}); fly at least 20 s")
+    imu_t, mot_t, gps_t = np.array(imu_t), np.array(mot_t), np.array(gps_t)
+    warnings = []
+    motor_hz = (len(mot_t) - 1) / max(mot_t[-1] - mot_t[0], 1e-9)
+    imu_hz = (len(imu_t) - 1) / max(imu_t[-1] - imu_t[0], 1e-9)
+    if motor_hz < 0.5 * imu_hz:
+        warnings.append(f"motor outputs at {motor_hz:.0f} Hz against IMU at {imu_hz:.0f} Hz: the thrust between "
+                        f"reports is interpolated, which costs accuracy (Delta1 by a few percent); fly calibration "
+                        f"flights with [link] motor_rate_hz = {imu_hz:.0f}")
+    ref = GeoReference(*geo[0])
+    gps_ned = np.array([ref.to_ned(*g) for g in geo])
+    # The thrust behind each IMU sample. A motor report carries the PWM that produced the sample of the
+    # same timestamp; between reports (50 Hz against 200 Hz) the thrust is interpolated. Offline this is
+    # better than holding the last report, which lags by about half a report interval, and a lag in
+    # thrust fits as a spurious vertical linear drag.
+    wrenches = [prior.motors.pwm_to_wrench(np.asarray(u, float)) for u in pwm]
+    f_all = np.array([float(w[0]) for w in wrenches])
+    m_all = np.array([w[1] for w in wrenches])
+    start = int(np.searchsorted(imu_t, max(mot_t[0], gps_t[0], _t(first_state))))
+    stop = int(np.searchsorted(imu_t, mot_t[-1], side="right"))
+    sl = slice(start, stop)
+    thrust = np.interp(imu_t[sl], mot_t, f_all)
+    moment = np.column_stack([np.interp(imu_t[sl], mot_t, m_all[:, i]) for i in range(3)])
+    data = FlightData(imu_t[sl], np.array(accel)[sl], np.array(gyro)[sl], thrust, moment, gps_t, gps_ned)
+    data.warnings = warnings
+    # the estimator's state is in the service's NED frame, whose origin is its first fix as here
+    g0 = int(np.clip(np.searchsorted(gps_t, data.t_s[0]), 0, len(gps_t) - 1))
+    initial = RigidBodyState(gps_ned[g0].copy(), np.array(first_state["vel_ned_mps"], float),
+                             so3.from_quaternion_wxyz(first_state["quat_wxyz"]), np.zeros(3))
+    return data, initial
+
+
+def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None
+              ) -> tuple[IdentificationResult, Airframe, FlightData]:
+    """``noise``: the IMU's and GPS receiver's noise (the service config's [estimator] values); the INS
+    that gives the fit its velocity and attitude weighs the GPS by it."""
+    data, initial = flight_data_from_log(paths, prior)
+    vel, rot = states_for_identification(data, prior, initial, noise)
+    result = identify_airframe(data, vel, rot, prior)
+    return result, result.airframe(prior), data
+
+
+def _vec(v) -> str:
+    return "[" + ", ".join(f"{float(x):.6g}" for x in np.atleast_1d(v)) + "]"
+
+
+def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> str:
+    """An [airframe] table with the identified values, their standard deviations as comments."""
+    v, sd, ok = result.values, result.std, result.identified
+
+    def note(name):
+        flags = np.atleast_1d(ok[name])
+        if flags.all():
+            return f"identified, 1-sigma {_vec(sd[name])}"
+        if not flags.any():
+            return "NOT identified (prior kept)"
+        return f"1-sigma {_vec(sd[name])}; identified per axis {[bool(x) for x in flags]} (prior kept elsewhere)"
+
+    inertia = af.inertia_kgm2
+    inertia_text = _vec(np.diag(inertia)) if np.allclose(inertia, np.diag(np.diag(inertia))) else \
+        "[" + ", ".join(_vec(row) for row in inertia) + "]"
+    m = af.motors
+    lines = [
+        f"# companion calibrate: from {source}",
+        f"# accelerometer fit residual {result.residual_std_mps2:.4f} m/s^2 (1-sigma)",
+        "# thrust scale "
+        + (f"{float(v['thrust_scale']):.4f} +- {float(sd['thrust_scale']):.4f}, applied to thrust_max_n"
+           if ok["thrust_scale"] else "NOT identified (prior kept)"),
+        "[airframe]",
+        f"mass_kg = {af.mass_kg:.6g}",
+        f"inertia_kgm2 = {inertia_text}",
+        f"gravity_mps2 = {af.gravity_mps2:.6g}",
+        f"air_density_kgm3 = {af.air_density_kgm3:.6g}",
+        "",
+        "[airframe.drag]",
+        f"quadratic_m2 = {_vec(af.drag_quadratic_m2)}  # {note('drag_quadratic_m2')}",
+        f"linear_kgps = {_vec(af.drag_linear_kgps)}  # {note('drag_linear_kgps')}",
+        "",
+        "[airframe.motors]",
+        f"arm_length_m = {m.arm_length_m:.6g}",
+        f"thrust_max_n = {m.thrust_max_n:.6g}",
+        f"yaw_moment_coeff_m = {m.yaw_moment_coeff_m:.6g}",
+        f"pwm_min_us = {m.pwm_min_us:.6g}",
+        f"pwm_max_us = {m.pwm_max_us:.6g}",
+        "",
+        "[airframe.disturbance]",
+        f"force_ned_n = {_vec(af.disturbance_force_ned_n)}  # {note('force_dist_ned_n')}",
+        f"torque_body_nm = {_vec(af.disturbance_torque_body_nm)}  # {note('torque_dist_body_nm')}",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def report_lines(result: IdentificationResult, data: FlightData) -> list[str]:
+    v, sd, ok = result.values, result.std, result.identified
+    span = data.t_s[-1] - data.t_s[0]
+    out = [f"calibrate: {len(data.t_s)} IMU samples over {span:.1f} s, {len(data.gps_t_s)} GPS fixes; "
+           f"fit residual {result.residual_std_mps2:.4f} m/s^2"]
+    labels = {"thrust_scale": ("thrust scale", ""), "drag_quadratic_m2": ("drag C_d x y z", "m^2"),
+              "drag_linear_kgps": ("drag k_lin x y z", "kg/s"), "force_dist_ned_n": ("Delta1 N E D", "N"),
+              "torque_dist_body_nm": ("Delta2 x y z", "N m")}
+    for name, (label, unit) in labels.items():
+        vals, sds, flags = np.atleast_1d(v[name]), np.atleast_1d(sd[name]), np.atleast_1d(ok[name])
+        cells = [f"{a:+.4f} +- {b:.4f}" if f else f"{a:+.4f} (prior)" for a, b, f in
+                 zip(vals, sds, flags, strict=True)]
+        out.append(f"  {label:18s} {'   '.join(cells)} {unit}")
+    out += [f"  {m}" for m in result.messages]
+    out += [f"  warning: {w}" for w in getattr(data, "warnings", [])]
+    if not math.isfinite(result.residual_std_mps2):
+        out.append("  the fit did not converge")
+    return out
+
+
+def write_airframe(path: str | Path, text: str) -> None:
+    Path(path).write_text(text)
