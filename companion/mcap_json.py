@@ -4,6 +4,7 @@ and the service's logs, so that both open in Foxglove and in any MCAP reader."""
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -44,7 +45,13 @@ class JsonMcapWriter:
         return cid
 
     def write(self, topic: str, log_time_ns: int, obj: Any, publish_time_ns: int | None = None) -> None:
-        self.write_bytes(topic, log_time_ns, json.dumps(obj, separators=(",", ":")).encode(), publish_time_ns)
+        """``obj`` as JSON. NaN and infinities are written as null: JSON has no NaN, and a reader such as
+        Foxglove's (JSON.parse) refuses a message that has one."""
+        try:
+            text = _ENCODER.encode(obj)
+        except ValueError:
+            text = _ENCODER.encode(_finite_or_null(obj))
+        self.write_bytes(topic, log_time_ns, text.encode(), publish_time_ns)
 
     def write_bytes(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
         seq = self._seq[topic]
@@ -77,6 +84,19 @@ class JsonMcapWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False)
+
+
+def _finite_or_null(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite_or_null(v) for v in obj]
+    return obj
 
 
 def vector_schema(title: str, fields: dict[str, str]) -> dict[str, Any]:

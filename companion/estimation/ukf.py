@@ -279,7 +279,7 @@ class WindUKF(WindEstimator):
         P = self._P[WIND, WIND]
         return bool(self.t_s - self.t_reset_s >= c.settle_time_s
                     and self.t_s - self._last_gps_fused_s <= c.gps_timeout_s
-                    and np.all(np.isfinite(self._vec[6:9]))
+                    and math.isfinite(sum(self._vec[6:9].tolist()))
                     and math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) <= c.wind_valid_max_std_mps)
 
     # ------------------------------------------------------------------ the filter

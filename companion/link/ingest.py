@@ -133,11 +133,11 @@ class Ingest:
 
     # -------------------------------------------------------------- messages
     def _highres_imu(self, m) -> list:
-        acc = np.array([m.xacc, m.yacc, m.zacc], dtype=float)
-        gyro = np.array([m.xgyro, m.ygyro, m.zgyro], dtype=float)
-        if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro))):
+        acc = [float(m.xacc), float(m.yacc), float(m.zacc)]
+        gyro = [float(m.xgyro), float(m.ygyro), float(m.zgyro)]
+        if not math.isfinite(sum(acc) + sum(gyro)):
             return self.reject("imu_nonfinite")
-        if np.max(np.abs(acc)) > ACCEL_LIMIT_MPS2 or np.max(np.abs(gyro)) > GYRO_LIMIT_RPS:
+        if max(map(abs, acc)) > ACCEL_LIMIT_MPS2 or max(map(abs, gyro)) > GYRO_LIMIT_RPS:
             return self.reject("imu_out_of_range")
         if m.fields_updated & 0x3F != 0x3F:
             return self.reject("imu_fields_missing")
@@ -146,7 +146,7 @@ class Ingest:
         if not ok:
             return []
         self.accepted["HIGHRES_IMU"] += 1
-        return events + [ImuMeasurement(t, acc, gyro)]
+        return events + [ImuMeasurement(t, np.array(acc), np.array(gyro))]
 
     def _gps_raw_int(self, m) -> list:
         if m.fix_type < mavlink.GPS_FIX_TYPE_3D_FIX:
@@ -172,9 +172,10 @@ class Ingest:
         return events + [GpsMeasurement(t, np.array([n, e, d]), vel)]
 
     def _servo_output_raw(self, m) -> list:
-        pwm = np.array([m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw], dtype=float)
-        if np.any(pwm < PWM_RANGE_US[0]) or np.any(pwm > PWM_RANGE_US[1]):
+        raw = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw)
+        if min(raw) < PWM_RANGE_US[0] or max(raw) > PWM_RANGE_US[1]:
             return self.reject("motor_out_of_range")
+        pwm = np.array(raw, dtype=float)
         t32 = int(m.time_usec)
         if self._servo_last32 is not None and t32 < self._servo_last32 and self._servo_last32 - t32 > _U32 // 2:
             self._servo_wraps += 1  # uint32 microseconds wrap after 71.6 min
