@@ -19,20 +19,8 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 
 
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory):
-    """A 6 s case-3 demo flight: its printed RMSE, its log and its truth file."""
-    out = tmp_path_factory.mktemp("demo")
-    done = subprocess.run([sys.executable, "-m", "companion", "demo", "--scenario", "case3", "--speed", "2",
-                           "--duration", "6", "--out", str(out)], env=ENV, capture_output=True, text=True,
-                          timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
-    line = next(ln for ln in done.stdout.splitlines() if ln.strip().startswith("RMSE, m/s"))
-    rmse = [float(x) for x in line.split()[-3:]]
-    return {"rmse": rmse, "logs": sorted((out / "logs").glob("*.mcap")), "truth": out / "truth.mcap", "dir": out}
-
-
-@pytest.fixture(scope="module")
-def report(flight, tmp_path_factory):
+def report(demo_flight, tmp_path_factory):
+    flight = demo_flight
     out = tmp_path_factory.mktemp("review")
     done = subprocess.run([sys.executable, "-m", "companion", "review", *map(str, flight["logs"]), "--truth",
                            str(flight["truth"]), "--out", str(out)], env=ENV, capture_output=True, text=True,
@@ -41,7 +29,8 @@ def report(flight, tmp_path_factory):
     return out
 
 
-def test_review_rmse_table_matches_what_the_demo_printed(flight, report):
+def test_review_rmse_table_matches_what_the_demo_printed(demo_flight, report):
+    flight = demo_flight
     s = json.loads((report / "summary.json").read_text())
     streamed = s["truth"]["streamed_wind_cov"]["rmse"]
     assert [f"{x:.3f}" for x in streamed] == [f"{x:.3f}" for x in flight["rmse"]]
@@ -73,7 +62,8 @@ def test_report_renders_in_headless_chromium_with_every_image_and_no_errors(repo
     assert console == []
 
 
-def test_review_without_truth_and_of_a_file_that_is_not_a_log(flight, tmp_path):
+def test_review_without_truth_and_of_a_file_that_is_not_a_log(demo_flight, tmp_path):
+    flight = demo_flight
     done = subprocess.run([sys.executable, "-m", "companion", "review", str(flight["logs"][0]), "--out",
                            str(tmp_path / "r")], env=ENV, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
