@@ -6,6 +6,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
@@ -59,23 +60,40 @@ def read_messages(path: str, topics: tuple[str, ...] | None = None):
                 yield channel.topic, message.log_time, message.data
 
 
-def print_info(path: str) -> None:
-    counts: dict[str, int] = defaultdict(int)
-    first: dict[str, int] = {}
-    last: dict[str, int] = {}
+GAP_FACTOR = 2.5  # an interval this many times a channel's median interval is a gap
+
+
+def log_info(path: str) -> dict:
+    """Channels, counts, rates, duration and gaps of one log, on its log (arrival) clock."""
+    times: dict[str, list[int]] = defaultdict(list)
     with open(path, "rb") as fh:
         reader = make_reader(fh)
-        for _, channel, message in reader.iter_messages():
-            t = channel.topic
-            counts[t] += 1
-            first.setdefault(t, message.log_time)
-            last[t] = message.log_time
-        meta = list(reader.iter_metadata())
-    t0, t1 = min(first.values(), default=0), max(last.values(), default=0)
-    print(f"{path}: {sum(counts.values())} messages, {(t1 - t0) / 1e9:.1f} s")
-    for t in sorted(counts):
-        span = (last[t] - first[t]) / 1e9
-        rate = (counts[t] - 1) / span if span > 0 else 0.0
-        print(f"  {t:20s} {counts[t]:8d} messages  {rate:8.1f} Hz")
-    for m in meta:
-        print(f"  metadata {m.name}: {', '.join(k for k in m.metadata)}")
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            times[channel.topic].append(message.log_time)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    firsts = [min(v) for v in times.values()]
+    lasts = [max(v) for v in times.values()]
+    out = {"path": path, "messages": sum(len(v) for v in times.values()),
+           "duration_s": (max(lasts) - min(firsts)) / 1e9 if times else 0.0, "channels": {}, "metadata": meta}
+    for topic, ts in sorted(times.items()):
+        t = np.sort(np.array(ts, dtype=np.int64)) / 1e9
+        dt = np.diff(t)
+        span = float(t[-1] - t[0])
+        med = float(np.median(dt)) if len(dt) else 0.0
+        out["channels"][topic] = {
+            "messages": len(t), "rate_hz": (len(t) - 1) / span if span > 0 else 0.0,
+            "gaps": int(np.sum(dt > GAP_FACTOR * med)) if med > 0 else 0,
+            "longest_interval_s": float(dt.max()) if len(dt) else 0.0}
+    return out
+
+
+def print_info(path: str) -> None:
+    info = log_info(path)
+    print(f"{path}: {info['messages']} messages over {info['duration_s']:.1f} s of log time")
+    print(f"  {'channel':20s} {'messages':>8s} {'rate, Hz':>9s} {'gaps':>5s} {'longest interval':>17s}")
+    for topic, c in info["channels"].items():
+        print(f"  {topic:20s} {c['messages']:8d} {c['rate_hz']:9.1f} {c['gaps']:5d} {c['longest_interval_s']:15.3f} s")
+    print(f"  (a gap: an interval over {GAP_FACTOR:g} times the channel's median; rates on the log clock, which "
+          f"for a replay or a --speed SITL run is not the vehicle's)")
+    for name, data in info["metadata"].items():
+        print(f"  metadata {name}: {', '.join(data)}")

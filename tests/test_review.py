@@ -85,3 +85,17 @@ def test_nice_ticks_and_thinning_keep_what_matters():
     assert len(tx) <= 1000 and ty.max() == 9.0 and np.all(np.diff(tx) > 0)
     svg = line_chart([("a", x, y)], "t", "x", "y", hlines=[(3.0, "red", "bound")])
     assert svg.startswith("<svg") and svg.endswith("</svg>") and "bound" in svg
+
+
+def test_log_info_reports_channels_counts_rates_and_gaps(demo_flight):
+    from companion.logtools import log_info, read_messages
+
+    log = str(demo_flight["logs"][0])
+    info = log_info(log)
+    n_imu = sum(1 for _ in read_messages(log, ("/imu",)))
+    assert info["channels"]["/imu"]["messages"] == n_imu
+    assert info["channels"]["/imu"]["rate_hz"] == pytest.approx(400.0, rel=0.1)  # 200 Hz at --speed 2
+    assert info["duration_s"] > 2.5 and {"software", "config"} <= set(info["metadata"])
+    done = subprocess.run([sys.executable, "-m", "companion", "log", "info", log], env=ENV, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0 and "/wind" in done.stdout and "gaps" in done.stdout
