@@ -221,6 +221,7 @@ def charts(log: FlightLog, s: dict) -> list[tuple[str, str, str]]:
     out.append(("wind", "horizontal wind speed", line_chart(
         [("speed", tw, horiz)], "Horizontal wind speed", "vehicle time, s", "m/s")))
     direction = (np.degrees(np.arctan2(-log.wind[:, 1], -log.wind[:, 0])) + 360.0) % 360.0
+    direction[1:][np.abs(np.diff(direction)) > 180.0] = np.nan  # no line across the 0/360 wrap
     out.append(("wind", "wind direction", line_chart(
         [("from", tw, direction)], "Direction the wind comes from (meteorological, clockwise from north)",
         "vehicle time, s", "deg", ylim=(0.0, 360.0))))

@@ -65,6 +65,10 @@ def _schema(title: str, **props) -> dict:
     return {"title": title, "type": "object", "properties": {"timestamp": _TS, **props}}
 
 
+_WIND = {"wind_ned_mps": _ARR, "covariance": _ARR, "valid": {"type": "boolean"}, "sigma_ned_mps": _ARR,
+         "speed_horizontal_mps": {"type": "number"}, "direction_from_deg": {"type": "number"},
+         "lower_2sigma_ned_mps": _ARR, "upper_2sigma_ned_mps": _ARR}
+
 CHANNELS = {
     "/mavlink/in": ("mavlink2.frame", None),
     "/mavlink/out": ("mavlink2.frame", None),
@@ -75,18 +79,14 @@ CHANNELS = {
         position_covariance_type={"type": "integer"})),
     "/motors": ("companion.Motors", _schema("companion.Motors", pwm_us=_ARR, thrust_n={"type": "number"},
                                             moment_body_nm=_ARR)),
-    "/wind": ("companion.Wind", _schema(
-        "companion.Wind", wind_ned_mps=_ARR, covariance=_ARR, valid={"type": "boolean"},
-        sigma_ned_mps=_ARR, speed_horizontal_mps={"type": "number"}, direction_from_deg={"type": "number"})),
+    "/wind": ("companion.Wind", _schema("companion.Wind", **_WIND)),
     "/estimator": ("companion.EstimatorState", _schema(
         "companion.EstimatorState", pos_ned_m=_ARR, vel_ned_mps=_ARR, quat_wxyz=_ARR, wind_rate_ned_mps2=_ARR,
         nis_accel={"type": "number"}, nis_gps={"type": "number"}, step_us={"type": "number"},
         innovation_accel_mps2=_ARR)),
     "/innovation/gps": ("companion.GpsInnovation", _schema(
         "companion.GpsInnovation", innovation_ned_m=_ARR, nis={"type": "number"}, fused={"type": "boolean"})),
-    "/wind/smoothed": ("companion.Wind", _schema(
-        "companion.Wind", wind_ned_mps=_ARR, covariance=_ARR, valid={"type": "boolean"},
-        sigma_ned_mps=_ARR, speed_horizontal_mps={"type": "number"}, direction_from_deg={"type": "number"})),
+    "/wind/smoothed": ("companion.Wind", _schema("companion.Wind", **_WIND)),
     "/health": ("companion.Health", _schema(
         "companion.Health", status={"type": "string"}, rejections={"type": "object"},
         estimator={"type": "object"}, link={"type": "object"}, log_dropped={"type": "integer"})),
@@ -97,10 +97,14 @@ CHANNELS = {
 
 def wind_payload(t_s: float, wind_ned: np.ndarray, cov: np.ndarray, valid: bool) -> dict:
     """A /wind record: the estimate, its covariance and sigmas, and the horizontal speed and direction."""
+    sigma = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return {"timestamp": _ts(t_s), "wind_ned_mps": wind_ned.tolist(), "covariance": cov.reshape(9).tolist(),
-            "valid": bool(valid), "sigma_ned_mps": np.sqrt(np.maximum(np.diag(cov), 0.0)).tolist(),
+            "valid": bool(valid), "sigma_ned_mps": sigma.tolist(),
             "speed_horizontal_mps": float(math.hypot(wind_ned[0], wind_ned[1])),
-            "direction_from_deg": wind_from_direction_deg(wind_ned)}
+            "direction_from_deg": wind_from_direction_deg(wind_ned),
+            # the 2-sigma band as two series, for plot panels that cannot do arithmetic (Foxglove)
+            "lower_2sigma_ned_mps": (wind_ned - 2.0 * sigma).tolist(),
+            "upper_2sigma_ned_mps": (wind_ned + 2.0 * sigma).tolist()}
 
 
 class WindService:

@@ -33,3 +33,28 @@ def test_foxglove_reader_finds_the_channels_and_counts_the_python_reader_finds(d
     assert {"software", "config"} <= set(ts["metadata"])
     gps = next(c for c in ts["channels"] if c["topic"] == "/gps")
     assert gps["schemaName"] == "foxglove.LocationFix"  # Foxglove's map panel takes it as it is
+
+
+def test_the_foxglove_layout_plots_fields_the_service_logs(demo_flight):
+    """Every message path of docs/foxglove-layout.json names a logged topic and a field its messages have."""
+    import re
+
+    layout = json.load(open(os.path.join(os.path.dirname(READER), "..", "docs", "foxglove-layout.json")))
+    first: dict[str, dict] = {}
+    for topic, _, payload in read_messages(str(demo_flight["logs"][0])):
+        if isinstance(payload, dict):
+            first.setdefault(topic, payload)
+    paths = [p["value"] for cfg in layout["configById"].values() for p in cfg.get("paths", [])]
+    paths += [cfg["topicPath"] for cfg in layout["configById"].values() if "topicPath" in cfg]
+    assert len(paths) >= 12
+    for path in paths:
+        m = re.fullmatch(r"(/[a-z/]+?)(?:\.([a-z_0-9]+)(?:\[(\d)\])?)?", path)
+        assert m, path
+        topic, field, index = m.groups()
+        assert topic in first, f"{path}: {topic} is not logged"
+        if field:
+            value = first[topic][field]
+            if index is not None:
+                assert isinstance(value, list) and len(value) > int(index), path
+    layout_ids = set(re.findall(r'"([A-Za-z]+![a-z]+)"', json.dumps(layout["layout"])))
+    assert layout_ids == set(layout["configById"])  # every panel is placed, and only those
