@@ -33,13 +33,9 @@ def vee(W: np.ndarray) -> np.ndarray:
     return np.array([W[2, 1], W[0, 2], W[1, 0]])
 
 
-def exp(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix exp(hat(w)) by Rodrigues' formula.
-
-    ``exp(hat(w)) = I + (sin t / t) hat(w) + ((1 - cos t) / t^2) hat(w)^2``, t = |w|, with Taylor
-    series of both coefficients below 1e-4 rad.
-    """
-    wx, wy, wz = w.tolist() if isinstance(w, np.ndarray) else (float(w[0]), float(w[1]), float(w[2]))
+def _rodrigues(wx: float, wy: float, wz: float) -> list[float]:
+    """The nine entries, row by row, of ``exp(hat(w)) = I + (sin t / t) hat(w) + ((1 - cos t) / t^2)
+    hat(w)^2``, t = |w|, with Taylor series of both coefficients below 1e-4 rad (scalar arithmetic)."""
     t2 = wx * wx + wy * wy + wz * wz
     if t2 < _SMALL_ANGLE_RAD**2:
         a = 1.0 - t2 / 6.0
@@ -49,32 +45,31 @@ def exp(w: np.ndarray) -> np.ndarray:
         a = math.sin(t) / t
         b = (1.0 - math.cos(t)) / t2
     bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
-    return np.array([1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
-                     bxy + a * wz, 1.0 - b * (wx * wx + wz * wz), byz - a * wx,
-                     bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy)]).reshape(3, 3)
+    return [1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
+            bxy + a * wz, 1.0 - b * (wx * wx + wz * wz), byz - a * wx,
+            bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy)]
+
+
+def exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix exp(hat(w)) by Rodrigues' formula (``_rodrigues``)."""
+    wx, wy, wz = w.tolist() if isinstance(w, np.ndarray) else (float(w[0]), float(w[1]), float(w[2]))
+    return np.array(_rodrigues(wx, wy, wz)).reshape(3, 3)
+
+
+_TRANSPOSE9 = (0, 3, 6, 1, 4, 7, 2, 5, 8)
 
 
 def exp_few(w: np.ndarray, with_inverses: bool = False) -> np.ndarray:
     """exp(hat(w_i)) for a handful of rows w (k, 3) -> (k, 3, 3), by the same Rodrigues formula as
     ``exp`` in scalar arithmetic: for k below about 8 this is cheaper than the numpy batch form.
     ``with_inverses`` appends exp(-hat(w_i)) = exp(hat(w_i))^T: (2k, 3, 3)."""
-    out = []
-    inverses = []
+    out: list[float] = []
+    inverses: list[float] = []
     for wx, wy, wz in w.tolist():
-        t2 = wx * wx + wy * wy + wz * wz
-        if t2 < _SMALL_ANGLE_RAD**2:
-            a = 1.0 - t2 / 6.0
-            b = 0.5 - t2 / 24.0
-        else:
-            t = math.sqrt(t2)
-            a = math.sin(t) / t
-            b = (1.0 - math.cos(t)) / t2
-        bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
-        r00, r11, r22 = 1.0 - b * (wy * wy + wz * wz), 1.0 - b * (wx * wx + wz * wz), 1.0 - b * (wx * wx + wy * wy)
-        out += [r00, bxy - a * wz, bxz + a * wy, bxy + a * wz, r11, byz - a * wx, bxz - a * wy, byz + a * wx, r22]
+        r = _rodrigues(wx, wy, wz)
+        out += r
         if with_inverses:
-            inverses += [r00, bxy + a * wz, bxz - a * wy, bxy - a * wz, r11, byz + a * wx, bxz + a * wy,
-                         byz - a * wx, r22]
+            inverses += [r[i] for i in _TRANSPOSE9]
     return np.array(out + inverses).reshape(-1, 3, 3)
 
 
