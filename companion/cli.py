@@ -225,6 +225,27 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_signing(args: argparse.Namespace) -> int:
+    from companion.link import signing
+
+    if args.passphrase:
+        key = signing.key_from_passphrase(args.passphrase)
+    else:
+        import secrets
+
+        key = secrets.token_bytes(signing.KEY_BYTES)
+    try:
+        signing.write_key(args.out, key)
+    except FileExistsError:
+        print(f"companion signing: {args.out} exists; not overwritten", file=sys.stderr)
+        return 2
+    print(f"wrote a {signing.KEY_BYTES}-byte MAVLink signing key to {args.out} (mode 0600)")
+    print(f"  service: [link] signing_key_file = \"{Path(args.out).resolve()}\"")
+    print("  autopilot: send it with SETUP_SIGNING (docs/reliability.md, Signing); with --passphrase, MAVProxy's")
+    print("  `signing setup PASSPHRASE` derives the same key")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from companion.experiments.demo import run_demo
 
@@ -307,6 +328,12 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--config", metavar="FILE", help="service config whose [airframe] is the prior")
     cal.add_argument("--airframe", metavar="FILE", help="airframe TOML to use as the prior (overrides --config)")
     cal.set_defaults(func=_cmd_calibrate, connect=None)
+
+    sig = sub.add_parser("signing", help="make a MAVLink 2 signing key file")
+    sig.add_argument("action", choices=("keygen",))
+    sig.add_argument("--out", required=True, metavar="FILE", help="where the key goes (created with mode 0600)")
+    sig.add_argument("--passphrase", help="derive the key as SHA-256(passphrase), as MAVProxy does (default: random)")
+    sig.set_defaults(func=_cmd_signing)
 
     demo = sub.add_parser("demo", help="fly the SITL with the service on loopback and compare with truth")
     demo.add_argument("--scenario", default="case3")

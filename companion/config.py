@@ -29,6 +29,7 @@ gps_rate_hz = 10.0
 motor_rate_hz = 50.0
 attitude_rate_hz = 50.0
 stream_timeout_s = 2.0             # a stream quiet this long is requested again, and flagged
+signing_key_file = ""              # MAVLink 2 signing: a 32-byte key, mode 0600; unsigned frames are then refused
 
 [estimator]
 name = "ukf"
@@ -85,6 +86,7 @@ class LinkConfig:
     motor_rate_hz: float = 50.0
     attitude_rate_hz: float = 50.0
     stream_timeout_s: float = 2.0
+    signing_key_file: str = ""
 
 
 @dataclass(frozen=True)
@@ -164,7 +166,11 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
         link = _section(data, "link", LinkConfig, {
             "connect": ("str",), "vehicle_sysid": ("int", 0, 255), "vehicle_compid": ("int", 0, 255),
             "imu_rate_hz": POS, "gps_rate_hz": POS, "motor_rate_hz": POS, "attitude_rate_hz": POS,
-            "stream_timeout_s": POS})
+            "stream_timeout_s": POS, "signing_key_file": ("str",)})
+        if link.signing_key_file:
+            from companion.link.signing import load_key
+
+            load_key(link.signing_key_file)  # refused now, with its reason, rather than at start
         est = _section(data, "estimator", EstimatorConfig, {
             "name": ("str", ("ukf",)), "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
             "q_wind_rate": POS, "accel_noise_mps2": POS, "gyro_noise_rps": POS, "gps_pos_noise_m": POS,

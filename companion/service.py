@@ -39,6 +39,7 @@ from companion.link.ingest import (  # noqa: E402
     MotorMeasurement,
     VehicleEvent,
 )
+from companion.link.signing import SignatureVerifier, enable_outgoing, load_key  # noqa: E402
 from companion.link.transport import Link  # noqa: E402
 from companion.logbook import Logbook  # noqa: E402
 from companion.model import so3  # noqa: E402
@@ -145,6 +146,11 @@ class WindService:
         }, rotate_bytes=config.logging.rotate_mb * 1e6, rotate_s=config.logging.rotate_s,
             queue_size=config.logging.queue_size, file_path=log_file, synchronous=clock_ns is not None)
         self._clock_ns = clock_ns or time.time_ns
+        self.verifier: SignatureVerifier | None = None
+        if config.link.signing_key_file:
+            key = load_key(config.link.signing_key_file)
+            self.verifier = SignatureVerifier(key, clock_s=lambda: self._clock_ns() * 1e-9)
+            enable_outgoing(self.out, key, unix_s=self._clock_ns() * 1e-9)
         self._replay = clock_ns is not None
         self.record_history = record_history
         self.finished_estimators: list[WindUKF] = []  # replaced after a vehicle reboot
@@ -192,6 +198,11 @@ class WindService:
             raw = msg.get_msgbuf() if msg.get_type() != "BAD_DATA" else bytes(getattr(msg, "data", b""))
             self.frames_in += 1
             self._put("/mavlink/in", now_ns, bytes(raw))
+            if self.verifier is not None and msg.get_type() != "BAD_DATA":
+                reason = self.verifier.check(raw, msg.get_srcSystem(), msg.get_srcComponent())
+                if reason is not None:
+                    self.ingest.reject(reason)  # logged above, counted, never acted on
+                    continue
             for item in self.ingest.handle(msg):
                 if isinstance(item, VehicleEvent):
                     self._on_vehicle_event(item)
