@@ -59,7 +59,15 @@ class Logbook:
         """Queue a JSON object (dict) or raw bytes for ``topic``; never blocks unless ``block`` (replay, where
         nothing is live and every record must be kept)."""
         if self.synchronous:
-            self._write(topic, log_time_ns, payload)
+            if self.error is not None:
+                self.dropped += 1
+                return
+            try:
+                self._write(topic, log_time_ns, payload)
+            except OSError as exc:  # disk full: say so once, count what is not written, carry on
+                self.error = f"{type(exc).__name__}: {exc}"
+                self.dropped += 1
+                print(f"companion: LOG WRITE FAILED ({self.error}); logging stopped", file=sys.stderr, flush=True)
             return
         try:
             if block:
@@ -77,7 +85,12 @@ class Logbook:
     def close(self, timeout_s: float = 10.0) -> None:
         if self.synchronous:
             if self._writer is not None:
-                self._writer.close()
+                try:
+                    self._writer.close()
+                except OSError as exc:
+                    self.error = self.error or f"{type(exc).__name__}: {exc}"
+                    print(f"companion: LOG WRITE FAILED ({self.error}); the log is incomplete", file=sys.stderr,
+                          flush=True)
                 self._writer = None
             return
         self.queue.put(_STOP)

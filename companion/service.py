@@ -47,6 +47,15 @@ from companion.model.state import RigidBodyState  # noqa: E402
 
 COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 ESTIMATOR_LOG_DECIMATION = 4  # /estimator at a quarter of the IMU rate
+# The estimate is not vouched for when its inputs are this old: the motor outputs in vehicle time (the
+# thrust is held, and a held thrust is soon wrong), the IMU in wall time (live only: with the IMU gone
+# the filter's clock stops, so only the wall clock shows it).
+MOTOR_STALE_S = 0.5
+IMU_STALE_WALL_S = 0.25
+# An IMU gap longer than this (vehicle time) restarts the estimator: one prediction over it would be
+# meaningless (the link was gone, or the vehicle's clock jumped ahead).
+MAX_IMU_GAP_S = 0.5
+START_FIX_AGE_S = 0.5  # the estimator starts only from a GPS fix this recent
 _STREAMS = {"imu": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, "gps": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
             "motors": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "attitude": mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
 _PRIORITY = {MotorMeasurement: 0, AttitudeMeasurement: 1, ImuMeasurement: 2, GpsMeasurement: 3}
@@ -125,6 +134,7 @@ class WindService:
         self._seq = 0
         self._newest_imu_s = -math.inf
         self._held_thrust = (config.airframe.hover_thrust_n, np.zeros(3))
+        self._last_motor_t_s = -math.inf
         self._attitude: np.ndarray | None = None
         self._last_fix: GpsMeasurement | None = None
         self._last_data_wall: dict[str, float] = {}
@@ -250,6 +260,7 @@ class WindService:
         t_ns = self._clock_ns()
         if isinstance(item, MotorMeasurement):
             self._held_thrust = (item.thrust_n, item.moment_body_nm)
+            self._last_motor_t_s = item.t_s
             self._put("/motors", t_ns, {"timestamp": _ts(item.t_s), "pwm_us": item.pwm_us.tolist(),
                                            "thrust_n": item.thrust_n, "moment_body_nm": item.moment_body_nm.tolist()})
         elif isinstance(item, AttitudeMeasurement):
@@ -269,6 +280,13 @@ class WindService:
         elif isinstance(item, ImuMeasurement):
             self._put("/imu", t_ns, {"timestamp": _ts(item.t_s), "accel_body_mps2": item.accel_body_mps2.tolist(),
                                         "gyro_body_rps": item.gyro_body_rps.tolist()})
+            if self.estimator is not None and item.t_s - self.estimator.t_s > MAX_IMU_GAP_S + \
+                    self.estimator.config.fusion_horizon_s:
+                gap = item.t_s - self.estimator.t_s
+                self.finished_estimators.append(self.estimator)
+                self.estimator = None
+                self.event(f"IMU gap of {gap:.1f} s: estimator restarts at the next GPS fix",
+                           mavlink.MAV_SEVERITY_WARNING)
             if self.estimator is None:
                 self._maybe_start(item.t_s)
                 return
@@ -283,8 +301,8 @@ class WindService:
 
     def _maybe_start(self, t_s: float) -> None:
         fix = self._last_fix
-        if fix is None:
-            return
+        if fix is None or abs(t_s - fix.t_s) > START_FIX_AGE_S:
+            return  # start from a fix of now, not one from before an outage
         rot = so3.from_quaternion_wxyz(self._attitude) if self._attitude is not None else np.eye(3)
         vel = np.zeros(3)
         if fix.vel_ned_mps is not None and np.all(np.isfinite(fix.vel_ned_mps[:2])):
@@ -307,7 +325,7 @@ class WindService:
         P = est.wind_cov
         if self.record_history:
             self.wind_log_times.append((est.t_s, t_ns))
-        self._put("/wind", t_ns, wind_payload(est.t_s, m.wind_ned, P, est.wind_valid))
+        self._put("/wind", t_ns, wind_payload(est.t_s, m.wind_ned, P, self.wind_trusted()))
         self._estimator_logs += 1
         if self._estimator_logs % ESTIMATOR_LOG_DECIMATION:
             return  # the full state at 50 Hz; the wind (above) and every raw frame at full rate
@@ -349,7 +367,7 @@ class WindService:
         t_us = int(round(est.t_s * 1e6))
         m, P = est.mean, est.wind_cov
         alt = self.ingest.origin.alt_m - m.pos_ned[2] if self.ingest.origin else nan
-        if not est.wind_valid:
+        if not self.wind_trusted():
             return self.out.wind_cov_encode(t_us, nan, nan, nan, nan, nan, alt, 0.0, 0.0)
         var_h, var_v = self._gustiness(est.t_s, m.wind_ned)
         return self.out.wind_cov_encode(t_us, float(m.wind_ned[0]), float(m.wind_ned[1]), float(m.wind_ned[2]),
@@ -384,7 +402,15 @@ class WindService:
         if self.estimator is None:
             was_critical = self.status == mavlink.MAV_STATE_CRITICAL
             return mavlink.MAV_STATE_CRITICAL if was_critical else mavlink.MAV_STATE_STANDBY
-        return mavlink.MAV_STATE_ACTIVE if self.estimator.wind_valid else mavlink.MAV_STATE_CRITICAL
+        return mavlink.MAV_STATE_ACTIVE if self.wind_trusted() else mavlink.MAV_STATE_CRITICAL
+
+    def wind_trusted(self) -> bool:
+        """The estimator vouches for its wind (``wind_valid``) and its inputs are fresh: motor outputs
+        within MOTOR_STALE_S of vehicle time and, live, IMU samples within IMU_STALE_WALL_S of wall time."""
+        est = self.estimator
+        if est is None or not est.wind_valid or est.t_s - self._last_motor_t_s > MOTOR_STALE_S:
+            return False
+        return self._replay or time.monotonic() - self._last_data_wall.get("imu", -math.inf) <= IMU_STALE_WALL_S
 
     async def _heartbeat_loop(self) -> None:
         while True:

@@ -31,6 +31,9 @@ ACCEL_LIMIT_MPS2 = 160.0  # 16 g
 GYRO_LIMIT_RPS = 35.0  # 2000 deg/s
 PWM_RANGE_US = (800, 2200)
 REBOOT_BACKSTEP_S = 1.0
+# A forward step longer than this needs the next sample to confirm it (per stream: a few of its intervals
+# at the lowest rate the service asks for, so an ordinary dropout is not one).
+JUMP_CONFIRM_S = {"imu": 0.5, "gps": 2.0, "motors": 1.0}
 _U32 = 1 << 32
 
 
@@ -79,6 +82,7 @@ class Ingest:
         self.origin: GeoReference | None = None
         self.last_gps_alt_m = math.nan
         self._last_t: dict[str, float] = {}
+        self._pending_t: dict[str, float] = {}  # a suspicious timestamp, waiting for the next to confirm it
         self._servo_wraps = 0
         self._servo_last32: int | None = None
 
@@ -118,14 +122,34 @@ class Ingest:
 
     # -------------------------------------------------------------- time
     def _check_time(self, stream: str, t_s: float) -> tuple[bool, list]:
-        """(accept, events): time must increase; a big step back is a reboot (clocks reset)."""
+        """(accept, events). Time must increase. A step of more than JUMP_CONFIRM_S[stream] forward, or
+        more than REBOOT_BACKSTEP_S back on the IMU (a reboot: the clocks restart), is believed only when
+        the next sample continues from it: one glitched or forged timestamp is dropped and counted
+        instead of moving the clock (which would lock out every genuine sample after it)."""
         last = self._last_t.get(stream)
-        if last is not None and t_s <= last:
-            if stream == "imu" and last - t_s > REBOOT_BACKSTEP_S:
+        if last is None:
+            self._last_t[stream] = t_s
+            return True, []
+        jump = JUMP_CONFIRM_S[stream]
+        step_back = last - t_s
+        suspicious = t_s - last > jump or (stream == "imu" and step_back > REBOOT_BACKSTEP_S)
+        if suspicious:
+            pending = self._pending_t.get(stream)
+            self._pending_t[stream] = t_s
+            if pending is None or not 0.0 < t_s - pending <= jump:
+                self.rejections[f"{stream}_time_jump"] += 1
+                return False, []
+            # confirmed: the clock really moved
+            self._pending_t.pop(stream, None)
+            if step_back > REBOOT_BACKSTEP_S:
                 self._last_t.clear()
                 self._servo_wraps, self._servo_last32 = 0, None
                 self._last_t[stream] = t_s
-                return True, [VehicleEvent("reboot", f"vehicle clock went back {last - t_s:.1f} s: reboot")]
+                return True, [VehicleEvent("reboot", f"vehicle clock went back {step_back:.1f} s: reboot")]
+            self._last_t[stream] = t_s
+            return True, [VehicleEvent("time_jump", f"{stream} clock jumped {t_s - last:+.1f} s")]
+        self._pending_t.pop(stream, None)
+        if t_s <= last:
             self.rejections[f"{stream}_time_not_increasing"] += 1
             return False, []
         self._last_t[stream] = t_s

@@ -45,8 +45,11 @@ def key_from_passphrase(passphrase: str) -> bytes:
 
 
 def load_key(path: str | Path) -> bytes:
-    """The 32-byte key of a file only its owner may read (mode 0600 or stricter), or a ConfigError."""
-    path = Path(path)
+    """The 32-byte key of a file only its owner may read (mode 0600 or stricter), or a ConfigError.
+
+    Environment variables in the path are expanded: under systemd, ``LoadCredential=`` hands the
+    service its key as ``$CREDENTIALS_DIRECTORY/mavlink.key`` (mode 0400, the service's own user)."""
+    path = Path(os.path.expandvars(str(path)))
     try:
         info = path.stat()
         data = path.read_bytes()
