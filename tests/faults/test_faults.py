@@ -79,13 +79,13 @@ def test_gps_fix_loss_flags_the_wind_invalid_and_recovers(link_faults):
 def test_imu_stream_gone_for_1_s_restarts_the_estimator(link_faults):
     f = link_faults
     assert any("IMU gap" in e for e in f.events)
-    assert f.invalid_share(44.3, 45) == 1.0  # no IMU: the wind is not streamed as if it were fresh
+    assert f.invalid_share(44.7, 45) == 1.0  # no IMU for 0.25 s of wall time (0.5 s here): not fresh
     assert report("IMU stream gone for 1 s", f, 44, 45, "estimator restarted") <= RESTART_S
 
 
 def test_motor_stream_gone_flags_the_wind_invalid(link_faults):
     f = link_faults
-    assert f.invalid_share(49.6, 54) == 1.0  # the thrust is unknown beyond 0.5 s
+    assert f.invalid_share(50.0, 54) == 1.0  # the thrust is unknown beyond 0.5 s (and the 0.12 s horizon)
     assert report("motor outputs gone for 5 s", f, 49, 54) <= RIDE_THROUGH_S
 
 
@@ -100,8 +100,8 @@ def outages(tmp_path_factory):
 
 def test_link_gone_for_30_s_and_back(outages):
     f = outages
-    assert f.invalid_share(11, 40) == 1.0
-    assert np.all(f.heartbeat_status[(f.heartbeat_t > 11) & (f.heartbeat_t < 40)] == CRITICAL)
+    assert f.invalid_share(11.5, 40) == 1.0  # after 0.25 s of wall time (1 s at 4x)
+    assert np.all(f.heartbeat_status[(f.heartbeat_t > 11.5) & (f.heartbeat_t < 40)] == CRITICAL)
     assert report("the whole link gone for 30 s", f, 10, 40, "estimator restarted") <= RESTART_S
 
 
