@@ -3,7 +3,11 @@
 The log's IMU, motor outputs and GPS go through the identification of
 companion.estimation.identification (a kinematic GPS-aided INS, smoothed, then least squares on the
 accelerometer model): Delta1, Delta2, the quadratic and linear drag per body axis and a thrust scale,
-each with its standard deviation. Thrust and moments are recomputed from the logged PWM with the prior
+each with its standard deviation. The attitude in the fit is the autopilot's own (ATTITUDE_QUATERNION,
+logged raw on ``/mavlink/in``, interpolated to each IMU sample) when the log has it: the INS's
+attitude error is small (0.1-0.2 deg) but follows the manoeuvre, and that biased Delta1 by 2-3% on the
+SITL's calibration flight, against 0.6% with the autopilot's. ``attitude="ins"`` uses the INS's.
+Thrust and moments are recomputed from the logged PWM with the prior
 airframe's motor model, so the thrust scale is relative to the airframe the file is written for. A
 parameter the flight did not excite keeps its prior value and is reported as such. The output is a
 TOML file with one [airframe] table: ``companion run --airframe FILE`` loads it, and it is also a valid
@@ -88,12 +92,48 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
     return data, initial
 
 
-def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None
+def autopilot_attitude(paths: list[str], t_s: np.ndarray) -> np.ndarray | None:
+    """The autopilot's attitude (ATTITUDE_QUATERNION from the raw frames) at each time, by spherical
+    interpolation; None when the log does not cover the flight with it (at least 5 Hz throughout)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from companion.link.ingest import FrameParser
+
+    parser = FrameParser()
+    times, quats = [], []
+    for path in paths:
+        for _, _, raw in read_messages(str(path), ("/mavlink/in",)):
+            for m in parser.feed(raw):
+                if m.get_type() != "ATTITUDE_QUATERNION":
+                    continue
+                q = np.array([m.q2, m.q3, m.q4, m.q1], float)  # scipy's order: x, y, z, w
+                t = m.time_boot_ms * 1e-3
+                if np.all(np.isfinite(q)) and abs(q @ q - 1.0) < 0.1 and (not times or t > times[-1]):
+                    times.append(t)
+                    quats.append(q / np.linalg.norm(q))
+    if len(times) < 10:
+        return None
+    times = np.array(times)
+    if times[0] > t_s[0] or times[-1] < t_s[-1] or np.max(np.diff(times)) > 0.2:
+        return None
+    return Slerp(times, Rotation.from_quat(quats))(t_s).as_matrix()
+
+
+def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, attitude: str = "autopilot"
               ) -> tuple[IdentificationResult, Airframe, FlightData]:
     """``noise``: the IMU's and GPS receiver's noise (the service config's [estimator] values); the INS
-    that gives the fit its velocity and attitude weighs the GPS by it."""
+    that gives the fit its velocity (and attitude, with ``attitude="ins"``) weighs the GPS by it."""
     data, initial = flight_data_from_log(paths, prior)
     vel, rot = states_for_identification(data, prior, initial, noise)
+    data.attitude_source = "the INS"
+    if attitude == "autopilot":
+        reported = autopilot_attitude(paths, data.t_s)
+        if reported is not None:
+            rot = reported
+            data.attitude_source = "the autopilot (ATTITUDE_QUATERNION)"
+        else:
+            data.warnings.append("the log does not cover the flight with ATTITUDE_QUATERNION at 5 Hz or more: "
+                                 "the INS's attitude was used, which can bias Delta1 by a few percent")
     result = identify_airframe(data, vel, rot, prior)
     return result, result.airframe(prior), data
 
@@ -152,8 +192,8 @@ def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> st
 def report_lines(result: IdentificationResult, data: FlightData) -> list[str]:
     v, sd, ok = result.values, result.std, result.identified
     span = data.t_s[-1] - data.t_s[0]
-    out = [f"calibrate: {len(data.t_s)} IMU samples over {span:.1f} s, {len(data.gps_t_s)} GPS fixes; "
-           f"fit residual {result.residual_std_mps2:.4f} m/s^2"]
+    out = [f"calibrate: {len(data.t_s)} IMU samples over {span:.1f} s, {len(data.gps_t_s)} GPS fixes, attitude "
+           f"from {getattr(data, 'attitude_source', 'the INS')}; fit residual {result.residual_std_mps2:.4f} m/s^2"]
     labels = {"thrust_scale": ("thrust scale", ""), "drag_quadratic_m2": ("drag C_d x y z", "m^2"),
               "drag_linear_kgps": ("drag k_lin x y z", "kg/s"), "force_dist_ned_n": ("Delta1 N E D", "N"),
               "torque_dist_body_nm": ("Delta2 x y z", "N m")}

@@ -213,7 +213,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     cfg, _ = _load_service_config(args)
     try:
-        result, airframe, data = cal.calibrate(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise)
+        result, airframe, data = cal.calibrate(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise,
+                                               attitude=args.attitude)
     except (ValueError, OSError, McapError, np.linalg.LinAlgError) as exc:
         print(f"companion calibrate: {exc}", file=sys.stderr)
         return 2
@@ -327,6 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", default="airframe.toml", metavar="FILE", help="where the airframe TOML goes")
     cal.add_argument("--config", metavar="FILE", help="service config whose [airframe] is the prior")
     cal.add_argument("--airframe", metavar="FILE", help="airframe TOML to use as the prior (overrides --config)")
+    cal.add_argument("--attitude", choices=("autopilot", "ins"), default="autopilot",
+                     help="attitude for the fit: the autopilot's ATTITUDE_QUATERNION (default, if logged) or the INS's")
     cal.set_defaults(func=_cmd_calibrate, connect=None)
 
     sig = sub.add_parser("signing", help="make a MAVLink 2 signing key file")

@@ -79,10 +79,6 @@ def test_calibrate_recovers_delta1_drag_and_thrust_scale_within_10_percent(calib
     assert "1-sigma" in calibrated["file"].read_text()  # uncertainties go into the file
 
 
-@pytest.mark.xfail(strict=True, reason="issue 7, not met yet: measured 11% (N) and 12% (E) worse than the true "
-                   "airframe. Delta1 comes out 2-3% off: the INS attitude that feeds the fit has a 0.1-0.2 deg "
-                   "error correlated with the body rate; with the true attitude the fit is within 0.5% "
-                   "(docs/review.md, Calibration)")
 def test_service_with_the_calibrated_airframe_is_within_10_percent_of_the_true_one_on_case3(calibrated):
     tmp = calibrated["tmp"]
     true_cfg = SENSORS + "[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n"
