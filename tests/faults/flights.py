@@ -38,6 +38,7 @@ class Flight:
     events: list[str] = field(default_factory=list)
     rejections: dict = field(default_factory=dict)
     logs: list[Path] = field(default_factory=list)
+    sim_time_of: object = None  # wall-clock ns (the log's clock) -> sim time
 
     def invalid_share(self, start_s: float, end_s: float) -> float:
         m = (self.wind_t >= start_s) & (self.wind_t < end_s)
@@ -166,4 +167,4 @@ def _score(returncode, stderr, logs, truths, speed) -> Flight:
             else:
                 rejections = p["rejections"]
     return Flight(returncode, stderr, np.array(wind_t), np.array(wind).reshape(-1, 3), np.array(err).reshape(-1, 3),
-                  np.array(hb_t), np.array(hb_s), events, rejections, logs)
+                  np.array(hb_t), np.array(hb_s), events, rejections, logs, clock)

@@ -131,6 +131,9 @@ def _injector(port: int, stop: threading.Event, log: dict) -> None:
 
     while not stop.is_set():
         phase = int(time.monotonic() - t0)
+        if phase in (3, 5, 7, 9, 11, 12):
+            window = log.setdefault("windows", {}).setdefault(min(phase, 11), [time.time_ns(), 0])
+            window[1] = time.time_ns()
         if phase == 3:  # random bytes and truncated frames
             junk = rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
             sock.sendto(junk, ("127.0.0.1", port))
@@ -181,10 +184,14 @@ def test_injected_garbage_strangers_absurd_values_time_glitches_and_a_flood(tmp_
     assert r.get("wrong_source", 0) > 0 and r.get("imu_nonfinite", 0) + r.get("imu_out_of_range", 0) > 0
     assert r.get("imu_time_jump", 0) > 1000  # the flood of stale samples, and the lone glitches
     assert not any("reboot" in e for e in f.events)  # a lone backward timestamp is not a reboot
-    # the injection ran from 1.5 s + 3 s of wall time on; at 2x that is vehicle time 3 to 26 s
-    rec = report("injected: random bytes, another sysid, NaN/Inf/absurd values, time glitches, 10x flood", f, 3, 28)
-    assert rec <= RIDE_THROUGH_S
-    assert f.invalid_share(12, 28) < 0.05  # none of it cost the estimate
+    names = {3: "random bytes and truncated frames", 5: "frames from another sysid",
+             7: "NaN, Inf and absurd values", 9: "timestamps far ahead, far back, repeated",
+             11: "a flood at 10x the IMU rate"}
+    for phase, (start_ns, end_ns) in sorted(log["windows"].items()):
+        start, end = f.sim_time_of(start_ns), f.sim_time_of(end_ns)
+        assert report(f"injected: {names[phase]}", f, start, end) <= RIDE_THROUGH_S
+        if start > 5.0:  # once the estimator has settled, none of it may cost the estimate
+            assert f.invalid_share(start, end + 1.0) < 0.05
 
 
 def _wait_port(holder):
