@@ -29,9 +29,9 @@ class LinkStats:
 
 def parse_url(url: str) -> tuple[str, str, int]:
     """(kind, host or device, port or baud); a ConfigError names what is wrong."""
-    if url.startswith("/dev/"):
+    if url.startswith("/"):  # a device path: /dev/ttyAMA0, /dev/serial/by-id/..., or a pty's symlink
         device, sep, baud = url.rpartition(":")
-        if not sep or not baud.isdigit():
+        if not sep or not baud.isdigit() or not device:
             raise ConfigError(f"link {url!r}: a serial device is written /dev/ttyX:BAUD")
         return "serial", device, int(baud)
     kind, sep, rest = url.partition(":")

@@ -26,6 +26,7 @@ def test_serial_device_gone_for_2_s_and_back(tmp_path):
     m_svc, s_svc = pty.openpty()
     for fd in (m_sitl, m_svc):
         tty.setraw(fd)
+        os.set_blocking(fd, False)  # a full buffer drops bytes, as a UART does, instead of stalling the relay
     device = tmp_path / "ttyAUTOPILOT"
     device.symlink_to(os.ttyname(s_svc))
     state = {"svc": m_svc, "gone": False}
@@ -40,14 +41,14 @@ def test_serial_device_gone_for_2_s_and_back(tmp_path):
                     data = os.read(fd, 65536)
                 except OSError:
                     continue
-                if fd == m_sitl:
-                    if not state["gone"]:
-                        try:
+                try:
+                    if fd == m_sitl:
+                        if not state["gone"]:
                             os.write(state["svc"], data)
-                        except OSError:
-                            pass
-                else:
-                    os.write(m_sitl, data)
+                    else:
+                        os.write(m_sitl, data)
+                except OSError:  # BlockingIOError: nobody reading the new device yet
+                    pass
 
     th = threading.Thread(target=relay, daemon=True)
     th.start()
@@ -69,6 +70,7 @@ def test_serial_device_gone_for_2_s_and_back(tmp_path):
     time.sleep(2.0)
     m_new, s_new = pty.openpty()  # it comes back, under the same name
     tty.setraw(m_new)
+    os.set_blocking(m_new, False)
     device.symlink_to(os.ttyname(s_new))
     state["svc"] = m_new
     state["gone"] = False
