@@ -64,17 +64,22 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def start_service(tmp: Path, connect: str) -> subprocess.Popen:
+    """`companion run` with SERVICE_CONFIG on ``connect``, logging into tmp/logs; ready after 1.5 s."""
+    cfg = tmp / "service.toml"
+    cfg.write_text(SERVICE_CONFIG)
+    svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect", connect,
+                            "--log-dir", str(tmp / "logs")], env=ENV, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    return svc
+
+
 def fly(tmp: Path, faults: list[str], duration_s: float, speed: float, scenario: str = "case3",
         restart_sitl_at_s: float | None = None) -> Flight:
     """One flight with the given ``--fault`` specs; with ``restart_sitl_at_s`` the SITL is stopped at
     that vehicle time and a new one (a new boot, the same scenario) takes over."""
     port = free_udp_port()
-    cfg = tmp / "service.toml"
-    cfg.write_text(SERVICE_CONFIG)
-    svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
-                            f"udpin:127.0.0.1:{port}", "--log-dir", str(tmp / "logs")], env=ENV,
-                           stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    svc = start_service(tmp, f"udpin:127.0.0.1:{port}")
     truths = []
     legs = [(duration_s, 0)] if restart_sitl_at_s is None else [(restart_sitl_at_s, 0),
                                                                 (duration_s - restart_sitl_at_s, 1)]

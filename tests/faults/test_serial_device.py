@@ -14,7 +14,7 @@ import tty
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from flights import ENV, SERVICE_CONFIG, _score  # noqa: E402
+from flights import ENV, _score, start_service  # noqa: E402
 
 from companion.logtools import read_messages  # noqa: E402
 
@@ -52,12 +52,7 @@ def test_serial_device_gone_for_2_s_and_back(tmp_path):
 
     th = threading.Thread(target=relay, daemon=True)
     th.start()
-    cfg = tmp_path / "svc.toml"
-    cfg.write_text(SERVICE_CONFIG)
-    svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
-                            f"{device}:921600", "--log-dir", str(tmp_path / "logs")], env=ENV,
-                           stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    svc = start_service(tmp_path, f"{device}:921600")
     truth = tmp_path / "truth.mcap"
     sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"{os.ttyname(s_sitl)}:921600",
                              "--scenario", "case3", "--duration", "30", "--speed", str(SPEED), "--truth", str(truth)],
