@@ -84,7 +84,7 @@ class NavState:
             parts.append(self.force_dist_ned - other.force_dist_ned)
         return np.concatenate(parts)
 
-    # -- flat forms used by the filter's hot path -------------------------------------------------
+    # -- flat forms: the filter keeps its mean as vector() and a rotation; the batch forms serve tests and tools
     def vector(self) -> np.ndarray:
         """The Euclidean parts in tangent order without the attitude: [x, v, v_w, (v_w'), (Delta1)]."""
         parts = [self.pos_ned, self.vel_ned, self.wind_ned]

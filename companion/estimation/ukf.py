@@ -217,17 +217,11 @@ class WindUKF(WindEstimator):
                 self.counters["imu_not_newer"] += 1
                 return
             self._newest_imu_s = measurement.t_s
+            ev = _Event(measurement.t_s, np.asarray(accel, float), np.asarray(gyro, float), self._pending_thrust)
             if self._dt is not None and not self._imu_queue and self.config.fusion_horizon_s == 0.0:
-                # nothing is held back: run the interval at once (the same as _advance)
-                ev = _Event(measurement.t_s, np.asarray(accel, float), np.asarray(gyro, float), self._pending_thrust)
-                dt = ev.t_s - self.t_s
-                self._dt = dt
-                self._imu_step(ev, dt)
-                if self._gps_queue:
-                    self._fuse_due_gps()
+                self._run_interval(ev)  # nothing is held back: no queue round trip
                 return
-            self._imu_queue.append(_Event(measurement.t_s, np.asarray(measurement.accel_body_mps2, float),
-                                          np.asarray(measurement.gyro_body_rps, float), self._pending_thrust))
+            self._imu_queue.append(ev)
             self._advance(measurement.t_s - self.config.fusion_horizon_s)
         else:
             if not (np.all(np.isfinite(measurement.pos_ned_m)) and np.isfinite(measurement.t_s)):
@@ -295,12 +289,18 @@ class WindUKF(WindEstimator):
                 self._last_accel, self._last_accel_thrust = ev.accel, ev.thrust_n
                 self.t_s = ev.t_s
                 continue
-            dt = ev.t_s - self.t_s
-            self._dt = dt
-            self._imu_step(ev, dt)
-            self._fuse_due_gps()
+            self._run_interval(ev)
+
+    def _run_interval(self, ev: _Event) -> None:
+        """The interval from the filter's time to this sample, then every fix it has reached."""
+        dt = ev.t_s - self.t_s
+        self._dt = dt
+        self._imu_step(ev, dt)
+        self._fuse_due_gps()
 
     def _fuse_due_gps(self) -> None:
+        if not self._gps_queue:
+            return
         tol = self._half_step()
         while self._gps_queue and self._gps_queue[0].t_s <= self.t_s + tol:
             fix = self._gps_queue.pop(0)
