@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import ServiceConfig
-from companion.logtools import read_messages
+from companion.logtools import read_messages, stamp_s
 from companion.replay import replay
 
 
 def vehicle_span_s(log: str) -> float:
-    t = [p["timestamp"]["sec"] + p["timestamp"]["nsec"] * 1e-9 for _, _, p in read_messages(log, ("/imu",))]
+    t = [stamp_s(p) for _, _, p in read_messages(log, ("/imu",))]
     return t[-1] - t[0]
 
 

@@ -29,14 +29,10 @@ from companion.estimation.identification import (
 )
 from companion.estimation.nav_models import NavNoise
 from companion.geo import GeoReference
-from companion.logtools import read_messages
+from companion.logtools import read_messages, stamp_s
 from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.state import RigidBodyState
-
-
-def _t(p: dict) -> float:
-    return p["timestamp"]["sec"] + p["timestamp"]["nsec"] * 1e-9
 
 
 def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData, RigidBodyState]:
@@ -46,14 +42,14 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
     for path in paths:
         for topic, _, p in read_messages(str(path), ("/imu", "/motors", "/gps", "/estimator")):
             if topic == "/imu":
-                imu_t.append(_t(p))
+                imu_t.append(stamp_s(p))
                 accel.append(p["accel_body_mps2"])
                 gyro.append(p["gyro_body_rps"])
             elif topic == "/motors":
-                mot_t.append(_t(p))
+                mot_t.append(stamp_s(p))
                 pwm.append(p["pwm_us"])
             elif topic == "/gps":
-                gps_t.append(_t(p))
+                gps_t.append(stamp_s(p))
                 geo.append((p["latitude"], p["longitude"], p["altitude"]))
             elif first_state is None:
                 first_state = p
@@ -78,7 +74,7 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
     wrenches = [prior.motors.pwm_to_wrench(np.asarray(u, float)) for u in pwm]
     f_all = np.array([float(w[0]) for w in wrenches])
     m_all = np.array([w[1] for w in wrenches])
-    start = int(np.searchsorted(imu_t, max(mot_t[0], gps_t[0], _t(first_state))))
+    start = int(np.searchsorted(imu_t, max(mot_t[0], gps_t[0], stamp_s(first_state))))
     stop = int(np.searchsorted(imu_t, mot_t[-1], side="right"))
     sl = slice(start, stop)
     thrust = np.interp(imu_t[sl], mot_t, f_all)

@@ -50,6 +50,12 @@ def recover(path: str, out: str | None = None) -> dict:
     return {"path": str(dst), "messages": n, "channels": len(channels), "stopped": stopped}
 
 
+def stamp_s(payload: dict) -> float:
+    """Seconds of a JSON record's ``timestamp`` (a foxglove Timestamp of vehicle time: sec, nsec)."""
+    stamp = payload["timestamp"]
+    return stamp["sec"] + stamp["nsec"] * 1e-9
+
+
 def read_messages(path: str, topics: tuple[str, ...] | None = None):
     """(topic, log_time_ns, payload) for every message; JSON decoded, raw bytes left as bytes."""
     with open(path, "rb") as fh:

@@ -22,17 +22,13 @@ from scipy.stats import chi2
 
 from companion import __version__
 from companion.geo import wind_from_direction_deg
-from companion.logtools import read_messages
-from companion.scoring import score
+from companion.logtools import read_messages, stamp_s
+from companion.scoring import score, truth_wind
 from companion.svgplot import PALETTE, bar_chart, data_uri, line_chart, track_chart
 
 SENSORS = ("/imu", "/gps", "/motors")
 GAP_FACTOR = 2.5  # an interval this many times the median interval is a gap
 NIS_PROBABILITY = 0.95
-
-
-def _t(stamp: dict) -> float:
-    return stamp["sec"] + stamp["nsec"] * 1e-9
 
 
 @dataclass
@@ -68,27 +64,27 @@ class FlightLog:
             for topic, _, p in read_messages(str(path), ("/wind", "/estimator", "/innovation/gps", "/health",
                                                          "/events", *SENSORS)):
                 if topic == "/wind":
-                    cols["wind_t"].append(_t(p["timestamp"]))
+                    cols["wind_t"].append(stamp_s(p))
                     cols["wind"].append(p["wind_ned_mps"])
                     cols["wind_cov"].append(p["covariance"])
                     cols["wind_valid"].append(p["valid"])
                 elif topic == "/estimator":
-                    cols["est_t"].append(_t(p["timestamp"]))
+                    cols["est_t"].append(stamp_s(p))
                     cols["pos_ned"].append(p["pos_ned_m"])
                     cols["nis_accel"].append(p["nis_accel"])
                     cols["innov_accel"].append(p.get("innovation_accel_mps2", [math.nan] * 3))
                     cols["step_us"].append(p["step_us"])
                 elif topic == "/innovation/gps":
-                    cols["gps_innov_t"].append(_t(p["timestamp"]))
+                    cols["gps_innov_t"].append(stamp_s(p))
                     cols["gps_innov"].append(p["innovation_ned_m"])
                     cols["gps_nis"].append(p["nis"])
                     cols["gps_fused"].append(p["fused"])
                 elif topic == "/health":
                     log.health = p
                 elif topic == "/events":
-                    log.events.append((_t(p["timestamp"]), p["severity"], p["text"]))
+                    log.events.append((stamp_s(p), p["severity"], p["text"]))
                 else:
-                    sensors[topic].append(_t(p["timestamp"]))
+                    sensors[topic].append(stamp_s(p))
                     if topic == "/gps":
                         cols["gps_geo"].append([p["latitude"], p["longitude"], p["altitude"]])
         shapes = {"wind": (-1, 3), "wind_cov": (-1, 3, 3), "pos_ned": (-1, 3), "innov_accel": (-1, 3),
@@ -123,11 +119,9 @@ def sensor_stats(t: np.ndarray) -> dict:
 
 
 def _truth(truth_path: str) -> dict:
-    t, wind = [], []
-    for _, _, r in read_messages(truth_path, ("/truth/state",)):
-        t.append(r["boot_us"] * 1e-6)
-        wind.append(r["wind_ned"])
-    return {"t": np.array(t), "wind": np.array(wind).reshape(-1, 3)}
+    by_boot_us = truth_wind(Path(truth_path))
+    boot_us = sorted(by_boot_us)
+    return {"t": np.array(boot_us) * 1e-6, "wind": np.array([by_boot_us[k] for k in boot_us]).reshape(-1, 3)}
 
 
 def truth_figures(log: FlightLog, truth: dict, skip_s: float = 1.0) -> dict:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.link.ingest import FrameParser
-from companion.logtools import read_messages
+from companion.logtools import read_messages, stamp_s
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MAVLINK20": "1"}
@@ -121,7 +121,7 @@ def _sim_clock(logs, epochs, speed):
     epoch, last = 0, -1.0
     for path in logs:
         for _, t_ns, p in read_messages(str(path), ("/imu",)):
-            boot_s = p["timestamp"]["sec"] + p["timestamp"]["nsec"] * 1e-9
+            boot_s = stamp_s(p)
             if boot_s + 1.0 < last and epoch + 1 < len(epochs):
                 epoch += 1
             last = boot_s

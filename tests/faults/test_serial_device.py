@@ -16,7 +16,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from flights import ENV, _score, start_service  # noqa: E402
 
-from companion.logtools import read_messages  # noqa: E402
+from companion.logtools import read_messages, stamp_s  # noqa: E402
 
 SPEED = 2.0
 
@@ -80,8 +80,7 @@ def test_serial_device_gone_for_2_s_and_back(tmp_path):
     logs = sorted((tmp_path / "logs").glob("*.mcap"))
     f = _score(svc.returncode, err, logs, [(truth, 0.0)], SPEED)
     # the outage in vehicle time: the gap in the IMU samples the service logged
-    imu_t = np.array([p["timestamp"]["sec"] + p["timestamp"]["nsec"] * 1e-9
-                      for path in logs for _, _, p in read_messages(str(path), ("/imu",))])
+    imu_t = np.array([stamp_s(p) for path in logs for _, _, p in read_messages(str(path), ("/imu",))])
     k = int(np.argmax(np.diff(imu_t)))
     gone_s, back_s = float(imu_t[k]), float(imu_t[k + 1])
     assert back_s - gone_s > 1.5 * SPEED  # the device really was gone (2 s of wall time)
