@@ -22,6 +22,21 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_SENT = re.compile(r"(?:HIGHRES_IMU|GPS_RAW_INT|SERVO_OUTPUT_RAW|ATTITUDE_QUATERNION|HEARTBEAT|\b77) (\d+)")
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def frame_counts(sitl_stderr: str, service_stderr: str) -> tuple[int, int, str]:
+    """(frames the SITL sent, command acks included; frames the service received; its stop line)."""
+    summary = [line for line in service_stderr.splitlines() if "stopped" in line]
+    sent = sum(int(n) for n in _SENT.findall(sitl_stderr))
+    received = int(re.search(r"(\d+) frames in", summary[-1]).group(1)) if summary else -1
+    return sent, received, summary[-1] if summary else ""
 
 
 def main(argv=None) -> int:
@@ -29,9 +44,7 @@ def main(argv=None) -> int:
     parser.add_argument("--minutes", type=float, default=10.0)
     args = parser.parse_args(argv)
     env = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_udp_port()
     logs = tempfile.mkdtemp(prefix="bench-service-")
     t0 = time.monotonic()
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
@@ -46,18 +59,15 @@ def main(argv=None) -> int:
     _, status, usage = os.wait4(svc.pid, 0)
     wall = time.monotonic() - t0
     err = svc.stderr.read()
-    summary = [line for line in err.splitlines() if "stopped" in line]
-    sent = sum(int(n) for n in re.findall(r"(?:HIGHRES_IMU|GPS_RAW_INT|SERVO_OUTPUT_RAW|ATTITUDE_QUATERNION|HEARTBEAT|"
-                                          r"\b77) (\d+)", sitl.stderr))
-    received = int(re.search(r"(\d+) frames in", summary[-1]).group(1)) if summary else -1
-    lat = re.search(r"p99 (\d+) us", summary[-1]) if summary else None
+    sent, received, summary = frame_counts(sitl.stderr, err)
+    lat = re.search(r"p99 (\d+) us", summary)
     cpu = usage.ru_utime + usage.ru_stime
     print(f"command: python bench/bench_service.py --minutes {args.minutes:g}")
     print(f"service CPU {cpu:.1f} s over {wall:.1f} s wall = {100 * cpu / wall:.1f}% of one core "
           "(IMU 200 Hz, motors 50 Hz, GPS 10 Hz, attitude 50 Hz, logging on)")
     print(f"IMU arrival to estimate p99: {lat.group(1) if lat else '?'} us")
     print(f"frames: SITL sent {sent} (including command acks), service received {received}; lost {sent - received}")
-    print(summary[-1] if summary else err[-2000:])
+    print(summary or err[-2000:])
     return 0
 
 

@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -24,6 +22,8 @@ import time
 from pathlib import Path
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_service import frame_counts, free_udp_port  # noqa: E402  (bench/ is a folder of scripts)
 
 
 def rss_kb(pid: int) -> int:
@@ -40,9 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup-minutes", type=float, default=2.0)
     args = ap.parse_args(argv)
     env = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_udp_port()
     logs = Path(tempfile.mkdtemp(prefix="soak-"))
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
                             "--log-dir", str(logs)], env=env, stderr=subprocess.PIPE, text=True)
@@ -60,10 +58,7 @@ def main(argv=None) -> int:
     time.sleep(1.0)
     svc.send_signal(signal.SIGTERM)
     _, err = svc.communicate(timeout=120)
-    summary = [line for line in err.splitlines() if "stopped" in line]
-    sent = sum(int(n) for n in re.findall(r"(?:HIGHRES_IMU|GPS_RAW_INT|SERVO_OUTPUT_RAW|ATTITUDE_QUATERNION|HEARTBEAT|"
-                                          r"\b77) (\d+)", sitl_err))
-    received = int(re.search(r"(\d+) frames in", summary[-1]).group(1)) if summary else -1
+    sent, received, summary = frame_counts(sitl_err, err)
     after_warmup = [kb for t, kb in samples if t >= args.warmup_minutes * 60.0]
     growth_mb = (after_warmup[-1] - after_warmup[0]) / 1024.0 if len(after_warmup) > 1 else float("nan")
     peak_mb = max(kb for _, kb in samples) / 1024.0 if samples else float("nan")
@@ -89,7 +84,7 @@ def main(argv=None) -> int:
           f"at the end: growth {growth_mb:+.2f} MB (target at most 5); peak {peak_mb:.1f} MB")
     print(f"frames: SITL sent {sent}, service received {received}: lost {sent - received} (target 0)")
     print(f"log: {len(files)} file(s), {raw} raw frames in their summaries; complete: {'yes' if complete else 'NO'}")
-    print(summary[-1] if summary else err[-2000:])
+    print(summary or err[-2000:])
     print("RSS samples (min, MB): " + " ".join(f"{t / 60:.0f}:{kb / 1024:.1f}" for t, kb in samples[::6]))
     return 0
 
