@@ -33,6 +33,17 @@ def rss_kb(pid: int) -> int:
     return -1
 
 
+def udp_receive_buffer_errors() -> int:
+    """The kernel's count of UDP datagrams dropped for a full receive buffer, machine-wide (Linux)."""
+    lines = [line.split() for line in Path("/proc/net/snmp").read_text().splitlines() if line.startswith("Udp:")]
+    return int(lines[1][lines[0].index("RcvbufErrors")]) if len(lines) == 2 else -1
+
+
+def _read_all(fh) -> str:
+    fh.seek(0)
+    return fh.read()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=60.0)
@@ -42,22 +53,26 @@ def main(argv=None) -> int:
     env = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
     port = free_udp_port()
     logs = Path(tempfile.mkdtemp(prefix="soak-"))
+    # stderr to files, not pipes: an hour of events must not fill a pipe nobody reads until the end
+    svc_err, sitl_err_file = (tempfile.TemporaryFile("w+") for _ in range(2))
+    udp_drops_before = udp_receive_buffer_errors()
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
-                            "--log-dir", str(logs)], env=env, stderr=subprocess.PIPE, text=True)
+                            "--log-dir", str(logs)], env=env, stderr=svc_err, text=True)
     time.sleep(1.5)
     vehicle_s = args.minutes * 60.0 * args.speed
     sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}", "--scenario",
                              "gusty-figure8", "--duration", str(vehicle_s), "--speed", str(args.speed)], env=env,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=sitl_err_file, text=True)
     t0 = time.monotonic()
     samples = []
     while sitl.poll() is None:
         time.sleep(10.0)
         samples.append((time.monotonic() - t0, rss_kb(svc.pid)))
-    sitl_err = sitl.stderr.read()
     time.sleep(1.0)
     svc.send_signal(signal.SIGTERM)
-    _, err = svc.communicate(timeout=120)
+    svc.wait(timeout=120)
+    udp_drops = udp_receive_buffer_errors() - udp_drops_before
+    sitl_err, err = (_read_all(f) for f in (sitl_err_file, svc_err))
     sent, received, summary = frame_counts(sitl_err, err)
     after_warmup = [kb for t, kb in samples if t >= args.warmup_minutes * 60.0]
     growth_mb = (after_warmup[-1] - after_warmup[0]) / 1024.0 if len(after_warmup) > 1 else float("nan")
@@ -82,7 +97,8 @@ def main(argv=None) -> int:
     print(f"resident memory: {after_warmup[0] / 1024 if after_warmup else float('nan'):.1f} MB after the "
           f"{args.warmup_minutes:g} min warm-up, {after_warmup[-1] / 1024 if after_warmup else float('nan'):.1f} MB "
           f"at the end: growth {growth_mb:+.2f} MB (target at most 5); peak {peak_mb:.1f} MB")
-    print(f"frames: SITL sent {sent}, service received {received}: lost {sent - received} (target 0)")
+    print(f"frames: SITL sent {sent}, service received {received}: lost {sent - received} (target 0); "
+          f"UDP receive-buffer drops on the whole machine meanwhile (/proc/net/snmp RcvbufErrors): {udp_drops}")
     print(f"log: {len(files)} file(s), {raw} raw frames in their summaries; complete: {'yes' if complete else 'NO'}")
     print(summary or err[-2000:])
     print("RSS samples (min, MB): " + " ".join(f"{t / 60:.0f}:{kb / 1024:.1f}" for t, kb in samples[::6]))

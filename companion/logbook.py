@@ -42,6 +42,7 @@ class Logbook:
         self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self.dropped = 0
         self.written = 0
+        self.queue_peak = 0  # the most records ever waiting: how close the disk came to dropping them
         self.files: list[Path] = []
         self.error: str | None = None
         self._last_warning = 0.0
@@ -137,6 +138,9 @@ class Logbook:
                 w = self._writer
                 if item is not None:
                     self._write(*item)
+                    waiting = self.queue.qsize()
+                    if waiting > self.queue_peak:
+                        self.queue_peak = waiting
                 now = time.monotonic()
                 if now - last_flush >= self.flush_interval_s:
                     w.flush()

@@ -1,5 +1,13 @@
 """A small MCAP writer for JSON channels (each with a JSON schema), shared by the SITL's truth file
-and the service's logs, so that both open in Foxglove and in any MCAP reader."""
+and the service's logs, so that both open in Foxglove and in any MCAP reader.
+
+The service closes a chunk every second (so that a crash loses at most a second), for hours. The mcap
+library's writer keeps one ChunkIndex object per chunk until the file is finished, a dataclass with a
+dict of one offset per channel: about 1.4 kB each on the Python heap, and several times that in
+resident memory once those small, long-lived objects are scattered among the chunks' short-lived
+buffers. ``PackedChunkIndexes`` keeps each entry as the bytes the summary will hold instead (about
+230 bytes, in one buffer), and the file written is byte for byte the same.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +17,8 @@ import os
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from mcap.data_stream import RecordBuilder
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
 
@@ -19,6 +29,7 @@ class JsonMcapWriter:
         self._fh: BinaryIO = self.path.open("wb")
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=comp)
+        self.chunk_indexes = PackedChunkIndexes.install(self._writer)
         self._writer.start(profile=profile, library="companion-wind")
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -84,6 +95,62 @@ class JsonMcapWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class PackedChunkIndexes:
+    """Stands in for the mcap writer's list of ChunkIndex records (it appends one per chunk and, when the
+    file is finished, writes each into the summary), keeping each as its serialized record."""
+
+    def __init__(self) -> None:
+        self._records = bytearray()
+        self._count = 0
+        self._builder = RecordBuilder()
+
+    @classmethod
+    def install(cls, writer: Writer) -> PackedChunkIndexes:
+        """Put a packed list in ``writer`` in place of its own. The mcap writer has no option for this, so
+        it is swapped in by the attribute's (private) name; if a release renames it, fail loudly here
+        rather than fall back to unbounded growth (tests/test_mcap_json.py checks the output is unchanged)."""
+        current = getattr(writer, "_Writer__chunk_indices", None)
+        if not isinstance(current, list) or current:
+            raise RuntimeError(f"mcap {_mcap_version()}: its writer no longer keeps chunk indexes in a list "
+                               "named __chunk_indices; companion.mcap_json.PackedChunkIndexes needs updating")
+        packed = cls()
+        writer._Writer__chunk_indices = packed  # type: ignore[attr-defined]
+        return packed
+
+    def append(self, index: ChunkIndex) -> None:
+        index.write(self._builder)
+        self._records += self._builder.end()
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self):
+        # The summary writes every entry through ``write(builder)``; all of them at once is the same bytes.
+        if self._count:
+            yield _RawRecords(bytes(self._records))
+
+    @property
+    def nbytes(self) -> int:
+        return len(self._records)
+
+
+class _RawRecords:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def write(self, builder: RecordBuilder) -> None:
+        builder.write(self.data)
+
+
+def _mcap_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("mcap")
+    except PackageNotFoundError:
+        return "(unknown version)"
 
 
 _ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False)

@@ -443,6 +443,11 @@ class WindService:
             await asyncio.sleep(1.0)
             est = self.estimator
             t = est.t_s if est else max(self._newest_imu_s, 0.0)
+            for link in self.links:
+                dropped = link.refresh_kernel_drops()
+                if dropped:
+                    self.event(f"link {link.url}: the kernel dropped {dropped} datagrams (the service fell behind; "
+                               f"{link.stats.kernel_drops} in all)", mavlink.MAV_SEVERITY_WARNING)
             self._put("/health", self._clock_ns(), {
                 "timestamp": _ts(t), "status": {3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL"}.get(self.status, "?"),
                 "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
@@ -478,6 +483,8 @@ def run_service(config: ServiceConfig, log_dir: str | None, outputs: tuple[str, 
         print(f"companion: stopped; {service.frames_in} frames in, {service.frames_out} out; estimator step median "
               f"{np.median(s):.0f} us; IMU arrival to estimate median {np.median(lat):.0f} us p99 "
               f"{np.percentile(lat, 99):.0f} us; process CPU {cpu:.2f} s; log records {service.log.written} written, "
-              f"{service.log.dropped} dropped; rejections {dict(service.ingest.rejections)}; "
+              f"{service.log.dropped} dropped, queue peak {service.log.queue_peak}; kernel drops "
+              f"{sum(link.stats.kernel_drops for link in service.links)}; "
+              f"rejections {dict(service.ingest.rejections)}; "
               f"log {[str(p) for p in service.log.files]}", file=sys.stderr)
     return 0

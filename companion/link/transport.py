@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -25,6 +26,13 @@ class LinkStats:
     send_errors: int = 0
     reconnects: int = 0
     connected: bool = False
+    receive_buffer_bytes: int = 0  # UDP: what the kernel granted (Linux reports twice the size asked)
+    kernel_drops: int = 0  # UDP: datagrams the kernel dropped because the socket's buffer was full
+
+
+# A burst or a stall (a log rotation, a busy CPU) must not overflow the socket: 4 MiB holds seconds of a
+# 200 Hz stream. The kernel caps it at net.core.rmem_max (212992 on a stock Debian or Raspberry Pi OS).
+UDP_RECEIVE_BUFFER_BYTES = 4 << 20
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -57,6 +65,7 @@ class Link:
         self.stats = LinkStats()
         self._udp = None
         self._peer = None
+        self._inode: int | None = None  # the UDP socket's, to find its drop count in /proc/net/udp
         self._tcp_transports: list[asyncio.Transport] = []
         self._serial = None
         self._task: asyncio.Task | None = None
@@ -74,11 +83,38 @@ class Link:
             else:
                 self._peer = (self.host, self.port)
                 self._udp, _ = await loop.create_datagram_endpoint(lambda: proto, remote_addr=self._peer)
+            self._size_receive_buffer()
             self.stats.connected = True
         elif self.kind == "tcpin":
             self._server = await loop.create_server(lambda: _Stream(self), self.host, self.port)
         else:
             self._task = asyncio.create_task(self._keep_connected())
+
+    def _size_receive_buffer(self) -> None:
+        sock = self._udp.get_extra_info("socket")
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
+            granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        except OSError as exc:
+            self.on_event(f"link {self.url}: receive buffer not set ({exc})")
+            return
+        self.stats.receive_buffer_bytes = granted
+        self._inode = os.fstat(sock.fileno()).st_ino
+        if granted < UDP_RECEIVE_BUFFER_BYTES:
+            self.on_event(f"link {self.url}: UDP receive buffer {granted // 1024} KiB, not the "
+                          f"{UDP_RECEIVE_BUFFER_BYTES // 1024} KiB asked for (raise net.core.rmem_max)")
+
+    def refresh_kernel_drops(self) -> int:
+        """Datagrams the kernel dropped on this UDP socket so far (the ``drops`` column of /proc/net/udp),
+        stored in ``stats.kernel_drops``; returns how many are new since the last call."""
+        if self._inode is None:
+            return 0
+        drops = udp_socket_drops(self._inode)
+        if drops is None:
+            return 0
+        new = drops - self.stats.kernel_drops
+        self.stats.kernel_drops = drops
+        return max(new, 0)
 
     async def close(self) -> None:
         self._closing = True
@@ -87,6 +123,7 @@ class Link:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await self._task
         if self._udp:
+            self.refresh_kernel_drops()  # the last count, while the socket is still in /proc/net/udp
             self._udp.close()
         for tr in self._tcp_transports:
             tr.close()
@@ -185,6 +222,21 @@ class Link:
             self.stats.bytes_out += len(data)
         except (OSError, BlockingIOError):
             self.stats.send_errors += 1
+
+
+def udp_socket_drops(inode: int) -> int | None:
+    """The kernel's count of datagrams dropped on the UDP socket with this inode (Linux), or None."""
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table) as fh:
+                next(fh)
+                for line in fh:
+                    fields = line.split()
+                    if len(fields) >= 13 and fields[9] == str(inode):
+                        return int(fields[-1])
+        except (OSError, StopIteration, ValueError):
+            continue
+    return None
 
 
 class _Datagram(asyncio.DatagramProtocol):

@@ -1,0 +1,70 @@
+"""The JSON MCAP writer: packed chunk indexes change nothing in the file, and NaN is written as null."""
+
+from __future__ import annotations
+
+import json
+
+from mcap.reader import make_reader
+
+from companion import mcap_json
+from companion.mcap_json import JsonMcapWriter, PackedChunkIndexes, vector_schema
+
+
+def _write_flight(path, chunks: int = 40) -> JsonMcapWriter:
+    w = JsonMcapWriter(path, profile="companion-wind")
+    topics = [f"/topic{i}" for i in range(13)]
+    for topic in topics:
+        w.add_channel(topic, "Vec", vector_schema("Vec", {"x": "number", "v": "array"}))
+    w.add_raw_channel("/mavlink/raw", "mavlink2", "mavlink.v2")
+    w.add_metadata("config", {"rate_hz": 200})
+    t_ns = 1_700_000_000_000_000_000
+    for chunk in range(chunks):
+        for k in range(25):
+            t_ns += 5_000_000
+            for i, topic in enumerate(topics[: 1 + (chunk + k) % len(topics)]):
+                w.write(topic, t_ns, {"x": chunk * 0.5 + i, "v": [k, -k]})
+            w.write_bytes("/mavlink/raw", t_ns, bytes([0xFD, chunk % 256, k]))
+        w._writer.flush()  # a chunk per "second", as the service does
+    w.close()
+    return w
+
+
+def test_packed_chunk_indexes_write_the_same_file_as_the_mcap_writer(tmp_path, monkeypatch):
+    packed = _write_flight(tmp_path / "packed.mcap")
+    assert isinstance(packed.chunk_indexes, PackedChunkIndexes) and len(packed.chunk_indexes) == 40
+    monkeypatch.setattr(mcap_json.PackedChunkIndexes, "install", classmethod(lambda cls, writer: None))
+    _write_flight(tmp_path / "stock.mcap")
+    assert (tmp_path / "packed.mcap").read_bytes() == (tmp_path / "stock.mcap").read_bytes()
+
+    with open(tmp_path / "packed.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert len(summary.chunk_indexes) == 40 and summary.statistics.chunk_count == 40
+        n = sum(1 for _ in reader.iter_messages())
+    assert n == summary.statistics.message_count > 0
+
+
+def test_packed_chunk_indexes_keep_a_few_hundred_bytes_per_chunk(tmp_path):
+    w = _write_flight(tmp_path / "f.mcap", chunks=100)
+    # each entry: the record header, 7 fixed fields, the compression name and 10 bytes per channel
+    assert w.chunk_indexes.nbytes / len(w.chunk_indexes) <= 9 + 7 * 8 + 4 + 4 + 4 + 14 * 10
+
+
+def test_a_writer_without_the_list_is_refused_loudly():
+    class Other:
+        pass
+    try:
+        PackedChunkIndexes.install(Other())
+    except RuntimeError as exc:
+        assert "PackedChunkIndexes needs updating" in str(exc)
+    else:
+        raise AssertionError("installed into a writer it does not know")
+
+
+def test_nan_and_infinity_are_written_as_null(tmp_path):
+    with JsonMcapWriter(tmp_path / "n.mcap") as w:
+        w.add_channel("/v", "Vec", vector_schema("Vec", {"x": "number", "v": "array"}))
+        w.write("/v", 1, {"x": float("nan"), "v": [1.0, float("inf")]})
+    with open(tmp_path / "n.mcap", "rb") as fh:
+        (_, _, message), = make_reader(fh).iter_messages()
+    assert json.loads(message.data) == {"x": None, "v": [1.0, None]}
