@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -29,7 +30,7 @@ class JsonMcapWriter:
         self._fh: BinaryIO = self.path.open("wb")
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=comp)
-        self.chunk_indexes = PackedChunkIndexes.install(self._writer)
+        self.chunk_indexes = PackedChunkIndexes.install(self._writer)  # None: the library's own list
         self._writer.start(profile=profile, library="companion-wind")
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -97,6 +98,9 @@ class JsonMcapWriter:
         self.close()
 
 
+_warned_unpacked = False
+
+
 class PackedChunkIndexes:
     """Stands in for the mcap writer's list of ChunkIndex records (it appends one per chunk and, when the
     file is finished, writes each into the summary), keeping each as its serialized record."""
@@ -107,14 +111,21 @@ class PackedChunkIndexes:
         self._builder = RecordBuilder()
 
     @classmethod
-    def install(cls, writer: Writer) -> PackedChunkIndexes:
+    def install(cls, writer: Writer) -> PackedChunkIndexes | None:
         """Put a packed list in ``writer`` in place of its own. The mcap writer has no option for this, so
-        it is swapped in by the attribute's (private) name; if a release renames it, fail loudly here
-        rather than fall back to unbounded growth (tests/test_mcap_json.py checks the output is unchanged)."""
+        it is swapped in by the attribute's (private) name. If a release renames it, the writer keeps its
+        own list (a few MB more an hour, freed at each rotation) and this says so on stderr, once: a log
+        is worth more than the memory. tests/test_mcap_json.py fails on such a release."""
         current = getattr(writer, "_Writer__chunk_indices", None)
         if not isinstance(current, list) or current:
-            raise RuntimeError(f"mcap {_mcap_version()}: its writer no longer keeps chunk indexes in a list "
-                               "named __chunk_indices; companion.mcap_json.PackedChunkIndexes needs updating")
+            global _warned_unpacked
+            if not _warned_unpacked:
+                _warned_unpacked = True
+                print(f"companion: mcap {_mcap_version()}: its writer no longer keeps chunk indexes in a list "
+                      "named __chunk_indices; they are kept unpacked (about 1 kB a chunk until the file is "
+                      "finished). companion.mcap_json.PackedChunkIndexes needs updating", file=sys.stderr,
+                      flush=True)
+            return None
         packed = cls()
         writer._Writer__chunk_indices = packed  # type: ignore[attr-defined]
         return packed

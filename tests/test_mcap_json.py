@@ -50,15 +50,14 @@ def test_packed_chunk_indexes_keep_a_few_hundred_bytes_per_chunk(tmp_path):
     assert w.chunk_indexes.nbytes / len(w.chunk_indexes) <= 9 + 7 * 8 + 4 + 4 + 4 + 14 * 10
 
 
-def test_a_writer_without_the_list_is_refused_loudly():
+def test_a_writer_without_the_list_keeps_its_own_and_says_so(tmp_path, monkeypatch, capsys):
     class Other:
         pass
-    try:
-        PackedChunkIndexes.install(Other())
-    except RuntimeError as exc:
-        assert "PackedChunkIndexes needs updating" in str(exc)
-    else:
-        raise AssertionError("installed into a writer it does not know")
+    monkeypatch.setattr(mcap_json, "_warned_unpacked", False)
+    assert PackedChunkIndexes.install(Other()) is None
+    assert PackedChunkIndexes.install(Other()) is None
+    err = capsys.readouterr().err
+    assert err.count("PackedChunkIndexes needs updating") == 1  # said once, not per file
 
 
 def test_nan_and_infinity_are_written_as_null(tmp_path):
