@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections import defaultdict
 from pathlib import Path
 
@@ -69,6 +70,20 @@ def read_messages(path: str, topics: tuple[str, ...] | None = None):
 GAP_FACTOR = 2.5  # an interval this many times a channel's median interval is a gap
 
 
+def interval_stats(t_s: np.ndarray) -> dict:
+    """Of increasing sample times (s): the count, the rate, the median interval, the gaps (intervals over
+    GAP_FACTOR times the median) and the longest interval."""
+    if len(t_s) < 2:
+        return {"samples": int(len(t_s)), "rate_hz": 0.0, "median_interval_ms": math.nan, "gaps": 0,
+                "max_interval_ms": math.nan}
+    dt = np.diff(t_s)
+    med = float(np.median(dt))
+    span = float(t_s[-1] - t_s[0])
+    return {"samples": int(len(t_s)), "rate_hz": (len(t_s) - 1) / span if span > 0 else 0.0,
+            "median_interval_ms": med * 1e3, "gaps": int(np.sum(dt > GAP_FACTOR * med)) if med > 0 else 0,
+            "max_interval_ms": float(dt.max()) * 1e3}
+
+
 def log_info(path: str) -> dict:
     """Channels, counts, rates, duration and gaps of one log, on its log (arrival) clock."""
     times: dict[str, list[int]] = defaultdict(list)
@@ -82,14 +97,9 @@ def log_info(path: str) -> dict:
     out = {"path": path, "messages": sum(len(v) for v in times.values()),
            "duration_s": (max(lasts) - min(firsts)) / 1e9 if times else 0.0, "channels": {}, "metadata": meta}
     for topic, ts in sorted(times.items()):
-        t = np.sort(np.array(ts, dtype=np.int64)) / 1e9
-        dt = np.diff(t)
-        span = float(t[-1] - t[0])
-        med = float(np.median(dt)) if len(dt) else 0.0
-        out["channels"][topic] = {
-            "messages": len(t), "rate_hz": (len(t) - 1) / span if span > 0 else 0.0,
-            "gaps": int(np.sum(dt > GAP_FACTOR * med)) if med > 0 else 0,
-            "longest_interval_s": float(dt.max()) if len(dt) else 0.0}
+        st = interval_stats(np.sort(np.array(ts, dtype=np.int64)) / 1e9)
+        out["channels"][topic] = {"messages": st["samples"], "rate_hz": st["rate_hz"], "gaps": st["gaps"],
+                                  "longest_interval_s": st["max_interval_ms"] / 1e3 if st["samples"] > 1 else 0.0}
     return out
 
 

@@ -22,12 +22,11 @@ from scipy.stats import chi2
 
 from companion import __version__
 from companion.geo import wind_from_direction_deg
-from companion.logtools import read_messages, stamp_s
+from companion.logtools import GAP_FACTOR, interval_stats, read_messages, stamp_s
 from companion.scoring import score, truth_wind
 from companion.svgplot import PALETTE, bar_chart, data_uri, line_chart, track_chart
 
 SENSORS = ("/imu", "/gps", "/motors")
-GAP_FACTOR = 2.5  # an interval this many times the median interval is a gap
 NIS_PROBABILITY = 0.95
 
 
@@ -105,19 +104,6 @@ def _metadata(path: str) -> dict:
         return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
 
 
-def sensor_stats(t: np.ndarray) -> dict:
-    """Rate, the median interval, and gaps (intervals over GAP_FACTOR times the median)."""
-    if len(t) < 2:
-        return {"samples": int(len(t)), "rate_hz": 0.0, "median_interval_ms": math.nan, "gaps": 0,
-                "max_interval_ms": math.nan}
-    dt = np.diff(t)
-    med = float(np.median(dt))
-    span = float(t[-1] - t[0])
-    return {"samples": int(len(t)), "rate_hz": (len(t) - 1) / span if span > 0 else 0.0,
-            "median_interval_ms": med * 1e3, "gaps": int(np.sum(dt > GAP_FACTOR * med)),
-            "max_interval_ms": float(dt.max()) * 1e3}
-
-
 def _truth(truth_path: str) -> dict:
     by_boot_us = truth_wind(Path(truth_path))
     boot_us = sorted(by_boot_us)
@@ -149,7 +135,7 @@ def summarise(log: FlightLog, truth_path: str | None = None) -> dict:
     valid = log.wind_valid
     horiz = np.hypot(w[:, 0], w[:, 1]) if len(w) else np.zeros(0)
     s: dict = {"software": f"companion-wind {__version__}", "logs": log.paths, "duration_s": t1 - t0,
-               "wind": {}, "sensors": {k: sensor_stats(log.sensor_t.get(k, np.zeros(0))) for k in SENSORS}}
+               "wind": {}, "sensors": {k: interval_stats(log.sensor_t.get(k, np.zeros(0))) for k in SENSORS}}
     if len(w):
         wv = w[valid] if valid.any() else w
         mean = wv.mean(axis=0)
