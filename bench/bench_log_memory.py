@@ -22,14 +22,12 @@ import sys
 import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from soak import rss_kb  # noqa: E402  (bench/ is a folder of scripts)
 
 
 def rss_mb() -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+    return rss_kb(os.getpid()) / 1024.0
 
 
 def write_chunks(path: str, chunks: int, packed: bool) -> dict:
