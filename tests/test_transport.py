@@ -30,7 +30,7 @@ def test_receive_buffer_is_asked_for_and_kernel_drops_are_counted():
         granted = link.stats.receive_buffer_bytes
         with open("/proc/sys/net/core/rmem_max") as fh:
             rmem_max = int(fh.read())
-        assert granted >= min(UDP_RECEIVE_BUFFER_BYTES, rmem_max)  # Linux doubles what it grants
+        assert granted == min(UDP_RECEIVE_BUFFER_BYTES, rmem_max)
         assert (granted < UDP_RECEIVE_BUFFER_BYTES) == any("raise net.core.rmem_max" in e for e in events)
         assert link.refresh_kernel_drops() == 0 and link.stats.kernel_drops == 0
         # The loop does not read while far more than the buffer arrives: the kernel must drop some.

@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import os
 import socket
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -26,7 +27,7 @@ class LinkStats:
     send_errors: int = 0
     reconnects: int = 0
     connected: bool = False
-    receive_buffer_bytes: int = 0  # UDP: what the kernel granted (Linux reports twice the size asked)
+    receive_buffer_bytes: int = 0  # UDP: the receive buffer the kernel set, in the units it was asked in
     kernel_drops: int = 0  # UDP: datagrams the kernel dropped because the socket's buffer was full
 
 
@@ -98,6 +99,8 @@ class Link:
         except OSError as exc:
             self.on_event(f"link {self.url}: receive buffer not set ({exc})")
             return
+        if sys.platform.startswith("linux"):
+            granted //= 2  # Linux reports twice what it set (the rest is its bookkeeping), socket(7)
         self.stats.receive_buffer_bytes = granted
         self._inode = os.fstat(sock.fileno()).st_ino
         if granted < UDP_RECEIVE_BUFFER_BYTES:
