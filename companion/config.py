@@ -42,6 +42,10 @@ gyro_noise_rps = 0.009
 gps_pos_noise_m = 0.3
 gps_alt_noise_m = 0.5
 estimate_force_disturbance = false
+# how far the thrust wanders from a held motor report of age a: min(q a + (r a)^2, max_std^2)
+thrust_hold_q_n2ps = 1.2           # N^2/s (bench/thrust_hold.py measures it on a flight)
+thrust_hold_rate_nps = 2.5         # N/s
+thrust_hold_max_std_n = 2.5        # N
 
 [output]
 wind_cov_rate_hz = 10.0
@@ -101,11 +105,17 @@ class EstimatorConfig:
     gps_pos_noise_m: float = 0.3
     gps_alt_noise_m: float = 0.5
     estimate_force_disturbance: bool = False
+    thrust_hold_q_n2ps: float = 1.2
+    thrust_hold_rate_nps: float = 2.5
+    thrust_hold_max_std_n: float = 2.5
 
     def ukf_config(self) -> UkfConfig:
         return UkfConfig(wind=WindProcess("constant_rate", q_wind=self.q_wind, q_rate=self.q_wind_rate),
                          noise=NavNoise(accel_noise_mps2=self.accel_noise_mps2, gyro_noise_rps=self.gyro_noise_rps,
-                                        gps_pos_noise_m=self.gps_pos_noise_m, gps_alt_noise_m=self.gps_alt_noise_m),
+                                        gps_pos_noise_m=self.gps_pos_noise_m, gps_alt_noise_m=self.gps_alt_noise_m,
+                                        thrust_hold_q_n2ps=self.thrust_hold_q_n2ps,
+                                        thrust_hold_rate_nps=self.thrust_hold_rate_nps,
+                                        thrust_hold_max_std_n=self.thrust_hold_max_std_n),
                          estimate_force_disturbance=self.estimate_force_disturbance,
                          fusion_horizon_s=self.fusion_horizon_s)
 
@@ -174,7 +184,8 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
         est = _section(data, "estimator", EstimatorConfig, {
             "name": ("str", ("ukf",)), "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
             "q_wind_rate": POS, "accel_noise_mps2": POS, "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
-            "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",)})
+            "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",), "thrust_hold_q_n2ps": NONNEG,
+            "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG})
         out = _section(data, "output", OutputConfig, {"wind_cov_rate_hz": POS, "gustiness_window_s": POS})
         if out.wind_cov_rate_hz > 200.0:
             raise ct.ConfigError(f"output.wind_cov_rate_hz: at most 200 Hz, got {out.wind_cov_rate_hz}")

@@ -247,6 +247,7 @@ class WindService:
         elif ev.kind == "reboot":
             self._heap.clear()
             self._newest_imu_s = -math.inf
+            self._last_motor_t_s = -math.inf  # the old boot's clock: its thrust is of unknown age now
             if self.estimator is not None:
                 self.finished_estimators.append(self.estimator)
                 self.estimator = None
@@ -292,7 +293,7 @@ class WindService:
                 return
             t0 = time.perf_counter_ns()
             f, M = self._held_thrust
-            self.estimator.predict(f, M, 0.0)
+            self.estimator.predict(f, M, 0.0, thrust_age_s=item.t_s - self._last_motor_t_s)
             self.estimator.update(item)
             t1 = time.perf_counter_ns()
             self.step_us.append((t1 - t0) / 1e3)

@@ -330,3 +330,29 @@ def test_shipped_example_configs_load():
         assert getattr(printed, section) == getattr(default, section)  # the printed defaults are the defaults
     np.testing.assert_array_equal(printed.airframe.drag_quadratic_m2, default.airframe.drag_quadratic_m2)
     assert printed.airframe.motors == default.airframe.motors
+
+
+def test_with_the_motor_stream_gone_the_held_thrust_ages_and_the_vertical_wind_is_not_vouched_for(tmp_path):
+    """The service tells the filter how old the held thrust is: with SERVO_OUTPUT_RAW gone the vertical
+    wind's sigma grows (the filter no longer believes the thrust), the accelerometer is still fused, and
+    the wind is not trusted."""
+    svc = WindService(calibrated_config(), str(tmp_path))
+    imu_frames = 0
+    sigma_d = {}
+    for d in recorded_datagrams(7.0):
+        msgid = int.from_bytes(d[7:10], "little") if d[0] == 0xFD else -1
+        imu_frames += msgid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
+        t = imu_frames / 200.0
+        if msgid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW and t > 4.0:
+            continue  # the motor stream is gone after 4 s
+        svc.on_bytes(d)
+        if svc.estimator is not None and msgid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU and imu_frames in (800, 1400):
+            sigma_d[imu_frames] = math.sqrt(svc.estimator.wind_cov[2, 2])
+            if imu_frames == 800:
+                assert svc.wind_trusted() or svc.estimator.t_s - svc.estimator.t_reset_s < 2.0
+    assert sigma_d[1400] > 3.0 * sigma_d[800], sigma_d
+    # the accelerometer is still fused (it carries the velocity); a filter that took the held thrust for
+    # a fresh one would find the samples inconsistent with it and gate them out (hundreds here)
+    assert svc.estimator.counters["accel_gate"] < 10, dict(svc.estimator.counters)
+    assert not svc.wind_trusted()
+    svc.log.close()

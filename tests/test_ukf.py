@@ -219,3 +219,53 @@ realisation = "pwm"
     assert any("drag_quadratic_m2[z]" in m for m in res.messages)
     calibrated = res.airframe(prior)
     assert calibrated.motors.thrust_max_n == pytest.approx(11.4, rel=0.02)
+
+
+def test_thrust_hold_variance_model():
+    from companion.estimation.nav_models import NavNoise
+
+    nz = NavNoise()
+    assert nz.thrust_hold_var(0.0, 0.005) == 0.0  # a report of now: the paper's setting
+    v10, v20 = nz.thrust_hold_var(0.010, 0.010), nz.thrust_hold_var(0.020, 0.020)
+    assert v10 == pytest.approx(nz.thrust_hold_q_n2ps * 0.01 + (nz.thrust_hold_rate_nps * 0.01) ** 2)
+    assert 0.0 < v10 < v20
+    cap = nz.thrust_hold_max_std_n ** 2
+    assert nz.thrust_hold_var(60.0, 60.0) == pytest.approx(cap)  # at most sigma_max
+    # a held error is one error for every sample since the report: counted once per age / dt samples
+    assert nz.thrust_hold_var(0.5, 0.005) == pytest.approx(100 * nz.thrust_hold_var(0.5, 0.5))
+    # up to the age at which the model reaches sigma_max; no report at all is finite, the same
+    q, r = nz.thrust_hold_q_n2ps, nz.thrust_hold_rate_nps
+    a_max = next(a for a in np.arange(0.0, 10.0, 1e-4) if q * a + (r * a) ** 2 >= cap)
+    assert nz.thrust_hold_var(5.0, 0.005) == pytest.approx(cap * a_max / 0.005, rel=1e-3)
+    assert nz.thrust_hold_var(float("inf"), 0.005) == pytest.approx(nz.thrust_hold_var(5.0, 0.005))
+
+
+def _hold_thrust(tell_age: bool):
+    """Case 3 at 200 Hz; the motor reports stop at 8 s for 3 s and the filter holds the last thrust."""
+    sc, rec = recorded(duration=16.0)
+    est = make(sc, rec)
+    k_hold, k_back = 1600, 2200
+    arrivals = np.rint(rec.gps_t_arrival_s / rec.dt_s).astype(int)
+    z_err, z_sigma = [], []
+    for k in range(len(rec.imu_accel)):
+        held = k_hold - 1 if k_hold <= k < k_back else k
+        age = (k - held) * rec.dt_s if tell_age else 0.0
+        est.predict(rec.thrust_n[held], rec.moment_nm[held], rec.dt_s, thrust_age_s=age)
+        est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+        for i in np.flatnonzero(arrivals == k + 1):
+            est.update(GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i].copy()))
+        kt = int(round(est.t_s / rec.dt_s))
+        z_err.append(est.mean.wind_ned[2] - rec.wind_ned[kt, 2])
+        z_sigma.append(np.sqrt(est.wind_cov[2, 2]))
+    return np.abs(np.array(z_err)) / np.array(z_sigma), est, k_hold, k_back
+
+
+def test_a_held_thrust_of_known_age_keeps_the_vertical_wind_honest():
+    """While the thrust is held (the motor stream gone), the vertical wind is unobservable: told the
+    report's age, the filter's vertical sigma covers its error; not told, it is confidently wrong."""
+    told, est, k_hold, k_back = _hold_thrust(True)
+    assert np.max(told[k_hold:k_back]) < 3.0, np.max(told[k_hold:k_back])
+    assert np.max(told[k_back + 400 :]) < 3.0  # and after the reports are back
+    assert est.wind_valid
+    blind, _, _, _ = _hold_thrust(False)
+    assert np.max(blind[k_hold:k_back]) > 5.0  # the same flight without the age: the test can fail

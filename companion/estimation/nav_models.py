@@ -28,6 +28,7 @@ GPS position: ``x_gps = x + n_p`` (linear; fused by the exact Kalman update).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,34 @@ class NavNoise:
     accel_noise_mps2: float = 0.097  # per sample (paper Table I)
     gps_pos_noise_m: float = 0.1
     gps_alt_noise_m: float = 0.1
+    # the held thrust between motor reports (thrust_hold_var; measured by bench/thrust_hold.py)
+    thrust_hold_q_n2ps: float = 1.2  # N^2/s: its random walk
+    thrust_hold_rate_nps: float = 2.5  # N/s: its unknown rate of change
+    thrust_hold_max_std_n: float = 2.5  # N: how far it wanders from the last report at most
+
+    def thrust_hold_var(self, age_s: float, dt_s: float) -> float:
+        """Variance (N^2) of the true thrust about a motor report ``age_s`` old, for one accelerometer
+        sample of an interval ``dt_s`` (project model, docs/estimator.md "The thrust between motor
+        reports"): ``min(q_T a + (r_T a)^2, sigma_max^2) max(1, min(a, a_max) / dt)``.
+
+        The error is one and the same for every sample since the report, so its variance is counted
+        once per a / dt samples instead of being averaged away by them; beyond ``a_max``, the age at
+        which the model reaches sigma_max, the thrust has wandered as far as it goes and older errors
+        are taken as independent. An infinite age (no report yet) is finite. Zero for a report of now
+        (the paper's setting).
+        """
+        if not age_s > 0.0:
+            return 0.0
+        q, r, cap = self.thrust_hold_q_n2ps, self.thrust_hold_rate_nps, self.thrust_hold_max_std_n ** 2
+        rate = r * min(age_s, 1e6)
+        var = q * min(age_s, 1e6) + rate * rate
+        if var >= cap:
+            var = cap
+            if r > 0.0:  # the root of q a + (r a)^2 = sigma_max^2
+                age_s = (math.sqrt(q * q + 4.0 * r * r * cap) - q) / (2.0 * r * r)
+            elif q > 0.0:
+                age_s = cap / q
+        return var * max(1.0, age_s / dt_s) if dt_s > 0.0 else var
 
 
 class NavProcessModel:

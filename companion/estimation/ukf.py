@@ -64,7 +64,8 @@ class UkfConfig:
     init_wind_std_mps: float = 3.0
     init_wind_rate_std_mps2: float = 1.0
     init_force_dist_std_n: float = 0.2
-    wind_valid_max_std_mps: float = 1.5
+    wind_valid_max_std_mps: float = 1.5  # horizontal 1-sigma, sqrt(P_nn + P_ee)
+    wind_valid_max_vert_std_mps: float = 1.5  # vertical 1-sigma (it grows while the thrust is unknown)
     settle_time_s: float = 2.0
     gps_timeout_s: float = 2.0
 
@@ -75,6 +76,7 @@ class _Event:
     accel: np.ndarray
     gyro: np.ndarray
     thrust_n: float
+    thrust_age_s: float  # of the motor report thrust_n comes from (NavNoise.thrust_hold_var)
 
 
 @dataclass
@@ -137,9 +139,13 @@ class WindUKF(WindEstimator):
         self._imu_queue: deque[_Event] = deque()
         self._gps_queue: list[GpsMeasurement] = []
         self._pending_thrust = airframe.mass_kg * airframe.gravity_mps2
+        self._pending_thrust_age = 0.0
+        self._thrust_column = np.zeros(n + 3)  # d(x_k+1, y_k)/d(thrust error), pivot order
+        self._thrust_outer = np.empty((n + 3, n + 3))
         self._last_gyro: np.ndarray | None = None
         self._last_accel: np.ndarray | None = None  # the sample fused at the next interval
         self._last_accel_thrust = self._pending_thrust
+        self._last_accel_thrust_age = 0.0
         self._dt: float | None = None  # the last IMU interval
         self._last_gps: GpsMeasurement | None = None
         self._last_gps_fused_s = -math.inf
@@ -203,9 +209,11 @@ class WindUKF(WindEstimator):
         self._reset(pos, vel, rot, self.t_s)
 
     # ------------------------------------------------------------------ WindEstimator
-    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float) -> None:
-        """Declare the thrust that acts until the next IMU sample (from the motor outputs)."""
+    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
+        """Declare the thrust that acts until the next IMU sample (from the motor outputs), and how old
+        the report it comes from is at that sample (vehicle s): its uncertainty grows with its age."""
         self._pending_thrust = float(thrust_n)
+        self._pending_thrust_age = thrust_age_s
 
     def update(self, measurement: ImuMeasurement | GpsMeasurement) -> None:
         if isinstance(measurement, ImuMeasurement):
@@ -217,7 +225,8 @@ class WindUKF(WindEstimator):
                 self.counters["imu_not_newer"] += 1
                 return
             self._newest_imu_s = measurement.t_s
-            ev = _Event(measurement.t_s, np.asarray(accel, float), np.asarray(gyro, float), self._pending_thrust)
+            ev = _Event(measurement.t_s, np.asarray(accel, float), np.asarray(gyro, float), self._pending_thrust,
+                        self._pending_thrust_age)
             if self._dt is not None and not self._imu_queue and self.config.fusion_horizon_s == 0.0:
                 self._run_interval(ev)  # nothing is held back: no queue round trip
                 return
@@ -274,7 +283,8 @@ class WindUKF(WindEstimator):
         return bool(self.t_s - self.t_reset_s >= c.settle_time_s
                     and self.t_s - self._last_gps_fused_s <= c.gps_timeout_s
                     and math.isfinite(sum(self._vec[6:9].tolist()))
-                    and math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) <= c.wind_valid_max_std_mps)
+                    and math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) <= c.wind_valid_max_std_mps
+                    and math.sqrt(max(P[2, 2], 0.0)) <= c.wind_valid_max_vert_std_mps)
 
     # ------------------------------------------------------------------ the filter
     def _half_step(self) -> float:
@@ -287,6 +297,7 @@ class WindUKF(WindEstimator):
             if self._last_gyro is None:
                 self._last_gyro = ev.gyro  # first sample: it starts the clock, fused at the next
                 self._last_accel, self._last_accel_thrust = ev.accel, ev.thrust_n
+                self._last_accel_thrust_age = ev.thrust_age_s
                 self.t_s = ev.t_s
                 continue
             self._run_interval(ev)
@@ -330,8 +341,9 @@ class WindUKF(WindEstimator):
         (g1x, g1y, g1z), (g0x, g0y, g0z) = ev.gyro.tolist(), self._last_gyro.tolist()
         gyro_mid = [0.5 * (g1x + g0x), 0.5 * (g1y + g0y), 0.5 * (g1z + g0z)]
         self._last_gyro = ev.gyro
-        accel_k, thrust_k = self._last_accel, self._last_accel_thrust
+        accel_k, thrust_k, thrust_age_k = self._last_accel, self._last_accel_thrust, self._last_accel_thrust_age
         self._last_accel, self._last_accel_thrust = ev.accel, ev.thrust_n
+        self._last_accel_thrust_age = ev.thrust_age_s
         Q = self.process.noise_covariance(dt)
         if Q is not self._q_source:
             self._q_source, self._q_perm = Q, Q.take(self._perm_flat).reshape(n, n)
@@ -380,6 +392,8 @@ class WindUKF(WindEstimator):
             C = (Z.T * w.cov) @ Z
             C += C.T
             C *= 0.5
+        if thrust_age_k > 0.0 and not kinematic:
+            self._add_thrust_error(C, self.config.noise.thrust_hold_var(thrust_age_k, dt), rot0, dt)
         P_pred = C[:n, :n] + self._q_perm
         self.t_s = ev.t_s
         if kinematic:
@@ -412,6 +426,23 @@ class WindUKF(WindEstimator):
         vec_mean += correction[3:]
         self._finish(vec_mean, rot_mean @ so3.exp(correction[0:3]), P_pred, t_k, P_k, S, Z,
                      (L_inv.T @ L_inv, nu, Pxy))
+
+    def _add_thrust_error(self, C: np.ndarray, var_n2: float, rot: np.ndarray, dt: float) -> None:
+        """The held thrust's error delta (variance ``var_n2``) in the joint covariance of (x_k+1, y_k):
+        ``C += var c c^T``, with ``c = d(x_k+1, y_k)/d delta`` linearised at the mean. The same delta
+        moves the predicted sample, ``y = (... - (f + delta) e3) / m``, and the acceleration over the
+        interval, ``a = ... - R e3 delta / m`` (nav_models), so the accelerometer still carries the
+        velocity while it says nothing of what the thrust and the body-z drag share (the vertical
+        wind); docs/estimator.md "The thrust between motor reports"."""
+        n = self.layout.dof
+        c = self._thrust_column  # scaled by sqrt(var): C += c c^T, into a kept buffer
+        s = -self.accel_model.inv_mass * math.sqrt(var_n2)
+        r0, r1, r2 = rot[0, 2] * s, rot[1, 2] * s, rot[2, 2] * s
+        h = 0.5 * dt * dt
+        c[3:9] = (h * r0, h * r1, h * r2, dt * r0, dt * r1, dt * r2)  # position, velocity (pivot order)
+        c[n + 2] = s
+        np.multiply.outer(c, c, out=self._thrust_outer)
+        C += self._thrust_outer
 
     def _finish(self, vec, rot, P_pivot, t_k, P_k, S, Z, update=None) -> None:
         """New mean from its flat parts and the covariance (pivot order, symmetric by construction);

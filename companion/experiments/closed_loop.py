@@ -7,6 +7,8 @@ whose controller flies on truth, since it needs the true state anyway.
 
 from __future__ import annotations
 
+import inspect
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -69,8 +71,10 @@ def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
     wind_cov = np.empty((K, 3, 3))
     state_est = np.empty((K, 18))
     step_us = np.empty(K)
-    held = (scenario.airframe.hover_thrust_n, np.zeros(3))
+    held, held_t = (scenario.airframe.hover_thrust_n, np.zeros(3)), -math.inf
     at_present = hasattr(est, "wind_at")
+    # an estimator that models the held thrust's error is told the report's age (WindUKF.predict)
+    tell_age = thrust_from == "motors" and "thrust_age_s" in inspect.signature(est.predict).parameters
     for k in range(K):
         control_state = sim.truth() if controller_on_truth else est.estimate().state
         cmd = ctrl.update(control_state, sim.reference(), dt)
@@ -78,12 +82,15 @@ def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
         if thrust_from == "motors":
             if samples.pwm_us is not None:
                 f, M = motors.pwm_to_wrench(samples.pwm_us)
-                held = (float(f), M)
+                held, held_t = (float(f), M), samples.t_s
             thrust, moment = held
         else:
             thrust, moment = cmd.thrust_n, cmd.moment_body_nm
         t0 = time.perf_counter_ns()
-        est.predict(thrust, moment, dt)
+        if tell_age:
+            est.predict(thrust, moment, dt, thrust_age_s=samples.t_s - held_t)
+        else:
+            est.predict(thrust, moment, dt)
         est.update(ImuMeasurement(samples.t_s, samples.accel_body_mps2, samples.gyro_body_rps))
         for t_fix, _, pos, vel in samples.gps:
             est.update(GpsMeasurement(t_fix, pos, vel))

@@ -45,12 +45,13 @@ def report(name: str, f, start: float, end: float, during: str = "") -> float:
 
 @pytest.fixture(scope="module")
 def link_faults(tmp_path_factory):
-    """60 s of case 3 at 2x: byte corruption, duplicates, reordering, GPS fix loss, IMU and motor dropouts."""
+    """64 s of case 3 at 2x: byte corruption, duplicates, reordering, GPS fix loss, IMU and motor dropouts.
+    The flight goes on 10 s after the last fault ends: room for its stated 5 s and the 2 s hold."""
     faults = ["corrupt:start_s=5,duration_s=5,rate=0.002", "duplicate:start_s=13,duration_s=5,rate=0.3",
               "reorder:start_s=21,duration_s=5,rate=0.3", "gps_fix_loss:start_s=29,duration_s=10",
               "drop_stream:start_s=44,duration_s=1,message=HIGHRES_IMU",
               "drop_stream:start_s=49,duration_s=5,message=SERVO_OUTPUT_RAW"]
-    f = fly(tmp_path_factory.mktemp("link"), faults, duration_s=60.0, speed=2.0)
+    f = fly(tmp_path_factory.mktemp("link"), faults, duration_s=64.0, speed=2.0)
     survived(f)
     return f
 
