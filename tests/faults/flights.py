@@ -39,6 +39,13 @@ class Flight:
     rejections: dict = field(default_factory=dict)
     logs: list[Path] = field(default_factory=list)
     sim_time_of: object = None  # wall-clock ns (the log's clock) -> sim time
+    wind_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # log (wall) time of each WIND_COV
+    imu_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # log time of each IMU sample
+
+    def imu_gaps(self, min_s: float) -> list[tuple[int, int]]:
+        """(last sample before, first after) in log ns, for every wall-clock gap longer than min_s."""
+        d = np.diff(self.imu_ns)
+        return [(int(self.imu_ns[i]), int(self.imu_ns[i + 1])) for i in np.flatnonzero(d > min_s * 1e9)]
 
     def invalid_share(self, start_s: float, end_s: float) -> float:
         m = (self.wind_t >= start_s) & (self.wind_t < end_s)
@@ -129,7 +136,7 @@ def _sim_clock(logs, epochs, speed):
             k = int(np.clip(np.searchsorted(boot, boot_s * 1e6 - 1.0), 0, len(boot) - 1))
             log_ns.append(t_ns)
             sim_t.append(float(t[k]))
-    log_ns, sim_t = np.array(log_ns), np.array(sim_t)
+    log_ns, sim_t = np.array(log_ns, dtype=np.int64), np.array(sim_t)
 
     def clock(t_ns: int) -> float:
         i = int(np.searchsorted(log_ns, t_ns, side="right")) - 1
@@ -137,6 +144,7 @@ def _sim_clock(logs, epochs, speed):
             return float("nan")
         return float(sim_t[i] + speed * (t_ns - log_ns[i]) * 1e-9)
 
+    clock.imu_ns = log_ns
     return clock
 
 
@@ -144,7 +152,7 @@ def _score(returncode, stderr, logs, truths, speed) -> Flight:
     epochs = _truth_epochs(truths)
     clock = _sim_clock(logs, epochs, speed)
     parser = FrameParser()
-    wind_t, wind, err, hb_t, hb_s = [], [], [], [], []
+    wind_t, wind_ns, wind, err, hb_t, hb_s = [], [], [], [], [], []
     epoch, last_us = 0, -1
     for path in logs:
         for _, t_ns, raw in read_messages(str(path), ("/mavlink/out",)):
@@ -162,6 +170,7 @@ def _score(returncode, stderr, logs, truths, speed) -> Flight:
                 if abs(int(boot[k]) - int(m.time_usec)) > 2500:
                     continue
                 wind_t.append(clock(t_ns))
+                wind_ns.append(t_ns)
                 wind.append([m.wind_x, m.wind_y, m.wind_z])
                 err.append(np.array([m.wind_x, m.wind_y, m.wind_z]) - w[k])
     events, rejections = [], {}
@@ -172,4 +181,5 @@ def _score(returncode, stderr, logs, truths, speed) -> Flight:
             else:
                 rejections = p["rejections"]
     return Flight(returncode, stderr, np.array(wind_t), np.array(wind).reshape(-1, 3), np.array(err).reshape(-1, 3),
-                  np.array(hb_t), np.array(hb_s), events, rejections, logs, clock)
+                  np.array(hb_t), np.array(hb_s), events, rejections, logs, clock, np.array(wind_ns, dtype=np.int64),
+                  clock.imu_ns)

@@ -80,7 +80,10 @@ def test_gps_fix_loss_flags_the_wind_invalid_and_recovers(link_faults):
 def test_imu_stream_gone_for_1_s_restarts_the_estimator(link_faults):
     f = link_faults
     assert any("IMU gap" in e for e in f.events)
-    assert f.invalid_share(44.7, 45) == 1.0  # no IMU for 0.25 s of wall time (0.5 s here): not fresh
+    # no IMU sample for 0.25 s of wall time: not fresh. Timed on the log's wall clock, where the rule is
+    (last, first), = f.imu_gaps(0.4)  # the 1 s of vehicle time is 0.5 s of wall time at 2x
+    sent = (f.wind_ns > last + 0.28e9) & (f.wind_ns < first)
+    assert sent.sum() >= 1 and np.all(np.isnan(f.wind[sent, 0])), f.wind[sent, 0]
     assert report("IMU stream gone for 1 s", f, 44, 45, "estimator restarted") <= RESTART_S
 
 
