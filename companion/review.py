@@ -104,7 +104,8 @@ def _metadata(path: str) -> dict:
         return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
 
 
-def _truth(truth_path: str) -> dict:
+def truth_series(truth_path: str) -> dict:
+    """The SITL truth's wind as arrays on the vehicle clock: t (s) and wind (n, 3)."""
     by_boot_us = truth_wind(Path(truth_path))
     boot_us = sorted(by_boot_us)
     return {"t": np.array(boot_us) * 1e-6, "wind": np.array([by_boot_us[k] for k in boot_us]).reshape(-1, 3)}
@@ -114,7 +115,9 @@ def truth_figures(log: FlightLog, truth: dict, skip_s: float = 1.0) -> dict:
     """Error of the logged wind (every estimator step) against the truth at the same vehicle time."""
     if len(log.wind_t) == 0 or len(truth["t"]) == 0:
         return {}
-    idx = np.clip(np.searchsorted(truth["t"], log.wind_t), 0, len(truth["t"]) - 1)
+    # the first truth instant no more than 2.5 ms before: the one within 2.5 ms, if any (the two clocks'
+    # seconds differ in the last bits, so the first instant at or after would often be the next step)
+    idx = np.clip(np.searchsorted(truth["t"], log.wind_t - 2.5e-3), 0, len(truth["t"]) - 1)
     near = np.abs(truth["t"][idx] - log.wind_t) <= 2.5e-3
     keep = near & (log.wind_t - log.wind_t[0] >= skip_s) & np.all(np.isfinite(log.wind), axis=1)
     err = log.wind[keep] - truth["wind"][idx[keep]]
@@ -160,7 +163,7 @@ def summarise(log: FlightLog, truth_path: str | None = None) -> dict:
     s["events"] = [{"t_s": t, "severity": sev, "text": text} for t, sev, text in log.events]
     if truth_path:
         streamed = score([Path(p) for p in log.paths], Path(truth_path))
-        logged = truth_figures(log, _truth(truth_path))
+        logged = truth_figures(log, truth_series(truth_path))
         s["truth"] = {"file": truth_path, "streamed_wind_cov": streamed,
                       "logged_wind": {k: v for k, v in logged.items() if not k.startswith("_")}}
         s["_truth_series"] = logged

@@ -34,6 +34,8 @@ def test_review_rmse_table_matches_what_the_demo_printed(demo_flight, report):
     s = json.loads((report / "summary.json").read_text())
     streamed = s["truth"]["streamed_wind_cov"]["rmse"]
     assert [f"{x:.3f}" for x in streamed] == [f"{x:.3f}" for x in flight["rmse"]]
+    logged = s["truth"]["logged_wind"]["rmse"]  # the demo prints the every-step figure too
+    assert [f"{x:.3f}" for x in logged] == [f"{x:.3f}" for x in flight["logged_rmse"]]
     html = (report / "report.html").read_text()
     row = re.search(r"RMSE, streamed WIND_COV, m/s</td>((?:<td>[^<]*</td>){3})", html)
     assert row is not None
@@ -99,3 +101,18 @@ def test_log_info_reports_channels_counts_rates_and_gaps(demo_flight):
     done = subprocess.run([sys.executable, "-m", "companion", "log", "info", log], env=ENV, capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 0 and "/wind" in done.stdout and "gaps" in done.stdout
+
+
+def test_the_logged_wind_is_matched_to_the_truth_instant_nearest_it():
+    """Log and truth clocks give the same instant in seconds that differ in the last bits: every step
+    must still meet its truth instant, whether its float falls just before or just after it."""
+    from companion.review import FlightLog, truth_figures
+
+    truth_t = np.arange(0, 2000) * 0.005
+    truth = {"t": truth_t, "wind": np.tile([1.0, 2.0, 0.0], (len(truth_t), 1))}
+    wind_t = truth_t + np.where(np.arange(len(truth_t)) % 2, 1e-12, -1e-12)
+    log = FlightLog(paths=[], wind_t=wind_t, wind=np.tile([1.1, 2.0, 0.0], (len(wind_t), 1)),
+                    wind_cov=np.tile(np.eye(3) * 0.01, (len(wind_t), 1, 1)))
+    f = truth_figures(log, truth)
+    assert f["samples"] == int(np.sum(wind_t - wind_t[0] >= 1.0))
+    assert f["rmse"][0] == pytest.approx(0.1) and f["rmse"][1] == pytest.approx(0.0, abs=1e-12)

@@ -3,7 +3,8 @@
 sitl-stub flies the scenario and sends to the service over UDP. The service runs in this process,
 as ``companion run`` would, and prints a line of wind every second. At the end the WIND_COV messages
 it actually sent (read back from its own log) are matched to the SITL's truth by ``time_usec``, and
-their RMSE is printed per axis. The logs and the truth file stay in the output folder.
+their RMSE is printed per axis, and beside it the RMSE, NEES and 2-sigma coverage of every estimator step
+the service logged (``/wind``). The logs and the truth file stay in the output folder.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import ServiceConfig
+from companion.review import FlightLog, truth_figures, truth_series
 from companion.scoring import score
 from companion.service import WindService
 
@@ -85,6 +87,14 @@ def run_demo(scenario: str, speed: float, out_dir: str, seed: int = 0, duration:
     if paper:
         print(f"  {'paper UKF (filtered)':22s} " + " ".join(f"{x:8.3f}" for x in paper))
         print("  (the paper's rates: GPS 200 Hz, no latency; the SITL here: the scenario's sensors, physical motors)")
+    # every estimator step the service logged (/wind, 200 Hz): the same filter, scored on far more samples
+    # than the 10 Hz stream of a short demo, with its own uncertainty checked
+    logged = truth_figures(FlightLog.read([str(p) for p in service.log.files]), truth_series(str(truth)))
+    if logged:
+        print(f"  {'logged estimate RMSE':22s} " + " ".join(f"{x:8.3f}" for x in logged["rmse"])
+              + f"   ({logged['samples']} estimator steps after the first second)")
+        cover = " / ".join(f"{100 * c:.0f}%" for c in logged["coverage_2sigma"])
+        print(f"  {'':22s} NEES {logged['nees_mean']:.2f} (3 is consistent); inside 2 sigma {cover}")
     print(f"\nLogs: {', '.join(str(p) for p in service.log.files)}; truth: {truth}")
     print("Rejections:", dict(service.ingest.rejections) or "none")
     return 0
