@@ -176,13 +176,22 @@ def _cmd_log(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    from mcap.exceptions import McapError
+
     from companion.replay import replay
 
     cfg, text = _load_service_config(args)
-    res = replay(args.log, args.out, cfg, text, smooth=args.smooth)
+    try:
+        res = replay(args.log, args.out, cfg, text, smooth=args.smooth)
+    except (OSError, McapError) as exc:
+        print(f"companion replay: {exc}", file=sys.stderr)
+        return 2
     print(f"replayed {res['frames']} frames in {res['elapsed_s']:.1f} s into {res['out']}; "
           f"rejections {res['rejections'] or 'none'}"
           + (f"; {res['smoothed']} smoothed wind estimates on /wind/smoothed" if args.smooth else ""))
+    if res["truncated"]:
+        print(f"companion replay: the log was never finished, replayed up to its last complete record: "
+              f"{res['truncated']}", file=sys.stderr)
     return 0
 
 

@@ -44,3 +44,50 @@ def test_replay_reproduces_the_live_wind_estimates_exactly(tmp_path):
     topics_replay = {t for t, _, _ in read_messages(str(out))}
     assert {"/mavlink/in", "/mavlink/out", "/imu", "/gps", "/motors", "/wind", "/estimator"} <= topics_replay
     assert topics_replay <= topics_live | {"/health"}
+
+
+def test_the_topic_scanner_reads_what_the_mcap_library_reads(demo_flight, tmp_path):
+    """mcap_scan against the library, on a service log (zstd chunks) and on an uncompressed one."""
+    from mcap.reader import make_reader
+
+    from companion.mcap_json import JsonMcapWriter, vector_schema
+    from companion.mcap_scan import topic_messages
+
+    def library(path, topic):
+        with open(path, "rb") as fh:
+            return [(m.log_time, m.data) for _, _, m in make_reader(fh).iter_messages(topics=[topic],
+                                                                                        log_time_order=False)]
+
+    log = str(demo_flight["logs"][0])
+    for topic in ("/mavlink/in", "/wind", "/imu", "/no/such/topic"):
+        assert list(topic_messages(log, topic)) == library(log, topic), topic
+    assert len(library(log, "/mavlink/in")) > 1000
+    plain = str(tmp_path / "plain.mcap")
+    w = JsonMcapWriter(plain, compression="none", chunk_size=512)
+    w.add_channel("/a", "A", vector_schema("A", {"x": "number"}))
+    w.add_channel("/b", "B", vector_schema("B", {"x": "number"}))
+    for i in range(200):
+        w.write("/a" if i % 3 else "/b", i * 1000, {"x": i})
+    w.close()
+    assert list(topic_messages(plain, "/b")) == library(plain, "/b") and len(library(plain, "/b")) == 67
+
+
+def test_replay_of_a_log_cut_short_and_of_a_file_that_is_not_a_log(demo_flight, tmp_path):
+    log = demo_flight["logs"][0]
+    data = log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])  # as a SIGKILL leaves it: no summary, a torn chunk
+    out = tmp_path / "replayed.mcap"
+    done = subprocess.run([sys.executable, "-m", "companion", "replay", str(cut), "--out", str(out)], env=ENV,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "never finished" in done.stderr and "Traceback" not in done.stderr
+    frames = int(done.stdout.split("replayed ")[1].split()[0])
+    whole = sum(1 for _ in read_messages(str(log), ("/mavlink/in",)))
+    assert 0.2 * whole < frames < whole  # every complete chunk's frames, not the torn one's
+    assert sum(1 for _ in read_messages(str(out), ("/mavlink/in",))) == frames  # and the new log is whole
+    junk = tmp_path / "junk.mcap"
+    junk.write_text("not a log\n")
+    done = subprocess.run([sys.executable, "-m", "companion", "replay", str(junk), "--out", str(tmp_path / "j.mcap")],
+                          env=ENV, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "not an MCAP file" in done.stderr and "Traceback" not in done.stderr
