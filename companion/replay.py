@@ -1,14 +1,15 @@
 """``companion replay``: a flight log's raw MAVLink frames through the live service's own code.
 
-The frames of ``/mavlink/in`` (read by ``mcap_scan``) are fed, in the order they arrived, to the same ingestion, reorder
-window and estimator that ``companion run`` uses. The estimator runs on the vehicle clock, so
+The frames of ``/mavlink/in`` (read by ``mcap_scan``) are fed, in the order they arrived, to the same
+ingestion, reorder window and estimator that ``companion run`` uses. The estimator runs on the vehicle clock, so
 replaying a log with the config it was flown with reproduces the live estimates exactly (the same
 floats). The new log has the same channels as a live log, with the original log times. A live run
 sends WIND_COV on a wall-clock timer; a replay sends it at the configured rate of vehicle time.
 
 ``smooth`` adds the fixed-interval smoothed wind (``ukf-smoothed``: RTS over the same filter) on
 ``/wind/smoothed``, each record at the log time of the realtime estimate of the same vehicle time. The
-smoother keeps about 5.5 kB per IMU step (15 s: 16 MB; an hour: 4 GB), so smooth long logs in pieces.
+smoother keeps about 5.5 kB per IMU step, so it runs window by window (``WindowedSmoother``): 40 s of
+history at most (about 45 MB), however long the log.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import struct
 import sys
 import time
 
-import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
@@ -25,9 +25,12 @@ from companion.config import ServiceConfig
 from companion.mcap_scan import TruncatedLog, topic_messages
 from companion.service import WindService, wind_payload
 
+SMOOTH_WINDOW_S = 30.0  # vehicle seconds smoothed at a time
+SMOOTH_LAG_S = 10.0  # of future data behind the last step of each window, at least (docs/review.md)
+
 
 def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str = "", progress=True,
-           smooth: bool = False) -> dict:
+           smooth: bool = False, smooth_window_s: float = SMOOTH_WINDOW_S, smooth_lag_s: float = SMOOTH_LAG_S) -> dict:
     """Replay ``log_path`` into ``out_path``. A log its writer never finished (SIGKILL, power loss) is
     replayed up to its last complete record, and ``truncated`` in the result says where it stopped."""
     total = _frame_count(log_path) if progress else 0
@@ -38,6 +41,7 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
     next_out = None
     n = 0
     truncated = ""
+    smoother = WindowedSmoother(service, smooth_window_s, smooth_lag_s) if smooth else None
     t0 = time.monotonic()
     last_print = t0
     try:
@@ -45,6 +49,8 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
             clock[0] = log_time
             service.on_bytes(data)
             n += 1
+            if smoother is not None:
+                smoother.step()
             est = service.estimator
             if est is not None:
                 if next_out is None:
@@ -62,13 +68,14 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
     except BaseException:
         service.log.close()  # what was replayed so far stays readable
         raise
-    smoothed = _write_smoothed(service) if smooth else 0
+    smoothed = smoother.finish() if smoother is not None else 0
     service.log.close()
     elapsed = time.monotonic() - t0
     if progress:
         print(f"\rreplay: {n} frames in {elapsed:.1f} s", file=sys.stderr)
     return {"frames": n, "elapsed_s": elapsed, "out": out_path, "rejections": dict(service.ingest.rejections),
-            "smoothed": smoothed, "truncated": truncated}
+            "smoothed": smoothed, "truncated": truncated,
+            "smoother_max_history": smoother.max_history if smoother is not None else 0}
 
 
 def _frame_count(log_path: str) -> int:
@@ -84,21 +91,55 @@ def _frame_count(log_path: str) -> int:
     return sum(summary.statistics.channel_message_counts.get(cid, 0) for cid in ids)
 
 
-def _write_smoothed(service: WindService) -> int:
-    """Smooth every estimator the replay ran, and log the smoothed wind at the realtime records' log times."""
-    times = service.wind_log_times
-    if not times:
-        return 0
-    t_s = np.array([t for t, _ in times])
-    log_ns = np.array([ns for _, ns in times], dtype=np.int64)
-    n = 0
-    estimators = service.finished_estimators + ([service.estimator] if service.estimator is not None else [])
-    for est in estimators:
+class WindowedSmoother:
+    """The fixed-interval smoother over a replay, window by window, so that a long log's history stays
+    bounded: once the filter is ``lag_s`` past the end of a window, the steps of the window are smoothed
+    by a backward pass from the filter's present (``WindUKF.smooth_until``), logged on ``/wind/smoothed``
+    at the log time of the realtime estimate of the same vehicle time, and forgotten. An estimator that
+    ends (a restart, a reboot) and the last one at the end of the log are smoothed whole."""
+
+    def __init__(self, service: WindService, window_s: float = SMOOTH_WINDOW_S, lag_s: float = SMOOTH_LAG_S):
+        self.service, self.window_s, self.lag_s = service, window_s, lag_s
+        self.finished_done = 0
+        self.cut_s: float | None = None
+        self.written = 0
+        self.max_history = 0  # the most steps held at once
+
+    def step(self) -> None:
+        svc = self.service
+        while self.finished_done < len(svc.finished_estimators):
+            est = svc.finished_estimators[self.finished_done]
+            self.finished_done += 1
+            self._whole(est)
+            self.cut_s = None
+        est = svc.estimator
+        if est is None:
+            return
+        self.max_history = max(self.max_history, len(est.history))
+        if self.cut_s is None:
+            self.cut_s = est.t_s + self.window_s
+        elif est.t_s >= self.cut_s + self.lag_s:
+            self._write(est.smooth_until(self.cut_s))
+            self.cut_s += self.window_s
+
+    def finish(self) -> int:
+        self.step()
+        if self.service.estimator is not None:
+            self._whole(self.service.estimator)
+        return self.written
+
+    def _whole(self, est) -> None:
         est.flush()
-        for t, state, P in est.smooth():
-            k = int(np.clip(np.searchsorted(t_s, t - 1e-7), 0, len(t_s) - 1))
-            if abs(t_s[k] - t) > 1e-6:
-                continue  # a step the realtime run did not log (the first sample, or the flushed tail)
-            service._put("/wind/smoothed", int(log_ns[k]), wind_payload(t, state.wind_ned, P[9:12, 9:12], True))
-            n += 1
-    return n
+        self._write(est.smooth())
+        est.history.clear()
+
+    def _write(self, smoothed) -> None:
+        times = self.service.wind_log_times  # in the order the estimates were logged, as ``smoothed`` is
+        for t, state, P in smoothed:
+            while times and times[0][0] < t - 1e-7:
+                times.popleft()  # a logged step the smoother does not return (the first sample)
+            if not times or abs(times[0][0] - t) > 1e-6:
+                continue  # a step the realtime run did not log (the flushed tail)
+            _, log_ns = times.popleft()
+            self.service._put("/wind/smoothed", int(log_ns), wind_payload(t, state.wind_ned, P[9:12, 9:12], True))
+            self.written += 1

@@ -164,7 +164,7 @@ class WindService:
         self._replay = clock_ns is not None
         self.record_history = record_history
         self.finished_estimators: list[WindUKF] = []  # replaced after a vehicle reboot
-        self.wind_log_times: list[tuple[float, int]] = []  # (estimator t_s, log time ns), with record_history
+        self.wind_log_times: deque[tuple[float, int]] = deque()  # (estimator t_s, log ns), with record_history
 
     def _put(self, topic: str, t_ns: int, payload) -> None:
         self.log.put(topic, t_ns, payload, block=self._replay)

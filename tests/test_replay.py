@@ -91,3 +91,28 @@ def test_replay_of_a_log_cut_short_and_of_a_file_that_is_not_a_log(demo_flight, 
     done = subprocess.run([sys.executable, "-m", "companion", "replay", str(junk), "--out", str(tmp_path / "j.mcap")],
                           env=ENV, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "not an MCAP file" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_windowed_smoothing_keeps_a_bounded_history_and_matches_the_whole_log_smoother(demo_flight, tmp_path):
+    """--smooth on a long log must not keep every step (5.5 kB each): window by window, the history held
+    is the window plus the lag, and the smoothed wind is the whole-log smoother's to within a few cm/s
+    (what the steps beyond the lag would still have added)."""
+    import numpy as np
+
+    from companion.config import ServiceConfig
+    from companion.replay import replay
+
+    log = str(demo_flight["logs"][0])
+
+    def smoothed(window_s, lag_s):
+        out = tmp_path / f"smoothed-{window_s}.mcap"
+        res = replay(log, str(out), ServiceConfig(), progress=False, smooth=True, smooth_window_s=window_s,
+                     smooth_lag_s=lag_s)
+        recs = [(t, p["wind_ned_mps"]) for _, t, p in read_messages(str(out), ("/wind/smoothed",))]
+        return [t for t, _ in recs], np.array([w for _, w in recs]), res
+
+    t_whole, whole, res_whole = smoothed(1e9, 0.0)
+    t_win, win, res_win = smoothed(1.0, 3.0)
+    assert len(t_whole) > 1000 and t_win == t_whole  # every step, at the same log times
+    assert res_win["smoother_max_history"] <= (1.0 + 3.0) / 0.005 + 10 < res_whole["smoother_max_history"]
+    assert np.abs(win - whole).max() < 0.05, np.abs(win - whole).max()  # 0.023 m/s measured

@@ -519,15 +519,29 @@ class WindUKF(WindEstimator):
 
         ``x_s,k = x_k|k (+) G_k (x_s,k+1 (-) x_k+1|k)``, ``P_s,k = P_k|k + G_k (P_s,k+1 - P_k+1|k) G_k^T``.
         """
+        out = [(self.t_s, self.mean.copy(), self.cov.copy())]
+        out.extend((rec.t_s, xs, Ps) for rec, xs, Ps in self._backward())
+        out.reverse()
+        return out
+
+    def smooth_until(self, t_cut_s: float) -> list[tuple[float, NavState, np.ndarray]]:
+        """The smoothed estimates of the recorded steps before ``t_cut_s``, from a backward pass that
+        starts at the filter's present; those steps' records are then dropped. Called every window on a
+        long log, it bounds the history kept, and every step it returns had at least ``t_s - t_cut_s`` of
+        future data in it (the fixed-interval smoother over a window and a lag, docs/review.md)."""
+        out = [(rec.t_s, xs, Ps) for rec, xs, Ps in self._backward() if rec.t_s < t_cut_s]
+        out.reverse()
+        self.history = [rec for rec in self.history if rec.t_s >= t_cut_s]
+        return out
+
+    def _backward(self):
+        """(record, smoothed state, smoothed covariance) from the newest record back (RTS, as in smooth)."""
         if not self.record_history:
             raise RuntimeError("smoothing needs a filter built with record_history=True")
-        out = [(self.t_s, self.mean.copy(), self.cov.copy())]
         xs, Ps = self.mean, self.cov
         for rec in reversed(self.history):
             delta = xs.minus(rec.mean_pred)
             xs = rec.mean.plus(rec.gain @ delta)
             Ps = rec.cov + rec.gain @ (Ps - rec.cov_pred) @ rec.gain.T
             Ps = 0.5 * (Ps + Ps.T)
-            out.append((rec.t_s, xs, Ps))
-        out.reverse()
-        return out
+            yield rec, xs, Ps
