@@ -11,9 +11,6 @@ at 50 Hz, physical motors) with its truth log and prints, per age of the report:
 - the model's standard deviation at that age, ``sqrt(min(q_T a + (r_T a)^2, sigma_max^2))``.
 
     python bench/thrust_hold.py [--scenario case3] [--duration 60] [--speed 8] [--motor-hz 50]
-
-Keep case 3 under about 70 s: the MAVLink SITL's case 3 (the paper's 1 N m pitch disturbance) flies
-one rotor near zero thrust, and at 74 s of seed 0 a manoeuvre saturates it and the vehicle is lost.
 """
 
 from __future__ import annotations

@@ -146,9 +146,11 @@ class Simulation:
         """Advance the plant one step under the commanded (f, M); return the new sensor samples."""
         k, dt = self.k, self.dt
         wind_now = self.wind_ned
-        rotor_cmd = self.motors.wrench_to_rotor_thrust(thrust_cmd_n, moment_cmd_nm)
+        physical = self.scenario.motors.realisation == "pwm"
+        # a physical vehicle's mixer desaturates; the paper's ideal plant realises (f, M) as given
+        rotor_cmd = (self.motors.mix if physical else self.motors.wrench_to_rotor_thrust)(thrust_cmd_n, moment_cmd_nm)
         pwm = self.motors.thrust_to_pwm(rotor_cmd, quantize=True)
-        if self.scenario.motors.realisation == "pwm":
+        if physical:
             rotor = self.motors.pwm_to_rotor_thrust(pwm)
             thrust, moment = self.motors.rotor_thrust_to_wrench(rotor)
             thrust = float(thrust)

@@ -66,3 +66,33 @@ def test_hover_pwm():
     m = MotorModel()
     pwm = m.thrust_to_pwm(m.wrench_to_rotor_thrust(2.0 * 9.81, np.zeros(3)))
     assert np.all(pwm == pwm[0]) and 1600 < pwm[0] < 1700
+
+
+def test_the_mixer_gives_up_yaw_then_collective_thrust_before_roll_and_pitch():
+    m = MotorModel()
+    hover = 2.0 * 9.81
+    # within range: the plain allocation
+    M = np.array([0.1, -0.2, 0.01])
+    np.testing.assert_allclose(m.mix(hover, M), m.wrench_to_rotor_thrust(hover, M))
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        f = rng.uniform(0.0, 50.0)
+        M = rng.normal(0.0, [1.5, 1.5, 0.3])
+        T = m.mix(f, M)
+        assert T.min() >= -1e-9 and T.max() <= m.thrust_max_n + 1e-9
+        f_out, M_out = m.rotor_thrust_to_wrench(T)
+        rp = m.wrench_to_rotor_thrust(f, [M[0], M[1], 0.0])
+        if rp.max() - rp.min() <= m.thrust_max_n:  # roll and pitch fit in the range: they are kept exactly
+            np.testing.assert_allclose(M_out[:2], M[:2], atol=1e-9)
+            # yaw is kept in sign and never overshoots
+            assert M_out[2] * M[2] >= -1e-12 and abs(M_out[2]) <= abs(M[2]) + 1e-12
+        else:  # they do not: scaled down together, their direction kept
+            ratio = M_out[:2] / M[:2]
+            assert 0.0 < ratio[0] < 1.0 and ratio[0] == pytest.approx(ratio[1])
+    # the case-3 situation: one rotor asked for negative thrust; collective rises to keep the torque
+    M = np.array([0.5, 2.0, 0.0])
+    plain = m.wrench_to_rotor_thrust(hover, M)
+    assert plain.min() < 0.0
+    T = m.mix(hover, M)
+    np.testing.assert_allclose(m.rotor_thrust_to_wrench(T)[1], M, atol=1e-9)
+    assert T.min() == pytest.approx(0.0, abs=1e-12) and m.rotor_thrust_to_wrench(T)[0] > hover

@@ -57,6 +57,34 @@ class MotorModel:
         wrench = np.concatenate([thrust[..., None], moment], axis=-1)
         return wrench @ self.allocation_inv.T
 
+    def mix(self, thrust_n: float, moment_body_nm) -> np.ndarray:
+        """Rotor thrusts for (f, M) within [0, T_max], giving up yaw, then collective thrust, before roll
+        and pitch, as an autopilot's mixer does when a demand saturates (PX4's desaturation; project
+        model, docs/sitl.md). With ``T = A^-1 [f, M]``: within range, T itself. Otherwise the roll and
+        pitch part ``T_rp`` (yaw zero) is scaled about its mean only if its spread exceeds T_max, then
+        shifted as a whole into [0, T_max]; of the yaw part ``T_y``, the largest share ``s`` in [0, 1]
+        that keeps ``T_rp + s T_y`` in range is added.
+        """
+        t_max = self.thrust_max_n
+        full = self.wrench_to_rotor_thrust(thrust_n, moment_body_nm)
+        if full.min() >= 0.0 and full.max() <= t_max:
+            return full
+        m = np.asarray(moment_body_nm, dtype=float)
+        rp = self.wrench_to_rotor_thrust(thrust_n, np.array([m[0], m[1], 0.0]))
+        yaw = full - rp
+        spread = rp.max() - rp.min()
+        if spread > t_max:
+            mean = rp.mean()
+            rp = mean + (rp - mean) * (t_max / spread)
+        rp = rp + max(0.0, -rp.min()) - max(0.0, rp.max() - t_max)
+        share = 1.0
+        for r, y in zip(rp.tolist(), yaw.tolist(), strict=True):
+            if y > 0.0:
+                share = min(share, (t_max - r) / y)
+            elif y < 0.0:
+                share = min(share, -r / y)
+        return rp + max(share, 0.0) * yaw
+
     def clamp_thrust(self, rotor_thrust_n: np.ndarray) -> np.ndarray:
         """What the rotors can realise: each T_i clamped to [0, T_max]."""
         return np.clip(rotor_thrust_n, 0.0, self.thrust_max_n)
