@@ -1,5 +1,6 @@
-"""What every wind estimator offers: predict with (f, M, dt), update with a measurement, and a
-snapshot of the estimate. The service, the experiments and replay use only this."""
+"""What every wind estimator offers: predict with (f, M, dt) and the age of the report they come from,
+update with a measurement, and a snapshot of the estimate. The service, the experiments and replay use
+only this."""
 
 from __future__ import annotations
 
@@ -47,8 +48,10 @@ class WindEstimator(ABC):
     name: str = "estimator"
 
     @abstractmethod
-    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float) -> None:
-        """Propagate the estimate by dt_s under the thrust and torque that act over the step."""
+    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
+        """Propagate the estimate by dt_s under the thrust and torque that act over the step. ``thrust_age_s``:
+        how old the motor report they come from is (0: given as they act, the paper's setting); an
+        estimator that does not model a held thrust's error ignores it."""
 
     @abstractmethod
     def update(self, measurement: ImuMeasurement | GpsMeasurement) -> None:

@@ -72,8 +72,8 @@ class NavNoise:
         if not age_s > 0.0:
             return 0.0
         q, r, cap = self.thrust_hold_q_n2ps, self.thrust_hold_rate_nps, self.thrust_hold_max_std_n ** 2
-        rate = r * min(age_s, 1e6)
-        var = q * min(age_s, 1e6) + rate * rate
+        a = min(age_s, 1e6)  # an infinite age would make inf * 0 of a zero parameter
+        var = q * a + (r * a) ** 2
         if var >= cap:
             var = cap
             if r > 0.0:  # the root of q a + (r a)^2 = sigma_max^2

@@ -113,7 +113,8 @@ class PaperEKF(WindEstimator):
         self._thrust_n = airframe.mass_kg * airframe.gravity_mps2
         self.last_nis: dict[str, float] = {}
 
-    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float) -> None:
+    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
+        # the paper's filter takes (f, M) as exact: the report's age is not in its model
         self._thrust_n = float(thrust_n)
         x = self.x
         R = x[6:15].reshape(3, 3)

@@ -125,7 +125,8 @@ class PaperUKF(WindEstimator):
         return mean
 
     # -- WindEstimator --------------------------------------------------------------------------
-    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float) -> None:
+    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
+        # the paper's filter takes (f, M) as exact: the report's age is not in its model
         self._thrust_n = float(thrust_n)
         self.ukf.predict(self._process, np.diag(self.q_density * dt_s), float(thrust_n),
                          np.asarray(moment_body_nm, float), dt_s, project=self._project)

@@ -7,7 +7,6 @@ whose controller flies on truth, since it needs the true state anyway.
 
 from __future__ import annotations
 
-import inspect
 import math
 import time
 from collections.abc import Callable
@@ -73,8 +72,6 @@ def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
     step_us = np.empty(K)
     held, held_t = (scenario.airframe.hover_thrust_n, np.zeros(3)), -math.inf
     at_present = hasattr(est, "wind_at")
-    # an estimator that models the held thrust's error is told the report's age (WindUKF.predict)
-    tell_age = thrust_from == "motors" and "thrust_age_s" in inspect.signature(est.predict).parameters
     for k in range(K):
         control_state = sim.truth() if controller_on_truth else est.estimate().state
         cmd = ctrl.update(control_state, sim.reference(), dt)
@@ -84,13 +81,11 @@ def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
                 f, M = motors.pwm_to_wrench(samples.pwm_us)
                 held, held_t = (float(f), M), samples.t_s
             thrust, moment = held
+            age = samples.t_s - held_t  # of the held report (WindEstimator.predict)
         else:
-            thrust, moment = cmd.thrust_n, cmd.moment_body_nm
+            thrust, moment, age = cmd.thrust_n, cmd.moment_body_nm, 0.0
         t0 = time.perf_counter_ns()
-        if tell_age:
-            est.predict(thrust, moment, dt, thrust_age_s=samples.t_s - held_t)
-        else:
-            est.predict(thrust, moment, dt)
+        est.predict(thrust, moment, dt, thrust_age_s=age)
         est.update(ImuMeasurement(samples.t_s, samples.accel_body_mps2, samples.gyro_body_rps))
         for t_fix, _, pos, vel in samples.gps:
             est.update(GpsMeasurement(t_fix, pos, vel))
