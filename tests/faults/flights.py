@@ -122,8 +122,9 @@ def _truth_epochs(truths):
 
 
 def _sim_clock(logs, epochs, speed):
-    """Log time (ns) -> sim time: the last IMU sample logged before it, plus the wall time since then at
-    the SITL's speed (so a time with no IMU, the link gone, still maps)."""
+    """(clock, the log times of the IMU samples). The clock maps log time (ns) -> sim time: the last IMU
+    sample logged before it, plus the wall time since then at the SITL's speed (so a time with no IMU,
+    the link gone, still maps)."""
     log_ns, sim_t = [], []
     epoch, last = 0, -1.0
     for path in logs:
@@ -144,13 +145,12 @@ def _sim_clock(logs, epochs, speed):
             return float("nan")
         return float(sim_t[i] + speed * (t_ns - log_ns[i]) * 1e-9)
 
-    clock.imu_ns = log_ns
-    return clock
+    return clock, log_ns
 
 
 def _score(returncode, stderr, logs, truths, speed) -> Flight:
     epochs = _truth_epochs(truths)
-    clock = _sim_clock(logs, epochs, speed)
+    clock, imu_ns = _sim_clock(logs, epochs, speed)
     parser = FrameParser()
     wind_t, wind_ns, wind, err, hb_t, hb_s = [], [], [], [], [], []
     epoch, last_us = 0, -1
@@ -182,4 +182,4 @@ def _score(returncode, stderr, logs, truths, speed) -> Flight:
                 rejections = p["rejections"]
     return Flight(returncode, stderr, np.array(wind_t), np.array(wind).reshape(-1, 3), np.array(err).reshape(-1, 3),
                   np.array(hb_t), np.array(hb_s), events, rejections, logs, clock, np.array(wind_ns, dtype=np.int64),
-                  clock.imu_ns)
+                  imu_ns)
