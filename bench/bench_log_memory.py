@@ -31,8 +31,8 @@ def rss_mb() -> float:
 
 
 def write_chunks(path: str, chunks: int, packed: bool) -> dict:
-    from companion import mcap_json
-    from companion.mcap_json import JsonMcapWriter, vector_schema
+    from companion.logs import writer as mcap_json
+    from companion.logs.writer import JsonMcapWriter, vector_schema
 
     if not packed:
         mcap_json.PackedChunkIndexes.install = classmethod(lambda cls, writer: None)

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import ServiceConfig
-from companion.logtools import read_messages, stamp_s
-from companion.replay import replay
+from companion.analysis.replay import replay
+from companion.logs.reader import read_messages, stamp_s
+from companion.service.config import ServiceConfig
 
 
 def vehicle_span_s(log: str) -> float:

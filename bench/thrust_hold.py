@@ -28,7 +28,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from companion.estimation.nav_models import NavNoise  # noqa: E402
-from companion.logtools import read_messages  # noqa: E402
+from companion.logs.reader import read_messages  # noqa: E402
 from companion.model.airframe import Airframe  # noqa: E402
 
 WARM_UP_S = 2.0

@@ -1,7 +1,8 @@
-"""The ``companion`` command.
+"""The ``companion`` command: parses the arguments and hands each subcommand to the part that does it.
 
-Subcommands that run experiments (``simulate``, and later ``paper``, ``bench``, ``demo``) may use
-the bundled SITL library; the service and the estimators never import it.
+Only the standard library is imported here, so that ``companion run`` can install its stop handlers
+before anything slow is loaded (companion.service.stopping). The experiments (``simulate``, ``paper``,
+``bench``, ``demo``) may use the bundled SITL; the service and the estimators never import it.
 """
 
 from __future__ import annotations
@@ -9,65 +10,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
-
-import numpy as np
 
 from companion import __version__
 from companion.config_tables import ConfigError
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from sitl_stub.scenario import load_scenario, shipped_scenarios
-    from sitl_stub.simulation import fly
+    from companion.experiments.simulate import list_scenarios, simulate
 
     if args.list:
-        for name in shipped_scenarios():
-            print(f"{name:18s} {load_scenario(name).description}")
-        return 0
-    scenario = load_scenario(args.scenario)
-    if args.duration is not None:
-        scenario = scenario.copy(duration_s=args.duration)
-    t0 = time.perf_counter()
-    rec = fly(scenario, args.seed)
-    elapsed = time.perf_counter() - t0
-    err = rec.pos_ned - rec.ref_pos_ned
-    window = rec.t_s >= min(1.0, rec.t_s[-1])
-    rmse = np.sqrt(np.mean(err[window] ** 2, axis=0))
-    summary = {
-        "scenario": scenario.name,
-        "seed": args.seed,
-        "duration_s": float(rec.t_s[-1]),
-        "tracking_rmse_m_after_1s": rmse.tolist(),
-        "tracking_max_error_m_after_1s": float(np.max(np.linalg.norm(err[window], axis=1))),
-        "wind_mean_ned_mps": rec.wind_ned.mean(axis=0).tolist(),
-        "wind_std_ned_mps": rec.wind_ned.std(axis=0).tolist(),
-        "rotor_thrust_range_n": [float(rec.rotor_thrust_n.min()), float(rec.rotor_thrust_n.max())],
-        "imu_samples": len(rec.imu_accel),
-        "gps_fixes": len(rec.gps_t_sample_s),
-        "motor_outputs": len(rec.motor_t_s),
-        "wall_time_s": elapsed,
-    }
-    print(f"scenario {scenario.name}: {scenario.description}")
-    print(f"flew {summary['duration_s']:.2f} s (seed {args.seed}) in {elapsed:.2f} s of wall time, "
-          "controller on truth")
-    print(f"  tracking RMSE after 1 s  N {rmse[0]:.4f}  E {rmse[1]:.4f}  D {rmse[2]:.4f} m "
-          f"(max {summary['tracking_max_error_m_after_1s']:.4f} m)")
-    wm, ws = rec.wind_ned.mean(axis=0), rec.wind_ned.std(axis=0)
-    print(f"  wind mean [{wm[0]:.2f}, {wm[1]:.2f}, {wm[2]:.2f}] m/s, std [{ws[0]:.2f}, {ws[1]:.2f}, "
-          f"{ws[2]:.2f}] m/s")
-    lo, hi = summary["rotor_thrust_range_n"]
-    mode = scenario.motors.realisation
-    what = "allocated (ideal realisation: the plant flies f, M exactly)" if mode == "ideal" else "realised"
-    print(f"  rotor thrust {lo:.2f} .. {hi:.2f} N {what}; limit {scenario.airframe.motors.thrust_max_n:g} N")
-    print(f"  sensors: {summary['imu_samples']} IMU samples, {summary['gps_fixes']} GPS fixes, "
-          f"{summary['motor_outputs']} motor outputs")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(summary, fh, indent=2)
-        print(f"  summary written to {args.json}")
-    return 0
+        return list_scenarios()
+    return simulate(args.scenario, args.seed, args.duration, args.json)
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
@@ -118,30 +72,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _load_service_config(args):
-    from dataclasses import replace
+    from companion.service.config import load_service_config
 
-    from companion.config import load_config
-
-    cfg = load_config(args.config)
-    text = open(args.config).read() if args.config else ""
-    if args.connect:
-        from companion.link.transport import parse_url
-
-        parse_url(args.connect)
-        cfg = replace(cfg, link=replace(cfg.link, connect=args.connect))
-    if getattr(args, "airframe", None):
-        from companion.model.airframe import load_airframe
-
-        cfg = replace(cfg, airframe=load_airframe(args.airframe))
-    if getattr(args, "estimator", None):
-        if args.estimator != "ukf":
-            raise ConfigError(f"--estimator: the service runs 'ukf', got {args.estimator!r}")
-    return cfg, text
+    return load_service_config(args.config, connect=args.connect, airframe=getattr(args, "airframe", None),
+                               estimator=getattr(args, "estimator", None))
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from companion.link.transport import parse_url
-    from companion.service import run_service
+    from companion.service.run import run_service
 
     cfg, text = _load_service_config(args)
     for url in args.out:
@@ -150,7 +89,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
-    from companion.config import DEFAULT_CONFIG_TOML, load_config
+    from companion.service.config import DEFAULT_CONFIG_TOML, load_config
 
     if args.print_default:
         print(DEFAULT_CONFIG_TOML, end="")
@@ -164,26 +103,27 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 def _cmd_log(args: argparse.Namespace) -> int:
-    from companion import logtools
-
     if args.action == "recover":
-        out = logtools.recover(args.file, args.out)
+        from companion.logs.recovery import recover
+
+        out = recover(args.file, args.out)
         print(f"recovered {out['messages']} messages on {out['channels']} channels into {out['path']}"
               + (f" (stopped at: {out['stopped']})" if out["stopped"] else ""))
         return 0
-    logtools.print_info(args.file)
+    from companion.logs.info import print_info
+
+    print_info(args.file)
     return 0
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from mcap.exceptions import McapError
-
-    from companion.replay import replay
+    from companion.analysis.replay import replay
+    from companion.logs.reader import LogError
 
     cfg, text = _load_service_config(args)
     try:
         res = replay(args.log, args.out, cfg, text, smooth=args.smooth)
-    except (OSError, McapError) as exc:
+    except (OSError, LogError) as exc:
         print(f"companion replay: {exc}", file=sys.stderr)
         return 2
     print(f"replayed {res['frames']} frames in {res['elapsed_s']:.1f} s into {res['out']}; "
@@ -196,13 +136,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_review(args: argparse.Namespace) -> int:
-    from mcap.exceptions import McapError
-
-    from companion.review import review
+    from companion.analysis.review import review
+    from companion.logs.reader import LogError
 
     try:
         s = review(args.logs, args.out, args.truth)
-    except (ValueError, OSError, McapError) as exc:
+    except (ValueError, OSError, LogError) as exc:
         print(f"companion review: {exc}", file=sys.stderr)
         return 2
     w = s["wind"]
@@ -216,15 +155,16 @@ def _cmd_review(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from mcap.exceptions import McapError
+    from numpy.linalg import LinAlgError
 
-    from companion import calibrate as cal
+    from companion.analysis import calibrate as cal
+    from companion.logs.reader import LogError
 
     cfg, _ = _load_service_config(args)
     try:
         result, airframe, data = cal.calibrate(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise,
                                                attitude=args.attitude)
-    except (ValueError, OSError, McapError, np.linalg.LinAlgError) as exc:
+    except (ValueError, OSError, LogError, LinAlgError) as exc:
         print(f"companion calibrate: {exc}", file=sys.stderr)
         return 2
     for line in cal.report_lines(result, data):
@@ -238,12 +178,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _cmd_signing(args: argparse.Namespace) -> int:
     from companion.link import signing
 
-    if args.passphrase:
-        key = signing.key_from_passphrase(args.passphrase)
-    else:
-        import secrets
-
-        key = secrets.token_bytes(signing.KEY_BYTES)
+    key = signing.new_key(args.passphrase)
     try:
         signing.write_key(args.out, key)
     except FileExistsError:

@@ -10,9 +10,10 @@ import math
 import sys
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -105,6 +106,8 @@ def vector(
     minimum: float | None = None,
 ) -> np.ndarray:
     """A list of ``length`` finite numbers (each >= ``minimum`` if given) as a float array."""
+    import numpy as np  # here: `companion run` reads ConfigError from this module before numpy is loaded
+
     if key not in table:
         if default is None:
             raise ConfigError(f"{_key(section, key)}: required")
@@ -124,6 +127,8 @@ def vector(
 
 def matrix3(table: Mapping[str, Any], key: str, section: str, default: np.ndarray) -> np.ndarray:
     """A 3x3 matrix given as three rows, or a diagonal given as three numbers."""
+    import numpy as np
+
     if key not in table:
         return np.array(default, dtype=float)
     value = table[key]

@@ -19,7 +19,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing, before pymavlink picks its dialect
 from pymavlink import mavutil  # noqa: E402
 
-from companion.mcap_json import JsonMcapWriter, vector_schema  # noqa: E402
+from companion.logs.writer import JsonMcapWriter, vector_schema  # noqa: E402
 from companion.model import so3  # noqa: E402
 from companion.model.state import RigidBodyState  # noqa: E402
 from sitl_stub.scenario import Fault, Scenario  # noqa: E402

@@ -39,8 +39,8 @@ import numpy as np
 from companion import config_tables as ct
 from companion.control.geometric import ControllerGains
 from companion.control.reference import FlatReference
-from companion.geo import GeoReference
 from companion.model.airframe import Airframe, airframe_from_table
+from companion.model.geo import GeoReference
 from sitl_stub import trajectories as tr
 from sitl_stub import wind as wf
 from sitl_stub.sensors import GpsSpec, ImuSpec, MotorSpec

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from _peer import free_port
 
+from companion.analysis.scoring import score
 from companion.model.airframe import load_airframe
-from companion.scoring import score
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
@@ -98,8 +98,8 @@ def test_service_with_the_calibrated_airframe_is_within_10_percent_of_the_true_o
 
 
 def test_calibrate_refuses_a_log_with_too_little_in_it(tmp_path):
-    from companion.logbook import Logbook
-    from companion.service import CHANNELS
+    from companion.logs.channels import CHANNELS
+    from companion.logs.logbook import Logbook
 
     log = Logbook(tmp_path, CHANNELS, {}, file_path=tmp_path / "short.mcap", synchronous=True)
     log.put("/imu", 1, {"timestamp": {"sec": 0, "nsec": 0}, "accel_body_mps2": [0, 0, -9.81],

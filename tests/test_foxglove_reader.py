@@ -11,7 +11,7 @@ from collections import Counter
 
 import pytest
 
-from companion.logtools import read_messages
+from companion.logs.reader import read_messages
 
 READER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "foxglove_reader")
 INSTALLED = shutil.which("node") is not None and os.path.isdir(os.path.join(READER, "node_modules", "@mcap", "core"))

@@ -6,8 +6,8 @@ import json
 
 from mcap.reader import make_reader
 
-from companion import mcap_json
-from companion.mcap_json import JsonMcapWriter, PackedChunkIndexes, vector_schema
+from companion.logs import writer as mcap_json
+from companion.logs.writer import JsonMcapWriter, PackedChunkIndexes, vector_schema
 
 
 def _write_flight(path, chunks: int = 40) -> JsonMcapWriter:

@@ -11,17 +11,16 @@ from hypothesis import strategies as st
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.config import DEFAULT_CONFIG_TOML, ServiceConfig, config_from_table  # noqa: E402
 from companion.config_tables import ConfigError, parse_toml  # noqa: E402
-from companion.estimation.interface import GpsMeasurement, ImuMeasurement  # noqa: E402
-from companion.link.ingest import (  # noqa: E402
+from companion.link.ingest import FrameParser, Ingest, VehicleEvent  # noqa: E402
+from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
-    FrameParser,
-    Ingest,
+    GpsMeasurement,
+    ImuMeasurement,
     MotorMeasurement,
-    VehicleEvent,
 )
 from companion.model.motors import MotorModel  # noqa: E402
+from companion.service.config import DEFAULT_CONFIG_TOML, ServiceConfig, config_from_table  # noqa: E402
 
 SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 _SENDER = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)

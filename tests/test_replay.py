@@ -8,7 +8,7 @@ import time
 
 from _peer import free_port
 
-from companion.logtools import read_messages
+from companion.logs.reader import read_messages
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
@@ -50,8 +50,8 @@ def test_the_topic_scanner_reads_what_the_mcap_library_reads(demo_flight, tmp_pa
     """mcap_scan against the library, on a service log (zstd chunks) and on an uncompressed one."""
     from mcap.reader import make_reader
 
-    from companion.mcap_json import JsonMcapWriter, vector_schema
-    from companion.mcap_scan import topic_messages
+    from companion.logs.scan import topic_messages
+    from companion.logs.writer import JsonMcapWriter, vector_schema
 
     def library(path, topic):
         with open(path, "rb") as fh:
@@ -99,8 +99,8 @@ def test_windowed_smoothing_keeps_a_bounded_history_and_matches_the_whole_log_sm
     (what the steps beyond the lag would still have added)."""
     import numpy as np
 
-    from companion.config import ServiceConfig
-    from companion.replay import replay
+    from companion.analysis.replay import replay
+    from companion.service.config import ServiceConfig
 
     log = str(demo_flight["logs"][0])
 

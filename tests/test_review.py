@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from companion.svgplot import line_chart, nice_ticks, thin
+from companion.analysis.svgplot import line_chart, nice_ticks, thin
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
@@ -90,13 +90,19 @@ def test_nice_ticks_and_thinning_keep_what_matters():
 
 
 def test_log_info_reports_channels_counts_rates_and_gaps(demo_flight):
-    from companion.logtools import log_info, read_messages
+    from companion.logs.info import log_info
+    from companion.logs.reader import read_messages, stamp_s
 
     log = str(demo_flight["logs"][0])
     info = log_info(log)
-    n_imu = sum(1 for _ in read_messages(log, ("/imu",)))
-    assert info["channels"]["/imu"]["messages"] == n_imu
-    assert info["channels"]["/imu"]["rate_hz"] == pytest.approx(400.0, rel=0.1)  # 200 Hz at --speed 2
+    imu = [(t_ns, stamp_s(p)) for _, t_ns, p in read_messages(log, ("/imu",))]
+    assert info["channels"]["/imu"]["messages"] == len(imu)
+    # 200 Hz of vehicle time, on the log's clock: at --speed 2 that is 400 Hz if the SITL kept its pace,
+    # less on a loaded machine; the pace it kept is in the log (vehicle seconds per log second)
+    (ns0, v0), (ns1, v1) = min(imu), max(imu)
+    pace = (v1 - v0) / ((ns1 - ns0) * 1e-9)
+    assert 0.5 < pace <= 2.2
+    assert info["channels"]["/imu"]["rate_hz"] == pytest.approx(200.0 * pace, rel=0.05)
     assert info["duration_s"] > 2.5 and {"software", "config"} <= set(info["metadata"])
     done = subprocess.run([sys.executable, "-m", "companion", "log", "info", log], env=ENV, capture_output=True,
                           text=True, timeout=60)
@@ -106,7 +112,7 @@ def test_log_info_reports_channels_counts_rates_and_gaps(demo_flight):
 def test_the_logged_wind_is_matched_to_the_truth_instant_nearest_it():
     """Log and truth clocks give the same instant in seconds that differ in the last bits: every step
     must still meet its truth instant, whether its float falls just before or just after it."""
-    from companion.review import FlightLog, truth_figures
+    from companion.analysis.review import FlightLog, truth_figures
 
     truth_t = np.arange(0, 2000) * 0.005
     truth = {"t": truth_t, "wind": np.tile([1.0, 2.0, 0.0], (len(truth_t), 1))}

@@ -16,11 +16,12 @@ from _peer import free_port, udp_listener  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.config import ServiceConfig, config_from_table  # noqa: E402
+from companion.analysis.scoring import score  # noqa: E402
 from companion.config_tables import ConfigError, parse_toml  # noqa: E402
-from companion.logtools import read_messages, recover  # noqa: E402
-from companion.scoring import score  # noqa: E402
-from companion.service import WindService  # noqa: E402
+from companion.logs.reader import read_messages  # noqa: E402
+from companion.logs.recovery import recover  # noqa: E402
+from companion.service.app import WindService  # noqa: E402
+from companion.service.config import ServiceConfig, config_from_table  # noqa: E402
 from sitl_stub.mavlink_vehicle import SitlVehicle  # noqa: E402
 from sitl_stub.scenario import load_scenario  # noqa: E402
 
@@ -67,7 +68,7 @@ def test_bad_frames_are_counted_by_reason_and_the_estimate_carries_on(tmp_path):
     for d in data[:half]:
         svc.on_bytes(d)
     assert svc.estimator is not None and svc.estimator.wind_valid
-    t_last = svc._newest_imu_s
+    t_last = svc.reorder.newest_imu_s
     nan = float("nan")
     bad = [
         frame(mavlink.MAVLink_highres_imu_message(int((t_last + 0.001) * 1e6), nan, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0,
@@ -320,7 +321,7 @@ def test_service_over_a_pty_serial_link(tmp_path):
 def test_shipped_example_configs_load():
     from importlib import resources
 
-    from companion.config import DEFAULT_CONFIG_TOML, load_config
+    from companion.service.config import DEFAULT_CONFIG_TOML, load_config
 
     for name in ("sitl.toml", "px4-quad.toml"):
         cfg = load_config(str(resources.files("companion") / "data" / name))

@@ -10,7 +10,6 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.config import ServiceConfig, load_config  # noqa: E402
 from companion.config_tables import ConfigError  # noqa: E402
 from companion.link.ingest import FrameParser  # noqa: E402
 from companion.link.signing import (  # noqa: E402
@@ -21,6 +20,7 @@ from companion.link.signing import (  # noqa: E402
     signing_timestamp,
     write_key,
 )
+from companion.service.config import ServiceConfig, load_config  # noqa: E402
 
 KEY = key_from_passphrase("correct horse battery staple")
 NOW_S = 1_765_000_000.0  # a fixed wall clock for the verifier (2025)
@@ -110,7 +110,7 @@ def test_a_forged_frame_with_a_huge_timestamp_changes_nothing():
 def _service(tmp_path, clock):
     from dataclasses import replace
 
-    from companion.service import WindService
+    from companion.service.app import WindService
 
     key_file = tmp_path / "mavlink.key"
     write_key(key_file, KEY)
@@ -139,9 +139,10 @@ def test_service_acts_only_on_verified_frames_and_signs_what_it_sends(tmp_path):
     assert svc.ingest.accepted["HIGHRES_IMU"] == 10  # the forgery stopped nothing after it
     assert svc.ingest.rejections["bad_signature"] == 1 and svc.ingest.rejections["unsigned"] == 2
     # what the service sends is signed with the same key (the vehicle can verify it)
-    svc.send(svc.out.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 3))
+    svc.send(svc.outputs.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                              0, 0, 3))
     svc.log.close()
-    from companion.logtools import read_messages
+    from companion.logs.reader import read_messages
 
     out = [raw for _, _, raw in read_messages(str(tmp_path / "log.mcap"), ("/mavlink/out",))]
     vehicle_side = SignatureVerifier(KEY, clock_s=lambda: NOW_S)

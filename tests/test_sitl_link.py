@@ -15,7 +15,7 @@ from _peer import free_port, udp_listener  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from companion.geo import GeoReference  # noqa: E402
+from companion.model.geo import GeoReference  # noqa: E402
 from sitl_stub.scenario import DEFAULT_HOME  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

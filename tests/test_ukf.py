@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from companion.estimation.interface import GpsMeasurement, ImuMeasurement
 from companion.estimation.nav_state import NavLayout, NavState
 from companion.estimation.ukf import UkfConfig, WindUKF
 from companion.experiments.closed_loop import fly_with_estimator, pool_wind, wind_error_sums
 from companion.experiments.paper import nees_band, realistic, ukf_config
 from companion.model import so3
 from companion.model.airframe import Airframe
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 from sitl_stub.scenario import load_scenario
 from sitl_stub.simulation import fly
@@ -49,7 +49,7 @@ def replay(est, rec, k_from=0, k_to=None, gps_hook=None):
     k_to = len(rec.imu_accel) if k_to is None else k_to
     arrivals = np.rint(rec.gps_t_arrival_s / rec.dt_s).astype(int)
     for k in range(k_from, k_to):
-        est.predict(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
         est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
         for i in np.flatnonzero(arrivals == k + 1):
             fix = GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i].copy())
@@ -115,7 +115,7 @@ def test_wind_valid_only_after_settling_and_with_fresh_gps():
     replay(est, rec, 200, 1000)
     assert est.wind_valid
     for k in range(1000, 1500):  # 2.5 s of IMU with no GPS
-        est.predict(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
         est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
     assert not est.wind_valid
 
@@ -250,7 +250,7 @@ def _hold_thrust(tell_age: bool):
     for k in range(len(rec.imu_accel)):
         held = k_hold - 1 if k_hold <= k < k_back else k
         age = (k - held) * rec.dt_s if tell_age else 0.0
-        est.predict(rec.thrust_n[held], rec.moment_nm[held], rec.dt_s, thrust_age_s=age)
+        est.set_inputs(rec.thrust_n[held], rec.moment_nm[held], rec.dt_s, thrust_age_s=age)
         est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
         for i in np.flatnonzero(arrivals == k + 1):
             est.update(GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i].copy()))

@@ -26,12 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.estimation.interface import GpsMeasurement, ImuMeasurement
 from companion.estimation.nav_models import NavNoise
 from companion.estimation.postfilter import zero_phase_lowpass
 from companion.estimation.ukf import UkfConfig, WindUKF
 from companion.estimation.wind_process import WindProcess
 from companion.model.airframe import Airframe
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 
 PARAMETERS = ("thrust_scale", "drag_quadratic_m2", "drag_linear_kgps", "force_dist_ned_n")
@@ -87,7 +87,7 @@ def states_for_identification(data: FlightData, airframe: Airframe, initial: Rig
     est = WindUKF(airframe, initial, config, t0_s=data.t_s[0] - (data.t_s[1] - data.t_s[0]), record_history=True)
     g = 0
     for k in range(len(data.t_s)):
-        est.predict(data.thrust_n[k], data.moment_body_nm[k], 0.0)
+        est.hold_thrust(data.thrust_n[k])
         est.update(ImuMeasurement(data.t_s[k], data.accel_body_mps2[k], data.gyro_body_rps[k]))
         while g < len(data.gps_t_s) and data.gps_t_s[g] <= data.t_s[k] + 1e-9:
             est.update(GpsMeasurement(data.gps_t_s[g], data.gps_pos_ned_m[g]))

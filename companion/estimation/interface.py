@@ -1,6 +1,6 @@
-"""What every wind estimator offers: predict with (f, M, dt) and the age of the report they come from,
-update with a measurement, and a snapshot of the estimate. The service, the experiments and replay use
-only this."""
+"""What every wind estimator offers: the inputs of the next IMU interval (f, M, dt and the age of the
+motor report they come from), an update with a measurement, and a snapshot of the estimate. The
+experiments use only this. The measurement types are companion.model.measurements'."""
 
 from __future__ import annotations
 
@@ -9,25 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
-
-
-@dataclass(frozen=True)
-class ImuMeasurement:
-    """Body FRD specific force (m/s^2) and angular rate (rad/s) at vehicle time t_s."""
-
-    t_s: float
-    accel_body_mps2: np.ndarray
-    gyro_body_rps: np.ndarray
-
-
-@dataclass(frozen=True)
-class GpsMeasurement:
-    """Position (NED, m) and velocity (NED, m/s) of the instant t_s the fix describes."""
-
-    t_s: float
-    pos_ned_m: np.ndarray
-    vel_ned_mps: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -48,10 +31,12 @@ class WindEstimator(ABC):
     name: str = "estimator"
 
     @abstractmethod
-    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
-        """Propagate the estimate by dt_s under the thrust and torque that act over the step. ``thrust_age_s``:
+    def set_inputs(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
+        """The thrust and torque that act from now until the next IMU sample, dt_s later. ``thrust_age_s``:
         how old the motor report they come from is (0: given as they act, the paper's setting); an
-        estimator that does not model a held thrust's error ignores it."""
+        estimator that does not model a held thrust's error ignores it. What an estimator does with them
+        is its own: the paper's filters predict over dt_s at once (their ``predict``), the production
+        filter holds the thrust for the interval it runs when that sample arrives (``hold_thrust``)."""
 
     @abstractmethod
     def update(self, measurement: ImuMeasurement | GpsMeasurement) -> None:

@@ -26,11 +26,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.estimation.drag_inversion import wind_from_accelerometer
-from companion.estimation.interface import Estimate, GpsMeasurement, ImuMeasurement, WindEstimator
+from companion.estimation.interface import Estimate, WindEstimator
 from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.dynamics import RigidBodyModel
 from companion.model.integrators import rk4_step
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 
 E_POS, E_VEL, E_ATT, E_RATE, E_WIND = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
@@ -113,8 +114,12 @@ class PaperEKF(WindEstimator):
         self._thrust_n = airframe.mass_kg * airframe.gravity_mps2
         self.last_nis: dict[str, float] = {}
 
-    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
-        # the paper's filter takes (f, M) as exact: the report's age is not in its model
+    def set_inputs(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
+        """The paper's filter takes (f, M) as exact (the report's age is not in its model): it predicts."""
+        self.predict(thrust_n, moment_body_nm, dt_s)
+
+    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float) -> None:
+        """The prediction over dt_s under (f, M) (the paper's process model, eqs. 1-6)."""
         self._thrust_n = float(thrust_n)
         x = self.x
         R = x[6:15].reshape(3, 3)

@@ -31,12 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.estimation.drag_inversion import wind_from_accelerometer
-from companion.estimation.interface import Estimate, GpsMeasurement, ImuMeasurement, WindEstimator
+from companion.estimation.interface import Estimate, WindEstimator
 from companion.estimation.unscented import UnscentedWeights, VectorUKF
 from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.dynamics import RigidBodyModel
 from companion.model.integrators import rk4_step
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 
 # paper state order [x, v, Omega, R, v_w]
@@ -125,8 +126,12 @@ class PaperUKF(WindEstimator):
         return mean
 
     # -- WindEstimator --------------------------------------------------------------------------
-    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
-        # the paper's filter takes (f, M) as exact: the report's age is not in its model
+    def set_inputs(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
+        """The paper's filter takes (f, M) as exact (the report's age is not in its model): it predicts."""
+        self.predict(thrust_n, moment_body_nm, dt_s)
+
+    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float) -> None:
+        """The prediction over dt_s under (f, M) (the paper's process model, eqs. 1-6)."""
         self._thrust_n = float(thrust_n)
         self.ukf.predict(self._process, np.diag(self.q_density * dt_s), float(thrust_n),
                          np.asarray(moment_body_nm, float), dt_s, project=self._project)

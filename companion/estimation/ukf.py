@@ -33,13 +33,14 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf
 from scipy.stats import chi2
 
-from companion.estimation.interface import Estimate, GpsMeasurement, ImuMeasurement, WindEstimator
+from companion.estimation.interface import Estimate, WindEstimator
 from companion.estimation.nav_models import AccelerometerModel, NavNoise, NavProcessModel
 from companion.estimation.nav_state import ATT, WIND, NavLayout, NavState, vector_index
 from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
 from companion.estimation.wind_process import WindProcess
 from companion.model import so3
 from companion.model.airframe import Airframe
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 
 _PIVOT_POS = slice(3, 6)  # position in the pivot order [dtheta, x, v, v_w, ...] (see WindUKF._imu_step)
@@ -209,11 +210,17 @@ class WindUKF(WindEstimator):
         self._reset(pos, vel, rot, self.t_s)
 
     # ------------------------------------------------------------------ WindEstimator
-    def predict(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
-        """Declare the thrust that acts until the next IMU sample (from the motor outputs), and how old
-        the report it comes from is at that sample (vehicle s): its uncertainty grows with its age."""
+    def hold_thrust(self, thrust_n: float, thrust_age_s: float = 0.0) -> None:
+        """Hold the thrust (N, from the motor outputs) that acts until the next IMU sample, and say how
+        old the report it comes from is at that sample (vehicle s): its uncertainty grows with its age
+        (NavNoise.thrust_hold_var). Nothing is propagated here: the interval runs when the sample comes."""
         self._pending_thrust = float(thrust_n)
         self._pending_thrust_age = thrust_age_s
+
+    def set_inputs(self, thrust_n: float, moment_body_nm: np.ndarray, dt_s: float, thrust_age_s: float = 0.0) -> None:
+        """WindEstimator: the thrust is held (hold_thrust); the moment and dt_s are not needed (the gyro is
+        an input, and the interval is the IMU's own)."""
+        self.hold_thrust(thrust_n, thrust_age_s)
 
     def update(self, measurement: ImuMeasurement | GpsMeasurement) -> None:
         if isinstance(measurement, ImuMeasurement):

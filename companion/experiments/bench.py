@@ -15,13 +15,13 @@ import time
 
 import numpy as np
 
-from companion.estimation.interface import GpsMeasurement, ImuMeasurement
 from companion.estimation.nav_models import AccelerometerModel, NavProcessModel
 from companion.estimation.nav_state import NavLayout
 from companion.estimation.paper_ekf import PaperEKF
 from companion.estimation.paper_ukf import PaperUKF
 from companion.estimation.ukf import UkfConfig, WindUKF
 from companion.model import so3
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 
 
@@ -38,7 +38,7 @@ def _time_estimator(est, rec, thrust_from_pwm: bool = False) -> dict:
     for k in range(len(rec.imu_accel)):
         imu = ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k])
         t0 = time.perf_counter_ns()
-        est.predict(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
         est.update(imu)
         step.append((time.perf_counter_ns() - t0) / 1e3)
         for i in gps_by_step.get(k + 1, ()):
@@ -88,7 +88,7 @@ class FilterpyWindUKF:
         X, R = self._split(x)
         return self.accel.predict(X, R, self._thrust)[0]
 
-    def predict(self, thrust_n, moment, dt):
+    def set_inputs(self, thrust_n, moment, dt):
         self._thrust = float(thrust_n)
         self._dt = dt
 

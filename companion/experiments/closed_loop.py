@@ -14,10 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.estimation.interface import GpsMeasurement, ImuMeasurement, WindEstimator
+from companion.estimation.interface import WindEstimator
 from companion.estimation.oracle import OracleTuning, OracleWind
 from companion.estimation.postfilter import DEFAULT_CUTOFF_HZ, causal_lowpass, zero_phase_lowpass
 from companion.model import so3
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 from sitl_stub.scenario import Scenario
 from sitl_stub.simulation import Simulation
@@ -81,11 +82,11 @@ def fly_with_estimator(scenario: Scenario, seed: int, make: EstimatorFactory,
                 f, M = motors.pwm_to_wrench(samples.pwm_us)
                 held, held_t = (float(f), M), samples.t_s
             thrust, moment = held
-            age = samples.t_s - held_t  # of the held report (WindEstimator.predict)
+            age = samples.t_s - held_t  # of the held report (WindEstimator.set_inputs)
         else:
             thrust, moment, age = cmd.thrust_n, cmd.moment_body_nm, 0.0
         t0 = time.perf_counter_ns()
-        est.predict(thrust, moment, dt, thrust_age_s=age)
+        est.set_inputs(thrust, moment, dt, thrust_age_s=age)
         est.update(ImuMeasurement(samples.t_s, samples.accel_body_mps2, samples.gyro_body_rps))
         for t_fix, _, pos, vel in samples.gps:
             est.update(GpsMeasurement(t_fix, pos, vel))

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import ServiceConfig
-from companion.review import FlightLog, truth_figures, truth_series
-from companion.scoring import score
-from companion.service import WindService
+from companion.analysis.review import FlightLog, truth_figures, truth_series
+from companion.analysis.scoring import score
+from companion.service.app import WindService
+from companion.service.config import ServiceConfig
 
 PAPER_UKF = {"case1": [0.6238, 0.8461, 1.2511], "case2": [0.4525, 0.6863, 1.0530], "case3": [0.6694, 0.4964, 1.2463]}
 
@@ -107,7 +107,7 @@ def _live_line(service: WindService) -> None:
         return
     w = est.mean.wind_ned
     sd = np.sqrt(np.maximum(np.diag(est.wind_cov), 0.0))
-    from companion.geo import wind_from_direction_deg
+    from companion.model.geo import wind_from_direction_deg
 
     speed = math.hypot(w[0], w[1])
     flag = "valid" if est.wind_valid else "settling"

@@ -23,8 +23,13 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.estimation.interface import GpsMeasurement, ImuMeasurement  # noqa: E402
-from companion.geo import GeoReference  # noqa: E402
+from companion.model.geo import GeoReference  # noqa: E402
+from companion.model.measurements import (  # noqa: E402
+    AttitudeMeasurement,
+    GpsMeasurement,
+    ImuMeasurement,
+    MotorMeasurement,
+)
 from companion.model.motors import MotorModel  # noqa: E402
 
 ACCEL_LIMIT_MPS2 = 160.0  # 16 g
@@ -35,20 +40,6 @@ REBOOT_BACKSTEP_S = 1.0
 # at the lowest rate the service asks for, so an ordinary dropout is not one).
 JUMP_CONFIRM_S = {"imu": 0.5, "gps": 2.0, "motors": 1.0}
 _U32 = 1 << 32
-
-
-@dataclass(frozen=True)
-class MotorMeasurement:
-    t_s: float
-    pwm_us: np.ndarray
-    thrust_n: float
-    moment_body_nm: np.ndarray
-
-
-@dataclass(frozen=True)
-class AttitudeMeasurement:
-    t_s: float
-    quat_wxyz: np.ndarray
 
 
 @dataclass(frozen=True)

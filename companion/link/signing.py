@@ -44,6 +44,15 @@ def key_from_passphrase(passphrase: str) -> bytes:
     return hashlib.sha256(passphrase.encode()).digest()
 
 
+def new_key(passphrase: str | None = None) -> bytes:
+    """A signing key: SHA-256 of ``passphrase`` when one is given (as MAVProxy derives it), else random."""
+    if passphrase:
+        return key_from_passphrase(passphrase)
+    import secrets
+
+    return secrets.token_bytes(KEY_BYTES)
+
+
 def load_key(path: str | Path) -> bytes:
     """The 32-byte key of a file only its owner may read (mode 0600 or stricter), or a ConfigError.
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.link.ingest import FrameParser
-from companion.logtools import read_messages, stamp_s
+from companion.logs.reader import read_messages, stamp_s
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MAVLINK20": "1"}

@@ -7,10 +7,11 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.link.ingest import FrameParser, Ingest, MotorMeasurement  # noqa: E402
-from companion.logbook import Logbook  # noqa: E402
+from companion.link.ingest import FrameParser, Ingest  # noqa: E402
+from companion.logs.channels import CHANNELS  # noqa: E402
+from companion.logs.logbook import Logbook  # noqa: E402
+from companion.model.measurements import MotorMeasurement  # noqa: E402
 from companion.model.motors import MotorModel  # noqa: E402
-from companion.service import CHANNELS  # noqa: E402
 
 U32 = 2**32
 

@@ -16,7 +16,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from flights import ENV, _score, start_service  # noqa: E402
 
-from companion.logtools import read_messages, stamp_s  # noqa: E402
+from companion.logs.reader import read_messages, stamp_s  # noqa: E402
 
 SPEED = 2.0
 

@@ -15,7 +15,8 @@ from mcap.reader import make_reader
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from flights import ENV, free_udp_port  # noqa: E402
 
-from companion.logtools import read_messages, recover  # noqa: E402
+from companion.logs.reader import read_messages  # noqa: E402
+from companion.logs.recovery import recover  # noqa: E402
 
 MOMENTS_S = np.random.default_rng(2026).uniform(0.2, 6.0, size=4).round(2).tolist()
 

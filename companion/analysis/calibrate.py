@@ -28,10 +28,10 @@ from companion.estimation.identification import (
     states_for_identification,
 )
 from companion.estimation.nav_models import NavNoise
-from companion.geo import GeoReference
-from companion.logtools import read_messages, stamp_s
+from companion.logs.reader import read_messages, stamp_s
 from companion.model import so3
 from companion.model.airframe import Airframe
+from companion.model.geo import GeoReference
 from companion.model.state import RigidBodyState
 
 

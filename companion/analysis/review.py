@@ -21,10 +21,11 @@ import numpy as np
 from scipy.stats import chi2
 
 from companion import __version__
-from companion.geo import wind_from_direction_deg
-from companion.logtools import GAP_FACTOR, interval_stats, read_messages, stamp_s
-from companion.scoring import score, truth_wind
-from companion.svgplot import PALETTE, bar_chart, data_uri, line_chart, track_chart
+from companion.analysis.scoring import score, truth_wind
+from companion.analysis.svgplot import PALETTE, bar_chart, data_uri, line_chart, track_chart
+from companion.logs.info import GAP_FACTOR, interval_stats
+from companion.logs.reader import read_messages, read_metadata, stamp_s
+from companion.model.geo import wind_from_direction_deg
 
 SENSORS = ("/imu", "/gps", "/motors")
 NIS_PROBABILITY = 0.95
@@ -93,15 +94,8 @@ class FlightLog:
             arr = np.array(values, dtype=dtype)
             setattr(log, name, arr.reshape(shapes[name]) if name in shapes else arr)
         log.sensor_t = {k: np.array(v) for k, v in sensors.items()}
-        log.metadata = _metadata(paths[0])
+        log.metadata = read_metadata(paths[0])
         return log
-
-
-def _metadata(path: str) -> dict:
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as fh:
-        return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
 
 
 def truth_series(truth_path: str) -> dict:

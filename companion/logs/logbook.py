@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-from companion.mcap_json import JsonMcapWriter
+from companion.logs.writer import JsonMcapWriter
 
 _STOP = object()
 

@@ -1,6 +1,6 @@
 """``companion replay``: a flight log's raw MAVLink frames through the live service's own code.
 
-The frames of ``/mavlink/in`` (read by ``mcap_scan``) are fed, in the order they arrived, to the same
+The frames of ``/mavlink/in`` (read by ``companion.logs.scan``) are fed, in the order they arrived, to the same
 ingestion, reorder window and estimator that ``companion run`` uses. The estimator runs on the vehicle clock, so
 replaying a log with the config it was flown with reproduces the live estimates exactly (the same
 floats). The new log has the same channels as a live log, with the original log times. A live run
@@ -14,16 +14,14 @@ history at most (about 45 MB), however long the log.
 
 from __future__ import annotations
 
-import struct
 import sys
 import time
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-
-from companion.config import ServiceConfig
-from companion.mcap_scan import TruncatedLog, topic_messages
-from companion.service import WindService, wind_payload
+from companion.logs.reader import summary_message_count
+from companion.logs.scan import TruncatedLog, topic_messages
+from companion.service.app import WindService
+from companion.service.config import ServiceConfig
+from companion.service.records import wind_payload
 
 SMOOTH_WINDOW_S = 30.0  # vehicle seconds smoothed at a time
 SMOOTH_LAG_S = 10.0  # of future data behind the last step of each window, at least (docs/review.md)
@@ -33,7 +31,7 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
            smooth: bool = False, smooth_window_s: float = SMOOTH_WINDOW_S, smooth_lag_s: float = SMOOTH_LAG_S) -> dict:
     """Replay ``log_path`` into ``out_path``. A log its writer never finished (SIGKILL, power loss) is
     replayed up to its last complete record, and ``truncated`` in the result says where it stopped."""
-    total = _frame_count(log_path) if progress else 0
+    total = summary_message_count(log_path, "/mavlink/in") if progress else 0
     clock = [0]
     service = WindService(config, config_text=config_text, log_file=out_path, clock_ns=lambda: clock[0],
                           record_history=smooth)
@@ -76,19 +74,6 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
     return {"frames": n, "elapsed_s": elapsed, "out": out_path, "rejections": dict(service.ingest.rejections),
             "smoothed": smoothed, "truncated": truncated,
             "smoother_max_history": smoother.max_history if smoother is not None else 0}
-
-
-def _frame_count(log_path: str) -> int:
-    """The /mavlink/in count from the summary's statistics, for the progress bar (0 if there is none)."""
-    try:
-        with open(log_path, "rb") as fh:
-            summary = make_reader(fh).get_summary()
-    except (McapError, struct.error, OSError):  # cut short, or not a log: the bar has no total (and
-        return 0  # topic_messages says what is wrong)
-    if summary is None or summary.statistics is None:
-        return 0
-    ids = [cid for cid, ch in summary.channels.items() if ch.topic == "/mavlink/in"]
-    return sum(summary.statistics.channel_message_counts.get(cid, 0) for cid in ids)
 
 
 class WindowedSmoother:
@@ -134,12 +119,12 @@ class WindowedSmoother:
         est.history.clear()
 
     def _write(self, smoothed) -> None:
-        times = self.service.wind_log_times  # in the order the estimates were logged, as ``smoothed`` is
+        times = self.service.recorder.wind_log_times  # in the order the estimates were logged, as ``smoothed`` is
         for t, state, P in smoothed:
             while times and times[0][0] < t - 1e-7:
                 times.popleft()  # a logged step the smoother does not return (the first sample)
             if not times or abs(times[0][0] - t) > 1e-6:
                 continue  # a step the realtime run did not log (the flushed tail)
             _, log_ns = times.popleft()
-            self.service._put("/wind/smoothed", int(log_ns), wind_payload(t, state.wind_ned, P[9:12, 9:12], True))
+            self.service.put("/wind/smoothed", int(log_ns), wind_payload(t, state.wind_ned, P[9:12, 9:12], True))
             self.written += 1

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.link.ingest import FrameParser
-from companion.logtools import read_messages
+from companion.logs.reader import read_messages
 
 
 def streamed_wind(log_files: list[Path]) -> tuple[np.ndarray, np.ndarray]:

@@ -123,7 +123,7 @@ class PackedChunkIndexes:
                 _warned_unpacked = True
                 print(f"companion: mcap {_mcap_version()}: its writer no longer keeps chunk indexes in a list "
                       "named __chunk_indices; they are kept unpacked (about 1 kB a chunk until the file is "
-                      "finished). companion.mcap_json.PackedChunkIndexes needs updating", file=sys.stderr,
+                      "finished). companion.logs.writer.PackedChunkIndexes needs updating", file=sys.stderr,
                       flush=True)
             return None
         packed = cls()

@@ -201,3 +201,26 @@ def load_config(path: str | Path | None) -> ServiceConfig:
     if path is None:
         return ServiceConfig()
     return config_from_table(ct.read_toml(path), str(path))
+
+
+def load_service_config(path: str | None, connect: str | None = None, airframe: str | None = None,
+                        estimator: str | None = None) -> tuple[ServiceConfig, str]:
+    """The config of ``path`` (defaults without one) with the command line's overrides, and the file's
+    text (logged with every flight): ``connect`` a link URL, ``airframe`` an airframe TOML file (from
+    ``companion calibrate``), ``estimator`` the estimator's name (the service runs "ukf")."""
+    from dataclasses import replace
+
+    cfg = load_config(path)
+    text = Path(path).read_text() if path else ""
+    if connect:
+        from companion.link.transport import parse_url
+
+        parse_url(connect)
+        cfg = replace(cfg, link=replace(cfg.link, connect=connect))
+    if airframe:
+        from companion.model.airframe import load_airframe
+
+        cfg = replace(cfg, airframe=load_airframe(airframe))
+    if estimator and estimator != "ukf":
+        raise ct.ConfigError(f"--estimator: the service runs 'ukf', got {estimator!r}")
+    return cfg, text

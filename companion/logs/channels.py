@@ -1,0 +1,53 @@
+"""The channels of the service's log: topic, schema name and JSON schema (None: raw MAVLink bytes).
+
+A live log, a replay and an imported flight all carry these, so that review, replay, calibrate and
+Foxglove read any of them alike. Every JSON record has a ``timestamp``: a foxglove Timestamp of the
+vehicle's clock (the log time of each record is the service's wall clock, or the original's in a replay).
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def timestamp(t_s: float) -> dict:
+    """A foxglove Timestamp (sec, nsec) of vehicle time ``t_s``."""
+    sec = math.floor(t_s)
+    return {"sec": int(sec), "nsec": int(round((t_s - sec) * 1e9)) % 1_000_000_000}
+
+
+_TS = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
+_ARR = {"type": "array", "items": {"type": "number"}}
+
+
+def _schema(title: str, **props) -> dict:
+    return {"title": title, "type": "object", "properties": {"timestamp": _TS, **props}}
+
+
+_WIND = {"wind_ned_mps": _ARR, "covariance": _ARR, "valid": {"type": "boolean"}, "sigma_ned_mps": _ARR,
+         "speed_horizontal_mps": {"type": "number"}, "direction_from_deg": {"type": "number"},
+         "lower_2sigma_ned_mps": _ARR, "upper_2sigma_ned_mps": _ARR}
+
+CHANNELS: dict[str, tuple[str, dict | None]] = {
+    "/mavlink/in": ("mavlink2.frame", None),
+    "/mavlink/out": ("mavlink2.frame", None),
+    "/imu": ("companion.Imu", _schema("companion.Imu", accel_body_mps2=_ARR, gyro_body_rps=_ARR)),
+    "/gps": ("foxglove.LocationFix", _schema(
+        "foxglove.LocationFix", frame_id={"type": "string"}, latitude={"type": "number"},
+        longitude={"type": "number"}, altitude={"type": "number"}, position_covariance=_ARR,
+        position_covariance_type={"type": "integer"})),
+    "/motors": ("companion.Motors", _schema("companion.Motors", pwm_us=_ARR, thrust_n={"type": "number"},
+                                            moment_body_nm=_ARR)),
+    "/wind": ("companion.Wind", _schema("companion.Wind", **_WIND)),
+    "/estimator": ("companion.EstimatorState", _schema(
+        "companion.EstimatorState", pos_ned_m=_ARR, vel_ned_mps=_ARR, quat_wxyz=_ARR, wind_rate_ned_mps2=_ARR,
+        nis_accel={"type": "number"}, nis_gps={"type": "number"}, step_us={"type": "number"},
+        innovation_accel_mps2=_ARR)),
+    "/innovation/gps": ("companion.GpsInnovation", _schema(
+        "companion.GpsInnovation", innovation_ned_m=_ARR, nis={"type": "number"}, fused={"type": "boolean"})),
+    "/wind/smoothed": ("companion.Wind", _schema("companion.Wind", **_WIND)),
+    "/health": ("companion.Health", _schema(
+        "companion.Health", status={"type": "string"}, rejections={"type": "object"},
+        estimator={"type": "object"}, link={"type": "object"}, log_dropped={"type": "integer"})),
+    "/events": ("companion.Event", _schema("companion.Event", severity={"type": "integer"}, text={"type": "string"})),
+}

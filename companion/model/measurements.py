@@ -1,0 +1,46 @@
+"""What the vehicle's sensors and outputs report, in SI units and the project's frames, on the vehicle
+clock: the vocabulary the MAVLink layer produces and the estimators consume. It lives with the physics
+so that both may read it and neither need know the other."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ImuMeasurement:
+    """Body FRD specific force (m/s^2) and angular rate (rad/s) at vehicle time t_s."""
+
+    t_s: float
+    accel_body_mps2: np.ndarray
+    gyro_body_rps: np.ndarray
+
+
+@dataclass(frozen=True)
+class GpsMeasurement:
+    """Position (NED, m) and velocity (NED, m/s) of the instant t_s the fix describes."""
+
+    t_s: float
+    pos_ned_m: np.ndarray
+    vel_ned_mps: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class MotorMeasurement:
+    """The motor outputs at vehicle time t_s (PWM, us) and the collective thrust (N) and body FRD moment
+    (N m) they command (companion.model.motors)."""
+
+    t_s: float
+    pwm_us: np.ndarray
+    thrust_n: float
+    moment_body_nm: np.ndarray
+
+
+@dataclass(frozen=True)
+class AttitudeMeasurement:
+    """The autopilot's attitude at vehicle time t_s: body FRD to NED, as a unit quaternion (w, x, y, z)."""
+
+    t_s: float
+    quat_wxyz: np.ndarray

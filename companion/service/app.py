@@ -1,0 +1,213 @@
+"""``companion run``: the asyncio MAVLink service that estimates the wind at 200 Hz and streams WIND_COV.
+
+This module is the wiring. Frames arrive on the link and are logged raw. Then companion.link.ingest
+checks and timestamps them (after the signature check, when the link is signed), the reorder window
+(service.reorder) puts them in vehicle-clock order, and the flight's estimator (service.flight) runs on
+that clock (never on arrival time, so the same flight gives the same estimate whatever the load). The
+outputs (service.outputs) go back on the link and on any extra outputs: WIND_COV at the configured
+rate, HEARTBEAT with the estimator's health, STATUSTEXT on events. Stream supervision
+(service.supervision) requests the streams and asks again for a quiet one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import sys
+import time
+from dataclasses import asdict
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from companion import __version__  # noqa: E402
+from companion.link.ingest import FrameParser, Ingest, VehicleEvent  # noqa: E402
+from companion.link.signing import SignatureVerifier, enable_outgoing, load_key  # noqa: E402
+from companion.link.transport import Link  # noqa: E402
+from companion.logs.channels import CHANNELS, timestamp  # noqa: E402
+from companion.logs.logbook import Logbook  # noqa: E402
+from companion.service.config import ServiceConfig  # noqa: E402
+from companion.service.flight import STATUS_NAMES, FlightEstimator  # noqa: E402
+from companion.service.outputs import Outputs  # noqa: E402
+from companion.service.records import FlightRecorder  # noqa: E402
+from companion.service.reorder import ReorderWindow  # noqa: E402
+from companion.service.supervision import StreamSupervisor  # noqa: E402
+from companion.service.systemd import sd_notify  # noqa: E402
+
+WATCHDOG_PERIOD_S = 0.5
+HEARTBEAT_PERIOD_S = 1.0
+HEALTH_PERIOD_S = 1.0
+
+
+class WindService:
+    def __init__(self, config: ServiceConfig, log_dir: str | None = None, outputs: tuple[str, ...] = (),
+                 config_text: str = "", log_file: str | None = None, clock_ns=None, record_history: bool = False):
+        """``log_file`` and ``clock_ns``: for replay, one output file written synchronously, and log times
+        from the replayed log instead of the wall clock (so a replay's log lines up with the original).
+        ``record_history``: the estimators keep what the smoother needs (replay --smooth)."""
+        self.cfg = config
+        self.output_urls = outputs
+        self.parser = FrameParser()
+        self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid)
+        self.reorder = ReorderWindow(config.estimator.reorder_window_s)
+        self.frames_in = 0
+        self.events: list[str] = []
+        self._replay = clock_ns is not None
+        self._clock_ns = clock_ns or time.time_ns
+        self.log = Logbook(log_dir or config.logging.dir, CHANNELS, {
+            "software": {"name": "companion-wind", "version": __version__},
+            "config": {"source": config.source, "toml": config_text or "(defaults)"},
+        }, rotate_bytes=config.logging.rotate_mb * 1e6, rotate_s=config.logging.rotate_s,
+            queue_size=config.logging.queue_size, file_path=log_file, synchronous=self._replay)
+        self.outputs = Outputs(config.output, config.link.vehicle_sysid, self.put, self._clock_ns)
+        self.supervisor = StreamSupervisor(config.link, self.outputs.send, self.outputs.mav, self.event)
+        self.recorder = FlightRecorder(self.put, config.estimator.gps_pos_noise_m, config.estimator.gps_alt_noise_m,
+                                       record_history)
+        imu_fresh = (lambda: True) if self._replay else self.supervisor.imu_fresh
+        self.flight = FlightEstimator(config, self.recorder, self.event, imu_fresh, lambda: self.ingest.origin,
+                                      record_history)
+        self.verifier: SignatureVerifier | None = None
+        if config.link.signing_key_file:
+            key = load_key(config.link.signing_key_file)
+            self.verifier = SignatureVerifier(key, clock_s=lambda: self._clock_ns() * 1e-9)
+            enable_outgoing(self.outputs.mav, key, unix_s=self._clock_ns() * 1e-9)
+
+    # ------------------------------------------------------------------ what the parts share
+    def put(self, topic: str, t_ns: int, payload) -> None:
+        self.log.put(topic, t_ns, payload, block=self._replay)
+
+    def event(self, text: str, severity: int = mavlink.MAV_SEVERITY_NOTICE) -> None:
+        """An event: printed, logged, and sent as STATUSTEXT (first 50 characters)."""
+        self.events.append(text)
+        print(f"companion: {text}", file=sys.stderr, flush=True)
+        newest = self.reorder.newest_imu_s
+        t = newest if math.isfinite(newest) else 0.0
+        self.put("/events", self._clock_ns(), {"timestamp": timestamp(t), "severity": severity, "text": text})
+        self.outputs.statustext(text, severity)
+
+    @property
+    def estimator(self):
+        return self.flight.estimator
+
+    @property
+    def finished_estimators(self):
+        return self.flight.finished_estimators
+
+    @property
+    def status(self) -> int:
+        return self.flight.status
+
+    def wind_trusted(self) -> bool:
+        return self.flight.wind_trusted()
+
+    def send(self, msg) -> None:
+        self.outputs.send(msg)
+
+    def wind_cov_message(self):
+        origin = self.ingest.origin
+        return self.outputs.wind_cov_message(self.flight.estimator, self.flight.wind_trusted(),
+                                             self.reorder.newest_imu_s, origin.alt_m if origin else None)
+
+    # ------------------------------------------------------------------ incoming
+    def on_bytes(self, data: bytes) -> None:
+        arrival = time.perf_counter_ns()
+        now_ns = self._clock_ns()
+        for msg in self.parser.feed(data):
+            bad = msg.get_type() == "BAD_DATA"
+            raw = bytes(getattr(msg, "data", b"")) if bad else msg.get_msgbuf()
+            self.frames_in += 1
+            self.put("/mavlink/in", now_ns, bytes(raw))
+            if self.verifier is not None and not bad:
+                reason = self.verifier.check(raw, msg.get_srcSystem(), msg.get_srcComponent())
+                if reason is not None:
+                    self.ingest.reject(reason)  # logged above, counted, never acted on
+                    continue
+            for item in self.ingest.handle(msg):
+                if isinstance(item, VehicleEvent):
+                    self._on_vehicle_event(item)
+                    continue
+                self.reorder.push(item)
+                self.supervisor.heard(item)
+        for item in self.reorder.pop_due():
+            self.flight.process(item, arrival, self._clock_ns())
+
+    def _on_vehicle_event(self, ev: VehicleEvent) -> None:
+        if ev.kind == "sysid":
+            self.outputs.mav.srcSystem = self.ingest.sysid
+            self.event(ev.text, mavlink.MAV_SEVERITY_INFO)
+            self.supervisor.request_streams(self.ingest.sysid)
+        elif ev.kind == "reboot":
+            self.reorder.clear()
+            self.flight.on_reboot()
+            self.event(f"{ev.text}; estimator restarts", mavlink.MAV_SEVERITY_WARNING)
+        else:
+            self.event(ev.text, mavlink.MAV_SEVERITY_INFO)
+
+    # ------------------------------------------------------------------ live: links and timers
+    async def run(self, stop: asyncio.Event) -> None:
+        main = Link(self.cfg.link.connect, self.on_bytes, self.event)
+        links = [main] + [Link(url, lambda data: None, self.event) for url in self.output_urls]
+        self.outputs.links = links
+        for link in links:
+            await link.start()
+        self.event(f"companion {__version__} started on {self.cfg.link.connect}", mavlink.MAV_SEVERITY_INFO)
+        sd_notify("READY=1")
+        tasks = [asyncio.create_task(c) for c in (self._heartbeat_loop(), self._wind_cov_loop(),
+                                                  self._watchdog_loop(), self._health_loop())]
+        try:
+            await stop.wait()
+        finally:
+            for t in tasks:
+                t.cancel()
+            for t in tasks:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await t
+            for link in links:
+                await link.close()
+            self.log.close()
+
+    @property
+    def links(self) -> list:
+        return self.outputs.links
+
+    async def _wind_cov_loop(self) -> None:
+        period = 1.0 / self.cfg.output.wind_cov_rate_hz
+        next_t = time.monotonic()
+        while True:
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+            if self.ingest.sysid == 0:
+                continue
+            self.outputs.send_wind_cov(self.wind_cov_message())
+
+    async def _heartbeat_loop(self) -> None:
+        while True:
+            self.outputs.heartbeat(self.flight.update_status())
+            sd_notify("WATCHDOG=1")
+            await asyncio.sleep(HEARTBEAT_PERIOD_S)
+
+    async def _watchdog_loop(self) -> None:
+        while True:
+            await asyncio.sleep(WATCHDOG_PERIOD_S)
+            self.supervisor.check(self.ingest.sysid)
+
+    async def _health_loop(self) -> None:
+        while True:
+            await asyncio.sleep(HEALTH_PERIOD_S)
+            self._health()
+
+    def _health(self) -> None:
+        """The kernel's drops on each link (said when they grow), and a /health record of everything."""
+        est = self.flight.estimator
+        t = est.t_s if est else max(self.reorder.newest_imu_s, 0.0)
+        for link in self.links:
+            dropped = link.refresh_kernel_drops()
+            if dropped:
+                self.event(f"link {link.url}: the kernel dropped {dropped} datagrams (the service fell behind; "
+                           f"{link.stats.kernel_drops} in all)", mavlink.MAV_SEVERITY_WARNING)
+        self.put("/health", self._clock_ns(), {
+            "timestamp": timestamp(t), "status": STATUS_NAMES.get(self.flight.status, "?"),
+            "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
+            "link": {link.url: asdict(link.stats) for link in self.links}, "log_dropped": self.log.dropped})

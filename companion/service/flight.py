@@ -1,0 +1,151 @@
+"""The flight's estimator and its lifecycle: when it starts (from a fresh GPS fix, with the autopilot's
+attitude), what it is fed (every IMU sample with the thrust of the last motor report and that report's
+age, every fix), when it restarts (an IMU gap, a vehicle reboot), and when its wind is vouched for.
+The measurements arrive here in vehicle-clock order (service.reorder)."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from companion.estimation.ukf import WindUKF  # noqa: E402
+from companion.model import so3  # noqa: E402
+from companion.model.geo import GeoReference  # noqa: E402
+from companion.model.measurements import (  # noqa: E402
+    AttitudeMeasurement,
+    GpsMeasurement,
+    ImuMeasurement,
+    MotorMeasurement,
+)
+from companion.model.state import RigidBodyState  # noqa: E402
+from companion.service.config import ServiceConfig  # noqa: E402
+from companion.service.records import FlightRecorder  # noqa: E402
+
+# The estimate is not vouched for when the motor outputs are this old in vehicle time: the thrust is
+# held, and a held thrust is soon wrong.
+MOTOR_STALE_S = 0.5
+# An IMU gap longer than this (vehicle time) restarts the estimator: one prediction over it would be
+# meaningless (the link was gone, or the vehicle's clock jumped ahead).
+MAX_IMU_GAP_S = 0.5
+START_FIX_AGE_S = 0.5  # the estimator starts only from a GPS fix this recent
+STATUS_NAMES = {mavlink.MAV_STATE_STANDBY: "STANDBY", mavlink.MAV_STATE_ACTIVE: "ACTIVE",
+                mavlink.MAV_STATE_CRITICAL: "CRITICAL"}
+
+
+class FlightEstimator:
+    def __init__(self, config: ServiceConfig, recorder: FlightRecorder, event: Callable[[str, int], None],
+                 imu_fresh: Callable[[], bool], origin: Callable[[], GeoReference | None],
+                 record_history: bool = False):
+        """``imu_fresh()``: the IMU is still arriving on the wall clock (always true in a replay);
+        ``origin()``: the NED origin, once the link has one. ``record_history``: the estimators keep
+        what the smoother needs (replay --smooth)."""
+        self.cfg = config
+        self.recorder = recorder
+        self._event = event
+        self._imu_fresh = imu_fresh
+        self._origin = origin
+        self.record_history = record_history
+        self.estimator: WindUKF | None = None
+        self.finished_estimators: list[WindUKF] = []  # replaced after a gap or a vehicle reboot
+        self.status = mavlink.MAV_STATE_STANDBY
+        self.step_us: deque[float] = deque(maxlen=20000)
+        self.latency_us: deque[float] = deque(maxlen=20000)
+        self._held_thrust_n = config.airframe.hover_thrust_n
+        self._last_motor_t_s = -math.inf
+        self._attitude: np.ndarray | None = None
+        self._last_fix: GpsMeasurement | None = None
+
+    # ------------------------------------------------------------------ inputs, in vehicle-clock order
+    def process(self, item, arrival_ns: int, t_ns: int) -> None:
+        """One measurement; ``arrival_ns`` (perf counter) for the latency, ``t_ns`` the log time."""
+        kind = type(item)
+        if kind is ImuMeasurement:
+            self._imu(item, arrival_ns, t_ns)
+        elif kind is MotorMeasurement:
+            self._held_thrust_n = item.thrust_n
+            self._last_motor_t_s = item.t_s
+            self.recorder.motors(t_ns, item)
+        elif kind is GpsMeasurement:
+            self._last_fix = item
+            self.recorder.gps(t_ns, item, self._origin())
+            if self.estimator is not None:
+                self.estimator.update(item)
+        elif kind is AttitudeMeasurement:
+            self._attitude = item.quat_wxyz
+
+    def _imu(self, item: ImuMeasurement, arrival_ns: int, t_ns: int) -> None:
+        self.recorder.imu(t_ns, item)
+        est = self.estimator
+        if est is not None and item.t_s - est.t_s > MAX_IMU_GAP_S + est.config.fusion_horizon_s:
+            self._stop()
+            self._event(f"IMU gap of {item.t_s - est.t_s:.1f} s: estimator restarts at the next GPS fix",
+                        mavlink.MAV_SEVERITY_WARNING)
+            est = None
+        if est is None:
+            self._maybe_start(item.t_s)
+            return
+        t0 = time.perf_counter_ns()
+        est.hold_thrust(self._held_thrust_n, thrust_age_s=item.t_s - self._last_motor_t_s)
+        est.update(item)
+        t1 = time.perf_counter_ns()
+        step_us = (t1 - t0) / 1e3
+        self.step_us.append(step_us)
+        self.latency_us.append((t1 - arrival_ns) / 1e3)
+        self.recorder.estimate(t_ns, est, self.wind_trusted(), step_us)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _maybe_start(self, t_s: float) -> None:
+        fix = self._last_fix
+        if fix is None or abs(t_s - fix.t_s) > START_FIX_AGE_S:
+            return  # start from a fix of now, not one from before an outage
+        rot = so3.from_quaternion_wxyz(self._attitude) if self._attitude is not None else np.eye(3)
+        vel = np.zeros(3)
+        if fix.vel_ned_mps is not None and np.all(np.isfinite(fix.vel_ned_mps[:2])):
+            vel[:2] = fix.vel_ned_mps[:2]
+        init = RigidBodyState(np.asarray(fix.pos_ned_m, float), vel, rot, np.zeros(3))
+        self.estimator = WindUKF(self.cfg.airframe, init, self.cfg.estimator.ukf_config(),
+                                 force_dist_ned_n=self.cfg.airframe.disturbance_force_ned_n, t0_s=t_s,
+                                 record_history=self.record_history)
+        self.status = mavlink.MAV_STATE_ACTIVE
+        how = "autopilot attitude" if self._attitude is not None else "LEVEL attitude (no ATTITUDE_QUATERNION yet)"
+        self._event(f"estimator started at t={t_s:.2f} s from the GPS fix and {how}", mavlink.MAV_SEVERITY_INFO)
+
+    def _stop(self) -> None:
+        self.finished_estimators.append(self.estimator)
+        self.estimator = None
+
+    def on_reboot(self) -> None:
+        """The vehicle rebooted: the estimator stops (it restarts at the next fix of the new boot), and
+        the old boot's motor report is of unknown age now."""
+        self._last_motor_t_s = -math.inf
+        if self.estimator is not None:
+            self._stop()
+            self.status = mavlink.MAV_STATE_CRITICAL
+
+    # ------------------------------------------------------------------ health
+    def wind_trusted(self) -> bool:
+        """The estimator vouches for its wind (``wind_valid``) and its inputs are fresh: motor outputs
+        within MOTOR_STALE_S of vehicle time and, live, IMU samples within the supervisor's wall-clock
+        limit (service.supervision.IMU_STALE_WALL_S)."""
+        est = self.estimator
+        if est is None or not est.wind_valid or est.t_s - self._last_motor_t_s > MOTOR_STALE_S:
+            return False
+        return self._imu_fresh()
+
+    def update_status(self) -> int:
+        """MAV_STATE for the HEARTBEAT: ACTIVE while the wind is trusted, CRITICAL while it is not (or after
+        the estimator stopped on a reboot), STANDBY before it ever started."""
+        if self.estimator is None:
+            if self.status != mavlink.MAV_STATE_CRITICAL:
+                self.status = mavlink.MAV_STATE_STANDBY
+        else:
+            self.status = mavlink.MAV_STATE_ACTIVE if self.wind_trusted() else mavlink.MAV_STATE_CRITICAL
+        return self.status
