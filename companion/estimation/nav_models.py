@@ -96,6 +96,7 @@ class NavProcessModel:
         if layout.wind_rate != (wind.kind == "constant_rate"):
             raise ValueError("the layout's wind-rate block must match the wind process model")
         self._cache_dt: float | None = None
+        self._pos, self._vel = layout.vector_slice("pos"), layout.vector_slice("vel")
 
     def _transition(self, dt: float):
         # IMU intervals differ in the last bits; a microsecond is the vehicle clock's resolution
@@ -173,6 +174,16 @@ class NavProcessModel:
         Xn += acc @ GT
         return Xn, E_half @ E_half
 
+    def thrust_column(self, rot: np.ndarray, dt: float, scale: float, out: np.ndarray) -> None:
+        """``scale`` times the derivative of the propagated Euclidean parts by the thrust (at the rotation
+        ``rot``), into ``out``: ``a = ... - R e3 f / m`` moves ``x`` by ``dt^2/2 a`` and ``v`` by ``dt a``
+        (paper eqs. 1, 5). The thrust-hold error's column (WindUKF._add_thrust_error)."""
+        s = -self.inv_mass * scale
+        r0, r1, r2 = rot[0, 2] * s, rot[1, 2] * s, rot[2, 2] * s
+        h = 0.5 * dt * dt
+        out[self._pos] = (h * r0, h * r1, h * r2)
+        out[self._vel] = (dt * r0, dt * r1, dt * r2)
+
     def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
         """Delta1 used when it is not a state (from calibration)."""
         self.specific_force.set_force_disturbance(force_dist_ned)
@@ -187,12 +198,18 @@ class AccelerometerModel:
         self.inv_mass = 1.0 / airframe.mass_kg
         self.R = np.eye(3) * noise.accel_noise_mps2**2
         self._force_dist = np.zeros(3)
-        self._dist = slice(12, 15) if layout.wind_rate else slice(9, 12)
+        self._vel, self._wind = layout.vector_slice("vel"), layout.vector_slice("wind")
+        self._dist = layout.vector_slice("force_dist") if layout.force_disturbance else None
         self._world = np.zeros((0, 2, 3))  # per point: [v - v_w, Delta1], rotated to body in one product
 
     def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
         self._force_dist = np.asarray(force_dist_ned, float)
         self._world[:, 1] = self._force_dist
+
+    def thrust_column(self, scale: float, out: np.ndarray) -> None:
+        """``scale`` times the derivative of the predicted specific force by the thrust, ``-e3 / m``."""
+        out[0] = out[1] = 0.0
+        out[2] = -self.inv_mass * scale
 
     def predict(self, X: np.ndarray, rot: np.ndarray, thrust_n: float, out: np.ndarray | None = None) -> np.ndarray:
         """Specific force of every point (N, 3), written to ``out`` when given."""
@@ -200,7 +217,7 @@ class AccelerometerModel:
         if world.shape[0] != X.shape[0]:
             world = self._world = np.empty((X.shape[0], 2, 3))
             world[:, 1] = self._force_dist
-        np.subtract(X[:, 3:6], X[:, 6:9], out=world[:, 0])
+        np.subtract(X[:, self._vel], X[:, self._wind], out=world[:, 0])
         if self.layout.force_disturbance:
             world[:, 1] = X[:, self._dist]
         body = np.matmul(world, rot)  # rows R_i^T (v_i - v_w,i) and R_i^T Delta1

@@ -22,10 +22,20 @@ from companion.model import so3
 
 @dataclass(frozen=True)
 class NavLayout:
-    """Which optional blocks the state carries, and where each sits in the tangent vector."""
+    """Which optional blocks the state carries, and where each sits in the tangent vector and in the
+    flat vector of its Euclidean parts (``NavState.vector()``: the tangent order without the attitude)."""
 
     wind_rate: bool = True
     force_disturbance: bool = False
+
+    def blocks(self) -> tuple[tuple[str, int], ...]:
+        """(name, size) of every block, in tangent order."""
+        out = [("pos", 3), ("vel", 3), ("att", 3), ("wind", 3)]
+        if self.wind_rate:
+            out.append(("wind_rate", 3))
+        if self.force_disturbance:
+            out.append(("force_dist", 3))
+        return tuple(out)
 
     @property
     def dof(self) -> int:
@@ -41,6 +51,16 @@ class NavLayout:
             return None
         start = 15 if self.wind_rate else 12
         return slice(start, start + 3)
+
+    def vector_slice(self, name: str) -> slice:
+        """Where a Euclidean block sits in ``NavState.vector()``; KeyError for "att" or a block not carried."""
+        start = 0
+        for block, size in self.blocks():
+            if block == name and block != "att":
+                return slice(start, start + size)
+            if block != "att":
+                start += size
+        raise KeyError(f"no Euclidean block {name!r} in {self}")
 
 
 POS, VEL, ATT, WIND = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
@@ -123,3 +143,94 @@ def vector_index(layout: NavLayout) -> np.ndarray:
     if idx is None:
         idx = _VECTOR_INDEX[layout] = np.r_[0:6, 9 : layout.dof]
     return idx
+
+
+class NavStateSpace:
+    """The state as the production filter handles it, and the retraction that belongs to it (as in ukfm,
+    the filter never looks inside a state).
+
+    The filter keeps the mean flat: the Euclidean parts as one vector (``NavState.vector()``) and the
+    rotation. It works on deviations in the *filter order* ``[dtheta (3), Euclidean parts (dof - 3)]``,
+    the attitude first; ``x (+) dx = (vec + dx[3:], R exp(hat(dx[:3])))`` (paper-notes item 5). The filter
+    asks this class for its sigma points, for the retraction of a correction, for where a block sits
+    (``index``), and for covariances in either order; a new state entry is a new block of NavLayout and
+    of the models, with nothing to change in the filter's step.
+    """
+
+    def __init__(self, layout: NavLayout):
+        self.layout = layout
+        self.dof = n = layout.dof
+        self.points = 2 * n + 1
+        to_filter = np.r_[ATT, vector_index(layout)]  # filter-order entry i is tangent entry to_filter[i]
+        self._to_filter = to_filter
+        self._to_tangent = np.argsort(to_filter)
+        self._to_filter_flat = (to_filter[:, None] * n + to_filter[None, :]).ravel()
+        self._to_tangent_flat = (self._to_tangent[:, None] * n + self._to_tangent[None, :]).ravel()
+        # the sigma points, kept from step to step: deviations [dtheta | the Euclidean parts themselves]
+        # (the central point's dtheta stays zero) and rotations
+        self._dev = np.zeros((self.points, n))
+        self._rot = np.empty((self.points, 3, 3))
+
+    # -- where things are
+    def index(self, name: str) -> slice:
+        """Filter-order slice of a Euclidean block ("pos", "vel", "wind", ...)."""
+        v = self.layout.vector_slice(name)
+        return slice(3 + v.start, 3 + v.stop)
+
+    def vector_slice(self, name: str) -> slice:
+        """Slice of a Euclidean block in the flat mean vector."""
+        return self.layout.vector_slice(name)
+
+    # -- the mean, flat
+    @staticmethod
+    def flatten(state: NavState) -> tuple[np.ndarray, np.ndarray]:
+        return state.vector(), state.rot_body_to_ned
+
+    def unflatten(self, vec: np.ndarray, rot: np.ndarray, template: NavState) -> NavState:
+        return NavState.from_vector(vec, rot, self.layout, template)
+
+    # -- orders
+    def cov_to_filter(self, P_tangent: np.ndarray) -> np.ndarray:
+        n = self.dof
+        return np.asarray(P_tangent, float).take(self._to_filter_flat).reshape(n, n)
+
+    def cov_to_tangent(self, P_filter: np.ndarray) -> np.ndarray:
+        n = self.dof
+        return P_filter.take(self._to_tangent_flat).reshape(n, n)
+
+    def to_tangent(self, dx_filter: np.ndarray) -> np.ndarray:
+        """A deviation (or the rows/columns of a matrix, along its last axis) from filter to tangent order."""
+        return dx_filter[..., self._to_tangent]
+
+    # -- the retraction
+    @staticmethod
+    def retract(vec: np.ndarray, rot: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``x (+) dx`` of a flat mean, dx in filter order."""
+        return vec + dx[3:], rot @ so3.exp(dx[0:3])
+
+    def sigma_points(self, vec: np.ndarray, rot: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``X_0 = x``, ``X_i = x (+) S_i``, ``X_n+i = x (+) -S_i`` for the columns S_i of S, a scaled lower
+        Cholesky factor of the covariance in filter order: (deviations (2n+1, n) [dtheta | Euclidean
+        parts], rotations (2n+1, 3, 3)). The arrays are this object's own, overwritten at the next call.
+
+        S is lower triangular with the attitude first, so only its first three columns have attitude
+        entries: 2 n - 6 of the 2 n + 1 points keep the mean's rotation, and three exponentials give
+        the other six (each point's negative twin is its transpose).
+        """
+        n = self.dof
+        X = self._dev
+        X[0, 3:] = vec
+        np.add(X[0], S.T, out=X[1 : n + 1])
+        np.subtract(X[0], S.T, out=X[n + 1 :])
+        off = rot @ so3.exp_few(X[1:4, 0:3], with_inverses=True)
+        R = self._rot
+        R[:] = rot
+        R[1:4] = off[:3]
+        R[n + 1 : n + 4] = off[3:]
+        return X, R
+
+    @staticmethod
+    def rotated_deviations(dev: np.ndarray, E: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Attitude deviations of the points after every rotation is right-multiplied by the same E (the
+        gyro input): ``(R E)^T R exp(dtheta) E = exp(E^T dtheta)``, exactly; rows ``dtheta^T E`` into out."""
+        return np.matmul(dev[:, 0:3], E, out=out)

@@ -2,7 +2,9 @@
 
 Design (docs/estimator.md has the reasons and the figures):
 
-- state and retraction: nav_state (15 dof by default: x, v, R, v_w, v_w'); models: nav_models;
+- state and retraction: nav_state (15 dof by default: x, v, R, v_w, v_w'); the filter reaches the
+  state only through ``NavStateSpace`` (sigma points, retraction, where a block sits), so a new state
+  entry is a change of the layout and the models, not of the step; models: nav_models;
 - one set of sigma points of x_k per IMU interval serves both the accelerometer sample of t_k and
   the propagation to t_k+1 (the drag is evaluated once per point; ``_imu_step``); process noise is
   added at the end of the interval; scaled weights alpha = 1, beta = 2, kappa = 0 (paper-notes
@@ -15,8 +17,9 @@ Design (docs/estimator.md has the reasons and the figures):
   stamped before the filter's time are rejected as stale. ``wind_at(t)`` extrapolates the wind by
   its rate to the present;
 - health: chi-square innovation gates per sensor with counted rejections, a divergence check
-  (consecutive GPS rejections, or a non-finite or non-positive covariance) with a clean reset,
-  covariance symmetrised at every update, and a wind-valid flag.
+  (consecutive GPS rejections, or a non-finite or non-positive covariance) with a clean reset, and a
+  wind-valid flag. The covariance is never symmetrised: every update writes it as a matrix minus a
+  product of a matrix with its own transpose, which numpy computes exactly symmetric.
 
 Fixed disturbances: Delta1 comes from a calibration (``force_dist_ned_n``). With
 ``estimate_force_disturbance`` it is also estimated online, starting from the calibration.
@@ -35,15 +38,12 @@ from scipy.stats import chi2
 
 from companion.estimation.interface import Estimate, WindEstimator
 from companion.estimation.nav_models import AccelerometerModel, NavNoise, NavProcessModel
-from companion.estimation.nav_state import ATT, WIND, NavLayout, NavState, vector_index
+from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
 from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
 from companion.estimation.wind_process import WindProcess
-from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
-
-_PIVOT_POS = slice(3, 6)  # position in the pivot order [dtheta, x, v, v_w, ...] (see WindUKF._imu_step)
 
 
 @dataclass(frozen=True)
@@ -103,6 +103,7 @@ class WindUKF(WindEstimator):
         self.airframe = airframe
         self.process = NavProcessModel(airframe, self.layout, c.wind, c.noise, kinematic=c.kinematic)
         self.accel_model = AccelerometerModel(airframe, self.layout, c.noise)
+        self.space = space = NavStateSpace(self.layout)
         self.R_gps = np.diag([c.noise.gps_pos_noise_m**2] * 2 + [c.noise.gps_alt_noise_m**2])
         self.weights = UnscentedWeights.scaled(self.layout.dof, c.alpha, c.beta, c.kappa)
         self.gate_accel = float(chi2.ppf(c.gate_accel_probability, 3))
@@ -111,21 +112,17 @@ class WindUKF(WindEstimator):
             np.asarray(force_dist_ned_n, float)
         self.process.set_force_disturbance(self.calibrated_force_dist)
         self.accel_model.set_force_disturbance(self.calibrated_force_dist)
-        self._vec_idx = vector_index(self.layout)
         n = self.layout.dof
-        # pivot order for the sigma points (see _imu_step): attitude first, then NavState.vector()
-        self._perm = np.r_[ATT, self._vec_idx]
-        self._unperm = np.argsort(self._perm)
-        self._perm_flat = (self._perm[:, None] * n + self._perm[None, :]).ravel()
-        self._unperm_flat = (self._unperm[:, None] * n + self._unperm[None, :]).ravel()
+        # where the filter's blocks sit, in the filter order [dtheta, Euclidean parts] and in the flat mean
+        self._i_pos, self._i_wind = space.index("pos"), space.index("wind")
+        self._v_pos, self._v_wind = space.vector_slice("pos"), space.vector_slice("wind")
+        self._v_rate = space.vector_slice("wind_rate") if self.layout.wind_rate else None
+        self._i_wind_rate = slice(self._i_wind.start, space.index("wind_rate").stop) if self.layout.wind_rate \
+            else self._i_wind
         self._q_source: np.ndarray | None = None
-        self._q_perm = np.zeros((n, n))
-        # sigma points as deviations in pivot order: [dtheta | the Euclidean parts themselves]
-        self._X = np.empty((2 * n + 1, n))
-        self._rot_pts = np.empty((2 * n + 1, 3, 3))  # sigma points, rotations
-        self._Z = np.empty((2 * n + 1, n + 3))  # deviations of (x_k+1, y_k), pivot order
-        self._P = np.zeros((n, n))  # the covariance, kept in pivot order
-        self._X[0, 0:3] = 0.0
+        self._q_filter = np.zeros((n, n))
+        self._Z = np.empty((2 * n + 1, n + 3))  # deviations of (x_k+1, y_k), filter order
+        self._P = np.zeros((n, n))  # the covariance, kept in filter order
         # square roots of the covariance weights, when none is negative (alpha = 1: W0 = 2)
         self._sqrt_wc = np.sqrt(self.weights.cov)[:, None] if np.all(self.weights.cov >= 0) else None
         self._Zs = np.empty_like(self._Z)
@@ -141,7 +138,7 @@ class WindUKF(WindEstimator):
         self._gps_queue: list[GpsMeasurement] = []
         self._pending_thrust = airframe.mass_kg * airframe.gravity_mps2
         self._pending_thrust_age = 0.0
-        self._thrust_column = np.zeros(n + 3)  # d(x_k+1, y_k)/d(thrust error), pivot order
+        self._thrust_column = np.zeros(n + 3)  # d(x_k+1, y_k)/d(thrust error), filter order
         self._thrust_outer = np.empty((n + 3, n + 3))
         self._last_gyro: np.ndarray | None = None
         self._last_accel: np.ndarray | None = None  # the sample fused at the next interval
@@ -159,13 +156,13 @@ class WindUKF(WindEstimator):
     def mean(self) -> NavState:
         """The state estimate; built from the flat parts the hot path keeps only when asked for."""
         if self._mean is None:
-            self._mean = NavState.from_vector(self._vec, self._rot, self.layout, self._template)
+            self._mean = self.space.unflatten(self._vec, self._rot, self._template)
         return self._mean
 
     @mean.setter
     def mean(self, state: NavState) -> None:
         self._mean = self._template = state
-        self._vec, self._rot = state.vector(), state.rot_body_to_ned
+        self._vec, self._rot = self.space.flatten(state)
 
     def _set_mean_flat(self, vec: np.ndarray, rot: np.ndarray) -> None:
         self._vec, self._rot, self._mean = vec, rot, None
@@ -173,21 +170,18 @@ class WindUKF(WindEstimator):
     @property
     def cov(self) -> np.ndarray:
         """Covariance over the tangent space, in NavState's tangent order (a copy)."""
-        return self._P.take(self._unperm_flat).reshape(self._P.shape)
+        return self.space.cov_to_tangent(self._P)
 
     @cov.setter
     def cov(self, P: np.ndarray) -> None:
-        self._P = np.asarray(P, float).take(self._perm_flat).reshape(self._P.shape)
+        self._P = self.space.cov_to_filter(P)
 
     def _initial_cov(self) -> np.ndarray:
-        c, L = self.config, self.layout
-        sd = [c.init_pos_std_m] * 3 + [c.init_vel_std_mps] * 3 + [c.init_att_std_rad] * 3 \
-            + [c.init_wind_std_mps] * 3
-        if L.wind_rate:
-            sd += [c.init_wind_rate_std_mps2] * 3
-        if L.force_disturbance:
-            sd += [c.init_force_dist_std_n] * 3
-        return np.diag(np.square(sd))
+        c = self.config
+        sd = {"pos": c.init_pos_std_m, "vel": c.init_vel_std_mps, "att": c.init_att_std_rad,
+              "wind": c.init_wind_std_mps, "wind_rate": c.init_wind_rate_std_mps2,
+              "force_dist": c.init_force_dist_std_n}
+        return np.diag(np.square([sd[name] for name, size in self.layout.blocks() for _ in range(size)]))
 
     def _reset(self, pos, vel, rot, t_s: float, first: bool = False) -> None:
         self.mean = NavState(np.array(pos, float), np.array(vel, float), np.array(rot, float), np.zeros(3),
@@ -261,22 +255,23 @@ class WindUKF(WindEstimator):
     @property
     def wind_cov(self) -> np.ndarray:
         """Covariance of the wind estimate at the filter's time (NED, (m/s)^2), a copy."""
-        return self._P[WIND, WIND].copy()
+        return self._P[self._i_wind, self._i_wind].copy()
 
     def wind_at(self, t_s: float) -> np.ndarray:
         """The wind extrapolated by its estimated rate from the filter's time to ``t_s``."""
         if not self.layout.wind_rate:
-            return self._vec[6:9].copy()
-        return self._vec[6:9] + self._vec[9:12] * (t_s - self.t_s)
+            return self._vec[self._v_wind].copy()
+        return self._vec[self._v_wind] + self._vec[self._v_rate] * (t_s - self.t_s)
 
     def wind_cov_at(self, t_s: float) -> np.ndarray:
         """Covariance of wind_at(t_s): ``P_ww + tau (P_wr + P_rw) + tau^2 P_rr + Q_w(tau)``."""
-        P = self._P  # the wind blocks sit at the same indices in pivot and tangent order
+        P = self._P
         if not self.layout.wind_rate:
-            return P[9:12, 9:12].copy()
+            return P[self._i_wind, self._i_wind].copy()
         tau = max(t_s - self.t_s, 0.0)
         F, Q = self.config.wind.transition(tau) if tau > 0 else (np.eye(6), np.zeros((6, 6)))
-        Pw = F @ P[9:15, 9:15] @ F.T + Q
+        i = self._i_wind_rate  # the wind and its rate, together
+        Pw = F @ P[i, i] @ F.T + Q
         return Pw[0:3, 0:3]
 
     def flush(self) -> None:
@@ -286,10 +281,10 @@ class WindUKF(WindEstimator):
     @property
     def wind_valid(self) -> bool:
         c = self.config
-        P = self._P[WIND, WIND]
+        P = self._P[self._i_wind, self._i_wind]
         return bool(self.t_s - self.t_reset_s >= c.settle_time_s
                     and self.t_s - self._last_gps_fused_s <= c.gps_timeout_s
-                    and math.isfinite(sum(self._vec[6:9].tolist()))
+                    and math.isfinite(sum(self._vec[self._v_wind].tolist()))
                     and math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) <= c.wind_valid_max_std_mps
                     and math.sqrt(max(P[2, 2], 0.0)) <= c.wind_valid_max_vert_std_mps)
 
@@ -337,49 +332,66 @@ class WindUKF(WindEstimator):
         t_k: a sample's information enters one interval (5 ms) after it was taken. Process noise is
         added at the end of the interval, ``x_k+1 = f(x_k) (+) w_k``.
 
-        The work is done in the pivot order [dtheta, x, v, v_w, ...] (``self._perm``). The lower
-        Cholesky factor of the covariance in that order has attitude entries in its first three
-        columns only, so 2 n - 6 of the 2 n + 1 sigma points keep the mean's rotation and just three
-        exponentials are needed (each point's negative twin is its transpose).
+        The steps: the interval's inputs, the sigma points (NavStateSpace.sigma_points, in the filter
+        order [dtheta, Euclidean parts], where a lower Cholesky factor leaves 2 n - 6 points on the
+        mean's rotation), the measurement prediction and the propagation, the joint covariance, the
+        accelerometer update, and the health checks around it.
         """
-        w = self.weights
-        n = self.layout.dof
         t_k = self.t_s
+        accel_k, thrust_k, thrust_age_k, gyro_mid = self._interval_inputs(ev)
+        P_k = self._P
+        S = self._sqrt_cov(P_k)
+        rot0 = self._rot
+        Xd, rot = self.space.sigma_points(self._vec, rot0, S)
+        means, E = self._predict_and_propagate(Xd, rot, ev, accel_k, thrust_k, gyro_mid, dt)
+        n = self.layout.dof
+        vec_mean = means[: n - 3]
+        rot_mean = rot0 @ E  # the central point's: the propagated deviations (E^T dtheta_i) average to zero
+        C = self._joint_covariance(thrust_age_k, rot0, dt)
+        P_pred = C[:n, :n] + self._process_noise(dt)
+        self.t_s = ev.t_s
+        Z = self._Z
+        if self.config.kinematic:
+            self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
+            return
+        self._accel_update(accel_k, means[n - 3 :], C, vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
+
+    def _interval_inputs(self, ev: _Event):
+        """The accelerometer sample of t_k with the thrust and thrust age it was taken under (fused now),
+        and the mean of the two gyro samples bounding the interval; the new sample waits for the next."""
         (g1x, g1y, g1z), (g0x, g0y, g0z) = ev.gyro.tolist(), self._last_gyro.tolist()
         gyro_mid = [0.5 * (g1x + g0x), 0.5 * (g1y + g0y), 0.5 * (g1z + g0z)]
         self._last_gyro = ev.gyro
         accel_k, thrust_k, thrust_age_k = self._last_accel, self._last_accel_thrust, self._last_accel_thrust_age
         self._last_accel, self._last_accel_thrust = ev.accel, ev.thrust_n
         self._last_accel_thrust_age = ev.thrust_age_s
-        Q = self.process.noise_covariance(dt)
-        if Q is not self._q_source:
-            self._q_source, self._q_perm = Q, Q.take(self._perm_flat).reshape(n, n)
-        P_k = self._P
-        S, info = dpotrf(P_k, lower=1, clean=1)
+        return accel_k, thrust_k, thrust_age_k, gyro_mid
+
+    def _sqrt_cov(self, P: np.ndarray) -> np.ndarray:
+        """The lower Cholesky factor of P, scaled for the sigma points (a repaired one, counted, if P is not
+        numerically positive definite)."""
+        S, info = dpotrf(P, lower=1, clean=1)
         if info != 0:
             self.counters["covariance_repair"] += 1
-            S = robust_cholesky(P_k)
-        S *= w.scale
-        rot0 = self._rot
-        Xd = self._X  # [dtheta | Euclidean parts] of every point; the central dtheta stays zero
-        Xd[0, 3:] = self._vec
-        np.add(Xd[0], S.T, out=Xd[1 : n + 1])
-        np.subtract(Xd[0], S.T, out=Xd[n + 1 :])
-        X = Xd[:, 3:]
-        # the only points off the mean's rotation: 1-3 and their twins n+1 - n+3
-        rot_att = rot0 @ so3.exp_few(Xd[1:4, 0:3], with_inverses=True)
-        rot = self._rot_pts
-        rot[:] = rot0
-        rot[1:4] = rot_att[:3]
-        rot[n + 1 : n + 4] = rot_att[3:]
+            S = robust_cholesky(P)
+        S *= self.weights.scale
+        return S
 
-        # Z: the deviations [dtheta, Euclidean, y] of every point, from one weighted mean of the
-        # propagated Euclidean parts and the predicted samples; one product gives P-, Pxy and Pyy.
-        # The attitude mean is the central point's: the propagated deviations E^T dtheta_i are exact
-        # and average to zero.
+    def _process_noise(self, dt: float) -> np.ndarray:
+        """Q over the interval, in filter order (cached while the interval stays the same)."""
+        Q = self.process.noise_covariance(dt)
+        if Q is not self._q_source:
+            self._q_source, self._q_filter = Q, self.space.cov_to_filter(Q)
+        return self._q_filter
+
+    def _predict_and_propagate(self, Xd, rot, ev: _Event, accel_k, thrust_k, gyro_mid, dt):
+        """Every sigma point's predicted sample ``y_k = h(x_k)`` and propagated Euclidean parts; their
+        deviations from the weighted mean, with the attitude deviations ``E^T dtheta``, into ``Z``
+        ([dtheta, Euclidean, y] per point). Returns the means (Euclidean parts, then y) and E."""
         Z = self._Z
-        kinematic = self.config.kinematic
-        if kinematic:  # the accelerometer is the input (identification)
+        n = self.layout.dof
+        X = Xd[:, 3:]
+        if self.config.kinematic:  # the accelerometer is the input (identification)
             Xn, _, E = self.process.propagate(X, rot, ev.thrust_n, np.array(gyro_mid), dt, 0.5 * (ev.accel + accel_k))
             Z[:, 3:n] = Xn
             Z[:, n:] = 0.0
@@ -387,26 +399,30 @@ class WindUKF(WindEstimator):
             Y = self.accel_model.predict(X, rot, thrust_k, out=Z[:, n:])
             _, E = self.process.propagate_from_specific_force(X, rot, Y, thrust_k, ev.thrust_n, gyro_mid, dt,
                                                                 out=Z[:, 3:n])
-        means = w.mean @ Z[:, 3:]
+        means = self.weights.mean @ Z[:, 3:]
         Z[:, 3:] -= means
-        np.matmul(Xd[:, 0:3], E, out=Z[:, 0:3])
-        vec_mean = means[: n - 3]
-        rot_mean = rot0 @ E
+        self.space.rotated_deviations(Xd, E, out=Z[:, 0:3])
+        return means, E
+
+    def _joint_covariance(self, thrust_age_s: float, rot0: np.ndarray, dt: float) -> np.ndarray:
+        """The weighted covariance of Z: P- (before Q), Pxy and Pyy in one product, with the held thrust's
+        error added when the motor report is not of now."""
+        Z = self._Z
         if self._sqrt_wc is not None:  # Zs^T Zs: exactly symmetric (numpy's syrk), so no symmetrising
             Zs = np.multiply(Z, self._sqrt_wc, out=self._Zs)
             C = Zs.T @ Zs
         else:
-            C = (Z.T * w.cov) @ Z
+            C = (Z.T * self.weights.cov) @ Z
             C += C.T
             C *= 0.5
-        if thrust_age_k > 0.0 and not kinematic:
-            self._add_thrust_error(C, self.config.noise.thrust_hold_var(thrust_age_k, dt), rot0, dt)
-        P_pred = C[:n, :n] + self._q_perm
-        self.t_s = ev.t_s
-        if kinematic:
-            self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
-            return
+        if thrust_age_s > 0.0 and not self.config.kinematic:
+            self._add_thrust_error(C, self.config.noise.thrust_hold_var(thrust_age_s, dt), rot0, dt)
+        return C
 
+    def _accel_update(self, accel_k, y_mean, C, vec_mean, rot_mean, P_pred, t_k, P_k, S, Z) -> None:
+        """Condition the propagated state on the sample of t_k, behind its chi-square gate; a covariance
+        that is not positive definite, or a non-finite result, resets the filter (counted)."""
+        n = self.layout.dof
         # Pyy = L L^T: NIS = |L^-1 nu|^2, K Pyy K^T = Kh Kh^T with Kh = Pxy L^-T (exactly symmetric)
         L_inv = cholesky_inverse3(C[n:, n:], self._accel_var)
         if L_inv is None:  # not positive definite, or not finite
@@ -414,7 +430,7 @@ class WindUKF(WindEstimator):
             self.reset("covariance")
             return
         Pxy = C[:n, n:]
-        nu = accel_k - means[n - 3 :]
+        nu = accel_k - y_mean
         z = L_inv @ nu
         nis = float(z @ z)
         self.last_nis["accel"] = nis
@@ -430,9 +446,8 @@ class WindUKF(WindEstimator):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
             return
-        vec_mean += correction[3:]
-        self._finish(vec_mean, rot_mean @ so3.exp(correction[0:3]), P_pred, t_k, P_k, S, Z,
-                     (L_inv.T @ L_inv, nu, Pxy))
+        vec, rot = self.space.retract(vec_mean, rot_mean, correction)
+        self._finish(vec, rot, P_pred, t_k, P_k, S, Z, (L_inv.T @ L_inv, nu, Pxy))
 
     def _add_thrust_error(self, C: np.ndarray, var_n2: float, rot: np.ndarray, dt: float) -> None:
         """The held thrust's error delta (variance ``var_n2``) in the joint covariance of (x_k+1, y_k):
@@ -443,21 +458,19 @@ class WindUKF(WindEstimator):
         wind); docs/estimator.md "The thrust between motor reports"."""
         n = self.layout.dof
         c = self._thrust_column  # scaled by sqrt(var): C += c c^T, into a kept buffer
-        s = -self.accel_model.inv_mass * math.sqrt(var_n2)
-        r0, r1, r2 = rot[0, 2] * s, rot[1, 2] * s, rot[2, 2] * s
-        h = 0.5 * dt * dt
-        c[3:9] = (h * r0, h * r1, h * r2, dt * r0, dt * r1, dt * r2)  # position, velocity (pivot order)
-        c[n + 2] = s
+        sd = math.sqrt(var_n2)
+        self.process.thrust_column(rot, dt, sd, out=c[3:n])
+        self.accel_model.thrust_column(sd, out=c[n:])
         np.multiply.outer(c, c, out=self._thrust_outer)
         C += self._thrust_outer
 
-    def _finish(self, vec, rot, P_pivot, t_k, P_k, S, Z, update=None) -> None:
-        """New mean from its flat parts and the covariance (pivot order, symmetric by construction);
+    def _finish(self, vec, rot, P_filter, t_k, P_k, S, Z, update=None) -> None:
+        """New mean from its flat parts and the covariance (filter order, symmetric by construction);
         the smoother's record first, when one is kept."""
         if self.record_history:
-            self._record(t_k, P_k, S, Z, vec, rot, P_pivot, update)
+            self._record(t_k, P_k, S, Z, vec, rot, P_filter, update)
         self._set_mean_flat(vec, rot)
-        self._P = P_pivot
+        self._P = P_filter
 
     def _record(self, t_k, P_k, S, Z, vec, rot, P_next, update) -> None:
         """What the smoother needs of the interval, in tangent order.
@@ -469,6 +482,7 @@ class WindUKF(WindEstimator):
         """
         n = self.layout.dof
         w = self.weights
+        space = self.space
         dx = np.zeros((2 * n + 1, n))
         dx[1 : n + 1] = S.T
         dx[n + 1 :] = -S.T
@@ -483,17 +497,17 @@ class WindUKF(WindEstimator):
             P_filt -= K_y @ cross[:, n:].T
             C = C - K_y @ Pxy.T
         G = np.linalg.solve(P_next.T, C.T).T
-        un = self._unperm
-        filtered = self.mean.plus(corr[un])
-        predicted = NavState.from_vector(vec.copy(), rot.copy(), self.layout, self._template)
-        self.history.append(StepRecord(t_k, filtered, P_filt[np.ix_(un, un)], predicted,
-                                       P_next[np.ix_(un, un)], G[np.ix_(un, un)]))
+        filtered = self.mean.plus(space.to_tangent(corr))
+        predicted = space.unflatten(vec.copy(), rot.copy(), self._template)
+        self.history.append(StepRecord(t_k, filtered, space.cov_to_tangent(P_filt), predicted,
+                                       space.cov_to_tangent(P_next), space.cov_to_tangent(G)))
 
     def _gps_update(self, fix: GpsMeasurement) -> None:
         self._last_gps = fix
         P = self._P
-        nu = np.asarray(fix.pos_ned_m, float) - self._vec[0:3]
-        L_inv = cholesky_inverse3(P[_PIVOT_POS, _PIVOT_POS] + self.R_gps)
+        nu = np.asarray(fix.pos_ned_m, float) - self._vec[self._v_pos]
+        i = self._i_pos
+        L_inv = cholesky_inverse3(P[i, i] + self.R_gps)
         if L_inv is None:
             self.counters["covariance_repair"] += 1
             self.reset("covariance")
@@ -509,14 +523,14 @@ class WindUKF(WindEstimator):
                 self.reset("divergence")
             return
         self._gps_rejections_in_row = 0
-        Kh = P[:, _PIVOT_POS] @ L_inv.T
+        Kh = P[:, i] @ L_inv.T
         Pn = P - Kh @ Kh.T  # exactly symmetric
-        correction = Kh @ z  # pivot order: [dtheta, Euclidean parts]
+        correction = Kh @ z  # filter order: [dtheta, Euclidean parts]
         if not math.isfinite(float(correction @ correction) + float(Pn.trace())):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
             return
-        self._set_mean_flat(self._vec + correction[3:], self._rot @ so3.exp(correction[0:3]))
+        self._set_mean_flat(*self.space.retract(self._vec, self._rot, correction))
         self._P = Pn
         self._last_gps_fused_s = self.t_s
 
