@@ -79,13 +79,16 @@ def _load_service_config(args):
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from companion.service.stopping import StopSignals
+
+    signals = StopSignals().install()  # first: a stop during the imports below is a clean stop
     from companion.link.transport import parse_url
     from companion.service.run import run_service
 
     cfg, text = _load_service_config(args)
     for url in args.out:
         parse_url(url)
-    return run_service(cfg, args.log_dir, tuple(args.out), text)
+    return run_service(cfg, args.log_dir, tuple(args.out), text, signals)
 
 
 def _cmd_config(args: argparse.Namespace) -> int:

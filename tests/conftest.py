@@ -6,8 +6,30 @@ import sys
 
 import pytest
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from extras import INSTALL_COMMAND, missing  # noqa: E402
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
+
+
+def pytest_collection_finish(session):
+    """Before the run (even with -q): the tests that will be skipped for want of a tool, and the command
+    that brings the tools in."""
+    skipped = [(item.nodeid, mark.kwargs.get("reason", "")) for item in session.items
+               for mark in item.iter_markers("skipif") if mark.args and mark.args[0] is True]
+    gone = missing()
+    if not skipped and not gone:
+        return
+    tr = session.config.pluginmanager.get_plugin("terminalreporter")
+    if tr is None:
+        return
+    tr.write_line(f"{len(skipped)} test(s) will be skipped for want of a tool:", yellow=True)
+    for nodeid, reason in skipped:
+        tr.write_line(f"  {nodeid}: {reason}", yellow=True)
+    for g in gone:
+        tr.write_line(f"  missing: {g}", yellow=True)
+    tr.write_line(f"  bring them in with: {INSTALL_COMMAND}", yellow=True)
 
 
 @pytest.fixture(scope="session")

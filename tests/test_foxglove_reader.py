@@ -5,19 +5,18 @@
 
 import json
 import os
-import shutil
 import subprocess
 from collections import Counter
 
 import pytest
+from extras import INSTALL_COMMAND, have_foxglove_reader  # noqa: E402
 
 from companion.logs.reader import read_messages
 
 READER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "foxglove_reader")
-INSTALLED = shutil.which("node") is not None and os.path.isdir(os.path.join(READER, "node_modules", "@mcap", "core"))
 
 
-@pytest.mark.skipif(not INSTALLED, reason="@mcap/core is not installed (npm install --prefix tests/foxglove_reader)")
+@pytest.mark.skipif(not have_foxglove_reader(), reason=f"@mcap/core is not installed ({INSTALL_COMMAND})")
 def test_foxglove_reader_finds_the_channels_and_counts_the_python_reader_finds(demo_flight):
     log = str(demo_flight["logs"][0])
     done = subprocess.run(["node", os.path.join(READER, "read_mcap.mjs"), log], capture_output=True, text=True,

@@ -3,12 +3,12 @@
 import json
 import os
 import re
-import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+from extras import INSTALL_COMMAND, have_chromium  # noqa: E402
 
 from companion.analysis.svgplot import line_chart, nice_ticks, thin
 
@@ -48,7 +48,7 @@ def test_review_rmse_table_matches_what_the_demo_printed(demo_flight, report):
     assert np.isfinite(s["truth"]["logged_wind"]["nees_mean"])
 
 
-@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is not installed (.ci/run installs it)")
+@pytest.mark.skipif(not have_chromium(), reason=f"Debian's chromium is not installed ({INSTALL_COMMAND})")
 def test_report_renders_in_headless_chromium_with_every_image_and_no_errors(report, tmp_path):
     done = subprocess.run(["chromium", *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}",
                            "--enable-logging=stderr", "--v=0", "--virtual-time-budget=10000", "--dump-dom",

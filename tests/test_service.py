@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from extras import INSTALL_COMMAND, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from _peer import free_port, udp_listener  # noqa: E402
@@ -258,7 +259,7 @@ def _wind_cov_through(listener, sitl, seconds=25):
     return got
 
 
-@pytest.mark.skipif(__import__("shutil").which("mavproxy.py") is None, reason="MAVProxy is not installed")
+@pytest.mark.skipif(not have_mavproxy(), reason=f"MAVProxy is not installed ({INSTALL_COMMAND})")
 def test_service_behind_mavproxy_router(tmp_path):
     """sitl-stub -> MAVProxy -> companion run; MAVProxy also carries WIND_COV back out to a listener."""
     a, b, c = free_port(), free_port(), free_port()

@@ -2,13 +2,13 @@
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
+from extras import INSTALL_COMMAND, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from _peer import free_port, udp_listener  # noqa: E402
@@ -224,7 +224,7 @@ def test_serial_over_a_pty_pair():
     assert got.get("HIGHRES_IMU", 0) > 500 and got.get("GPS_RAW_INT", 0) > 500 and got.get("HEARTBEAT", 0) >= 2
 
 
-@pytest.mark.skipif(shutil.which("mavproxy.py") is None, reason="MAVProxy is not installed (.ci/run installs it)")
+@pytest.mark.skipif(not have_mavproxy(), reason=f"MAVProxy is not installed ({INSTALL_COMMAND})")
 def test_stream_arrives_intact_through_mavproxy(tmp_path):
     truth = tmp_path / "truth.mcap"
     a, b = free_port(), free_port()

@@ -1,15 +1,15 @@
 """The systemd unit: valid, and sandboxed (systemd-analyze), where systemd-analyze exists."""
 
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from extras import have_systemd_analyze  # noqa: E402
 
 UNIT = Path(__file__).resolve().parents[1] / "systemd" / "companion-wind.service"
-pytestmark = pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not available")
+pytestmark = pytest.mark.skipif(not have_systemd_analyze(), reason="systemd-analyze not available (Debian's systemd)")
 
 
 def local_unit(tmp_path) -> Path:

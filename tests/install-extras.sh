@@ -1,0 +1,22 @@
+#!/bin/sh
+# What some tests need beyond `pip install ".[test]"` (tests/extras.py lists them): MAVProxy, Debian's
+# Chromium, and Foxglove's MCAP reader. Run it in the project's venv, from the project's root:
+#     sh tests/install-extras.sh
+set -eu
+cd "$(dirname "$0")/.."
+
+# MAVProxy's core needs only these; the map and 3-D modules' vtk, OpenCV and matplotlib, which it lists
+# unconditionally on x86_64 and aarch64, are left out.
+python -m pip install -q --no-deps "MAVProxy>=1.8,<2"
+python -m pip install -q "pynmeagps" "defusedxml>=0.7"
+
+# Debian's Chromium, for the review report in a real browser.
+if ! command -v chromium >/dev/null 2>&1; then
+    SUDO=""
+    [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null
+fi
+
+# Foxglove's own MCAP reader (@mcap/core).
+npm ci --prefix tests/foxglove_reader --no-audit --no-fund --loglevel=error
