@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _peer import free_port
+from _peer import free_port, wait_udp_bound
 
 from companion.analysis.scoring import score
 from companion.model.airframe import load_airframe
@@ -39,7 +39,7 @@ def fly(tmp: Path, scenario: str, config_text: str, speed: float) -> tuple[list[
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
                             f"udpin:127.0.0.1:{port}", "--log-dir", str(logs)], env=ENV, stderr=subprocess.PIPE,
                            text=True)
-    time.sleep(1.5)
+    wait_udp_bound(port, svc)
     truth = tmp / f"{scenario}-truth.mcap"
     subprocess.run([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}", "--scenario",
                     scenario, "--speed", str(speed), "--truth", str(truth)], env=ENV, check=True, capture_output=True)

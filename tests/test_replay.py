@@ -6,7 +6,7 @@ import subprocess
 import sys
 import time
 
-from _peer import free_port
+from _peer import free_port, wait_udp_bound
 
 from companion.logs.reader import read_messages
 
@@ -21,7 +21,7 @@ def test_replay_reproduces_the_live_wind_estimates_exactly(tmp_path):
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
                             f"udpin:127.0.0.1:{port}", "--log-dir", str(tmp_path / "live")], env=ENV,
                            stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    wait_udp_bound(port, svc)
     subprocess.run([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}", "--scenario",
                     "gusty-figure8", "--duration", "8", "--speed", "2"], env=ENV, check=True, capture_output=True)
     time.sleep(0.5)

@@ -13,7 +13,7 @@ import pytest
 from extras import INSTALL_COMMAND, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
-from _peer import free_port, udp_listener  # noqa: E402
+from _peer import free_port, udp_listener, wait_listening, wait_udp_bound  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
@@ -162,7 +162,7 @@ def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
     service = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
                                 f"udpin:127.0.0.1:{p_vehicle}", "--log-dir", str(tmp_path / "logs"), "--out",
                                 f"udpout:127.0.0.1:{p_ground}"], env=ENV, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    wait_udp_bound(p_vehicle, service)
     truth = tmp_path / "truth.mcap"
     sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{p_vehicle}",
                              "--config", str(scenario), "--speed", "2", "--truth", str(truth)], env=ENV,
@@ -225,7 +225,7 @@ def test_recover_a_log_cut_short(tmp_path):
 def _sitl_and_service(tmp_path, service_connect, sitl_connect, duration="6", speed="2", extra=()):
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", service_connect, "--log-dir",
                             str(tmp_path / "logs"), *extra], env=ENV, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    wait_listening(service_connect, svc)
     sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", sitl_connect, "--scenario", "case3",
                              "--duration", duration, "--speed", speed], env=ENV, stderr=subprocess.PIPE, text=True)
     return svc, sitl
@@ -267,7 +267,7 @@ def test_service_behind_mavproxy_router(tmp_path):
                                "--out", f"udpout:127.0.0.1:{c}", "--daemon", "--non-interactive", "--nowait",
                                "--dialect", "common"], env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(2.0)
+    wait_udp_bound(a, router)
     listener = udp_listener(c)
     svc, sitl = _sitl_and_service(tmp_path, f"udpin:127.0.0.1:{b}", f"udpout:127.0.0.1:{a}", duration="8",
                                   extra=("--out", f"udpout:127.0.0.1:{c}"))

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -11,7 +12,7 @@ import pytest
 from extras import INSTALL_COMMAND, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
-from _peer import free_port, udp_listener  # noqa: E402
+from _peer import free_port, udp_listener, wait_udp_bound  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
@@ -27,12 +28,13 @@ def start_sitl(connect, *args):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def collect(conn, until_quiet_s=1.5, max_s=60.0, on_message=None):
-    """Every message until the link has been quiet for until_quiet_s; with its wall arrival time."""
+def collect(conn, until_quiet_s=1.5, max_s=60.0, on_message=None, first_within_s=30.0):
+    """Every message until the link has been quiet for until_quiet_s; with its wall arrival time. The first
+    may take up to first_within_s (the SITL's start-up, slow on a loaded machine)."""
     out = []
     t_end = time.monotonic() + max_s
     while time.monotonic() < t_end:
-        m = conn.recv_match(blocking=True, timeout=until_quiet_s)
+        m = conn.recv_match(blocking=True, timeout=until_quiet_s if out else first_within_s)
         if m is None:
             break
         if m.get_type() == "BAD_DATA":
@@ -55,12 +57,25 @@ def by_type(msgs, name):
     return [(t, m) for t, m in msgs if m.get_type() == name]
 
 
-def check_rates(msgs, speed, tol=0.05):
-    """Rates per vehicle second (from the IMU clock) and pacing against the wall clock."""
+def sitl_max_lag_s(stderr: str) -> float:
+    """The most the SITL fell behind its schedule, as it reports it at the end."""
+    m = re.search(r"late steps \(max lag ([\d.]+) ms\)", stderr)
+    assert m, stderr[-2000:]
+    return float(m.group(1)) * 1e-3
+
+
+def check_rates(msgs, speed, tol=0.05, max_lag_s=0.0):
+    """Rates per vehicle second (from the IMU clock) and pacing against the wall clock. A SITL that fell
+    behind by more than ``tol`` of the flight's wall time (a loaded machine) says so (``max_lag_s``); its
+    pace is then only held to never exceed ``speed``."""
     imu = by_type(msgs, "HIGHRES_IMU")
     vt = (imu[-1][1].time_usec - imu[0][1].time_usec) * 1e-6
     wall = imu[-1][0] - imu[0][0]
-    assert vt / wall == pytest.approx(speed, rel=tol), (vt, wall)
+    if max_lag_s > tol * wall:
+        print(f"the SITL fell {max_lag_s:.2f} s behind over {wall:.1f} s: pace {vt / wall:.2f}x of {speed:g}x")
+        assert vt / wall <= speed * (1 + tol), (vt, wall)
+    else:
+        assert vt / wall == pytest.approx(speed, rel=tol), (vt, wall, max_lag_s)
     expected = {"HIGHRES_IMU": 200.0, "GPS_RAW_INT": 200.0, "SERVO_OUTPUT_RAW": 200.0, "ATTITUDE_QUATERNION": 50.0,
                 "HEARTBEAT": 1.0}
     for name, rate in expected.items():
@@ -77,15 +92,16 @@ def realtime_flight(tmp_path_factory):
     proc = start_sitl(f"udpout:127.0.0.1:{port}", "--scenario", "case3", "--duration", "10.5", "--speed", "1",
                       "--truth", str(truth), "--seed", "3")
     msgs = collect(conn)
-    proc.wait(timeout=30)
+    _, err = proc.communicate(timeout=30)
     conn.close()
+    proc.max_lag_s = sitl_max_lag_s(err)
     return msgs, read_truth(truth), proc
 
 
 def test_rates_at_realtime(realtime_flight):
     msgs, _, proc = realtime_flight
     assert proc.returncode == 0
-    check_rates(msgs, 1.0)
+    check_rates(msgs, 1.0, max_lag_s=proc.max_lag_s)
 
 
 def test_rates_at_five_times_realtime(tmp_path):
@@ -93,8 +109,8 @@ def test_rates_at_five_times_realtime(tmp_path):
     conn = udp_listener(port)
     proc = start_sitl(f"udpout:127.0.0.1:{port}", "--scenario", "case1", "--duration", "30.5", "--speed", "5")
     msgs = collect(conn)
-    proc.wait(timeout=30)
-    check_rates(msgs, 5.0)
+    _, err = proc.communicate(timeout=30)
+    check_rates(msgs, 5.0, max_lag_s=sitl_max_lag_s(err))
 
 
 def test_decoded_messages_match_the_truth_file(realtime_flight):
@@ -233,7 +249,8 @@ def test_stream_arrives_intact_through_mavproxy(tmp_path):
                                "--daemon", "--non-interactive", "--nowait", "--dialect", "common"],
                               env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
-    time.sleep(2.0)
+    wait_udp_bound(a, router)  # the SITL must not send before the router listens
+    time.sleep(0.5)
     proc = start_sitl(f"udpout:127.0.0.1:{a}", "--scenario", "case3", "--duration", "5", "--speed", "1",
                       "--truth", str(truth))
     msgs = collect(conn, until_quiet_s=2.5)

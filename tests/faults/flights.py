@@ -12,9 +12,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from _peer import wait_listening
 
 from companion.link.ingest import FrameParser
-from companion.logs.reader import read_messages, stamp_s
+from companion.logs.reader import read_messages
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MAVLINK20": "1"}
@@ -72,12 +73,12 @@ def free_udp_port() -> int:
 
 
 def start_service(tmp: Path, connect: str) -> subprocess.Popen:
-    """`companion run` with SERVICE_CONFIG on ``connect``, logging into tmp/logs; ready after 1.5 s."""
+    """`companion run` with SERVICE_CONFIG on ``connect``, logging into tmp/logs; returned once it listens."""
     cfg = tmp / "service.toml"
     cfg.write_text(SERVICE_CONFIG)
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect", connect,
                             "--log-dir", str(tmp / "logs")], env=ENV, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    wait_listening(connect, svc)
     return svc
 
 
@@ -121,29 +122,44 @@ def _truth_epochs(truths):
     return epochs
 
 
+def _imu_arrivals(logs, parser):
+    """(log ns, boot s) of every HIGHRES_IMU frame as it arrived (``/mavlink/in``): the ``/imu`` records
+    are logged when the reorder window releases a sample, which for the last one before an outage is
+    after the outage."""
+    for path in logs:
+        for _, t_ns, raw in read_messages(str(path), ("/mavlink/in",)):
+            for m in parser.feed(raw):
+                if m.get_type() == "HIGHRES_IMU":
+                    yield t_ns, m.time_usec * 1e-6
+
+
 def _sim_clock(logs, epochs, speed):
-    """(clock, the log times of the IMU samples). The clock maps log time (ns) -> sim time: the last IMU
-    sample logged before it, plus the wall time since then at the SITL's speed (so a time with no IMU,
-    the link gone, still maps)."""
+    """(clock, the log times of the IMU samples). The clock maps log time (ns) -> sim time: between two IMU
+    samples logged (the link gone between them, say), the line through them, at the pace the SITL really
+    kept (on a loaded machine it falls short of ``speed``, and a gap measured at ``speed`` would put the
+    service's outputs of the outage seconds later than they were); after the last, ``speed``."""
     log_ns, sim_t = [], []
     epoch, last = 0, -1.0
-    for path in logs:
-        for _, t_ns, p in read_messages(str(path), ("/imu",)):
-            boot_s = stamp_s(p)
-            if boot_s + 1.0 < last and epoch + 1 < len(epochs):
-                epoch += 1
-            last = boot_s
-            boot, t, _ = epochs[epoch]
-            k = int(np.clip(np.searchsorted(boot, boot_s * 1e6 - 1.0), 0, len(boot) - 1))
-            log_ns.append(t_ns)
-            sim_t.append(float(t[k]))
+    for t_ns, boot_s in _imu_arrivals(logs, FrameParser()):
+        if boot_s + 1.0 < last and epoch + 1 < len(epochs):
+            epoch += 1
+        last = boot_s
+        boot, t, _ = epochs[epoch]
+        k = int(np.clip(np.searchsorted(boot, boot_s * 1e6 - 1.0), 0, len(boot) - 1))
+        if abs(int(boot[k]) - boot_s * 1e6) > 1.0:
+            continue  # not one of the SITL's samples (an injected frame)
+        log_ns.append(t_ns)
+        sim_t.append(float(t[k]))
     log_ns, sim_t = np.array(log_ns, dtype=np.int64), np.array(sim_t)
 
     def clock(t_ns: int) -> float:
         i = int(np.searchsorted(log_ns, t_ns, side="right")) - 1
         if i < 0:
             return float("nan")
-        return float(sim_t[i] + speed * (t_ns - log_ns[i]) * 1e-9)
+        pace = speed
+        if i + 1 < len(log_ns) and log_ns[i + 1] > log_ns[i] and sim_t[i + 1] > sim_t[i]:
+            pace = (sim_t[i + 1] - sim_t[i]) / ((log_ns[i + 1] - log_ns[i]) * 1e-9)
+        return float(sim_t[i] + pace * (t_ns - log_ns[i]) * 1e-9)
 
     return clock, log_ns
 
