@@ -46,3 +46,34 @@ def wait_listening(connect: str, proc=None) -> None:
         wait_udp_bound(int(connect.rsplit(":", 1)[1]), proc)
     else:
         time.sleep(1.5)
+
+
+def wait_forwarding(router_port: int, listener, proc=None, timeout_s: float = 60.0) -> float:
+    """Wait until a router (MAVProxy) listening on UDP ``router_port`` forwards to ``listener``: a GCS
+    HEARTBEAT of system 250 is sent to it every 0.2 s until the listener hears one back. A router binds
+    its port long before it reads it (its modules load for seconds on a loaded machine), and the kernel
+    drops what overflows its socket meanwhile. The seconds waited."""
+    import time
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=190)
+    probe = bytes(mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav))
+    t0 = time.monotonic()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        while time.monotonic() - t0 < timeout_s:
+            s.sendto(probe, ("127.0.0.1", router_port))
+            m = listener.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if m is not None and m.get_srcSystem() == 250:
+                return time.monotonic() - t0
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(f"the router exited ({proc.returncode})")
+    raise TimeoutError(f"the router on UDP port {router_port} forwarded nothing within {timeout_s:g} s")
+
+
+def udp_drops(port: int) -> int:
+    """Datagrams the kernel dropped at the UDP sockets bound to ``port`` (Linux: /proc/net/udp's last
+    column; a receiver that does not read fast enough overflows its buffer)."""
+    want = f":{port:04X} "
+    with open("/proc/net/udp") as fh:
+        return sum(int(line.split()[-1]) for line in fh.readlines()[1:] if want in line[:40])

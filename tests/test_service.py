@@ -13,7 +13,7 @@ import pytest
 from extras import INSTALL_COMMAND, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
-from _peer import free_port, udp_listener, wait_listening, wait_udp_bound  # noqa: E402
+from _peer import free_port, udp_listener, wait_forwarding, wait_listening, wait_udp_bound  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
@@ -267,8 +267,8 @@ def test_service_behind_mavproxy_router(tmp_path):
                                "--out", f"udpout:127.0.0.1:{c}", "--daemon", "--non-interactive", "--nowait",
                                "--dialect", "common"], env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    wait_udp_bound(a, router)
     listener = udp_listener(c)
+    wait_forwarding(a, listener, router)
     svc, sitl = _sitl_and_service(tmp_path, f"udpin:127.0.0.1:{b}", f"udpout:127.0.0.1:{a}", duration="8",
                                   extra=("--out", f"udpout:127.0.0.1:{c}"))
     got = _wind_cov_through(listener, sitl)

@@ -12,7 +12,7 @@ import pytest
 from extras import INSTALL_COMMAND, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
-from _peer import free_port, udp_listener, wait_udp_bound  # noqa: E402
+from _peer import free_port, udp_drops, udp_listener, wait_forwarding  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
@@ -249,18 +249,25 @@ def test_stream_arrives_intact_through_mavproxy(tmp_path):
                                "--daemon", "--non-interactive", "--nowait", "--dialect", "common"],
                               env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
-    wait_udp_bound(a, router)  # the SITL must not send before the router listens
-    time.sleep(0.5)
+    print(f"MAVProxy forwarding after {wait_forwarding(a, conn, router):.1f} s")  # before the SITL sends
     proc = start_sitl(f"udpout:127.0.0.1:{a}", "--scenario", "case3", "--duration", "5", "--speed", "1",
                       "--truth", str(truth))
     msgs = collect(conn, until_quiet_s=2.5)
     proc.wait(timeout=30)
+    # what the kernel dropped because a reader fell behind: MAVProxy (a Python loop of its own), and us
+    router_drops, our_drops = udp_drops(a), udp_drops(b)
     router.terminate()
     router.wait(timeout=10)
     t = read_truth(truth)
     imu_truth = {r["boot_us"]: r for r in t["/truth/imu"]}
     imu = by_type(msgs, "HIGHRES_IMU")
-    assert len(imu) >= 0.98 * len(imu_truth)  # loopback UDP through a router: nothing lost
+    lost = len(imu_truth) - len(imu) + len(t["/truth/gps"]) - len(by_type(msgs, "GPS_RAW_INT"))
+    print(f"through MAVProxy: {len(imu)} of {len(imu_truth)} IMU frames; {lost} IMU and GPS frames lost; the "
+          f"kernel dropped {router_drops} datagrams at MAVProxy's socket, {our_drops} at ours")
+    assert our_drops == 0
+    # loopback UDP through a router: nothing lost but what the kernel says the router could not take in
+    # (none on an idle machine; a loaded one starves MAVProxy)
+    assert lost <= router_drops + 0.02 * (len(imu_truth) + len(t["/truth/gps"])), (lost, router_drops)
+    assert len(imu) >= 0.5 * len(imu_truth)
     for _, m in imu:
         np.testing.assert_allclose([m.xacc, m.yacc, m.zacc], imu_truth[m.time_usec]["accel_body"], rtol=1e-6, atol=1e-6)
-    assert len(by_type(msgs, "GPS_RAW_INT")) >= 0.98 * len(t["/truth/gps"])

@@ -175,7 +175,10 @@ def test_injected_garbage_strangers_absurd_values_time_glitches_and_a_flood(tmp_
 
     monkeypatch.setattr(flights, "free_udp_port", grab_port)
     stop, log = threading.Event(), {}
-    thread = threading.Thread(target=lambda: (_wait_port(port_holder), _injector(port_holder["port"], stop, log)))
+    # the phases are timed from the SITL's start (its truth file appears), not from the service's: on a
+    # loaded machine the two start-ups take seconds, and a fault before the first IMU sample is not one
+    thread = threading.Thread(target=lambda: (_wait_port(port_holder), _wait_file(tmp_path / "truth-0.mcap", stop),
+                                              _injector(port_holder["port"], stop, log)))
     thread.start()
     try:
         f = flights.fly(tmp_path, [], duration_s=36.0, speed=2.0)
@@ -201,3 +204,9 @@ def test_injected_garbage_strangers_absurd_values_time_glitches_and_a_flood(tmp_
 def _wait_port(holder):
     while "port" not in holder:
         time.sleep(0.01)
+
+
+def _wait_file(path, stop):
+    while not path.exists() and not stop.is_set():
+        time.sleep(0.01)
+    time.sleep(0.5)  # its first frames on their way
