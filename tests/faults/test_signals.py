@@ -13,6 +13,7 @@ import pytest
 from mcap.reader import make_reader
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _peer import wait_udp_bound  # noqa: E402
 from flights import ENV, free_udp_port  # noqa: E402
 
 from companion.logs.reader import read_messages  # noqa: E402
@@ -25,7 +26,7 @@ def _start(tmp_path):
     port = free_udp_port()
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
                             "--log-dir", str(tmp_path / "logs")], env=ENV, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.0)
+    wait_udp_bound(port, svc)  # its log is open from here; its start-up has its own test (below)
     sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}", "--scenario",
                              "case3", "--duration", "20", "--speed", "2"], env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
