@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -358,3 +359,27 @@ def test_with_the_motor_stream_gone_the_held_thrust_ages_and_the_vertical_wind_i
     assert svc.estimator.counters["accel_gate"] < 10, dict(svc.estimator.counters)
     assert not svc.wind_trusted()
     svc.log.close()
+
+
+def test_an_estimator_reset_is_told_as_an_event(tmp_path):
+    """The contract promises STATUSTEXT on a reset: the flight's estimator says each one, with its reason,
+    once (an event is printed, logged on /events, and sent as STATUSTEXT where there is a link)."""
+    from companion.logs.scan import topic_messages
+    from companion.service.app import WindService
+
+    clock = [0]
+    svc = WindService(ServiceConfig(), log_file=str(tmp_path / "out.mcap"), clock_ns=lambda: clock[0])
+    frames = list(topic_messages(str(Path(__file__).with_name("data") / "replay-case3.mcap"), "/mavlink/in"))
+    for log_ns, data in frames[:1500]:
+        clock[0] = log_ns
+        svc.on_bytes(data)
+    assert svc.estimator is not None and not any("reset" in e for e in svc.events)
+    svc.estimator.reset("divergence")
+    for log_ns, data in frames[1500:1600]:
+        clock[0] = log_ns
+        svc.on_bytes(data)
+    told = [e for e in svc.events if e.startswith("estimator reset")]
+    assert len(told) == 1 and "(divergence)" in told[0] and "1 reset(s)" in told[0], svc.events
+    svc.log.close()
+    logged = [p["text"] for _, _, p in read_messages(str(tmp_path / "out.mcap"), ("/events",))]
+    assert told[0] in logged

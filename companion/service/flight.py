@@ -62,6 +62,8 @@ class FlightEstimator:
         self._last_motor_t_s = -math.inf
         self._attitude: np.ndarray | None = None
         self._last_fix: GpsMeasurement | None = None
+        self._resets_said = 0  # of the running estimator's resets, how many have been told
+        self._reset_reasons: dict[str, int] = {}
 
     # ------------------------------------------------------------------ inputs, in vehicle-clock order
     def process(self, item, arrival_ns: int, t_ns: int) -> None:
@@ -78,6 +80,7 @@ class FlightEstimator:
             self.recorder.gps(t_ns, item, self._origin())
             if self.estimator is not None:
                 self.estimator.update(item)
+                self._say_resets(self.estimator)
         elif kind is AttitudeMeasurement:
             self._attitude = item.quat_wxyz
 
@@ -99,7 +102,21 @@ class FlightEstimator:
         step_us = (t1 - t0) / 1e3
         self.step_us.append(step_us)
         self.latency_us.append((t1 - arrival_ns) / 1e3)
+        self._say_resets(est)
         self.recorder.estimate(t_ns, est, self.wind_trusted(), step_us)
+
+    def _say_resets(self, est: WindUKF) -> None:
+        """A reset of the filter (divergence, a covariance that is not positive definite, a non-finite
+        state) is an event, as the contract promises (STATUSTEXT): its wind starts again from nothing."""
+        n = est.counters["reset"]
+        if n == self._resets_said:
+            return
+        self._resets_said = n
+        counts = {k: v for k, v in est.counters.items() if k.startswith("reset_")}
+        why = sorted(k[len("reset_"):] for k, v in counts.items() if v > self._reset_reasons.get(k, 0))
+        self._reset_reasons = counts
+        self._event(f"estimator reset ({', '.join(why) or 'unknown'}) at t={est.t_s:.2f} s: position from the "
+                    f"last fix, wind forgotten; {n} reset(s) of this estimator", mavlink.MAV_SEVERITY_WARNING)
 
     # ------------------------------------------------------------------ lifecycle
     def _maybe_start(self, t_s: float) -> None:
@@ -114,6 +131,7 @@ class FlightEstimator:
         self.estimator = WindUKF(self.cfg.airframe, init, self.cfg.estimator.ukf_config(),
                                  force_dist_ned_n=self.cfg.airframe.disturbance_force_ned_n, t0_s=t_s,
                                  record_history=self.record_history)
+        self._resets_said, self._reset_reasons = 0, {}
         self.status = mavlink.MAV_STATE_ACTIVE
         how = "autopilot attitude" if self._attitude is not None else "LEVEL attitude (no ATTITUDE_QUATERNION yet)"
         self._event(f"estimator started at t={t_s:.2f} s from the GPS fix and {how}", mavlink.MAV_SEVERITY_INFO)
