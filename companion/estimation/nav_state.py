@@ -14,6 +14,7 @@ retracted and propagated in one pass.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -37,31 +38,38 @@ class NavLayout:
             out.append(("force_dist", 3))
         return tuple(out)
 
-    @property
+    @cached_property
+    def _slices(self) -> tuple[dict[str, slice], dict[str, slice]]:
+        """Every block's slice in the tangent vector, and every Euclidean block's in NavState.vector()."""
+        tangent: dict[str, slice] = {}
+        vector: dict[str, slice] = {}
+        t = v = 0
+        for name, size in self.blocks():
+            tangent[name] = slice(t, t + size)
+            t += size
+            if name != "att":
+                vector[name] = slice(v, v + size)
+                v += size
+        return tangent, vector
+
+    @cached_property
     def dof(self) -> int:
-        return 12 + 3 * self.wind_rate + 3 * self.force_disturbance
+        return sum(size for _, size in self.blocks())
 
     @property
     def rate_slice(self) -> slice | None:
-        return slice(12, 15) if self.wind_rate else None
+        return self._slices[0].get("wind_rate")
 
     @property
     def dist_slice(self) -> slice | None:
-        if not self.force_disturbance:
-            return None
-        start = 15 if self.wind_rate else 12
-        return slice(start, start + 3)
+        return self._slices[0].get("force_dist")
 
     def vector_slice(self, name: str) -> slice:
         """Where a Euclidean block sits in ``NavState.vector()``; KeyError for "att" or a block not carried."""
-        start = 0
-        for block, size in self.blocks():
-            if block == name and block != "att":
-                return slice(start, start + size)
-            if block != "att":
-                start += size
-        raise KeyError(f"no Euclidean block {name!r} in {self}")
-
+        try:
+            return self._slices[1][name]
+        except KeyError:
+            raise KeyError(f"no Euclidean block {name!r} in {self}") from None
 
 POS, VEL, ATT, WIND = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 
@@ -141,7 +149,8 @@ def vector_index(layout: NavLayout) -> np.ndarray:
     """Tangent-vector columns of the Euclidean parts, in the order of NavState.vector() (cached)."""
     idx = _VECTOR_INDEX.get(layout)
     if idx is None:
-        idx = _VECTOR_INDEX[layout] = np.r_[0:6, 9 : layout.dof]
+        idx = _VECTOR_INDEX[layout] = np.concatenate([np.arange(sl.start, sl.stop) for name, sl in
+                                                      layout._slices[0].items() if name != "att"])
     return idx
 
 
@@ -162,7 +171,6 @@ class NavStateSpace:
         self.dof = n = layout.dof
         self.points = 2 * n + 1
         to_filter = np.r_[ATT, vector_index(layout)]  # filter-order entry i is tangent entry to_filter[i]
-        self._to_filter = to_filter
         self._to_tangent = np.argsort(to_filter)
         self._to_filter_flat = (to_filter[:, None] * n + to_filter[None, :]).ravel()
         self._to_tangent_flat = (self._to_tangent[:, None] * n + self._to_tangent[None, :]).ravel()
