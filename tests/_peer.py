@@ -26,11 +26,9 @@ def wait_udp_bound(port: int, proc=None, timeout_s: float = 60.0) -> float:
     import time
 
     t0 = time.monotonic()
-    want = f":{port:04X} "
     while time.monotonic() - t0 < timeout_s:
-        with open("/proc/net/udp") as fh:
-            if any(want in line[:40] for line in fh.readlines()[1:]):
-                return time.monotonic() - t0
+        if _udp_sockets(port):
+            return time.monotonic() - t0
         if proc is not None and proc.poll() is not None:
             raise RuntimeError(f"the process meant to bind UDP port {port} exited ({proc.returncode})")
         time.sleep(0.05)
@@ -74,6 +72,11 @@ def wait_forwarding(router_port: int, listener, proc=None, timeout_s: float = 60
 def udp_drops(port: int) -> int:
     """Datagrams the kernel dropped at the UDP sockets bound to ``port`` (Linux: /proc/net/udp's last
     column; a receiver that does not read fast enough overflows its buffer)."""
+    return sum(int(line.split()[-1]) for line in _udp_sockets(port))
+
+
+def _udp_sockets(port: int) -> list[str]:
+    """The lines of /proc/net/udp of the sockets bound to ``port`` (its local address comes first)."""
     want = f":{port:04X} "
     with open("/proc/net/udp") as fh:
-        return sum(int(line.split()[-1]) for line in fh.readlines()[1:] if want in line[:40])
+        return [line for line in fh.readlines()[1:] if want in line[:40]]

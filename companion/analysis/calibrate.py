@@ -93,20 +93,17 @@ def autopilot_attitude(paths: list[str], t_s: np.ndarray) -> np.ndarray | None:
     interpolation; None when the log does not cover the flight with it (at least 5 Hz throughout)."""
     from scipy.spatial.transform import Rotation, Slerp
 
-    from companion.link.ingest import FrameParser
+    from companion.analysis.frames import logged_frames
 
-    parser = FrameParser()
     times, quats = [], []
-    for path in paths:
-        for _, _, raw in read_messages(str(path), ("/mavlink/in",)):
-            for m in parser.feed(raw):
-                if m.get_type() != "ATTITUDE_QUATERNION":
-                    continue
-                q = np.array([m.q2, m.q3, m.q4, m.q1], float)  # scipy's order: x, y, z, w
-                t = m.time_boot_ms * 1e-3
-                if np.all(np.isfinite(q)) and abs(q @ q - 1.0) < 0.1 and (not times or t > times[-1]):
-                    times.append(t)
-                    quats.append(q / np.linalg.norm(q))
+    for _, m in logged_frames(paths):
+        if m.get_type() != "ATTITUDE_QUATERNION":
+            continue
+        q = np.array([m.q2, m.q3, m.q4, m.q1], float)  # scipy's order: x, y, z, w
+        t = m.time_boot_ms * 1e-3
+        if np.all(np.isfinite(q)) and abs(q @ q - 1.0) < 0.1 and (not times or t > times[-1]):
+            times.append(t)
+            quats.append(q / np.linalg.norm(q))
     if len(times) < 10:
         return None
     times = np.array(times)

@@ -12,20 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.link.ingest import FrameParser
+from companion.analysis.frames import logged_frames
 from companion.logs.reader import read_messages
 
 
 def streamed_wind(log_files: list[Path]) -> tuple[np.ndarray, np.ndarray]:
     """(time_usec, wind NED) of every WIND_COV the service sent, from its /mavlink/out channel."""
-    parser = FrameParser()
     t, w = [], []
-    for path in log_files:
-        for _, _, raw in read_messages(str(path), ("/mavlink/out",)):
-            for m in parser.feed(raw):
-                if m.get_type() == "WIND_COV":
-                    t.append(m.time_usec)
-                    w.append([m.wind_x, m.wind_y, m.wind_z])
+    for _, m in logged_frames(log_files, "/mavlink/out"):
+        if m.get_type() == "WIND_COV":
+            t.append(m.time_usec)
+            w.append([m.wind_x, m.wind_y, m.wind_z])
     return np.array(t, dtype=np.int64), np.array(w, dtype=float).reshape(-1, 3)
 
 

@@ -180,7 +180,7 @@ class WindService:
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
             if self.ingest.sysid == 0:
                 continue
-            self.outputs.send_wind_cov(self.wind_cov_message())
+            self.outputs.send(self.wind_cov_message())
 
     async def _heartbeat_loop(self) -> None:
         while True:

@@ -49,7 +49,6 @@ class Outputs:
         self.mav = mavlink.MAVLink(None, srcSystem=max(sysid, 1), srcComponent=COMPID)
         self.links: list = []
         self.frames_out = 0
-        self.last_wind_cov = None
         self._put = put
         self._clock_ns = clock_ns
         self._gustiness = Gustiness(config.wind_cov_rate_hz, config.gustiness_window_s)
@@ -86,7 +85,3 @@ class Outputs:
         var_h, var_v = self._gustiness.step(estimator.t_s, m.wind_ned)
         return enc(t_us, float(m.wind_ned[0]), float(m.wind_ned[1]), float(m.wind_ned[2]), var_h, var_v,
                    float(alt), math.sqrt(max(P[0, 0] + P[1, 1], 0.0)), math.sqrt(max(P[2, 2], 0.0)))
-
-    def send_wind_cov(self, msg) -> None:
-        self.last_wind_cov = msg
-        self.send(msg)

@@ -39,7 +39,6 @@ class StreamSupervisor:
         self._encoder = encoder
         self._event = event
         self.last_data_wall: dict[str, float] = {}
-        self.requested = False
         self._quiet: set[str] = set()
 
     def heard(self, item) -> None:
@@ -60,7 +59,6 @@ class StreamSupervisor:
             self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid,
                                                          mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
                                                          1e6 / rates[name], 0, 0, 0, 0, 0))
-        self.requested = True
 
     def check(self, sysid: int) -> None:
         """Every half second: say which streams went quiet or came back, and request them again."""

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from _peer import wait_listening
 
-from companion.link.ingest import FrameParser
+from companion.analysis.frames import logged_frames
 from companion.logs.reader import read_messages
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -122,15 +122,13 @@ def _truth_epochs(truths):
     return epochs
 
 
-def _imu_arrivals(logs, parser):
+def _imu_arrivals(logs):
     """(log ns, boot s) of every HIGHRES_IMU frame as it arrived (``/mavlink/in``): the ``/imu`` records
     are logged when the reorder window releases a sample, which for the last one before an outage is
     after the outage."""
-    for path in logs:
-        for _, t_ns, raw in read_messages(str(path), ("/mavlink/in",)):
-            for m in parser.feed(raw):
-                if m.get_type() == "HIGHRES_IMU":
-                    yield t_ns, m.time_usec * 1e-6
+    for t_ns, m in logged_frames(logs):
+        if m.get_type() == "HIGHRES_IMU":
+            yield t_ns, m.time_usec * 1e-6
 
 
 def _sim_clock(logs, epochs, speed):
@@ -140,7 +138,7 @@ def _sim_clock(logs, epochs, speed):
     service's outputs of the outage seconds later than they were); after the last, ``speed``."""
     log_ns, sim_t = [], []
     epoch, last = 0, -1.0
-    for t_ns, boot_s in _imu_arrivals(logs, FrameParser()):
+    for t_ns, boot_s in _imu_arrivals(logs):
         if boot_s + 1.0 < last and epoch + 1 < len(epochs):
             epoch += 1
         last = boot_s
@@ -167,28 +165,25 @@ def _sim_clock(logs, epochs, speed):
 def _score(returncode, stderr, logs, truths, speed) -> Flight:
     epochs = _truth_epochs(truths)
     clock, imu_ns = _sim_clock(logs, epochs, speed)
-    parser = FrameParser()
     wind_t, wind_ns, wind, err, hb_t, hb_s = [], [], [], [], [], []
     epoch, last_us = 0, -1
-    for path in logs:
-        for _, t_ns, raw in read_messages(str(path), ("/mavlink/out",)):
-            for m in parser.feed(raw):
-                if m.get_type() == "HEARTBEAT":
-                    hb_t.append(clock(t_ns))
-                    hb_s.append(m.system_status)
-                if m.get_type() != "WIND_COV":
-                    continue
-                if m.time_usec + 1_000_000 < last_us and epoch + 1 < len(epochs):
-                    epoch += 1  # the vehicle rebooted: its boot clock restarted
-                last_us = m.time_usec
-                boot, t, w = epochs[epoch]
-                k = int(np.clip(np.searchsorted(boot, m.time_usec), 0, len(boot) - 1))
-                if abs(int(boot[k]) - int(m.time_usec)) > 2500:
-                    continue
-                wind_t.append(clock(t_ns))
-                wind_ns.append(t_ns)
-                wind.append([m.wind_x, m.wind_y, m.wind_z])
-                err.append(np.array([m.wind_x, m.wind_y, m.wind_z]) - w[k])
+    for t_ns, m in logged_frames(logs, "/mavlink/out"):
+        if m.get_type() == "HEARTBEAT":
+            hb_t.append(clock(t_ns))
+            hb_s.append(m.system_status)
+        if m.get_type() != "WIND_COV":
+            continue
+        if m.time_usec + 1_000_000 < last_us and epoch + 1 < len(epochs):
+            epoch += 1  # the vehicle rebooted: its boot clock restarted
+        last_us = m.time_usec
+        boot, t, w = epochs[epoch]
+        k = int(np.clip(np.searchsorted(boot, m.time_usec), 0, len(boot) - 1))
+        if abs(int(boot[k]) - int(m.time_usec)) > 2500:
+            continue
+        wind_t.append(clock(t_ns))
+        wind_ns.append(t_ns)
+        wind.append([m.wind_x, m.wind_y, m.wind_z])
+        err.append(np.array([m.wind_x, m.wind_y, m.wind_z]) - w[k])
     events, rejections = [], {}
     for path in logs:
         for topic, _, p in read_messages(str(path), ("/events", "/health")):
