@@ -33,6 +33,9 @@ MSG_GPS_RAW_INT = mavlink.MAVLINK_MSG_ID_GPS_RAW_INT
 MSG_SERVO_OUTPUT_RAW = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 MSG_ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 STREAMS = (MSG_HEARTBEAT, MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW, MSG_ATTITUDE_QUATERNION)
+# The most the loop catches up in one go after falling behind its schedule (a loaded machine); beyond it
+# the schedule moves on, see run().
+MAX_CATCH_UP_S = 0.02
 NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW_INT: "GPS_RAW_INT",
          MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION"}
 
@@ -133,6 +136,7 @@ class SitlVehicle:
         sim, dt = self.sim, self.sim.dt
         n = math.inf if not math.isfinite(duration_s) else int(round(duration_s / dt))
         wall0 = time.monotonic()
+        rebased_s = 0.0
         k = 0
         try:
             while k < n:
@@ -145,7 +149,12 @@ class SitlVehicle:
                     time.sleep(-lag)
                 elif lag > dt:
                     self.stats.late_steps += 1
-                    self.stats.max_lag_s = max(self.stats.max_lag_s, lag)
+                    self.stats.max_lag_s = max(self.stats.max_lag_s, rebased_s + lag)
+                    if lag > MAX_CATCH_UP_S:
+                        # A vehicle keeps its pace: one that fell behind goes on late rather than send a
+                        # burst, which would squeeze a stream's gap (a dropped stream, say) in wall time.
+                        wall0 += lag
+                        rebased_s += lag
         finally:
             if self._held is not None:
                 self._write(self._held)
