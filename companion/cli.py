@@ -119,6 +119,18 @@ def _cmd_log(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_import(args: argparse.Namespace) -> int:
+    from companion.importers import ImportError_, import_log
+
+    try:
+        res = import_log(args.log, args.out, progress=True)
+    except ImportError_ as exc:
+        print(f"companion import: {exc}", file=sys.stderr)
+        return 2
+    print(res.summary())
+    return 0
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from companion.analysis.replay import replay
     from companion.logs.reader import LogError
@@ -253,6 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
     log.add_argument("file")
     log.add_argument("--out", help="recover: where the repaired file goes (default FILE.recovered.mcap)")
     log.set_defaults(func=_cmd_log)
+
+    imp = sub.add_parser("import", help="a PX4 ULog, ArduPilot DataFlash .bin or MAVLink .tlog into the service's log "
+                                        "layout (frames as the autopilot streams them, its wind, its parameters)")
+    imp.add_argument("log", metavar="LOG", help="a .ulg, .bin or .tlog file")
+    imp.add_argument("--out", required=True, metavar="FLIGHT.mcap")
+    imp.set_defaults(func=_cmd_import)
 
     rep = sub.add_parser("replay", help="re-run the estimator on a log's raw frames, into a new log")
     rep.add_argument("log", metavar="LOG.mcap")

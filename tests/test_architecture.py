@@ -13,7 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 # companion's parts, and the modules that belong to none (base: read by every part)
-PARTS = ("model", "control", "estimation", "link", "logs", "service", "analysis", "experiments")
+PARTS = ("model", "control", "estimation", "link", "logs", "importers", "service", "analysis", "experiments")
 BASE = {"companion", "companion.config_tables", "companion.__main__"}
 ANY_PART = set(PARTS) | {"base", "cli", "sitl_stub"}
 
@@ -25,16 +25,18 @@ MAY_IMPORT = {
     "estimation": {"estimation", "model", "base"},
     "link": {"link", "model", "base", "pymavlink"},
     "logs": {"logs", "base", "mcap"},
+    # other autopilots' logs into the service's layout: they build MAVLink frames and write the log's format
+    "importers": {"importers", "logs", "base", "pymavlink", "pyulog"},
     "service": {"service", "link", "estimation", "logs", "model", "base", "pymavlink"},
     # the offline tools parse logged frames with the link's parser, and replay drives the service's code
     "analysis": {"analysis", "logs", "estimation", "service", "link", "model", "base"},
-    "experiments": ANY_PART | {"pymavlink", "mcap"},
+    "experiments": ANY_PART | {"pymavlink", "mcap", "pyulog"},
     "cli": ANY_PART - {"sitl_stub"},
     # the SITL is the vehicle: it builds on the physics, the controller and the log writer, never on the
     # service's side (estimation, link, service, analysis)
     "sitl_stub": {"sitl_stub", "model", "control", "logs", "base", "pymavlink"},
 }
-LAYER_LIBRARIES = {"pymavlink", "mcap"}  # who may import these is in MAY_IMPORT too
+LAYER_LIBRARIES = {"pymavlink", "mcap", "pyulog"}  # who may import these is in MAY_IMPORT too
 
 
 def module_name(path: Path) -> str:

@@ -64,8 +64,13 @@ class FrameParser:
 
 
 class Ingest:
-    def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1):
+    def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
+                 motor_outputs: tuple[int, ...] = (1, 2, 3, 4)):
+        """``motor_port``, ``motor_outputs``: the SERVO_OUTPUT_RAW port that carries the motors and the
+        1-based output channel of motor 1, 2, ... (frames of other ports are not motors: not ours)."""
         self.motors = motors
+        self.motor_port = motor_port
+        self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
         self.sysid = vehicle_sysid
         self.compid = vehicle_compid
         self.rejections: Counter[str] = Counter()
@@ -187,7 +192,9 @@ class Ingest:
         return events + [GpsMeasurement(t, np.array([n, e, d]), vel)]
 
     def _servo_output_raw(self, m) -> list:
-        raw = (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw)
+        if m.port != self.motor_port:
+            return []  # another bank of outputs (servos, or PX4's other port): not the motors
+        raw = tuple(getattr(m, f) for f in self._motor_fields)
         if min(raw) < PWM_RANGE_US[0] or max(raw) > PWM_RANGE_US[1]:
             return self.reject("motor_out_of_range")
         pwm = np.array(raw, dtype=float)

@@ -49,5 +49,8 @@ CHANNELS: dict[str, tuple[str, dict | None]] = {
     "/health": ("companion.Health", _schema(
         "companion.Health", status={"type": "string"}, rejections={"type": "object"},
         estimator={"type": "object"}, link={"type": "object"}, log_dropped={"type": "integer"})),
+    # the autopilot's own wind estimate (an imported log's PX4 wind topic or ArduPilot NKF2/XKF2), to compare with
+    "/autopilot/wind": ("companion.AutopilotWind", _schema(
+        "companion.AutopilotWind", wind_ned_mps=_ARR, sigma_ned_mps=_ARR, source={"type": "string"})),
     "/events": ("companion.Event", _schema("companion.Event", severity={"type": "integer"}, text={"type": "string"})),
 }

@@ -54,4 +54,6 @@ def print_info(path: str) -> None:
     print(f"  (a gap: an interval over {GAP_FACTOR:g} times the channel's median; rates on the log clock, which "
           f"for a replay or a --speed SITL run is not the vehicle's)")
     for name, data in info["metadata"].items():
-        print(f"  metadata {name}: {', '.join(data)}")
+        keys = list(data)
+        shown = ", ".join(keys[:12]) + (f", ... ({len(keys)} entries)" if len(keys) > 12 else "")
+        print(f"  metadata {name}: {shown}")

@@ -50,7 +50,8 @@ class WindService:
         self.cfg = config
         self.output_urls = outputs
         self.parser = FrameParser()
-        self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid)
+        self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid,
+                             config.link.motor_port, config.link.motor_outputs)
         self.reorder = ReorderWindow(config.estimator.reorder_window_s)
         self.frames_in = 0
         self.events: list[str] = []

@@ -7,7 +7,7 @@ Sections: [airframe] (companion.model.airframe, motors included), [link], [estim
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -91,6 +91,10 @@ class LinkConfig:
     attitude_rate_hz: float = 50.0
     stream_timeout_s: float = 2.0
     signing_key_file: str = ""
+    # which SERVO_OUTPUT_RAW carries the motors: its port, and the 1-based output channel of motor 1..4
+    # (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn; `companion import` prints them for a logged vehicle)
+    motor_port: int = 0
+    motor_outputs: tuple[int, ...] = (1, 2, 3, 4)
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,8 @@ def _section(data: Mapping[str, Any], name: str, cls, fields: dict[str, tuple]) 
     for key, spec in fields.items():
         kind = spec[0]
         default = getattr(d, key)
+        if kind == "custom":
+            continue  # read by its own function
         if kind == "str":
             kwargs[key] = ct.string(table, key, name, default, choices=spec[1] if len(spec) > 1 else None)
         elif kind == "bool":
@@ -170,13 +176,25 @@ POS = ("num", 0.0, True)
 NONNEG = ("num", 0.0, False)
 
 
+def _motor_outputs(table: Mapping[str, Any]) -> tuple[int, ...]:
+    """link.motor_outputs: the output channel (1..16) of each motor, all different."""
+    default = LinkConfig().motor_outputs
+    values = ct.vector(table, "motor_outputs", "link", default, length=len(default), minimum=1)
+    if any(v != int(v) or v > 16 for v in values) or len(set(values)) != len(values):
+        raise ct.ConfigError(f"link.motor_outputs: {len(default)} different whole channel numbers 1..16, "
+                             f"got {table.get('motor_outputs')!r}")
+    return tuple(int(v) for v in values)
+
+
 def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> ServiceConfig:
     try:
         ct.reject_unknown(data, ("link", "estimator", "output", "logging", "airframe"), "")
         link = _section(data, "link", LinkConfig, {
             "connect": ("str",), "vehicle_sysid": ("int", 0, 255), "vehicle_compid": ("int", 0, 255),
             "imu_rate_hz": POS, "gps_rate_hz": POS, "motor_rate_hz": POS, "attitude_rate_hz": POS,
-            "stream_timeout_s": POS, "signing_key_file": ("str",)})
+            "stream_timeout_s": POS, "signing_key_file": ("str",), "motor_port": ("int", 0, 255),
+            "motor_outputs": ("custom",)})
+        link = replace(link, motor_outputs=_motor_outputs(ct.subtable(data, "link", "")))
         if link.signing_key_file:
             from companion.link.signing import load_key
 

@@ -1,0 +1,197 @@
+"""The real flights of ../shared/data/real-flights/ through the service: imported, replayed, scored.
+
+For each PX4 flight (and the ArduPilot one): ``companion import``, then ``companion replay`` with the
+vehicle's example config (companion/data/px4-quad.toml, the motor outputs the import found, the vehicle's
+system id learned from its HEARTBEAT), then a table of what issue 14's acceptance asks:
+- valid wind samples while landed or disarmed (must be 0), and divergence resets (must be 0);
+- the share of airborne time with a valid horizontal wind, after the first 15 s in the air (>= 90%);
+- the accelerometer NIS mean over its 3 degrees of freedom (within 0.5..2);
+- the heading-locked part |b| of the horizontal wind (fit wind_ne(t) = w + R_yaw(t) b; <= 0.5 m/s);
+- the mean horizontal wind, beside the drag-fit reference of the folder's README;
+- the vertical: mean w_z where valid, and its valid share (|mean| <= 1 m/s, >= 50%).
+"Airborne" here is PX4's land detector saying in air while armed and the autopilot's own height more than
+1 m above where it armed (the README: six logs never leave the ground although the detector says so).
+
+    python bench/real_flights.py [--flights DIR] [--config FILE] [--only SUBSTRING] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion import config_tables as ct
+from companion.analysis.frames import logged_frames
+from companion.analysis.replay import replay
+from companion.importers import import_log
+from companion.logs.reader import read_messages, read_metadata, stamp_s
+from companion.service.config import config_from_table
+
+ROOT = Path(__file__).resolve().parents[1]
+FLIGHTS = ROOT.parent / "shared" / "data" / "real-flights"
+# the drag-fit reference winds (N, E, m/s) of the folder's README, for the table
+REFERENCE = {"1x_wo_Last_5m": (1.0, 4.5), "Luca_uebt_Fliegen": (0.8, 1.0), "log_27": (2.0, -0.2),
+             "log_28": (2.1, -0.8), "log_29": (2.3, 2.6), "log_30": (3.6, 2.1), "log_38": (-1.2, 1.0),
+             "log_39": (-0.7, 2.2), "log_40": (-1.2, 0.0)}
+
+
+def phase_series(mcap: Path):
+    """(t_s, armed, detector_in_air, height_m) sampled at every state frame, height from LOCAL_POSITION_NED."""
+    t_state, armed, air = [], [], []
+    last_armed, last_air = False, False
+    z_t, z = [], []
+    for _, m in logged_frames([mcap]):
+        kind = m.get_type()
+        if kind == "HIGHRES_IMU":
+            t_state.append(m.time_usec * 1e-6)
+            armed.append(last_armed)
+            air.append(last_air)
+        elif kind == "HEARTBEAT":
+            last_armed = bool(m.base_mode & 128)
+        elif kind == "EXTENDED_SYS_STATE":
+            last_air = m.landed_state == 2
+        elif kind == "LOCAL_POSITION_NED":
+            z_t.append(m.time_boot_ms * 1e-3)
+            z.append(-m.z)
+    t, armed, air = np.array(t_state), np.array(armed), np.array(air)
+    height = np.interp(t, z_t, z) if z_t else np.zeros_like(t)
+    k = np.flatnonzero(armed)
+    ground = height[k[0]] if len(k) else (height[0] if len(height) else 0.0)
+    return t, armed, air, height - ground
+
+
+def yaw_series(mcap: Path):
+    t, yaw = [], []
+    for _, m in logged_frames([mcap]):
+        if m.get_type() == "ATTITUDE_QUATERNION":
+            w, x, y, z = m.q1, m.q2, m.q3, m.q4
+            t.append(m.time_boot_ms * 1e-3)
+            yaw.append(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    return np.array(t), np.unwrap(np.array(yaw))
+
+
+def heading_locked(t, wind_ne, t_yaw, yaw) -> float:
+    """|b| of the least-squares fit wind_ne(t) = w + R(yaw(t)) b (w, b constant 2-vectors)."""
+    if len(t) < 50:
+        return math.nan
+    psi = np.interp(t, t_yaw, yaw)
+    c, s = np.cos(psi), np.sin(psi)
+    n = len(t)
+    A = np.zeros((2 * n, 4))
+    A[0::2, 0] = 1.0
+    A[1::2, 1] = 1.0
+    A[0::2, 2], A[0::2, 3] = c, -s
+    A[1::2, 2], A[1::2, 3] = s, c
+    sol, *_ = np.linalg.lstsq(A, wind_ne.reshape(-1), rcond=None)
+    return float(np.hypot(sol[2], sol[3]))
+
+
+def score(imported: Path, replayed: Path) -> dict:
+    t_ph, armed, air, height = phase_series(imported)
+    t_yaw, yaw = yaw_series(imported)
+    wt, wind, valid, sig = [], [], [], []
+    for _, _, p in read_messages(str(replayed), ("/wind",)):
+        wt.append(stamp_s(p))
+        wind.append([np.nan if v is None else v for v in p["wind_ned_mps"]])
+        valid.append(bool(p["valid"]))
+        sig.append([np.nan if v is None else v for v in p["sigma_ned_mps"]])
+    wt, wind, valid = np.array(wt), np.array(wind, dtype=float).reshape(-1, 3), np.array(valid, dtype=bool)
+    nis = [p["nis_accel"] for _, _, p in read_messages(str(replayed), ("/estimator",))
+           if p.get("nis_accel") is not None]
+    events = [p["text"] for _, _, p in read_messages(str(replayed), ("/events",))]
+    resets = sum("reset (divergence)" in e for e in events)
+    if not len(wt):
+        return {"wind_samples": 0, "resets": resets, "events": events}
+    k = np.clip(np.searchsorted(t_ph, wt), 0, len(t_ph) - 1) if len(t_ph) else np.zeros(len(wt), int)
+    armed_w = armed[k] if len(t_ph) else np.zeros(len(wt), bool)
+    air_w = air[k] if len(t_ph) else np.zeros(len(wt), bool)
+    airborne = armed_w & air_w & (height[k] > 1.0 if len(t_ph) else False)
+    on_ground = ~armed_w | ~air_w
+    first_air = wt[airborne][0] if airborne.any() else math.inf
+    scored = airborne & (wt >= first_air + 15.0)
+    horiz_valid = valid & np.isfinite(wind[:, 0])
+    vert_valid = valid & np.isfinite(wind[:, 2])
+    out = {
+        "wind_samples": len(wt), "resets": resets,
+        "airborne_s": float(np.sum(airborne)) / max(len(wt), 1) * (wt[-1] - wt[0]),
+        "valid_on_ground": int(np.sum(horiz_valid & on_ground)),
+        "valid_share_air": float(np.mean(horiz_valid[scored])) if scored.any() else math.nan,
+        "nis_ratio": float(np.mean(nis)) / 3.0 if nis else math.nan,
+        "heading_b": heading_locked(wt[airborne & horiz_valid], wind[airborne & horiz_valid, :2], t_yaw, yaw),
+        "mean_ne": np.nanmean(wind[airborne & horiz_valid, :2], axis=0) if (airborne & horiz_valid).any()
+        else np.array([np.nan, np.nan]),
+        "mean_wz": float(np.nanmean(wind[airborne & vert_valid, 2])) if (airborne & vert_valid).any() else math.nan,
+        "vert_share": float(np.mean(vert_valid[airborne])) if airborne.any() else math.nan,
+    }
+    return out
+
+
+def flight_config(imported: Path, base_config: Path):
+    text = base_config.read_text()
+    data = ct.parse_toml(text, str(base_config))
+    meta = read_metadata(str(imported)).get("import", {})
+    link = dict(data.get("link", {}))
+    link["vehicle_sysid"] = 0  # learned from the vehicle's HEARTBEAT
+    link.pop("connect", None)
+    if meta.get("motor_outputs"):
+        link["motor_port"] = int(meta["motor_port"])
+        link["motor_outputs"] = [int(c) for c in meta["motor_outputs"].strip("[]").split(",")]
+    data["link"] = link
+    data.pop("logging", None)
+    return config_from_table(data, f"{base_config} + {imported.name}'s outputs"), text
+
+
+def fmt(x, spec=".2f") -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--flights", default=str(FLIGHTS))
+    ap.add_argument("--config", default=str(ROOT / "companion" / "data" / "px4-quad.toml"))
+    ap.add_argument("--only", default="", help="only the logs whose name holds this")
+    ap.add_argument("--out", help="keep the imported and replayed logs here")
+    args = ap.parse_args(argv)
+    flights = Path(args.flights)
+    logs = [p for p in sorted(flights.glob("*/*.ulg")) + sorted(flights.glob("*/*.bin")) if args.only in p.name]
+    if not logs:
+        print(f"no flight logs under {flights}", file=sys.stderr)
+        return 2
+    work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="real-flights-"))
+    work.mkdir(parents=True, exist_ok=True)
+    print(f"# real flights through the service: {platform.machine()}, {platform.python_version()}; "
+          f"config {args.config}")
+    print("| flight | airborne s | resets | valid on ground | valid horiz. (air, after 15 s) | NIS/dof | "
+          "heading-locked m/s | mean wind N, E | reference N, E | mean w_z | vert. valid |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    t0 = time.monotonic()
+    for log in logs:
+        imported = work / (log.stem + ".mcap")
+        replayed = work / (log.stem + ".replay.mcap")
+        res = import_log(log, imported)
+        cfg, text = flight_config(imported, Path(args.config))
+        replay(str(imported), str(replayed), cfg, text, progress=False)
+        s = score(imported, replayed)
+        ref = next((v for k, v in REFERENCE.items() if k in log.name), None)
+        mean = s.get("mean_ne", np.array([np.nan, np.nan]))
+        print(f"| {log.stem} | {fmt(s.get('airborne_s'), '.0f')} | {s['resets']} | {s.get('valid_on_ground', '-')} | "
+              f"{fmt(s.get('valid_share_air', math.nan) * 100, '.0f')}% | {fmt(s.get('nis_ratio'))} | "
+              f"{fmt(s.get('heading_b'))} | {fmt(mean[0], '+.1f')}, {fmt(mean[1], '+.1f')} | "
+              f"{f'{ref[0]:+.1f}, {ref[1]:+.1f}' if ref else '-'} | {fmt(s.get('mean_wz'), '+.1f')} | "
+              f"{fmt(s.get('vert_share', math.nan) * 100, '.0f')}% |"
+              + (f" damage: {res.damage}" if res.damage else ""))
+        sys.stdout.flush()
+    print(f"\n{len(logs)} logs in {time.monotonic() - t0:.0f} s; logs kept in {work}")
+    print("command: python bench/real_flights.py" + (f" --only {args.only}" if args.only else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
