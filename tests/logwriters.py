@@ -18,7 +18,13 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 LAT0, LON0, ALT0 = 48.0, 11.0, 500.0
 BOOT0_US = 5_000_000
 DURATION_S = 20.0
-ARM_AT_S, TAKEOFF_AT_S = 2.0, 4.0
+ARM_AT_S, TAKEOFF_AT_S, LAND_AT_S, DISARM_AT_S = 2.0, 4.0, 16.0, 17.0
+CLIMB_MPS, TOP_M = 1.0, 4.0  # after take-off the GPS altitude rises to TOP_M, and falls again before landing
+
+
+def height_m(t_us: int) -> float:
+    t = (t_us - BOOT0_US) * 1e-6
+    return max(0.0, min(TOP_M, CLIMB_MPS * (t - TAKEOFF_AT_S), CLIMB_MPS * (LAND_AT_S - t)))
 ACCEL_BIAS = np.array([0.05, -0.3, 0.1])  # what the autopilot's EKF estimates and PX4 subtracts
 GYRO_BIAS = np.array([0.001, -0.002, 0.003])
 
@@ -136,7 +142,7 @@ def write_ulog(path: Path) -> dict:
     for t in range(BOOT0_US, BOOT0_US + int(DURATION_S * 1e6), 200_000):
         events.append((t, "vehicle_gps_position", 0, {
             "timestamp": t, "time_utc_usec": 1_700_000_000_000_000 + t, "lat": int(LAT0 * 1e7), "lon": int(LON0 * 1e7),
-            "alt": int(ALT0 * 1e3), "alt_ellipsoid": int((ALT0 + 47) * 1e3), "s_variance_m_s": 0.2,
+            "alt": int((ALT0 + height_m(t)) * 1e3), "alt_ellipsoid": int((ALT0 + 47) * 1e3), "s_variance_m_s": 0.2,
             "c_variance_rad": 0.1, "eph": 0.8, "epv": 1.2, "hdop": 0.6, "vdop": 0.9, "vel_m_s": 0.5,
             "cog_rad": -0.5, "fix_type": 3, "satellites_used": 14}))
     for t in range(BOOT0_US, BOOT0_US + int(DURATION_S * 1e6), 20_000):
@@ -150,6 +156,9 @@ def write_ulog(path: Path) -> dict:
     events.append((BOOT0_US, "vehicle_land_detected", 0, {"timestamp": BOOT0_US, "landed": True, "maybe_landed": True}))
     events.append((takeoff_us, "vehicle_land_detected", 0, {"timestamp": takeoff_us, "landed": False,
                                                            "maybe_landed": False}))
+    land_us, disarm_us = BOOT0_US + int(LAND_AT_S * 1e6), BOOT0_US + int(DISARM_AT_S * 1e6)
+    events.append((land_us, "vehicle_land_detected", 0, {"timestamp": land_us, "landed": True, "maybe_landed": True}))
+    events.append((disarm_us, "vehicle_status", 0, {"timestamp": disarm_us, "arming_state": 1, "system_id": 3}))
     for t in range(BOOT0_US, BOOT0_US + int(DURATION_S * 1e6), 1_000_000):
         events.append((t, "wind", 0, {"timestamp": t, "windspeed_north": 2.0, "windspeed_east": -1.0,
                                       "variance_north": 0.25, "variance_east": 0.25}))
@@ -157,7 +166,8 @@ def write_ulog(path: Path) -> dict:
     for _, name, multi, values in events:
         w.data(name, values, multi)
     w.close()
-    return {"imu": (t_imu, acc, gyro), "sysid": 3, "armed_us": armed_us, "takeoff_us": takeoff_us}
+    return {"imu": (t_imu, acc, gyro), "sysid": 3, "armed_us": armed_us, "takeoff_us": takeoff_us,
+            "land_us": land_us, "disarm_us": disarm_us}
 
 
 # ---------------------------------------------------------------------------------------------- DataFlash
@@ -218,7 +228,7 @@ def write_dataflash(path: Path) -> dict:
         rows.append((int(t_imu[k]), "IMU", (int(t_imu[k]), 0, *gyro[k], *acc[k])))
         rows.append((int(t_imu[k]) + 1, "IMU", (int(t_imu[k]) + 1, 1, 9.0, 9.0, 9.0, 0.0, 0.0, 0.0)))  # a second IMU
     for t in range(BOOT0_US, BOOT0_US + int(DURATION_S * 1e6), 200_000):
-        rows.append((t, "GPS", (t, 0, 3, 12, 0.7, LAT0, LON0, ALT0, 1.5, 270.0)))
+        rows.append((t, "GPS", (t, 0, 3, 12, 0.7, LAT0, LON0, ALT0 + height_m(t), 1.5, 270.0)))
         rows.append((t, "XKF2", (t, 0, 1.5, -0.5)))
     for t in range(BOOT0_US, BOOT0_US + int(DURATION_S * 1e6), 20_000):
         rows.append((t, "RCOU", (t, 1500, 1500, 1500, 1500, 1100, 1900)))

@@ -202,6 +202,8 @@ def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
     assert sent > 4500 and logged >= sent - acks, (sent, logged)
     topics = {t for t, _, _ in read_messages(str(logs[0]))}
     assert {"/mavlink/in", "/mavlink/out", "/imu", "/gps", "/motors", "/wind", "/estimator", "/health"} <= topics
+    # the SITL sends no landed state and is armed with its rotors carrying it: in the air (service.phase)
+    assert "in air" in {p["phase"] for _, _, p in read_messages(str(logs[0]), ("/health",))}
 
 
 def test_recover_a_log_cut_short(tmp_path):

@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from companion.model.geo import GeoReference  # noqa: E402
 from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
+    FlightStateReport,
     GpsMeasurement,
     ImuMeasurement,
     MotorMeasurement,
@@ -102,7 +103,15 @@ class Ingest:
             if src_sys != self.sysid:
                 return self.reject("wrong_source")
             self.accepted[kind] += 1
+            if src_comp == self.compid:
+                armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                out.append(FlightStateReport(self._last_t.get("imu", 0.0), armed=armed))
             return out
+        if kind == "EXTENDED_SYS_STATE":
+            if src_sys != self.sysid or src_comp != self.compid:
+                return self.reject("wrong_source")
+            self.accepted[kind] += 1
+            return [FlightStateReport(self._last_t.get("imu", 0.0), landed_state=int(msg.landed_state))]
         if kind not in ("HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_QUATERNION"):
             return out  # not ours to act on
         if self.sysid == 0:

@@ -44,3 +44,14 @@ class AttitudeMeasurement:
 
     t_s: float
     quat_wxyz: np.ndarray
+
+
+@dataclass(frozen=True)
+class FlightStateReport:
+    """What the vehicle says of its flight state (HEARTBEAT's armed flag, EXTENDED_SYS_STATE's
+    landed_state, MAV_LANDED_STATE_*), placed at t_s: the vehicle time of the newest IMU sample when it
+    came (neither message carries a time of its own). A field the message does not hold is None."""
+
+    t_s: float
+    armed: bool | None = None
+    landed_state: int | None = None

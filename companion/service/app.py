@@ -210,5 +210,6 @@ class WindService:
                            f"{link.stats.kernel_drops} in all)", mavlink.MAV_SEVERITY_WARNING)
         self.put("/health", self._clock_ns(), {
             "timestamp": timestamp(t), "status": STATUS_NAMES.get(self.flight.status, "?"),
+            "phase": self.flight.phase.phase,
             "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
             "link": {link.url: asdict(link.stats) for link in self.links}, "log_dropped": self.log.dropped})

@@ -21,12 +21,14 @@ from companion.model import so3  # noqa: E402
 from companion.model.geo import GeoReference  # noqa: E402
 from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
+    FlightStateReport,
     GpsMeasurement,
     ImuMeasurement,
     MotorMeasurement,
 )
 from companion.model.state import RigidBodyState  # noqa: E402
 from companion.service.config import ServiceConfig  # noqa: E402
+from companion.service.phase import FlightPhase  # noqa: E402
 from companion.service.records import FlightRecorder  # noqa: E402
 
 # The estimate is not vouched for when the motor outputs are this old in vehicle time: the thrust is
@@ -64,6 +66,7 @@ class FlightEstimator:
         self._last_fix: GpsMeasurement | None = None
         self._resets_said = 0  # of the running estimator's resets, how many have been told
         self._reset_reasons: dict[str, int] = {}
+        self.phase = FlightPhase(config.airframe.mass_kg * config.airframe.gravity_mps2)
 
     # ------------------------------------------------------------------ inputs, in vehicle-clock order
     def process(self, item, arrival_ns: int, t_ns: int) -> None:
@@ -75,14 +78,33 @@ class FlightEstimator:
             self._held_thrust_n = item.thrust_n
             self._last_motor_t_s = item.t_s
             self.recorder.motors(t_ns, item)
+            self._phase_change(self.phase.thrust(item.thrust_n), item.t_s)
         elif kind is GpsMeasurement:
             self._last_fix = item
             self.recorder.gps(t_ns, item, self._origin())
             if self.estimator is not None:
                 self.estimator.update(item)
                 self._say_resets(self.estimator)
+            self._phase_change(self.phase.gps(float(item.pos_ned_m[2])), item.t_s)
         elif kind is AttitudeMeasurement:
             self._attitude = item.quat_wxyz
+        elif kind is FlightStateReport:
+            self._phase_change(self.phase.report(item.armed, item.landed_state), item.t_s)
+
+    def _phase_change(self, new: str | None, t_s: float) -> None:
+        """Take-off starts the wind estimate (at the next IMU sample with a fresh fix); a landing or a
+        disarm ends it. Each change is an event."""
+        if new is None:
+            return
+        if new == FlightPhase.IN_AIR:
+            self._event(f"take-off at t={t_s:.2f} s ({self.phase.climb_m():.1f} m above the arming point): the "
+                        "wind estimate starts", mavlink.MAV_SEVERITY_INFO)
+            return
+        ended = self.estimator is not None
+        if ended:
+            self._stop()
+        self._event(f"{new} at t={t_s:.2f} s: no wind while on the ground"
+                    + ("; the wind estimate ends" if ended else ""), mavlink.MAV_SEVERITY_INFO)
 
     def _imu(self, item: ImuMeasurement, arrival_ns: int, t_ns: int) -> None:
         self.recorder.imu(t_ns, item)
@@ -93,7 +115,8 @@ class FlightEstimator:
                         mavlink.MAV_SEVERITY_WARNING)
             est = None
         if est is None:
-            self._maybe_start(item.t_s)
+            if self.phase.in_air:
+                self._maybe_start(item.t_s)
             return
         t0 = time.perf_counter_ns()
         est.hold_thrust(self._held_thrust_n, thrust_age_s=item.t_s - self._last_motor_t_s)

@@ -9,9 +9,16 @@ from __future__ import annotations
 import heapq
 import math
 
-from companion.model.measurements import AttitudeMeasurement, GpsMeasurement, ImuMeasurement, MotorMeasurement
+from companion.model.measurements import (
+    AttitudeMeasurement,
+    FlightStateReport,
+    GpsMeasurement,
+    ImuMeasurement,
+    MotorMeasurement,
+)
 
-_PRIORITY = {MotorMeasurement: 0, AttitudeMeasurement: 1, ImuMeasurement: 2, GpsMeasurement: 3}
+_PRIORITY = {MotorMeasurement: 0, AttitudeMeasurement: 1, ImuMeasurement: 2, GpsMeasurement: 3,
+             FlightStateReport: 4}
 
 
 class ReorderWindow:

@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
+    FlightStateReport,
     GpsMeasurement,
     ImuMeasurement,
     MotorMeasurement,
@@ -26,7 +27,7 @@ from companion.service.config import LinkConfig  # noqa: E402
 STREAMS = {"imu": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, "gps": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
            "motors": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "attitude": mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
 _STREAM_OF = {ImuMeasurement: "imu", GpsMeasurement: "gps", MotorMeasurement: "motors",
-              AttitudeMeasurement: "attitude"}
+              AttitudeMeasurement: "attitude", FlightStateReport: "state"}
 # The estimate is not vouched for when the IMU is this old on the wall clock (live only).
 IMU_STALE_WALL_S = 0.25
 
@@ -59,6 +60,9 @@ class StreamSupervisor:
             self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid,
                                                          mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
                                                          1e6 / rates[name], 0, 0, 0, 0, 0))
+        # the land detector's state (service.phase), at 1 Hz; optional: a vehicle without it is not "lost"
+        self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                                     0, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6, 0, 0, 0, 0, 0))
 
     def check(self, sysid: int) -> None:
         """Every half second: say which streams went quiet or came back, and request them again."""

@@ -1,0 +1,84 @@
+"""The flight phase: disarmed, on the ground, in the air. Only in the air is there a wind to estimate.
+
+On the ground the airframe's weight is carried by the ground, not the rotors: the dynamics model reads
+the missing thrust as an updraft (a valid 45 m/s one on the real PX4 logs). So the wind estimator runs
+from take-off to landing only, and its wind starts from its prior at take-off.
+
+The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE landed_state):
+- disarmed, or the land detector saying ON_GROUND: on the ground (a landing ends the flight);
+- armed and the land detector not ON_GROUND: in the air only once the vehicle has climbed
+  TAKEOFF_CLIMB_M above where it armed (GPS altitude). The land detector alone is not enough: six real
+  PX4 logs (../shared/data/real-flights/README.md) say "not landed" for minutes on the ground, with
+  motors that barely turn; their GPS height moves at most 0.4 m above the arming point, the lowest
+  real flight climbs 1.9 m;
+- a vehicle that never sends a landed state (a SITL, an autopilot that does not stream it) and is armed
+  is in the air as soon as its rotors carry TAKEOFF_THRUST_FRACTION of its weight, or it has climbed.
+"""
+
+from __future__ import annotations
+
+import math
+
+TAKEOFF_CLIMB_M = 1.0
+TAKEOFF_THRUST_FRACTION = 0.9
+MAV_LANDED_STATE_ON_GROUND = 1  # MAVLink MAV_LANDED_STATE
+
+
+class FlightPhase:
+    DISARMED, ON_GROUND, IN_AIR = "disarmed", "on ground", "in air"
+
+    def __init__(self, weight_n: float):
+        self.weight_n = weight_n
+        self.armed: bool | None = None  # None: no HEARTBEAT yet
+        self.landed_state: int | None = None  # None: the vehicle never said
+        self.phase = self.ON_GROUND
+        self._ground_alt_m = math.nan  # GPS altitude (up) where the vehicle armed
+        self._alt_m = math.nan
+        self._thrust_n = 0.0
+
+    @property
+    def in_air(self) -> bool:
+        return self.phase == self.IN_AIR
+
+    def report(self, armed: bool | None, landed_state: int | None) -> str | None:
+        if armed is not None:
+            if armed and not self.armed:
+                self._ground_alt_m = self._alt_m  # the arming point; NaN until a fix
+            self.armed = armed
+        if landed_state is not None:
+            self.landed_state = landed_state
+        return self._decide()
+
+    def gps(self, down_m: float) -> str | None:
+        self._alt_m = -down_m
+        if self.phase != self.IN_AIR and (not math.isfinite(self._ground_alt_m) or not self.armed):
+            self._ground_alt_m = self._alt_m  # no arming point yet: the ground is where a fix found it
+        return self._decide()
+
+    def thrust(self, thrust_n: float) -> str | None:
+        self._thrust_n = thrust_n
+        return self._decide()
+
+    def climb_m(self) -> float:
+        return self._alt_m - self._ground_alt_m if math.isfinite(self._alt_m - self._ground_alt_m) else 0.0
+
+    def _decide(self) -> str | None:
+        """The new phase if it changed, else None."""
+        if self.armed is False:
+            new = self.DISARMED
+        elif self.landed_state == MAV_LANDED_STATE_ON_GROUND:
+            new = self.ON_GROUND
+        elif self.phase == self.IN_AIR:
+            new = self.IN_AIR  # until a disarm or the land detector says otherwise
+        elif self.climb_m() >= TAKEOFF_CLIMB_M:
+            new = self.IN_AIR
+        elif self.landed_state is None and self._thrust_n >= TAKEOFF_THRUST_FRACTION * self.weight_n:
+            new = self.IN_AIR
+        else:
+            new = self.ON_GROUND
+        if new == self.phase:
+            return None
+        self.phase = new
+        if new != self.IN_AIR:
+            self._ground_alt_m = self._alt_m
+        return new

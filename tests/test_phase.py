@@ -1,0 +1,74 @@
+"""The flight phase (service.phase): no wind on the ground, the estimate from take-off to landing."""
+
+from __future__ import annotations
+
+import numpy as np
+from logwriters import BOOT0_US, TAKEOFF_AT_S, write_ulog
+
+from companion.analysis.replay import replay
+from companion.importers import import_log
+from companion.logs.reader import read_messages, stamp_s
+from companion.service.config import config_from_table
+from companion.service.phase import TAKEOFF_CLIMB_M, FlightPhase
+
+ON_GROUND, IN_AIR = 1, 2  # MAV_LANDED_STATE
+
+
+def test_the_land_detector_alone_does_not_make_a_take_off():
+    p = FlightPhase(weight_n=20.0)
+    p.report(armed=False, landed_state=ON_GROUND)
+    p.gps(down_m=0.0)
+    assert p.phase == FlightPhase.DISARMED
+    assert p.report(armed=True, landed_state=None) == FlightPhase.ON_GROUND
+    p.report(armed=None, landed_state=IN_AIR)  # PX4's detector on six ground logs: "not landed"
+    p.thrust(30.0)  # and a thrust model that reads more than the weight
+    p.gps(down_m=-(TAKEOFF_CLIMB_M - 0.2))
+    assert not p.in_air
+    assert p.gps(down_m=-(TAKEOFF_CLIMB_M + 0.1)) == FlightPhase.IN_AIR
+    assert p.gps(down_m=0.0) is None and p.in_air  # back low: still flying until the detector says landed
+    assert p.report(armed=None, landed_state=ON_GROUND) == FlightPhase.ON_GROUND
+    assert p.report(armed=False, landed_state=None) == FlightPhase.DISARMED
+
+
+def test_without_a_land_detector_the_thrust_carrying_the_weight_is_a_take_off():
+    p = FlightPhase(weight_n=20.0)
+    p.report(armed=True, landed_state=None)
+    p.gps(down_m=-50.0)
+    assert p.thrust(5.0) is None and not p.in_air
+    assert p.thrust(19.0) == FlightPhase.IN_AIR
+
+
+def test_the_climb_counts_from_where_the_vehicle_armed():
+    p = FlightPhase(weight_n=20.0)
+    p.report(armed=False, landed_state=ON_GROUND)
+    p.gps(down_m=-30.0)  # a high take-off site, or GPS altitude drift while disarmed
+    p.report(armed=True, landed_state=IN_AIR)
+    assert not p.in_air
+    p.gps(down_m=-30.5)
+    assert not p.in_air
+    p.gps(down_m=-31.2)
+    assert p.in_air
+
+
+def test_replay_gives_no_wind_on_the_ground_and_starts_at_take_off(tmp_path):
+    src = tmp_path / "flight.ulg"
+    known = write_ulog(src)
+    mcap = tmp_path / "flight.mcap"
+    import_log(src, mcap)
+    cfg = config_from_table({"link": {"vehicle_sysid": 0}})
+    out = tmp_path / "replayed.mcap"
+    replay(str(mcap), str(out), cfg, progress=False)
+    # each event says the vehicle time it describes ("at t=12.34 s"); the record's stamp is when it was said
+    events = [(float(p["text"].split("at t=")[1].split(" s")[0]) if "at t=" in p["text"] else None, p["text"])
+              for _, _, p in read_messages(str(out), ("/events",))]
+    texts = [e for _, e in events]
+    take_off = next(t for t, e in events if e.startswith("take-off"))
+    # the climb reaches TAKEOFF_CLIMB_M one second after the land detector's "in air"
+    assert abs(take_off - (BOOT0_US * 1e-6 + TAKEOFF_AT_S + TAKEOFF_CLIMB_M)) < 0.25, events
+    started = next(t for t, e in events if e.startswith("estimator started"))
+    assert started >= take_off
+    assert any(e.startswith("on ground") and "wind estimate ends" in e for e in texts)
+    assert any(e.startswith("disarmed") for e in texts)
+    wind_t = np.array([stamp_s(p) for _, _, p in read_messages(str(out), ("/wind",))])
+    land_s = known["land_us"] * 1e-6
+    assert len(wind_t) and wind_t.min() >= take_off and wind_t.max() <= land_s + 0.01
