@@ -43,9 +43,9 @@ REFERENCE = {"1x_wo_Last_5m": (1.0, 4.5), "Luca_uebt_Fliegen": (0.8, 1.0), "log_
 
 
 def phase_series(mcap: Path):
-    """(t_s, armed, detector_in_air, height_m) sampled at every state frame, height from LOCAL_POSITION_NED."""
+    """(t_s, armed, landed_state, height_m) at every IMU sample, height from LOCAL_POSITION_NED."""
     t_state, armed, air = [], [], []
-    last_armed, last_air = False, False
+    last_armed, last_air = False, 0
     z_t, z = [], []
     for _, m in logged_frames([mcap]):
         kind = m.get_type()
@@ -56,11 +56,11 @@ def phase_series(mcap: Path):
         elif kind == "HEARTBEAT":
             last_armed = bool(m.base_mode & 128)
         elif kind == "EXTENDED_SYS_STATE":
-            last_air = m.landed_state == 2
+            last_air = m.landed_state
         elif kind == "LOCAL_POSITION_NED":
             z_t.append(m.time_boot_ms * 1e-3)
             z.append(-m.z)
-    t, armed, air = np.array(t_state), np.array(armed), np.array(air)
+    t, armed, air = np.array(t_state), np.array(armed), np.array(air, dtype=int)
     height = np.interp(t, z_t, z) if z_t else np.zeros_like(t)
     k = np.flatnonzero(armed)
     ground = height[k[0]] if len(k) else (height[0] if len(height) else 0.0)
@@ -96,28 +96,29 @@ def heading_locked(t, wind_ne, t_yaw, yaw) -> float:
 def score(imported: Path, replayed: Path) -> dict:
     t_ph, armed, air, height = phase_series(imported)
     t_yaw, yaw = yaw_series(imported)
-    wt, wind, valid, sig = [], [], [], []
+    wt, wind, valid, valid_v = [], [], [], []
     for _, _, p in read_messages(str(replayed), ("/wind",)):
         wt.append(stamp_s(p))
         wind.append([np.nan if v is None else v for v in p["wind_ned_mps"]])
         valid.append(bool(p["valid"]))
-        sig.append([np.nan if v is None else v for v in p["sigma_ned_mps"]])
+        valid_v.append(bool(p.get("valid_vertical", p["valid"])))
     wt, wind, valid = np.array(wt), np.array(wind, dtype=float).reshape(-1, 3), np.array(valid, dtype=bool)
+    valid_v = np.array(valid_v, dtype=bool)
     nis = [p["nis_accel"] for _, _, p in read_messages(str(replayed), ("/estimator",))
            if p.get("nis_accel") is not None]
     events = [p["text"] for _, _, p in read_messages(str(replayed), ("/events",))]
     resets = sum("reset (divergence)" in e for e in events)
-    if not len(wt):
-        return {"wind_samples": 0, "resets": resets, "events": events}
+    if not len(wt):  # the estimator never ran: no take-off
+        return {"wind_samples": 0, "resets": resets, "events": events, "valid_on_ground": 0}
     k = np.clip(np.searchsorted(t_ph, wt), 0, len(t_ph) - 1) if len(t_ph) else np.zeros(len(wt), int)
     armed_w = armed[k] if len(t_ph) else np.zeros(len(wt), bool)
-    air_w = air[k] if len(t_ph) else np.zeros(len(wt), bool)
-    airborne = armed_w & air_w & (height[k] > 1.0 if len(t_ph) else False)
-    on_ground = ~armed_w | ~air_w
+    air_w = air[k] if len(t_ph) else np.zeros(len(wt), int)
+    airborne = armed_w & (air_w == 2) & (height[k] > 1.0 if len(t_ph) else False)
+    on_ground = ~armed_w | (air_w == 1)  # disarmed, or the land detector: ON_GROUND
     first_air = wt[airborne][0] if airborne.any() else math.inf
     scored = airborne & (wt >= first_air + 15.0)
     horiz_valid = valid & np.isfinite(wind[:, 0])
-    vert_valid = valid & np.isfinite(wind[:, 2])
+    vert_valid = valid_v & np.isfinite(wind[:, 2])
     out = {
         "wind_samples": len(wt), "resets": resets,
         "airborne_s": float(np.sum(airborne)) / max(len(wt), 1) * (wt[-1] - wt[0]),

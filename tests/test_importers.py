@@ -54,7 +54,7 @@ def test_ulog_import_builds_the_frames_px4_would_stream(tmp_path):
     armed_at = min(t for m, t in hb if m.base_mode & mavlink_armed())
     assert armed_at == res_log_ns(out, known["armed_us"])
     states = [m.landed_state for m in msgs if m.get_type() == "EXTENDED_SYS_STATE"]
-    assert states[0] == 1 and states[-1] == 2  # ON_GROUND, then IN_AIR
+    assert states[0] == 1 and 2 in states and states[-1] == 1  # ON_GROUND, IN_AIR, ON_GROUND again
     wind = [p for _, _, p in read_messages(str(out), ("/autopilot/wind",))]
     assert len(wind) == 20 and wind[0]["wind_ned_mps"][:2] == [2.0, -1.0] and wind[0]["sigma_ned_mps"][0] == 0.5
     meta = read_metadata(str(out))

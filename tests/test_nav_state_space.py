@@ -100,3 +100,19 @@ def test_the_deviations_after_a_shared_rotation_are_exact():
     space.rotated_deviations(dev, E, out)
     for k in range(2 * n + 1):
         assert np.allclose(out[k], so3.minus(rots[k] @ E, rots[0] @ E), atol=1e-12)
+
+
+@pytest.mark.parametrize("layout", [NavLayout(accel_bias=True), NavLayout(thrust_scale=True),
+                                    NavLayout(False, True, True, True)], ids=str)
+def test_the_offset_and_scale_blocks_retract_and_flatten(layout):
+    rng = np.random.default_rng(3)
+    x = _state(layout, rng)
+    x.accel_bias_body, x.thrust_scale = rng.normal(size=3), np.array([0.9])
+    dx = rng.normal(size=layout.dof) * 0.3
+    np.testing.assert_allclose(x.plus(dx).minus(x), dx, atol=1e-12)
+    space = NavStateSpace(layout)
+    vec, rot = space.flatten(x)
+    y = space.unflatten(vec, rot, x)
+    np.testing.assert_array_equal(y.minus(x), np.zeros(layout.dof))
+    assert layout.dof == 12 + 3 * layout.wind_rate + 3 * layout.force_disturbance + 3 * layout.accel_bias \
+        + layout.thrust_scale

@@ -269,3 +269,56 @@ def test_a_held_thrust_of_known_age_keeps_the_vertical_wind_honest():
     assert est.wind_valid
     blind, _, _, _ = _hold_thrust(False)
     assert np.max(blind[k_hold:k_back]) > 5.0  # the same flight without the age: the test can fail
+
+
+def test_accelerometer_offset_and_thrust_scale_are_estimated():
+    """A body-fixed specific-force offset (what PX4's bias correction leaves on the real logs, about -0.4
+    m/s^2 in body y) and a motor model reading 15% too much thrust: without the two states the filter's
+    wind is off by metres per second (the vertical most, a valid updraft that is not there); with them
+    both are recovered and the wind is back to its usual error. Case 3 (paper setting), seed 0, 40 s."""
+    from dataclasses import replace
+
+    sc, rec = recorded("case3", seed=0, duration=40.0)
+    bias, scale = np.array([0.05, -0.4, 0.15]), 1.15
+    rec.imu_accel = rec.imu_accel + bias
+    rec.thrust_n = rec.thrust_n * scale
+    arrivals = np.rint(rec.gps_t_arrival_s / rec.dt_s).astype(int)
+    rmse = {}
+    for states in (False, True):
+        est = make(sc, rec, replace(ukf_config(True), estimate_accel_bias=states, estimate_thrust_scale=states))
+        err = []
+        for k in range(len(rec.imu_accel)):
+            est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+            est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+            for i in np.flatnonzero(arrivals == k + 1):
+                est.update(GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i].copy()))
+            if rec.t_s[k + 1] > 20.0 and k % 20 == 0:
+                err.append(est.mean.wind_ned - rec.wind_ned[int(round(est.t_s / rec.dt_s))])
+        rmse[states] = np.sqrt(np.mean(np.square(err), axis=0))
+        if states:
+            assert np.all(np.abs(est.mean.accel_bias_body - bias) < 0.05), est.mean.accel_bias_body
+            assert abs(est.mean.thrust_scale[0] - 1.0 / scale) < 0.01, est.mean.thrust_scale
+            assert est.counters["reset"] == 0
+    # measured: [2.5, 6.1, 17.3] without, [0.37, 0.41, 0.67] with
+    assert np.all(rmse[False] > 2.0) and np.all(rmse[True] < [0.6, 0.6, 1.0]), rmse
+
+
+def test_a_reset_restarts_from_the_gps_velocity_not_the_diverged_one():
+    """The ArduPilot flight of the real logs reset 80 times in a row: each reset kept the diverged
+    velocity. A reset now takes the receiver's horizontal velocity and the fixes' vertical rate."""
+    sc, rec = recorded(duration=6.0)
+    est = make(sc, rec)
+    replay(est, rec, 0, 400)
+    fixes = []
+    for j in (402, 422):  # two exact fixes 0.1 s apart, fused as the IMU passes them
+        fixes.append(GpsMeasurement(rec.t_s[j], rec.pos_ned[j].copy(), np.r_[rec.vel_ned[j][:2], np.nan]))
+        est.update(fixes[-1])
+    for k in range(400, 430):
+        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+    est.mean.vel_ned += np.array([25.0, -30.0, 12.0])  # diverged
+    est.reset("divergence")
+    assert np.allclose(est.mean.vel_ned[:2], rec.vel_ned[422][:2], atol=1e-9)
+    climb = (rec.pos_ned[422][2] - rec.pos_ned[402][2]) / (rec.t_s[422] - rec.t_s[402])
+    assert abs(est.mean.vel_ned[2] - climb) < 1e-9
+    assert np.allclose(np.sqrt(np.diag(est.cov)[3:6]), 2.0)

@@ -21,7 +21,12 @@ every point shares the gyro input, ``(R E)^T R exp(dtheta) E = exp(E^T dtheta)``
 
 Accelerometer (paper-notes item 1; fused as a measurement of the drag, paper-notes item 6):
 
-    a_imu = (-f e3 + D(R^T (v - v_w)) + R^T Delta1) / m + n_a,   D as in companion.model.dynamics
+    a_imu = (-k f e3 + D(R^T (v - v_w)) + R^T Delta1) / m + b + n_a,   D as in companion.model.dynamics
+
+with, where the layout carries them, the accelerometer offset b (body; else 0) and the thrust scale k
+(else 1), both random walks; the propagation then uses ``a = R (s - b + k (f_s e3 - f E_half e3) / m)
++ g e3`` and the thrust ``k f`` (project model for issue 14: the real logs' residual body-fixed specific
+force and thrust error).
 
 GPS position: ``x_gps = x + n_p`` (linear; fused by the exact Kalman update).
 """
@@ -50,7 +55,13 @@ class NavNoise:
     q_att: float = 0.0005  # rad / sqrt(s): gyro bias instability, beyond white gyro noise
     gyro_noise_rps: float = 0.009  # per sample (paper Table I)
     q_force_dist: float = 0.002  # N / sqrt(s), when Delta1 is estimated online
-    accel_noise_mps2: float = 0.097  # per sample (paper Table I)
+    q_accel_bias: float = 0.005  # m/s^2 / sqrt(s), when the accelerometer offset is estimated
+    q_thrust_scale: float = 0.002  # 1 / sqrt(s): battery sag and prop wear, when the thrust scale is estimated
+    accel_noise_mps2: float = 0.097  # per sample (paper Table I); the floor when adapted
+    # The accelerometer noise adapted from the innovations (AccelNoiseAdapter), up to this 1-sigma per
+    # axis; None: fixed at accel_noise_mps2 (the paper's setting)
+    accel_noise_max_mps2: float | None = None
+    accel_noise_tau_s: float = 5.0  # the adaptation's time constant
     gps_pos_noise_m: float = 0.1
     gps_alt_noise_m: float = 0.1
     # the held thrust between motor reports (thrust_hold_var; measured by bench/thrust_hold.py)
@@ -97,6 +108,8 @@ class NavProcessModel:
             raise ValueError("the layout's wind-rate block must match the wind process model")
         self._cache_dt: float | None = None
         self._pos, self._vel = layout.vector_slice("pos"), layout.vector_slice("vel")
+        self._bias = layout.vector_slice("accel_bias") if layout.accel_bias else None
+        self._scale = layout.vector_slice("thrust_scale") if layout.thrust_scale else None
 
     def _transition(self, dt: float):
         # IMU intervals differ in the last bits; a microsecond is the vehicle clock's resolution
@@ -113,8 +126,13 @@ class NavProcessModel:
             Q[6:9, 6:9] = np.eye(3) * (0.5 * (nz.gyro_noise_rps * dt) ** 2 + nz.q_att**2 * dt)
             k = 6 if L.wind_rate else 3
             Q[9 : 9 + k, 9 : 9 + k] = Qw
+            tangent = L._slices[0]
             if L.force_disturbance:
                 Q[L.dist_slice, L.dist_slice] = np.eye(3) * nz.q_force_dist**2 * dt
+            if L.accel_bias:
+                Q[tangent["accel_bias"], tangent["accel_bias"]] = np.eye(3) * nz.q_accel_bias**2 * dt
+            if L.thrust_scale:
+                Q[tangent["thrust_scale"], tangent["thrust_scale"]] = nz.q_thrust_scale**2 * dt
             # the linear part of the model on the Euclidean vector, as right-multiplied matrices:
             # X+ = X Phi^T + a G^T (position by velocity, wind by its rate, the rate by F_w)
             m = L.dof - 3
@@ -168,7 +186,13 @@ class NavProcessModel:
         tx, ty, tz = E_half[:, 2].tolist()
         f = thrust_n * self.inv_mass
         offset = np.array([-f * tx, -f * ty, specific_force_thrust_n * self.inv_mass - f * tz])
-        acc = np.einsum("nij,nj->ni", rot, specific_force_body + offset)
+        if self._scale is not None:
+            body = specific_force_body + X[:, self._scale] * offset
+        else:
+            body = specific_force_body + offset
+        if self._bias is not None:
+            body -= X[:, self._bias]
+        acc = np.einsum("nij,nj->ni", rot, body)
         acc[:, 2] += self.g
         Xn = np.matmul(X, PhiT, out=out)
         Xn += acc @ GT
@@ -190,7 +214,8 @@ class NavProcessModel:
 
 
 class AccelerometerModel:
-    """``a_imu = (-f e3 + D(R^T (v - v_w)) + R^T Delta1) / m`` for every sigma point."""
+    """``a_imu = (-k f e3 + D(R^T (v - v_w)) + R^T Delta1) / m + b`` for every sigma point (k = 1 and b = 0
+    where the layout does not carry them)."""
 
     def __init__(self, airframe: Airframe, layout: NavLayout, noise: NavNoise):
         self.body = RigidBodyModel(airframe)
@@ -200,6 +225,8 @@ class AccelerometerModel:
         self._force_dist = np.zeros(3)
         self._vel, self._wind = layout.vector_slice("vel"), layout.vector_slice("wind")
         self._dist = layout.vector_slice("force_dist") if layout.force_disturbance else None
+        self._bias = layout.vector_slice("accel_bias") if layout.accel_bias else None
+        self._scale = layout.vector_slice("thrust_scale").start if layout.thrust_scale else None
         self._world = np.zeros((0, 2, 3))  # per point: [v - v_w, Delta1], rotated to body in one product
 
     def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
@@ -223,5 +250,41 @@ class AccelerometerModel:
         body = np.matmul(world, rot)  # rows R_i^T (v_i - v_w,i) and R_i^T Delta1
         a = self.body.drag_body(body[:, 0])
         a += body[:, 1]
-        a[:, 2] -= thrust_n
-        return np.multiply(a, self.inv_mass, out=out)
+        if self._scale is None:
+            a[:, 2] -= thrust_n
+        else:
+            a[:, 2] -= thrust_n * X[:, self._scale]
+        a = np.multiply(a, self.inv_mass, out=out)
+        if self._bias is not None:
+            a += X[:, self._bias]
+        return a
+
+
+class AccelNoiseAdapter:
+    """The accelerometer's measurement noise, measured from its innovations (project model for issue 14:
+    a real multirotor's vibration is 1-3 m/s^2 1-sigma at the IMU rate, twenty times the paper's 0.097).
+
+    Per body axis i, with the innovation ``nu_i`` and its predicted variance before noise ``Pyy_ii``
+    (the sigma points' spread): ``r_i <- (1 - b) r_i + b (min(nu_i^2, 16 (r_i + Pyy_ii)) - Pyy_ii)``,
+    ``b = dt / tau``, clipped to ``[floor^2, ceiling^2]``: the innovation's variance is ``Pyy + R``
+    (a covariance-matching estimate, as in Sage-Husa adaptive filtering), so an exponential average of
+    ``nu^2 - Pyy`` measures R. A sample beyond 4 sigma of the current innovation variance counts as
+    4 sigma, so one outlier cannot blow R up, while a real rise in vibration is followed within tau.
+    Every sample counts, gated or not, so a rise in vibration cannot lock the filter out. The R used for
+    a sample is the one before it (the sample does not vouch for itself).
+    """
+
+    def __init__(self, floor_mps2: float, ceiling_mps2: float, tau_s: float):
+        self.floor2, self.ceiling2 = floor_mps2**2, max(ceiling_mps2, floor_mps2) ** 2
+        self.tau_s = tau_s
+        self.var = [self.floor2] * 3
+
+    def update(self, nu, pyy_diag, dt_s: float) -> None:
+        b = min(1.0, dt_s / self.tau_s)
+        lo, hi = self.floor2, self.ceiling2
+        var = self.var
+        for i in range(3):
+            p = pyy_diag[i]
+            sample = min(nu[i] * nu[i], 16.0 * (var[i] + p)) - p
+            v = (1.0 - b) * var[i] + b * sample
+            var[i] = lo if v < lo else hi if v > hi else v

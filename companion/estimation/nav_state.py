@@ -1,9 +1,11 @@
 """The production filter's state and its retraction (it belongs to the model, not the filter).
 
 Mean: position and velocity (NED), rotation body FRD -> NED, wind (NED), and optionally the wind's
-rate and the world-frame force disturbance Delta1. Tangent vector, in this order:
+rate, the world-frame force disturbance Delta1, the accelerometer's offset (body FRD, m/s^2: the bias
+an autopilot leaves in, and a specific force fixed to the airframe) and the thrust scale (the true
+thrust over the motor model's: battery sag, prop wear). Tangent vector, in this order:
 
-    [dpos (3), dvel (3), dtheta (3), dwind (3), (dwind_rate (3)), (dDelta1 (3))]
+    [dpos (3), dvel (3), dtheta (3), dwind (3), (dwind_rate (3)), (dDelta1 (3)), (dbias (3)), (dscale (1))]
 
 with ``R (+) dtheta = R exp(hat(dtheta))`` (paper-notes item 5) and plain addition elsewhere.
 ``x.plus(dx).minus(x) == dx`` for |dtheta| < pi (tested). Sigma points are kept flat: one
@@ -13,7 +15,7 @@ retracted and propagated in one pass.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -28,6 +30,8 @@ class NavLayout:
 
     wind_rate: bool = True
     force_disturbance: bool = False
+    accel_bias: bool = False
+    thrust_scale: bool = False
 
     def blocks(self) -> tuple[tuple[str, int], ...]:
         """(name, size) of every block, in tangent order."""
@@ -36,7 +40,14 @@ class NavLayout:
             out.append(("wind_rate", 3))
         if self.force_disturbance:
             out.append(("force_dist", 3))
+        if self.accel_bias:
+            out.append(("accel_bias", 3))
+        if self.thrust_scale:
+            out.append(("thrust_scale", 1))
         return tuple(out)
+
+    def carries(self, name: str) -> bool:
+        return name in self._slices[0]
 
     @cached_property
     def _slices(self) -> tuple[dict[str, slice], dict[str, slice]]:
@@ -74,9 +85,15 @@ class NavLayout:
 POS, VEL, ATT, WIND = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 
 
+# NavState's attribute of each Euclidean block
+_ATTRIBUTE = {"pos": "pos_ned", "vel": "vel_ned", "wind": "wind_ned", "wind_rate": "wind_rate_ned",
+              "force_dist": "force_dist_ned", "accel_bias": "accel_bias_body", "thrust_scale": "thrust_scale"}
+
+
 @dataclass
 class NavState:
-    """One state of the production filter (see the module docstring)."""
+    """One state of the production filter (see the module docstring). A block the layout does not carry
+    keeps its value (zero, or a thrust scale of one) through plus and minus."""
 
     pos_ned: np.ndarray
     vel_ned: np.ndarray
@@ -85,49 +102,49 @@ class NavState:
     wind_rate_ned: np.ndarray
     force_dist_ned: np.ndarray
     layout: NavLayout
+    accel_bias_body: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    thrust_scale: np.ndarray = field(default_factory=lambda: np.ones(1))
 
     @property
     def dof(self) -> int:
         return self.layout.dof
 
+    def _euclidean(self) -> list[tuple[str, np.ndarray]]:
+        return [(name, getattr(self, _ATTRIBUTE[name])) for name, _ in self.layout.blocks() if name != "att"]
+
+    def _with(self, values: dict, rot: np.ndarray) -> NavState:
+        parts = {attr: values.get(name, getattr(self, attr)) for name, attr in _ATTRIBUTE.items()}
+        return NavState(parts["pos_ned"], parts["vel_ned"], rot, parts["wind_ned"], parts["wind_rate_ned"],
+                        parts["force_dist_ned"], self.layout, parts["accel_bias_body"], parts["thrust_scale"])
+
     def copy(self) -> NavState:
-        return NavState(self.pos_ned.copy(), self.vel_ned.copy(), self.rot_body_to_ned.copy(),
-                        self.wind_ned.copy(), self.wind_rate_ned.copy(), self.force_dist_ned.copy(),
-                        self.layout)
+        return self._with({name: v.copy() for name, v in self._euclidean()}, self.rot_body_to_ned.copy())
 
     def plus(self, dx: np.ndarray) -> NavState:
-        L = self.layout
-        rate = self.wind_rate_ned + dx[L.rate_slice] if L.wind_rate else self.wind_rate_ned
-        dist = self.force_dist_ned + dx[L.dist_slice] if L.force_disturbance else self.force_dist_ned
-        return NavState(self.pos_ned + dx[POS], self.vel_ned + dx[VEL],
-                        so3.plus(self.rot_body_to_ned, dx[ATT]), self.wind_ned + dx[WIND], rate, dist, L)
+        sl = self.layout._slices[0]
+        return self._with({name: v + dx[sl[name]] for name, v in self._euclidean()},
+                          so3.plus(self.rot_body_to_ned, dx[ATT]))
 
     def minus(self, other: NavState) -> np.ndarray:
-        L = self.layout
-        parts = [self.pos_ned - other.pos_ned, self.vel_ned - other.vel_ned,
-                 so3.minus(self.rot_body_to_ned, other.rot_body_to_ned), self.wind_ned - other.wind_ned]
-        if L.wind_rate:
-            parts.append(self.wind_rate_ned - other.wind_rate_ned)
-        if L.force_disturbance:
-            parts.append(self.force_dist_ned - other.force_dist_ned)
+        parts = []
+        for name, _ in self.layout.blocks():
+            if name == "att":
+                parts.append(so3.minus(self.rot_body_to_ned, other.rot_body_to_ned))
+            else:
+                parts.append(getattr(self, _ATTRIBUTE[name]) - getattr(other, _ATTRIBUTE[name]))
         return np.concatenate(parts)
 
     # -- flat forms: the filter keeps its mean as vector() and a rotation; the batch forms serve tests and tools
     def vector(self) -> np.ndarray:
-        """The Euclidean parts in tangent order without the attitude: [x, v, v_w, (v_w'), (Delta1)]."""
-        parts = [self.pos_ned, self.vel_ned, self.wind_ned]
-        if self.layout.wind_rate:
-            parts.append(self.wind_rate_ned)
-        if self.layout.force_disturbance:
-            parts.append(self.force_dist_ned)
-        return np.concatenate(parts)
+        """The Euclidean parts in tangent order without the attitude: [x, v, v_w, (v_w'), (Delta1), ...]."""
+        return np.concatenate([v for _, v in self._euclidean()])
 
     @classmethod
     def from_vector(cls, vec: np.ndarray, rot: np.ndarray, layout: NavLayout, template: NavState) -> NavState:
-        rate = vec[9:12] if layout.wind_rate else template.wind_rate_ned
-        k = 12 if layout.wind_rate else 9
-        dist = vec[k : k + 3] if layout.force_disturbance else template.force_dist_ned
-        return cls(vec[0:3], vec[3:6], rot, vec[6:9], rate, dist, layout)
+        values = {name: vec[layout.vector_slice(name)] for name, _ in layout.blocks() if name != "att"}
+        out = template._with(values, rot)
+        out.layout = layout
+        return out
 
     def plus_batch(self, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Retract every row of dx (N, dof): (vector parts (N, dof - 3), rotations (N, 3, 3))."""

@@ -37,7 +37,7 @@ from scipy.linalg.lapack import dpotrf
 from scipy.stats import chi2
 
 from companion.estimation.interface import Estimate, WindEstimator
-from companion.estimation.nav_models import AccelerometerModel, NavNoise, NavProcessModel
+from companion.estimation.nav_models import AccelerometerModel, AccelNoiseAdapter, NavNoise, NavProcessModel
 from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
 from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
 from companion.estimation.wind_process import WindProcess
@@ -45,12 +45,16 @@ from companion.model.airframe import Airframe
 from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 
+RESET_VEL_STD_MPS = 2.0  # the velocity's 1-sigma after a reset from the GPS
+
 
 @dataclass(frozen=True)
 class UkfConfig:
     wind: WindProcess = field(default_factory=lambda: WindProcess("constant_rate", q_wind=0.1, q_rate=1.5))
     noise: NavNoise = field(default_factory=NavNoise)
     estimate_force_disturbance: bool = False
+    estimate_accel_bias: bool = False  # the accelerometer's offset, body FRD (nav_state)
+    estimate_thrust_scale: bool = False  # the true thrust over the motor model's
     kinematic: bool = False  # accelerometer as input, no drag model (identification only)
     alpha: float = 1.0
     beta: float = 2.0
@@ -65,6 +69,8 @@ class UkfConfig:
     init_wind_std_mps: float = 3.0
     init_wind_rate_std_mps2: float = 1.0
     init_force_dist_std_n: float = 0.2
+    init_accel_bias_std_mps2: float = 0.5
+    init_thrust_scale_std: float = 0.2
     wind_valid_max_std_mps: float = 1.5  # horizontal 1-sigma, sqrt(P_nn + P_ee)
     wind_valid_max_vert_std_mps: float = 1.5  # vertical 1-sigma (it grows while the thrust is unknown)
     settle_time_s: float = 2.0
@@ -99,7 +105,8 @@ class WindUKF(WindEstimator):
                  force_dist_ned_n=None, t0_s: float = 0.0, record_history: bool = False):
         self.config = c = config or UkfConfig()
         self.layout = NavLayout(wind_rate=c.wind.kind == "constant_rate",
-                                force_disturbance=c.estimate_force_disturbance)
+                                force_disturbance=c.estimate_force_disturbance,
+                                accel_bias=c.estimate_accel_bias, thrust_scale=c.estimate_thrust_scale)
         self.airframe = airframe
         self.process = NavProcessModel(airframe, self.layout, c.wind, c.noise, kinematic=c.kinematic)
         self.accel_model = AccelerometerModel(airframe, self.layout, c.noise)
@@ -127,6 +134,9 @@ class WindUKF(WindEstimator):
         self._sqrt_wc = np.sqrt(self.weights.cov)[:, None] if np.all(self.weights.cov >= 0) else None
         self._Zs = np.empty_like(self._Z)
         self._accel_var = c.noise.accel_noise_mps2**2
+        nz = c.noise
+        self.accel_noise = (AccelNoiseAdapter(nz.accel_noise_mps2, nz.accel_noise_max_mps2, nz.accel_noise_tau_s)
+                            if nz.accel_noise_max_mps2 is not None else None)
         self.counters: Counter[str] = Counter()
         self.last_nis: dict[str, float] = {}
         self.last_accel_innovation = np.zeros(3)  # measured minus predicted specific force, m/s^2
@@ -146,6 +156,7 @@ class WindUKF(WindEstimator):
         self._last_accel_thrust_age = 0.0
         self._dt: float | None = None  # the last IMU interval
         self._last_gps: GpsMeasurement | None = None
+        self._prev_gps: GpsMeasurement | None = None
         self._last_gps_fused_s = -math.inf
         self._gps_rejections_in_row = 0
         self._newest_imu_s = t0_s
@@ -180,7 +191,8 @@ class WindUKF(WindEstimator):
         c = self.config
         sd = {"pos": c.init_pos_std_m, "vel": c.init_vel_std_mps, "att": c.init_att_std_rad,
               "wind": c.init_wind_std_mps, "wind_rate": c.init_wind_rate_std_mps2,
-              "force_dist": c.init_force_dist_std_n}
+              "force_dist": c.init_force_dist_std_n, "accel_bias": c.init_accel_bias_std_mps2,
+              "thrust_scale": c.init_thrust_scale_std}
         return np.diag(np.square([sd[name] for name, size in self.layout.blocks() for _ in range(size)]))
 
     def _reset(self, pos, vel, rot, t_s: float, first: bool = False) -> None:
@@ -194,14 +206,28 @@ class WindUKF(WindEstimator):
             self.counters["reset"] += 1
 
     def reset(self, reason: str = "requested") -> None:
-        """Clean reset: position from the last GPS fix, velocity kept if finite, wind forgotten."""
+        """Clean reset from the GPS, never from the diverged state: position from the last fix; velocity
+        from the receiver's (GPS_RAW_INT vel and cog) horizontally and from the last two fixes' positions
+        vertically, with a wide sigma (init_vel_std_mps, at least RESET_VEL_STD_MPS); zero where the fixes
+        do not tell; wind forgotten."""
         self.counters[f"reset_{reason}"] += 1
-        pos = self._last_gps.pos_ned_m if self._last_gps is not None else self.mean.pos_ned
-        vel = self.mean.vel_ned if np.all(np.isfinite(self.mean.vel_ned)) else np.zeros(3)
+        fix, prev = self._last_gps, self._prev_gps
+        pos = fix.pos_ned_m if fix is not None else self.mean.pos_ned
+        vel = np.zeros(3)
+        if fix is not None and fix.vel_ned_mps is not None and np.all(np.isfinite(fix.vel_ned_mps[:2])):
+            vel[:2] = fix.vel_ned_mps[:2]
+        if fix is not None and prev is not None and 0.05 <= fix.t_s - prev.t_s <= 1.0:
+            d = (np.asarray(fix.pos_ned_m, float) - np.asarray(prev.pos_ned_m, float)) / (fix.t_s - prev.t_s)
+            vel[2] = d[2]
+            if fix.vel_ned_mps is None or not np.all(np.isfinite(fix.vel_ned_mps[:2])):
+                vel[:2] = d[:2]
         rot = self.mean.rot_body_to_ned
         if not (np.all(np.isfinite(rot)) and np.allclose(rot.T @ rot, np.eye(3), atol=1e-6)):
             rot = np.eye(3)
         self._reset(pos, vel, rot, self.t_s)
+        i = self.space.index("vel")
+        sd = max(self.config.init_vel_std_mps, RESET_VEL_STD_MPS)
+        self._P[i, i] = np.eye(3) * sd * sd
 
     # ------------------------------------------------------------------ WindEstimator
     def hold_thrust(self, thrust_n: float, thrust_age_s: float = 0.0) -> None:
@@ -278,15 +304,30 @@ class WindUKF(WindEstimator):
         """Process every queued measurement regardless of the fusion horizon (end of a log)."""
         self._advance(math.inf)
 
+    def accel_noise_sigma(self) -> list[float]:
+        """The accelerometer's 1-sigma noise per body axis (m/s^2) the filter uses now: measured, or fixed."""
+        if self.accel_noise is None:
+            return [math.sqrt(self._accel_var)] * 3
+        return [math.sqrt(v) for v in self.accel_noise.var]
+
     @property
     def wind_valid(self) -> bool:
+        """The horizontal wind is vouched for: settled since the last reset, a GPS fix fused within the
+        timeout, finite, and its horizontal 1-sigma under the limit. The vertical has its own flag
+        (``vertical_wind_valid``): where the thrust is not well known it is unobservable while the
+        horizontal is."""
         c = self.config
         P = self._P[self._i_wind, self._i_wind]
         return bool(self.t_s - self.t_reset_s >= c.settle_time_s
                     and self.t_s - self._last_gps_fused_s <= c.gps_timeout_s
                     and math.isfinite(sum(self._vec[self._v_wind].tolist()))
-                    and math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) <= c.wind_valid_max_std_mps
-                    and math.sqrt(max(P[2, 2], 0.0)) <= c.wind_valid_max_vert_std_mps)
+                    and math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) <= c.wind_valid_max_std_mps)
+
+    @property
+    def vertical_wind_valid(self) -> bool:
+        """The vertical wind is vouched for too: the horizontal is, and the vertical 1-sigma is under its limit."""
+        P = self._P[self._i_wind, self._i_wind]
+        return self.wind_valid and math.sqrt(max(P[2, 2], 0.0)) <= self.config.wind_valid_max_vert_std_mps
 
     # ------------------------------------------------------------------ the filter
     def _half_step(self) -> float:
@@ -354,7 +395,7 @@ class WindUKF(WindEstimator):
         if self.config.kinematic:
             self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
             return
-        self._accel_update(accel_k, means[n - 3 :], C, vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
+        self._accel_update(accel_k, means[n - 3 :], C, vec_mean, rot_mean, P_pred, t_k, P_k, S, Z, dt)
 
     def _interval_inputs(self, ev: _Event):
         """The accelerometer sample of t_k with the thrust and thrust age it was taken under (fused now),
@@ -419,18 +460,26 @@ class WindUKF(WindEstimator):
             self._add_thrust_error(C, self.config.noise.thrust_hold_var(thrust_age_s, dt), rot0, dt)
         return C
 
-    def _accel_update(self, accel_k, y_mean, C, vec_mean, rot_mean, P_pred, t_k, P_k, S, Z) -> None:
+    def _accel_update(self, accel_k, y_mean, C, vec_mean, rot_mean, P_pred, t_k, P_k, S, Z, dt) -> None:
         """Condition the propagated state on the sample of t_k, behind its chi-square gate; a covariance
-        that is not positive definite, or a non-finite result, resets the filter (counted)."""
+        that is not positive definite, or a non-finite result, resets the filter (counted). With an
+        adapted noise (AccelNoiseAdapter) the sample's innovation then updates R for the next one."""
         n = self.layout.dof
         # Pyy = L L^T: NIS = |L^-1 nu|^2, K Pyy K^T = Kh Kh^T with Kh = Pxy L^-T (exactly symmetric)
-        L_inv = cholesky_inverse3(C[n:, n:], self._accel_var)
+        adapter = self.accel_noise
+        Pyy = C[n:, n:]
+        if adapter is None:
+            L_inv = cholesky_inverse3(Pyy, self._accel_var)
+        else:
+            L_inv = cholesky_inverse3(Pyy, *adapter.var)
         if L_inv is None:  # not positive definite, or not finite
             self.counters["covariance_repair"] += 1
             self.reset("covariance")
             return
         Pxy = C[:n, n:]
         nu = accel_k - y_mean
+        if adapter is not None:
+            adapter.update(nu.tolist(), (Pyy[0, 0], Pyy[1, 1], Pyy[2, 2]), dt)
         z = L_inv @ nu
         nis = float(z @ z)
         self.last_nis["accel"] = nis
@@ -503,7 +552,7 @@ class WindUKF(WindEstimator):
                                        space.cov_to_tangent(P_next), space.cov_to_tangent(G)))
 
     def _gps_update(self, fix: GpsMeasurement) -> None:
-        self._last_gps = fix
+        self._prev_gps, self._last_gps = self._last_gps, fix
         P = self._P
         nu = np.asarray(fix.pos_ned_m, float) - self._vec[self._v_pos]
         i = self._i_pos

@@ -50,17 +50,19 @@ def robust_cholesky(P: np.ndarray, jitter: float = 1e-12) -> np.ndarray:
         return np.linalg.cholesky((V * np.maximum(w, floor)) @ V.T)
 
 
-def cholesky_inverse3(M: np.ndarray, diag_add: float = 0.0) -> np.ndarray | None:
-    """``L^-1`` with ``L L^T = M + diag_add I``, M symmetric 3x3 (read from its lower triangle), in
-    scalar arithmetic; None when that matrix is not positive definite.
+def cholesky_inverse3(M: np.ndarray, diag_add: float = 0.0, diag_add_y: float | None = None,
+                      diag_add_z: float | None = None) -> np.ndarray | None:
+    """``L^-1`` with ``L L^T = M + diag(d_x, d_y, d_z)`` (one ``diag_add`` for all three unless the other
+    two are given), M symmetric 3x3 (read from its lower triangle), in scalar arithmetic; None when that
+    matrix is not positive definite.
 
     With it ``nu^T S^-1 nu = |L^-1 nu|^2`` and ``K S K^T = (P_xy L^-T)(P_xy L^-T)^T``: a product of a
     matrix with its own transpose, which numpy computes exactly symmetric.
     """
     (a, _, _), (b, d, _), (c, e, f) = M.tolist()
     a += diag_add
-    d += diag_add
-    f += diag_add
+    d += diag_add if diag_add_y is None else diag_add_y
+    f += diag_add if diag_add_z is None else diag_add_z
     if not a > 0.0:
         return None
     l11 = math.sqrt(a)

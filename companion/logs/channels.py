@@ -24,7 +24,8 @@ def _schema(title: str, **props) -> dict:
     return {"title": title, "type": "object", "properties": {"timestamp": _TS, **props}}
 
 
-_WIND = {"wind_ned_mps": _ARR, "covariance": _ARR, "valid": {"type": "boolean"}, "sigma_ned_mps": _ARR,
+_WIND = {"wind_ned_mps": _ARR, "covariance": _ARR, "valid": {"type": "boolean"},
+         "valid_vertical": {"type": "boolean"}, "sigma_ned_mps": _ARR,
          "speed_horizontal_mps": {"type": "number"}, "direction_from_deg": {"type": "number"},
          "lower_2sigma_ned_mps": _ARR, "upper_2sigma_ned_mps": _ARR}
 
@@ -42,7 +43,7 @@ CHANNELS: dict[str, tuple[str, dict | None]] = {
     "/estimator": ("companion.EstimatorState", _schema(
         "companion.EstimatorState", pos_ned_m=_ARR, vel_ned_mps=_ARR, quat_wxyz=_ARR, wind_rate_ned_mps2=_ARR,
         nis_accel={"type": "number"}, nis_gps={"type": "number"}, step_us={"type": "number"},
-        innovation_accel_mps2=_ARR)),
+        innovation_accel_mps2=_ARR, accel_noise_mps2=_ARR)),
     "/innovation/gps": ("companion.GpsInnovation", _schema(
         "companion.GpsInnovation", innovation_ned_m=_ARR, nis={"type": "number"}, fused={"type": "boolean"})),
     "/wind/smoothed": ("companion.Wind", _schema("companion.Wind", **_WIND)),

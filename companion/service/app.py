@@ -109,7 +109,8 @@ class WindService:
     def wind_cov_message(self):
         origin = self.ingest.origin
         return self.outputs.wind_cov_message(self.flight.estimator, self.flight.wind_trusted(),
-                                             self.reorder.newest_imu_s, origin.alt_m if origin else None)
+                                             self.reorder.newest_imu_s, origin.alt_m if origin else None,
+                                             self.flight.vertical_trusted() if self.flight.estimator else None)
 
     # ------------------------------------------------------------------ incoming
     def on_bytes(self, data: bytes) -> None:

@@ -30,6 +30,8 @@ motor_rate_hz = 50.0
 attitude_rate_hz = 50.0
 stream_timeout_s = 2.0             # a stream quiet this long is requested again, and flagged
 signing_key_file = ""              # MAVLink 2 signing: a 32-byte key, mode 0600; unsigned frames are then refused
+motor_port = 0                     # the SERVO_OUTPUT_RAW port of the motors (PX4: 1 for AUX on a board with IO)
+motor_outputs = [1, 2, 3, 4]       # the output channel of motor 1..4 (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn = 101..)
 
 [estimator]
 name = "ukf"
@@ -37,11 +39,15 @@ fusion_horizon_s = 0.12            # at least the GPS latency of the receiver (P
 reorder_window_s = 0.02
 q_wind = 0.1                       # m/s/sqrt(s)
 q_wind_rate = 1.5                  # m/s^2/sqrt(s)
-accel_noise_mps2 = 0.097
+accel_noise_mps2 = 0.097            # 1-sigma per sample: the floor of the noise measured from the innovations
+accel_noise_max_mps2 = 6.0         # its ceiling (a real quad vibrates 1-3 m/s^2); = the floor: a fixed noise
+accel_noise_tau_s = 5.0            # how fast the measured noise follows the vibration
 gyro_noise_rps = 0.009
 gps_pos_noise_m = 0.3
 gps_alt_noise_m = 0.5
 estimate_force_disturbance = false
+estimate_accel_bias = false        # the accelerometer's offset (body): the bias an autopilot leaves in, and more
+estimate_thrust_scale = false      # the true thrust over the motor model's (battery sag, prop wear)
 # how far the thrust wanders from a held motor report of age a: min(q a + (r a)^2, max_std^2)
 thrust_hold_q_n2ps = 1.2           # N^2/s (bench/thrust_hold.py measures it on a flight)
 thrust_hold_rate_nps = 2.5         # N/s
@@ -104,23 +110,31 @@ class EstimatorConfig:
     reorder_window_s: float = 0.02
     q_wind: float = 0.1
     q_wind_rate: float = 1.5
-    accel_noise_mps2: float = 0.097
+    accel_noise_mps2: float = 0.097  # the floor of the adapted noise
+    accel_noise_max_mps2: float = 6.0  # its ceiling; equal to the floor: fixed
+    accel_noise_tau_s: float = 5.0
     gyro_noise_rps: float = 0.009
     gps_pos_noise_m: float = 0.3
     gps_alt_noise_m: float = 0.5
     estimate_force_disturbance: bool = False
+    estimate_accel_bias: bool = False
+    estimate_thrust_scale: bool = False
     thrust_hold_q_n2ps: float = 1.2
     thrust_hold_rate_nps: float = 2.5
     thrust_hold_max_std_n: float = 2.5
 
     def ukf_config(self) -> UkfConfig:
         return UkfConfig(wind=WindProcess("constant_rate", q_wind=self.q_wind, q_rate=self.q_wind_rate),
-                         noise=NavNoise(accel_noise_mps2=self.accel_noise_mps2, gyro_noise_rps=self.gyro_noise_rps,
+                         noise=NavNoise(accel_noise_mps2=self.accel_noise_mps2,
+                                        accel_noise_max_mps2=self.accel_noise_max_mps2,
+                                        accel_noise_tau_s=self.accel_noise_tau_s, gyro_noise_rps=self.gyro_noise_rps,
                                         gps_pos_noise_m=self.gps_pos_noise_m, gps_alt_noise_m=self.gps_alt_noise_m,
                                         thrust_hold_q_n2ps=self.thrust_hold_q_n2ps,
                                         thrust_hold_rate_nps=self.thrust_hold_rate_nps,
                                         thrust_hold_max_std_n=self.thrust_hold_max_std_n),
                          estimate_force_disturbance=self.estimate_force_disturbance,
+                         estimate_accel_bias=self.estimate_accel_bias,
+                         estimate_thrust_scale=self.estimate_thrust_scale,
                          fusion_horizon_s=self.fusion_horizon_s)
 
 
@@ -201,8 +215,10 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             load_key(link.signing_key_file)  # refused now, with its reason, rather than at start
         est = _section(data, "estimator", EstimatorConfig, {
             "name": ("str", ("ukf",)), "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
-            "q_wind_rate": POS, "accel_noise_mps2": POS, "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
-            "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",), "thrust_hold_q_n2ps": NONNEG,
+            "q_wind_rate": POS, "accel_noise_mps2": POS, "accel_noise_max_mps2": POS, "accel_noise_tau_s": POS,
+            "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
+            "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),
+            "estimate_accel_bias": ("bool",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
             "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG})
         out = _section(data, "output", OutputConfig, {"wind_cov_rate_hz": POS, "gustiness_window_s": POS})
         if out.wind_cov_rate_hz > 200.0:

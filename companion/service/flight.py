@@ -126,7 +126,8 @@ class FlightEstimator:
         self.step_us.append(step_us)
         self.latency_us.append((t1 - arrival_ns) / 1e3)
         self._say_resets(est)
-        self.recorder.estimate(t_ns, est, self.wind_trusted(), step_us)
+        trusted = self.wind_trusted()
+        self.recorder.estimate(t_ns, est, trusted, step_us, trusted and est.vertical_wind_valid)
 
     def _say_resets(self, est: WindUKF) -> None:
         """A reset of the filter (divergence, a covariance that is not positive definite, a non-finite
@@ -180,6 +181,10 @@ class FlightEstimator:
         if est is None or not est.wind_valid or est.t_s - self._last_motor_t_s > MOTOR_STALE_S:
             return False
         return self._imu_fresh()
+
+    def vertical_trusted(self) -> bool:
+        """The vertical wind is vouched for too (WindUKF.vertical_wind_valid); else WIND_COV's wind_z is NaN."""
+        return self.wind_trusted() and self.estimator.vertical_wind_valid
 
     def update_status(self) -> int:
         """MAV_STATE for the HEARTBEAT: ACTIVE while the wind is trusted, CRITICAL while it is not (or after

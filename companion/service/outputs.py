@@ -52,6 +52,8 @@ class Outputs:
         self._put = put
         self._clock_ns = clock_ns
         self._gustiness = Gustiness(config.wind_cov_rate_hz, config.gustiness_window_s)
+        self._gust_estimator = None  # the estimator whose wind the gustiness holds
+        self._gust_t_s = -math.inf
 
     def send(self, msg) -> None:
         buf = msg.pack(self.mav)
@@ -70,8 +72,11 @@ class Outputs:
         self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                             0, 0, status))
 
-    def wind_cov_message(self, estimator, trusted: bool, newest_imu_s: float, origin_alt_m: float | None):
-        """WIND_COV as the contract fills it (NaN wind and zero accuracies while not ``trusted``)."""
+    def wind_cov_message(self, estimator, trusted: bool, newest_imu_s: float, origin_alt_m: float | None,
+                         vertical_trusted: bool | None = None):
+        """WIND_COV as the contract fills it: NaN wind and zero accuracies while not ``trusted``; wind_z
+        and var_vert NaN and vert_accuracy 0 while the horizontal is trusted and the vertical not
+        (``vertical_trusted``, default: as ``trusted``). The gustiness starts again with every estimator."""
         nan = float("nan")
         enc = self.mav.wind_cov_encode
         if estimator is None:
@@ -82,6 +87,14 @@ class Outputs:
         alt = origin_alt_m - m.pos_ned[2] if origin_alt_m is not None else nan
         if not trusted:
             return enc(t_us, nan, nan, nan, nan, nan, alt, 0.0, 0.0)
+        if estimator is not self._gust_estimator or estimator.t_s < self._gust_t_s:
+            # a new estimator (a restart, a reboot) or a clock that went back: none of the old wind counts
+            self._gustiness = Gustiness(self.cfg.wind_cov_rate_hz, self.cfg.gustiness_window_s)
+            self._gust_estimator = estimator
+        self._gust_t_s = estimator.t_s
         var_h, var_v = self._gustiness.step(estimator.t_s, m.wind_ned)
+        if vertical_trusted is False:
+            return enc(t_us, float(m.wind_ned[0]), float(m.wind_ned[1]), nan, var_h, nan, float(alt),
+                       math.sqrt(max(P[0, 0] + P[1, 1], 0.0)), 0.0)
         return enc(t_us, float(m.wind_ned[0]), float(m.wind_ned[1]), float(m.wind_ned[2]), var_h, var_v,
                    float(alt), math.sqrt(max(P[0, 0] + P[1, 1], 0.0)), math.sqrt(max(P[2, 2], 0.0)))

@@ -18,11 +18,14 @@ from companion.model.measurements import GpsMeasurement, ImuMeasurement, MotorMe
 ESTIMATOR_LOG_DECIMATION = 4  # /estimator at a quarter of the IMU rate
 
 
-def wind_payload(t_s: float, wind_ned: np.ndarray, cov: np.ndarray, valid: bool) -> dict:
-    """A /wind record: the estimate, its covariance and sigmas, and the horizontal speed and direction."""
+def wind_payload(t_s: float, wind_ned: np.ndarray, cov: np.ndarray, valid: bool,
+                 valid_vertical: bool | None = None) -> dict:
+    """A /wind record: the estimate, its covariance and sigmas, and the horizontal speed and direction.
+    ``valid``: the horizontal wind is vouched for; ``valid_vertical``: the vertical too (default: as valid)."""
     sigma = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return {"timestamp": timestamp(t_s), "wind_ned_mps": wind_ned.tolist(), "covariance": cov.reshape(9).tolist(),
-            "valid": bool(valid), "sigma_ned_mps": sigma.tolist(),
+            "valid": bool(valid), "valid_vertical": bool(valid if valid_vertical is None else valid_vertical),
+            "sigma_ned_mps": sigma.tolist(),
             "speed_horizontal_mps": float(math.hypot(wind_ned[0], wind_ned[1])),
             "direction_from_deg": wind_from_direction_deg(wind_ned),
             # the 2-sigma band as two series, for plot panels that cannot do arithmetic (Foxglove)
@@ -56,7 +59,7 @@ class FlightRecorder:
         self._put("/imu", t_ns, {"timestamp": timestamp(item.t_s), "accel_body_mps2": item.accel_body_mps2.tolist(),
                                  "gyro_body_rps": item.gyro_body_rps.tolist()})
 
-    def estimate(self, t_ns: int, est, valid: bool, step_us: float) -> None:
+    def estimate(self, t_ns: int, est, valid: bool, step_us: float, valid_vertical: bool | None = None) -> None:
         """One estimator step: the GPS innovations since the last, the wind, and every fourth the state."""
         while est.gps_innovations:
             t_fix, nu, nis, fused = est.gps_innovations.popleft()
@@ -65,7 +68,7 @@ class FlightRecorder:
         m = est.mean
         if self.record_history:
             self.wind_log_times.append((est.t_s, t_ns))
-        self._put("/wind", t_ns, wind_payload(est.t_s, m.wind_ned, est.wind_cov, valid))
+        self._put("/wind", t_ns, wind_payload(est.t_s, m.wind_ned, est.wind_cov, valid, valid_vertical))
         self._estimates += 1
         if self._estimates % ESTIMATOR_LOG_DECIMATION:
             return  # the full state at 50 Hz; the wind (above) and every raw frame at full rate
@@ -74,4 +77,5 @@ class FlightRecorder:
             "timestamp": timestamp(est.t_s), "pos_ned_m": m.pos_ned.tolist(), "vel_ned_mps": m.vel_ned.tolist(),
             "quat_wxyz": q, "wind_rate_ned_mps2": m.wind_rate_ned.tolist(),
             "nis_accel": est.last_nis.get("accel", math.nan), "nis_gps": est.last_nis.get("gps", math.nan),
-            "step_us": step_us, "innovation_accel_mps2": est.last_accel_innovation.tolist()})
+            "step_us": step_us, "innovation_accel_mps2": est.last_accel_innovation.tolist(),
+            "accel_noise_mps2": est.accel_noise_sigma()})
