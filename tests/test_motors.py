@@ -96,3 +96,29 @@ def test_the_mixer_gives_up_yaw_then_collective_thrust_before_roll_and_pitch():
     T = m.mix(hover, M)
     np.testing.assert_allclose(m.rotor_thrust_to_wrench(T)[1], M, atol=1e-9)
     assert T.min() == pytest.approx(0.0, abs=1e-12) and m.rotor_thrust_to_wrench(T)[0] > hover
+
+
+def test_the_thrust_curve_factor_and_its_inverse():
+    """PX4's THR_MDL_FAC form T = T_max (a u^2 + (1 - a) u): a = 1 is the contract's quadratic, a = 0 linear;
+    thrust_to_pwm inverts it for every a."""
+    pwm = np.array([1000.0, 1250.0, 1500.0, 1750.0, 2000.0])
+    u = (pwm - 1000.0) / 1000.0
+    for a in (0.0, 0.3, 1.0):
+        m = MotorModel(thrust_curve_fac=a)
+        T = m.pwm_to_rotor_thrust(pwm)
+        np.testing.assert_allclose(T, 12.0 * (a * u * u + (1 - a) * u), atol=1e-12)
+        np.testing.assert_allclose(m.thrust_to_pwm(T, quantize=False), pwm, atol=1e-9)
+        # half a microsecond of quantisation, against a finite difference of the curve
+        np.testing.assert_allclose(m.pwm_step_thrust_n(T[1:4]),
+                                   m.pwm_to_rotor_thrust(pwm[1:4] + 0.5) - T[1:4], rtol=1e-9, atol=1e-12)
+
+
+def test_a_thrust_curve_factor_outside_0_1_is_refused():
+    import pytest
+
+    from companion.config_tables import ConfigError
+    from companion.model.airframe import motor_model_from_table
+
+    assert motor_model_from_table({"thrust_curve_fac": 0.0}).thrust_curve_fac == 0.0
+    with pytest.raises(ConfigError, match="thrust_curve_fac"):
+        motor_model_from_table({"thrust_curve_fac": 1.5})

@@ -72,3 +72,33 @@ def test_replay_gives_no_wind_on_the_ground_and_starts_at_take_off(tmp_path):
     wind_t = np.array([stamp_s(p) for _, _, p in read_messages(str(out), ("/wind",))])
     land_s = known["land_us"] * 1e-6
     assert len(wind_t) and wind_t.min() >= take_off and wind_t.max() <= land_s + 0.01
+
+
+def test_the_gustiness_starts_again_with_each_estimator():
+    """var_horiz is the variability of the running estimator's wind over 10 s: after a restart or a reboot
+    the old estimator's wind no longer counts (it did: after 600 s up, the first var_horiz after a
+    reboot came 604 s later)."""
+    from types import SimpleNamespace
+
+    from companion.service.config import OutputConfig
+    from companion.service.outputs import Outputs
+
+    out = Outputs(OutputConfig(), 1, lambda *a: None, lambda: 0)
+
+    def estimator(t0):
+        return SimpleNamespace(t_s=t0, mean=SimpleNamespace(wind_ned=np.zeros(3), pos_ned=np.zeros(3)),
+                               wind_cov=np.eye(3) * 0.1)
+
+    def var_horiz(est, t):
+        est.t_s = t
+        est.mean.wind_ned = np.array([np.sin(t), np.cos(t), 0.0])
+        return out.wind_cov_message(est, True, t, 500.0).var_horiz
+
+    old = estimator(600.0)
+    got = [var_horiz(old, 600.0 + 0.1 * k) for k in range(150)]
+    assert np.isfinite(got[-1])
+    new = estimator(0.0)  # the vehicle rebooted: its clock starts again
+    assert np.isnan(var_horiz(new, 0.1))
+    got = [var_horiz(new, 0.1 * k) for k in range(2, 120)]
+    first = next(k for k, v in enumerate(got) if np.isfinite(v))
+    assert 9.0 < 0.1 * (first + 2) < 10.5

@@ -322,3 +322,30 @@ def test_a_reset_restarts_from_the_gps_velocity_not_the_diverged_one():
     climb = (rec.pos_ned[422][2] - rec.pos_ned[402][2]) / (rec.t_s[422] - rec.t_s[402])
     assert abs(est.mean.vel_ned[2] - climb) < 1e-9
     assert np.allclose(np.sqrt(np.diag(est.cov)[3:6]), 2.0)
+
+
+def test_the_accelerometer_noise_is_measured_from_the_innovations():
+    """AccelNoiseAdapter: innovations of 2 m/s^2 1-sigma (a real quad's vibration) on top of a predicted
+    spread of 0.01 (m/s^2)^2 are measured as R = 4 within 10% after a few time constants, whatever it
+    starts from; one 50-sigma outlier moves R by a few percent at most; the floor and ceiling hold."""
+    from companion.estimation.nav_models import AccelNoiseAdapter
+
+    rng = np.random.default_rng(4)
+    for start in (None, [30.0, 30.0, 30.0]):
+        ad = AccelNoiseAdapter(0.097, 6.0, 5.0)
+        if start:
+            ad.start_from(start)
+        for _ in range(8000):  # 40 s at 200 Hz
+            ad.update((rng.normal(size=3) * 2.0).tolist(), (0.01, 0.01, 0.01), 0.005)
+        assert np.allclose(ad.var, 4.0, rtol=0.1), ad.var
+    before = list(ad.var)
+    ad.update([100.0, 100.0, 100.0], (0.01, 0.01, 0.01), 0.005)
+    assert np.all(np.array(ad.var) < 1.04 * np.array(before))
+    quiet = AccelNoiseAdapter(0.097, 6.0, 5.0)
+    for _ in range(2000):
+        quiet.update([0.0, 0.0, 0.0], (0.01, 0.01, 0.01), 0.005)
+    assert quiet.var == [0.097**2] * 3
+    loud = AccelNoiseAdapter(0.097, 6.0, 5.0)
+    for _ in range(20000):
+        loud.update((rng.normal(size=3) * 20.0).tolist(), (0.01, 0.01, 0.01), 0.005)
+    assert np.all(np.array(loud.var) <= 36.0) and np.all(np.array(loud.var) > 0.95 * 36.0), loud.var

@@ -173,6 +173,7 @@ def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> st
         f"yaw_moment_coeff_m = {m.yaw_moment_coeff_m:.6g}",
         f"pwm_min_us = {m.pwm_min_us:.6g}",
         f"pwm_max_us = {m.pwm_max_us:.6g}",
+        f"thrust_curve_fac = {m.thrust_curve_fac:.6g}",
         "",
         "[airframe.disturbance]",
         f"force_ned_n = {_vec(af.disturbance_force_ned_n)}  # {note('force_dist_ned_n')}",

@@ -279,6 +279,10 @@ class AccelNoiseAdapter:
         self.tau_s = tau_s
         self.var = [self.floor2] * 3
 
+    def start_from(self, var) -> None:
+        """Start from a measured variance per axis (clipped to the floor and the ceiling)."""
+        self.var = [min(max(float(v), self.floor2), self.ceiling2) for v in var]
+
     def update(self, nu, pyy_diag, dt_s: float) -> None:
         b = min(1.0, dt_s / self.tau_s)
         lo, hi = self.floor2, self.ceiling2

@@ -102,7 +102,12 @@ class WindUKF(WindEstimator):
     name = "ukf"
 
     def __init__(self, airframe: Airframe, initial: RigidBodyState, config: UkfConfig | None = None, *,
-                 force_dist_ned_n=None, t0_s: float = 0.0, record_history: bool = False):
+                 force_dist_ned_n=None, t0_s: float = 0.0, record_history: bool = False,
+                 thrust_scale0: float = 1.0, accel_noise_var0=None):
+        """``thrust_scale0``: the thrust scale's initial mean, where the layout carries it;
+        ``accel_noise_var0``: the adapted accelerometer noise's initial variance per body axis (clipped
+        to its floor and ceiling; default the floor). The service measures both at take-off
+        (FlightEstimator)."""
         self.config = c = config or UkfConfig()
         self.layout = NavLayout(wind_rate=c.wind.kind == "constant_rate",
                                 force_disturbance=c.estimate_force_disturbance,
@@ -137,6 +142,8 @@ class WindUKF(WindEstimator):
         nz = c.noise
         self.accel_noise = (AccelNoiseAdapter(nz.accel_noise_mps2, nz.accel_noise_max_mps2, nz.accel_noise_tau_s)
                             if nz.accel_noise_max_mps2 is not None else None)
+        if self.accel_noise is not None and accel_noise_var0 is not None:
+            self.accel_noise.start_from(accel_noise_var0)
         self.counters: Counter[str] = Counter()
         self.last_nis: dict[str, float] = {}
         self.last_accel_innovation = np.zeros(3)  # measured minus predicted specific force, m/s^2
@@ -160,6 +167,7 @@ class WindUKF(WindEstimator):
         self._last_gps_fused_s = -math.inf
         self._gps_rejections_in_row = 0
         self._newest_imu_s = t0_s
+        self._thrust_scale0 = float(thrust_scale0)
         self._reset(initial.pos_ned, initial.vel_ned, initial.rot_body_to_ned, t0_s, first=True)
 
     # ------------------------------------------------------------------ state and reset
@@ -197,7 +205,8 @@ class WindUKF(WindEstimator):
 
     def _reset(self, pos, vel, rot, t_s: float, first: bool = False) -> None:
         self.mean = NavState(np.array(pos, float), np.array(vel, float), np.array(rot, float), np.zeros(3),
-                             np.zeros(3), self.calibrated_force_dist.copy(), self.layout)
+                             np.zeros(3), self.calibrated_force_dist.copy(), self.layout,
+                             thrust_scale=np.array([self._thrust_scale0]))
         self.cov = self._initial_cov()
         self.t_s = t_s
         self.t_reset_s = t_s

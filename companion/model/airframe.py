@@ -113,7 +113,8 @@ def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") ->
     """Build a MotorModel from a parsed TOML table, validating every key."""
     d = MotorModel()
     ct.reject_unknown(
-        table, ("arm_length_m", "thrust_max_n", "yaw_moment_coeff_m", "pwm_min_us", "pwm_max_us"),
+        table, ("arm_length_m", "thrust_max_n", "yaw_moment_coeff_m", "pwm_min_us", "pwm_max_us",
+                "thrust_curve_fac"),
         section,
     )
     pos = {"minimum": 0.0, "exclusive_minimum": True}
@@ -124,7 +125,10 @@ def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") ->
     pwm_max = ct.number(table, "pwm_max_us", section, d.pwm_max_us, minimum=0.0)
     if pwm_max <= pwm_min:
         raise ct.ConfigError(f"{section}.pwm_max_us: must exceed pwm_min_us ({pwm_min}), got {pwm_max}")
-    return MotorModel(arm, t_max, c_tau, pwm_min, pwm_max)
+    fac = ct.number(table, "thrust_curve_fac", section, d.thrust_curve_fac, minimum=0.0)
+    if fac > 1.0:
+        raise ct.ConfigError(f"{section}.thrust_curve_fac: in [0, 1] (PX4's THR_MDL_FAC), got {fac}")
+    return MotorModel(arm, t_max, c_tau, pwm_min, pwm_max, fac)
 
 
 def load_airframe(path: str | Path) -> Airframe:

@@ -4,7 +4,9 @@ Quad X in PX4 order: 1 front-right (CCW), 2 rear-left (CCW), 3 front-left (CW), 
 rotors at 45 degrees and distance d from the centre of mass, body FRD.
 
 - normalised command ``u = clamp((pwm - pwm_min) / (pwm_max - pwm_min), 0, 1)``
-- rotor thrust ``T = T_max u^2``
+- rotor thrust ``T = T_max (a u^2 + (1 - a) u)``, ``a`` the thrust curve factor: 1 (the default) is
+  the contract's ``T_max u^2``; PX4's THR_MDL_FAC has this form (0: thrust linear in the command, as
+  its ESC calibration and THR_MDL_FAC = 0 assume)
 - total thrust ``f = sum T_i``; torque ``M = sum r_i x (-T_i e3) + sum s_i c_tau T_i e3`` with
   s_i = +1 for CCW rotors and -1 for CW (the reaction torque of a CCW rotor yaws the body CW seen
   from above, which is +z in FRD).
@@ -36,6 +38,7 @@ class MotorModel:
     yaw_moment_coeff_m: float = 0.0135
     pwm_min_us: float = 1000.0
     pwm_max_us: float = 2000.0
+    thrust_curve_fac: float = 1.0
     allocation: np.ndarray = field(init=False, repr=False, compare=False)
     allocation_inv: np.ndarray = field(init=False, repr=False, compare=False)
 
@@ -90,20 +93,35 @@ class MotorModel:
         return np.clip(rotor_thrust_n, 0.0, self.thrust_max_n)
 
     def thrust_to_pwm(self, rotor_thrust_n: np.ndarray, quantize: bool = True) -> np.ndarray:
-        """PWM for each rotor thrust, inverting T = T_max u^2; clamped to the PWM range.
+        """PWM for each rotor thrust, inverting the thrust curve (command_of); clamped to the PWM range.
 
         With ``quantize`` the result is rounded to whole microseconds, as an ESC receives it.
         """
-        u = np.sqrt(np.clip(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
+        u = self.command_of(np.clip(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
         pwm = self.pwm_min_us + (self.pwm_max_us - self.pwm_min_us) * u
         return np.rint(pwm) if quantize else pwm
 
     # -- PWM -> (f, M) -----------------------------------------------------------------------
     def pwm_to_rotor_thrust(self, pwm_us: np.ndarray) -> np.ndarray:
-        """T = T_max u^2 with u = clamp((pwm - pwm_min) / (pwm_max - pwm_min), 0, 1)."""
+        """T = T_max (a u^2 + (1 - a) u) with u = clamp((pwm - pwm_min) / (pwm_max - pwm_min), 0, 1)."""
         u = np.clip((np.asarray(pwm_us, dtype=float) - self.pwm_min_us)
                     / (self.pwm_max_us - self.pwm_min_us), 0.0, 1.0)
-        return self.thrust_max_n * u * u
+        a = self.thrust_curve_fac
+        if a == 1.0:
+            return self.thrust_max_n * u * u
+        return self.thrust_max_n * (a * u * u + (1.0 - a) * u)
+
+    def command_of(self, thrust_fraction) -> np.ndarray:
+        """The normalised command u of a thrust fraction t = T / T_max: the root in [0, 1] of
+        ``a u^2 + (1 - a) u = t`` (``sqrt(t)`` for a = 1, ``t`` for a = 0)."""
+        t = np.asarray(thrust_fraction, dtype=float)
+        a = self.thrust_curve_fac
+        if a == 1.0:
+            return np.sqrt(t)
+        if a == 0.0:
+            return t
+        b = 1.0 - a
+        return (np.sqrt(b * b + 4.0 * a * t) - b) / (2.0 * a)
 
     def rotor_thrust_to_wrench(self, rotor_thrust_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(f, M) = A T: total thrust (N) and body torque (N m)."""
@@ -117,11 +135,12 @@ class MotorModel:
     def pwm_step_thrust_n(self, rotor_thrust_n: np.ndarray) -> np.ndarray:
         """Thrust change of half a PWM microsecond at the given thrust: the quantisation error.
 
-        ``dT = T_max ((u + h)^2 - u^2)`` with ``h = 0.5 / (pwm_max - pwm_min)``.
+        ``dT = T_max (a ((u + h)^2 - u^2) + (1 - a) h)`` with ``h = 0.5 / (pwm_max - pwm_min)``.
         """
-        u = np.sqrt(np.clip(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
+        u = self.command_of(np.clip(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
         h = 0.5 / (self.pwm_max_us - self.pwm_min_us)
-        return self.thrust_max_n * ((u + h) ** 2 - u * u)
+        a = self.thrust_curve_fac
+        return self.thrust_max_n * (a * ((u + h) ** 2 - u * u) + (1.0 - a) * h)
 
 
 def rotor_positions(arm_length_m: float) -> np.ndarray:

@@ -67,6 +67,9 @@ class FlightEstimator:
         self._resets_said = 0  # of the running estimator's resets, how many have been told
         self._reset_reasons: dict[str, int] = {}
         self.phase = FlightPhase(config.airframe.mass_kg * config.airframe.gravity_mps2)
+        # the last second of body-z specific force and the thrust held with it: the thrust scale at start
+        self._recent_az: deque[tuple[float, float]] = deque(maxlen=400)
+        self._recent_accel: deque[np.ndarray] = deque(maxlen=400)  # the vibration at start (accel_noise0)
 
     # ------------------------------------------------------------------ inputs, in vehicle-clock order
     def process(self, item, arrival_ns: int, t_ns: int) -> None:
@@ -108,6 +111,8 @@ class FlightEstimator:
 
     def _imu(self, item: ImuMeasurement, arrival_ns: int, t_ns: int) -> None:
         self.recorder.imu(t_ns, item)
+        self._recent_az.append((float(item.accel_body_mps2[2]), self._held_thrust_n))
+        self._recent_accel.append(item.accel_body_mps2)
         est = self.estimator
         if est is not None and item.t_s - est.t_s > MAX_IMU_GAP_S + est.config.fusion_horizon_s:
             self._stop()
@@ -152,13 +157,38 @@ class FlightEstimator:
         if fix.vel_ned_mps is not None and np.all(np.isfinite(fix.vel_ned_mps[:2])):
             vel[:2] = fix.vel_ned_mps[:2]
         init = RigidBodyState(np.asarray(fix.pos_ned_m, float), vel, rot, np.zeros(3))
+        scale0 = self._thrust_scale_now() if self.cfg.estimator.estimate_thrust_scale else 1.0
         self.estimator = WindUKF(self.cfg.airframe, init, self.cfg.estimator.ukf_config(),
                                  force_dist_ned_n=self.cfg.airframe.disturbance_force_ned_n, t0_s=t_s,
-                                 record_history=self.record_history)
+                                 record_history=self.record_history, thrust_scale0=scale0,
+                                 accel_noise_var0=self._vibration_now())
         self._resets_said, self._reset_reasons = 0, {}
         self.status = mavlink.MAV_STATE_ACTIVE
         how = "autopilot attitude" if self._attitude is not None else "LEVEL attitude (no ATTITUDE_QUATERNION yet)"
         self._event(f"estimator started at t={t_s:.2f} s from the GPS fix and {how}", mavlink.MAV_SEVERITY_INFO)
+
+    def _thrust_scale_now(self) -> float:
+        """The thrust scale the last samples imply, ``k = m mean(-a_z) / mean(f)`` (the body-z specific
+        force is ``-k f / m`` plus a drag that is small at take-off; project model), within [0.5, 2]:
+        a motor model off by 40% (the real PX4 logs' thrust at hover reads 1.2-1.4 times the weight) would
+        otherwise be taken for a vertical wind of 30 m/s until the slow scale state has learnt it."""
+        if len(self._recent_az) < 50:
+            return 1.0
+        az = np.array(self._recent_az)
+        f = float(np.mean(az[:, 1]))
+        if not f > 0.0:
+            return 1.0
+        return float(np.clip(self.cfg.airframe.mass_kg * float(np.mean(-az[:, 0])) / f, 0.5, 2.0))
+
+    def _vibration_now(self) -> list[float] | None:
+        """The accelerometer's variance per body axis over the last samples (about 1 s at 200 Hz, about
+        their mean): what the adapted noise starts from. Started from its floor (the paper's 0.097) on a
+        vehicle that vibrates at 2 m/s^2, the filter would believe its first seconds of samples twenty
+        times too much and lock onto a wrong vertical wind before the noise has grown."""
+        if len(self._recent_accel) < 50:
+            return None
+        a = np.array(self._recent_accel)
+        return np.var(a - a.mean(axis=0), axis=0).tolist()
 
     def _stop(self) -> None:
         self.finished_estimators.append(self.estimator)
