@@ -171,6 +171,12 @@ def test_an_imported_log_replays_and_reviews(tmp_path):
         r = subprocess.run([sys.executable, "-m", "companion", *cmd], capture_output=True, text=True, timeout=600)
         assert r.returncode == 0 and "Traceback" not in r.stderr, (cmd, r.stderr[-2000:])
     assert "/autopilot/wind" in r.stdout
+    # the autopilot's wind is carried through the replay, for review to plot beside ours
+    from companion.analysis.review import FlightLog
+
+    log = FlightLog.read([str(tmp_path / "r.mcap")])
+    assert len(log.autopilot_wind_t) == 20 and log.autopilot_wind_source == "PX4 wind"
+    assert np.allclose(log.autopilot_wind[0, :2], [2.0, -1.0])
 
 
 REAL_LOGS = sorted(REAL.glob("*/*.ulg")) + sorted(REAL.glob("*/*.bin")) if REAL.is_dir() else []

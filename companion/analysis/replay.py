@@ -10,6 +10,9 @@ sends WIND_COV on a wall-clock timer; a replay sends it at the configured rate o
 ``/wind/smoothed``, each record at the log time of the realtime estimate of the same vehicle time. The
 smoother keeps about 5.5 kB per IMU step, so it runs window by window (``WindowedSmoother``): 40 s of
 history at most (about 45 MB), however long the log.
+
+The autopilot's own wind of an imported log (``/autopilot/wind``) is carried over as it is, so that
+``review`` can set it beside ours.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from __future__ import annotations
 import sys
 import time
 
-from companion.logs.reader import summary_message_count
+from companion.logs.reader import read_messages, summary_message_count
 from companion.logs.scan import TruncatedLog, topic_messages
 from companion.service.app import WindService
 from companion.service.config import ServiceConfig
@@ -67,12 +70,17 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
         service.log.close()  # what was replayed so far stays readable
         raise
     smoothed = smoother.finish() if smoother is not None else 0
+    carried = 0
+    if not truncated:  # the autopilot's own wind (an imported log's), for review to set beside ours
+        for _, log_ns, payload in read_messages(log_path, ("/autopilot/wind",)):
+            service.put("/autopilot/wind", int(log_ns), payload)
+            carried += 1
     service.log.close()
     elapsed = time.monotonic() - t0
     if progress:
         print(f"\rreplay: {n} frames in {elapsed:.1f} s", file=sys.stderr)
     return {"frames": n, "elapsed_s": elapsed, "out": out_path, "rejections": dict(service.ingest.rejections),
-            "smoothed": smoothed, "truncated": truncated,
+            "smoothed": smoothed, "truncated": truncated, "autopilot_wind": carried,
             "smoother_max_history": smoother.max_history if smoother is not None else 0}
 
 

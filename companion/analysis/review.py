@@ -54,6 +54,9 @@ class FlightLog:
     health: dict = field(default_factory=dict)
     events: list[tuple[float, int, str]] = field(default_factory=list)
     metadata: dict = field(default_factory=dict)
+    autopilot_wind_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    autopilot_wind: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # the autopilot's own, NED
+    autopilot_wind_source: str = ""
 
     @classmethod
     def read(cls, paths: list[str]) -> FlightLog:
@@ -62,7 +65,7 @@ class FlightLog:
         log = cls([str(p) for p in paths])
         for path in paths:
             for topic, _, p in read_messages(str(path), ("/wind", "/estimator", "/innovation/gps", "/health",
-                                                         "/events", *SENSORS)):
+                                                         "/events", "/autopilot/wind", *SENSORS)):
                 if topic == "/wind":
                     cols["wind_t"].append(stamp_s(p))
                     cols["wind"].append(p["wind_ned_mps"])
@@ -83,11 +86,16 @@ class FlightLog:
                     log.health = p
                 elif topic == "/events":
                     log.events.append((stamp_s(p), p["severity"], p["text"]))
+                elif topic == "/autopilot/wind":
+                    cols["autopilot_wind_t"].append(stamp_s(p))
+                    cols["autopilot_wind"].append([math.nan if v is None else v for v in p["wind_ned_mps"]])
+                    log.autopilot_wind_source = p.get("source", "autopilot")
                 else:
                     sensors[topic].append(stamp_s(p))
                     if topic == "/gps":
                         cols["gps_geo"].append([p["latitude"], p["longitude"], p["altitude"]])
         shapes = {"wind": (-1, 3), "wind_cov": (-1, 3, 3), "pos_ned": (-1, 3), "innov_accel": (-1, 3),
+                  "autopilot_wind": (-1, 3),
                   "gps_innov": (-1, 3), "gps_geo": (-1, 3)}
         for name, values in cols.items():
             dtype = bool if name in ("wind_valid", "gps_fused") else float
@@ -191,6 +199,9 @@ def charts(log: FlightLog, s: dict) -> list[tuple[str, str, str]]:
         series = [(f"wind {axis}", tw, log.wind[:, i], PALETTE[0])]
         if truth:
             series.append(("truth", truth["_t"] - t0, truth["_truth_wind"][:, i], "#000000"))
+        if len(log.autopilot_wind_t) and np.any(np.isfinite(log.autopilot_wind[:, i])):
+            series.append((log.autopilot_wind_source or "autopilot", log.autopilot_wind_t - t0,
+                           log.autopilot_wind[:, i], "#d62728"))
         out.append(("wind", f"wind {axis}", line_chart(
             series, f"Wind {axis} with its 2-sigma band", "vehicle time, s", "m/s",
             bands=[(tw, log.wind[:, i] - 2 * sd, log.wind[:, i] + 2 * sd, PALETTE[0])])))
