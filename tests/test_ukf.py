@@ -349,3 +349,18 @@ def test_the_accelerometer_noise_is_measured_from_the_innovations():
     for _ in range(20000):
         loud.update((rng.normal(size=3) * 20.0).tolist(), (0.01, 0.01, 0.01), 0.005)
     assert np.all(np.array(loud.var) <= 36.0) and np.all(np.array(loud.var) > 0.95 * 36.0), loud.var
+
+
+def test_an_older_sample_while_the_first_is_still_queued_is_refused():
+    """Behind a fusion horizon the first sample waits in the queue; a sample older than it came through
+    the not-newer check (which looked only at samples already run) and made a negative interval."""
+    from dataclasses import replace
+
+    sc, rec = recorded(duration=1.0)
+    est = make(sc, rec, replace(UkfConfig(), fusion_horizon_s=0.12))
+    est.update(ImuMeasurement(1.0, rec.imu_accel[0], rec.imu_gyro[0]))
+    est.update(ImuMeasurement(0.99, rec.imu_accel[1], rec.imu_gyro[1]))
+    assert est.counters["imu_not_newer"] == 1
+    for k in range(1, 60):
+        est.update(ImuMeasurement(1.0 + 0.005 * k, rec.imu_accel[k], rec.imu_gyro[k]))
+    assert est._dt == pytest.approx(0.005) and est.t_s > 1.0 and est.counters["reset"] == 0

@@ -257,7 +257,9 @@ class WindUKF(WindEstimator):
             if not math.isfinite(sum(accel.tolist()) + sum(gyro.tolist()) + measurement.t_s):
                 self.counters["imu_nonfinite"] += 1
                 return
-            if measurement.t_s <= self._newest_imu_s and self._last_gyro is not None:
+            # not newer than the last sample taken, run or still queued behind the fusion horizon (with
+            # only the first one queued, an older sample would otherwise make a negative interval)
+            if measurement.t_s <= self._newest_imu_s and (self._last_gyro is not None or self._imu_queue):
                 self.counters["imu_not_newer"] += 1
                 return
             self._newest_imu_s = measurement.t_s
