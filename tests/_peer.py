@@ -75,6 +75,21 @@ def udp_drops(port: int) -> int:
     return sum(int(line.split()[-1]) for line in _udp_sockets(port))
 
 
+def udp_backlog(port: int) -> int:
+    """Bytes waiting, unread, at the UDP sockets bound to ``port`` (/proc/net/udp's rx_queue): a receiver
+    slower than its sender has this much still to read."""
+    return sum(int(line.split()[4].split(":")[1], 16) for line in _udp_sockets(port))
+
+
+def wait_udp_drained(port: int, timeout_s: float = 120.0) -> None:
+    """Wait until the receiver at ``port`` has read everything sent to it."""
+    import time
+
+    t0 = time.monotonic()
+    while udp_backlog(port) and time.monotonic() - t0 < timeout_s:
+        time.sleep(0.1)
+
+
 def _udp_sockets(port: int) -> list[str]:
     """The lines of /proc/net/udp of the sockets bound to ``port`` (its local address comes first)."""
     want = f":{port:04X} "
