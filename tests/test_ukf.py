@@ -364,3 +364,24 @@ def test_an_older_sample_while_the_first_is_still_queued_is_refused():
     for k in range(1, 60):
         est.update(ImuMeasurement(1.0 + 0.005 * k, rec.imu_accel[k], rec.imu_gyro[k]))
     assert est._dt == pytest.approx(0.005) and est.t_s > 1.0 and est.counters["reset"] == 0
+
+
+def test_a_fix_is_weighed_by_the_receivers_own_accuracy_when_it_is_worse():
+    """GPS_RAW_INT h_acc and v_acc: a fix 4 m off that the receiver says is good to 5 m is fused with that
+    noise (a small step), not gated out against the configured 0.1 m; one it says is good to 1 cm is
+    weighed with the configured noise still (the floor)."""
+    from dataclasses import replace
+
+    sc, rec = recorded(duration=3.0)
+    for std, fused in (((5.0, 8.0), True), ((0.01, 0.01), False)):
+        est = make(sc, rec, replace(UkfConfig(), gate_gps_probability=0.9999))
+        replay(est, rec, 0, 400)
+        before = est.mean.pos_ned.copy()
+        off = before + np.array([4.0, 0.0, 0.0])
+        est.update(GpsMeasurement(est.t_s + 0.001, off, None, std))
+        est.update(ImuMeasurement(rec.t_s[401], rec.imu_accel[400], rec.imu_gyro[400]))
+        moved = est.mean.pos_ned[0] - before[0]
+        if fused:  # NIS about 4^2 / 5^2: fused, and it barely moves the position
+            assert est.counters["gps_gate"] == 0 and est.last_nis["gps"] < 1.0 and abs(moved) < 0.5, moved
+        else:
+            assert est.counters["gps_gate"] == 1, dict(est.counters)

@@ -567,7 +567,14 @@ class WindUKF(WindEstimator):
         P = self._P
         nu = np.asarray(fix.pos_ned_m, float) - self._vec[self._v_pos]
         i = self._i_pos
-        L_inv = cholesky_inverse3(P[i, i] + self.R_gps)
+        R = self.R_gps
+        if fix.pos_std_m is not None:
+            # the receiver's own accuracy where it is worse than the configured noise (as PX4 EKF2 takes
+            # max(hacc, EKF2_GPS_P_NOISE)): a degraded fix weighs less instead of being gated out
+            h, v = fix.pos_std_m
+            if h * h > R[0, 0] or v * v > R[2, 2]:
+                R = np.diag([max(h * h, R[0, 0])] * 2 + [max(v * v, R[2, 2])])
+        L_inv = cholesky_inverse3(P[i, i] + R)
         if L_inv is None:
             self.counters["covariance_repair"] += 1
             self.reset("covariance")

@@ -197,8 +197,12 @@ class Ingest:
         if m.vel != 65535 and m.cog != 65535:
             speed, course = m.vel * 0.01, math.radians(m.cog * 0.01)
             vel = np.array([speed * math.cos(course), speed * math.sin(course), math.nan])
+        std = None
+        h_acc, v_acc = getattr(m, "h_acc", 0), getattr(m, "v_acc", 0)  # MAVLink 2 extensions, mm; 0: unknown
+        if h_acc and v_acc:
+            std = (h_acc * 1e-3, v_acc * 1e-3)
         self.accepted["GPS_RAW_INT"] += 1
-        return events + [GpsMeasurement(t, np.array([n, e, d]), vel)]
+        return events + [GpsMeasurement(t, np.array([n, e, d]), vel, std)]
 
     def _servo_output_raw(self, m) -> list:
         if m.port != self.motor_port:

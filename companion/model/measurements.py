@@ -20,11 +20,13 @@ class ImuMeasurement:
 
 @dataclass(frozen=True)
 class GpsMeasurement:
-    """Position (NED, m) and velocity (NED, m/s) of the instant t_s the fix describes."""
+    """Position (NED, m) and velocity (NED, m/s) of the instant t_s the fix describes, and the receiver's
+    own 1-sigma of the position (horizontal, vertical; m) where it reports one (GPS_RAW_INT h_acc, v_acc)."""
 
     t_s: float
     pos_ned_m: np.ndarray
     vel_ned_mps: np.ndarray | None = None
+    pos_std_m: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
