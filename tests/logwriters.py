@@ -219,6 +219,7 @@ def write_dataflash(path: Path) -> dict:
     w.format("ATT", "Qfff", "TimeUS,Roll,Pitch,Yaw")
     w.format("EV", "QB", "TimeUS,Id")
     w.format("XKF2", "QBff", "TimeUS,C,VWN,VWE")
+    w.format("XKF1", "QBffffff", "TimeUS,C,VN,VE,VD,PN,PE,PD")
     w.write("MSG", 1000, "ArduCopter V4.5.0 (test)")
     w.write("PARM", 1000, "SYSID_THISMAV", 5.0)
     w.write("PARM", 1000, "MOT_THST_EXPO", 0.65)
@@ -230,6 +231,7 @@ def write_dataflash(path: Path) -> dict:
     for t in range(BOOT0_US, BOOT0_US + int(DURATION_S * 1e6), 200_000):
         rows.append((t, "GPS", (t, 0, 3, 12, 0.7, LAT0, LON0, ALT0 + height_m(t), 1.5, 270.0)))
         rows.append((t, "XKF2", (t, 0, 1.5, -0.5)))
+        rows.append((t, "XKF1", (t, 0, 0.1, 0.2, 0.0, 1.0, 2.0, -height_m(t))))
     for t in range(BOOT0_US, BOOT0_US + int(DURATION_S * 1e6), 20_000):
         rows.append((t, "RCOU", (t, 1500, 1500, 1500, 1500, 1100, 1900)))
         rows.append((t, "ATT", (t, 0.0, 0.0, 90.0)))

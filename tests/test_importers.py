@@ -110,6 +110,8 @@ def test_dataflash_import(tmp_path):
     assert (gps.lat, gps.lon, gps.alt, gps.vel, gps.cog, gps.eph) == (480000000, 110000000, 500000, 150, 27000, 70)
     servo = next(m for m in msgs if m.get_type() == "SERVO_OUTPUT_RAW")
     assert (servo.servo1_raw, servo.servo6_raw) == (1500, 1900)
+    lp = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"]
+    assert len(lp) == 100 and (lp[0].x, lp[0].y, lp[0].vx) == (1.0, 2.0, pytest.approx(0.1))
     att = next(m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION")
     assert (att.q1, att.q4) == (pytest.approx(math.sqrt(0.5)), pytest.approx(math.sqrt(0.5)))  # yaw 90 deg
     armed = [t for t, m in logged_frames([out]) if m.get_type() == "HEARTBEAT" and m.base_mode & 128]

@@ -12,6 +12,8 @@ from the log's messages (field names and units from ArduPilot's LogStructure.h; 
 - SERVO_OUTPUT_RAW from RCOU (C1..C14 or Ch1..Ch14, us), port 0;
 - ATTITUDE_QUATERNION from ATT (Roll, Pitch, Yaw in degrees, ZYX);
 - BATTERY_STATUS from BAT (Volt, Curr, CurrTot) or, before 3.4, CURR (Volt in cV, Curr in cA);
+- LOCAL_POSITION_NED from the EKF's first core (XKF1, NKF1, or EKF1 before 3.4: PN, PE, PD m, VN, VE,
+  VD m/s): the autopilot's own position and velocity, for comparison;
 - HEARTBEAT (1 Hz and on change) with SAFETY_ARMED from EV 10/11/15 (armed, disarmed, auto-armed) or
   ARM; EXTENDED_SYS_STATE from EV 18 (LAND_COMPLETE: on ground) and 28 (NOT_LANDED: in air).
 The EKF's wind (NKF2/XKF2 VWN, VWE; EKF2 before 3.4) goes to ``/autopilot/wind``.
@@ -158,6 +160,9 @@ def _dataflash_frame(kind: str, m, t_us: int, sink: ImportSink, state: _Dataflas
         return mavlink.MAVLink_battery_status_message(
             0, 0, 0, 32767, volts, int(curr * 100) if curr >= 0 else -1,
             int(float(_field(m, "CurrTot", default=-1))), -1, -1)
+    if kind in ("NKF1", "XKF1", "EKF1") and int(_field(m, "C", "Core", default=0)) == 0 and hasattr(m, "PN"):
+        return mavlink.MAVLink_local_position_ned_message(t_us // 1000, float(m.PN), float(m.PE), float(m.PD),
+                                                          float(m.VN), float(m.VE), float(m.VD))
     if kind in ("NKF2", "XKF2", "EKF2") and int(_field(m, "C", "Core", default=0)) == 0:
         if hasattr(m, "VWN"):
             sink.autopilot_wind(t_us, (float(m.VWN), float(m.VWE)), None, f"ArduPilot {kind}")
