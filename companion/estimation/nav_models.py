@@ -126,13 +126,12 @@ class NavProcessModel:
             Q[6:9, 6:9] = np.eye(3) * (0.5 * (nz.gyro_noise_rps * dt) ** 2 + nz.q_att**2 * dt)
             k = 6 if L.wind_rate else 3
             Q[9 : 9 + k, 9 : 9 + k] = Qw
-            tangent = L._slices[0]
-            if L.force_disturbance:
-                Q[L.dist_slice, L.dist_slice] = np.eye(3) * nz.q_force_dist**2 * dt
-            if L.accel_bias:
-                Q[tangent["accel_bias"], tangent["accel_bias"]] = np.eye(3) * nz.q_accel_bias**2 * dt
-            if L.thrust_scale:
-                Q[tangent["thrust_scale"], tangent["thrust_scale"]] = nz.q_thrust_scale**2 * dt
+            for carried, name, q in ((L.force_disturbance, "force_dist", nz.q_force_dist),
+                                     (L.accel_bias, "accel_bias", nz.q_accel_bias),
+                                     (L.thrust_scale, "thrust_scale", nz.q_thrust_scale)):
+                if carried:  # random walks
+                    sl = L.tangent_slice(name)
+                    Q[sl, sl] = np.eye(sl.stop - sl.start) * q**2 * dt
             # the linear part of the model on the Euclidean vector, as right-multiplied matrices:
             # X+ = X Phi^T + a G^T (position by velocity, wind by its rate, the rate by F_w)
             m = L.dof - 3

@@ -46,8 +46,9 @@ class NavLayout:
             out.append(("thrust_scale", 1))
         return tuple(out)
 
-    def carries(self, name: str) -> bool:
-        return name in self._slices[0]
+    def tangent_slice(self, name: str) -> slice:
+        """Where a block sits in the tangent vector; KeyError for a block not carried."""
+        return self._slices[0][name]
 
     @cached_property
     def _slices(self) -> tuple[dict[str, slice], dict[str, slice]]:
@@ -121,8 +122,8 @@ class NavState:
         return self._with({name: v.copy() for name, v in self._euclidean()}, self.rot_body_to_ned.copy())
 
     def plus(self, dx: np.ndarray) -> NavState:
-        sl = self.layout._slices[0]
-        return self._with({name: v + dx[sl[name]] for name, v in self._euclidean()},
+        sl = self.layout.tangent_slice
+        return self._with({name: v + dx[sl(name)] for name, v in self._euclidean()},
                           so3.plus(self.rot_body_to_ned, dx[ATT]))
 
     def minus(self, other: NavState) -> np.ndarray:

@@ -29,7 +29,7 @@ import math
 import os
 from pathlib import Path
 
-from companion.importers.sink import ImportError_, ImportResult, ImportSink, mavlink
+from companion.importers.sink import U16_MAX, ImportError_, ImportResult, ImportSink, mavlink, u16, vehicle_heartbeat
 
 EV_ARMED, EV_DISARMED, EV_AUTO_ARMED, EV_LAND_COMPLETE, EV_NOT_LANDED = 10, 11, 15, 18, 28  # AP_Logger LogEvent
 
@@ -58,10 +58,6 @@ def _field(m, *names, default=None):
         if v is not None:
             return v
     return default
-
-
-def _u16(x: float) -> int:
-    return int(min(max(x, 0.0), 65535)) if math.isfinite(x) else 65535
 
 
 class _DataflashState:
@@ -144,8 +140,8 @@ def _dataflash_frame(kind: str, m, t_us: int, sink: ImportSink, state: _Dataflas
         alt_m = float(m.Alt)
         return mavlink.MAVLink_gps_raw_int_message(
             t_us, status, int(round(float(m.Lat) * 1e7)), int(round(float(m.Lng) * 1e7)), int(round(alt_m * 1e3)),
-            _u16(round(float(m.HDop) * 100.0)), 65535, _u16(float(m.Spd) * 100.0),
-            _u16((float(m.GCrs) % 360.0) * 100.0), int(m.NSats))
+            u16(round(float(m.HDop) * 100.0)), U16_MAX, u16(float(m.Spd) * 100.0),
+            u16((float(m.GCrs) % 360.0) * 100.0), int(m.NSats))
     if kind == "RCOU":
         raw = [int(_field(m, f"C{i}", f"Ch{i}", default=0) or 0) for i in range(1, 17)]
         return mavlink.MAVLink_servo_output_raw_message(t_us & 0xFFFFFFFF, 0, *raw)
@@ -156,7 +152,7 @@ def _dataflash_frame(kind: str, m, t_us: int, sink: ImportSink, state: _Dataflas
         volt, curr = float(m.Volt), float(_field(m, "Curr", default=-1.0))
         if kind == "CURR":  # before 3.4: centivolts and centiamps
             volt, curr = volt * 0.01, curr * 0.01
-        volts = [_u16(volt * 1000.0)] + [65535] * 9
+        volts = [u16(volt * 1000.0)] + [U16_MAX] * 9
         return mavlink.MAVLink_battery_status_message(
             0, 0, 0, 32767, volts, int(curr * 100) if curr >= 0 else -1,
             int(float(_field(m, "CurrTot", default=-1))), -1, -1)
@@ -188,10 +184,7 @@ def _dataflash_frame(kind: str, m, t_us: int, sink: ImportSink, state: _Dataflas
 
 
 def _state_frames(t_us: int, state: _DataflashState):
-    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if state.armed else 0)
-    status = mavlink.MAV_STATE_ACTIVE if state.armed else mavlink.MAV_STATE_STANDBY
-    yield t_us, mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                                  base, 0, status, 3)
+    yield t_us, vehicle_heartbeat(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, state.armed)
     yield t_us, mavlink.MAVLink_extended_sys_state_message(0, state.landed_state)
 
 

@@ -26,10 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.importers.sink import ImportError_, ImportResult, ImportSink, mavlink
+from companion.importers.sink import U16_MAX, ImportError_, ImportResult, ImportSink, mavlink, u16, vehicle_heartbeat
 
 ARMING_STATE_ARMED = 2  # vehicle_status.msg
-U16_MAX = 65535
 
 
 def _topic(ulog, name: str, multi_id: int = 0):
@@ -104,15 +103,10 @@ def _gps_frames(ulog, sysid: int):
         cog = math.degrees(float(g["cog_rad"][k]) % (2 * math.pi)) * 100.0
         yield int(g["timestamp"][k]), sysid, 1, mavlink.MAVLink_gps_raw_int_message(
             int(g["timestamp"][k]), int(g["fix_type"][k]), int(g["lat"][k]), int(g["lon"][k]), int(g["alt"][k]),
-            _u16(g["hdop"][k] * 100), _u16(g["vdop"][k] * 100), _u16(vel * 100.0) if math.isfinite(vel) else U16_MAX,
-            _u16(cog), int(g["satellites_used"][k]), int(g["alt_ellipsoid"][k]), _u32(g["eph"][k] * 1e3),
+            u16(g["hdop"][k] * 100), u16(g["vdop"][k] * 100), u16(vel * 100.0) if math.isfinite(vel) else U16_MAX,
+            u16(cog), int(g["satellites_used"][k]), int(g["alt_ellipsoid"][k]), _u32(g["eph"][k] * 1e3),
             _u32(g["epv"][k] * 1e3), _u32(g["s_variance_m_s"][k] * 1e3),
             _u32(math.degrees(g["c_variance_rad"][k]) * 1e5))
-
-
-def _u16(x) -> int:
-    x = float(x)
-    return int(min(max(x, 0.0), U16_MAX)) if math.isfinite(x) else U16_MAX
 
 
 def _u32(x) -> int:
@@ -128,7 +122,7 @@ def _servo_frames(ulog, sysid: int):
             continue
         a, port = d.data, d.multi_id
         for k in range(len(a["timestamp"])):
-            raw = [_u16(a[f"output[{i}]"][k]) if f"output[{i}]" in a else 0 for i in range(16)]
+            raw = [u16(a[f"output[{i}]"][k]) if f"output[{i}]" in a else 0 for i in range(16)]
             t = int(a["timestamp"][k])
             yield t, sysid, 1, mavlink.MAVLink_servo_output_raw_message(t & 0xFFFFFFFF, port, *raw)
 
@@ -197,10 +191,7 @@ def _state_frames(ulog, sysid: int, mav_type: int, t_end_us: int):
     else:
         state = None
     for k, t in enumerate(ticks_arr):
-        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed[k] else 0)
-        status = mavlink.MAV_STATE_ACTIVE if armed[k] else mavlink.MAV_STATE_STANDBY
-        yield int(t), sysid, 1, mavlink.MAVLink_heartbeat_message(mav_type, mavlink.MAV_AUTOPILOT_PX4, base, 0,
-                                                                  status, 3)
+        yield int(t), sysid, 1, vehicle_heartbeat(mav_type, mavlink.MAV_AUTOPILOT_PX4, bool(armed[k]))
         if state is not None:
             yield int(t), sysid, 1, mavlink.MAVLink_extended_sys_state_message(0, int(state[k]))
 
@@ -211,9 +202,9 @@ def _battery_frames(ulog, sysid: int):
         return
     for k in range(len(b["timestamp"])):
         cells = [float(b.get(f"voltage_cell_v[{i}]", [0.0] * (k + 1))[k]) for i in range(10)]
-        volts = [_u16(v * 1000.0) if v > 0 else U16_MAX for v in cells]
+        volts = [u16(v * 1000.0) if v > 0 else U16_MAX for v in cells]
         if volts[0] == U16_MAX:
-            volts[0] = _u16(float(b["voltage_v"][k]) * 1000.0)
+            volts[0] = u16(float(b["voltage_v"][k]) * 1000.0)
         current = float(b["current_a"][k])
         yield int(b["timestamp"][k]), sysid, 1, mavlink.MAVLink_battery_status_message(
             0, 0, 0, 32767, volts, int(current * 100) if math.isfinite(current) and current >= 0 else -1,

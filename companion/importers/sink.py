@@ -58,6 +58,23 @@ class ImportResult:
         return "\n".join(lines)
 
 
+U16_MAX = 65535
+
+
+def u16(x) -> int:
+    """A MAVLink uint16 field from a float: clamped to [0, 65535], UINT16_MAX (unknown) for NaN."""
+    x = float(x)
+    return int(min(max(x, 0.0), U16_MAX)) if math.isfinite(x) else U16_MAX
+
+
+def vehicle_heartbeat(mav_type: int, autopilot: int, armed: bool):
+    """The autopilot's HEARTBEAT: custom mode, SAFETY_ARMED in base_mode and ACTIVE while armed, STANDBY
+    while not."""
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
+    return mavlink.MAVLink_heartbeat_message(mav_type, autopilot, base, 0, status, 3)
+
+
 def sha256_of(path: Path) -> str:
     h = hashlib.sha256()
     with path.open("rb") as fh:

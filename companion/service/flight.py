@@ -67,9 +67,9 @@ class FlightEstimator:
         self._resets_said = 0  # of the running estimator's resets, how many have been told
         self._reset_reasons: dict[str, int] = {}
         self.phase = FlightPhase(config.airframe.mass_kg * config.airframe.gravity_mps2)
-        # the last second of body-z specific force and the thrust held with it: the thrust scale at start
-        self._recent_az: deque[tuple[float, float]] = deque(maxlen=400)
-        self._recent_accel: deque[np.ndarray] = deque(maxlen=400)  # the vibration at start (accel_noise0)
+        # the last samples (about 1 s) and the thrust held with each: the vibration and the thrust scale
+        # an estimator starts from
+        self._recent: deque[tuple[np.ndarray, float]] = deque(maxlen=400)
 
     # ------------------------------------------------------------------ inputs, in vehicle-clock order
     def process(self, item, arrival_ns: int, t_ns: int) -> None:
@@ -111,8 +111,7 @@ class FlightEstimator:
 
     def _imu(self, item: ImuMeasurement, arrival_ns: int, t_ns: int) -> None:
         self.recorder.imu(t_ns, item)
-        self._recent_az.append((float(item.accel_body_mps2[2]), self._held_thrust_n))
-        self._recent_accel.append(item.accel_body_mps2)
+        self._recent.append((item.accel_body_mps2, self._held_thrust_n))
         est = self.estimator
         if est is not None and item.t_s - est.t_s > MAX_IMU_GAP_S + est.config.fusion_horizon_s:
             self._stop()
@@ -172,23 +171,22 @@ class FlightEstimator:
         force is ``-k f / m`` plus a drag that is small at take-off; project model), within [0.5, 2]:
         a motor model off by 40% (the real PX4 logs' thrust at hover reads 1.2-1.4 times the weight) would
         otherwise be taken for a vertical wind of 30 m/s until the slow scale state has learnt it."""
-        if len(self._recent_az) < 50:
+        if len(self._recent) < 50:
             return 1.0
-        az = np.array(self._recent_az)
-        f = float(np.mean(az[:, 1]))
+        f = float(np.mean([thrust for _, thrust in self._recent]))
         if not f > 0.0:
             return 1.0
-        return float(np.clip(self.cfg.airframe.mass_kg * float(np.mean(-az[:, 0])) / f, 0.5, 2.0))
+        az = float(np.mean([accel[2] for accel, _ in self._recent]))
+        return float(np.clip(self.cfg.airframe.mass_kg * -az / f, 0.5, 2.0))
 
     def _vibration_now(self) -> list[float] | None:
         """The accelerometer's variance per body axis over the last samples (about 1 s at 200 Hz, about
         their mean): what the adapted noise starts from. Started from its floor (the paper's 0.097) on a
         vehicle that vibrates at 2 m/s^2, the filter would believe its first seconds of samples twenty
         times too much and lock onto a wrong vertical wind before the noise has grown."""
-        if len(self._recent_accel) < 50:
+        if len(self._recent) < 50:
             return None
-        a = np.array(self._recent_accel)
-        return np.var(a - a.mean(axis=0), axis=0).tolist()
+        return np.var([accel for accel, _ in self._recent], axis=0).tolist()
 
     def _stop(self) -> None:
         self.finished_estimators.append(self.estimator)
