@@ -42,11 +42,14 @@ REFERENCE = {"1x_wo_Last_5m": (1.0, 4.5), "Luca_uebt_Fliegen": (0.8, 1.0), "log_
              "log_39": (-0.7, 2.2), "log_40": (-1.2, 0.0)}
 
 
-def phase_series(mcap: Path):
-    """(t_s, armed, landed_state, height_m) at every IMU sample, height from LOCAL_POSITION_NED."""
+def vehicle_series(mcap: Path):
+    """From the imported frames, in one pass: (t_s, armed, landed_state, height_m) at every IMU sample
+    (height from LOCAL_POSITION_NED, above where the vehicle armed), and (t_s, yaw_rad) of the autopilot's
+    attitude, unwrapped."""
     t_state, armed, air = [], [], []
     last_armed, last_air = False, 0
     z_t, z = [], []
+    yaw_t, yaw = [], []
     for _, m in logged_frames([mcap]):
         kind = m.get_type()
         if kind == "HIGHRES_IMU":
@@ -60,21 +63,15 @@ def phase_series(mcap: Path):
         elif kind == "LOCAL_POSITION_NED":
             z_t.append(m.time_boot_ms * 1e-3)
             z.append(-m.z)
+        elif kind == "ATTITUDE_QUATERNION":
+            w, x, y, zq = m.q1, m.q2, m.q3, m.q4
+            yaw_t.append(m.time_boot_ms * 1e-3)
+            yaw.append(math.atan2(2 * (w * zq + x * y), 1 - 2 * (y * y + zq * zq)))
     t, armed, air = np.array(t_state), np.array(armed), np.array(air, dtype=int)
     height = np.interp(t, z_t, z) if z_t else np.zeros_like(t)
     k = np.flatnonzero(armed)
     ground = height[k[0]] if len(k) else (height[0] if len(height) else 0.0)
-    return t, armed, air, height - ground
-
-
-def yaw_series(mcap: Path):
-    t, yaw = [], []
-    for _, m in logged_frames([mcap]):
-        if m.get_type() == "ATTITUDE_QUATERNION":
-            w, x, y, z = m.q1, m.q2, m.q3, m.q4
-            t.append(m.time_boot_ms * 1e-3)
-            yaw.append(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-    return np.array(t), np.unwrap(np.array(yaw))
+    return (t, armed, air, height - ground), (np.array(yaw_t), np.unwrap(np.array(yaw)))
 
 
 def heading_locked(t, wind_ne, t_yaw, yaw) -> float:
@@ -94,19 +91,21 @@ def heading_locked(t, wind_ne, t_yaw, yaw) -> float:
 
 
 def score(imported: Path, replayed: Path) -> dict:
-    t_ph, armed, air, height = phase_series(imported)
-    t_yaw, yaw = yaw_series(imported)
-    wt, wind, valid, valid_v = [], [], [], []
-    for _, _, p in read_messages(str(replayed), ("/wind",)):
-        wt.append(stamp_s(p))
-        wind.append([np.nan if v is None else v for v in p["wind_ned_mps"]])
-        valid.append(bool(p["valid"]))
-        valid_v.append(bool(p.get("valid_vertical", p["valid"])))
+    (t_ph, armed, air, height), (t_yaw, yaw) = vehicle_series(imported)
+    wt, wind, valid, valid_v, nis, events = [], [], [], [], [], []
+    for topic, _, p in read_messages(str(replayed), ("/wind", "/estimator", "/events")):
+        if topic == "/wind":
+            wt.append(stamp_s(p))
+            wind.append([np.nan if v is None else v for v in p["wind_ned_mps"]])
+            valid.append(bool(p["valid"]))
+            valid_v.append(bool(p.get("valid_vertical", p["valid"])))
+        elif topic == "/estimator":
+            if p.get("nis_accel") is not None:
+                nis.append(p["nis_accel"])
+        else:
+            events.append(p["text"])
     wt, wind, valid = np.array(wt), np.array(wind, dtype=float).reshape(-1, 3), np.array(valid, dtype=bool)
     valid_v = np.array(valid_v, dtype=bool)
-    nis = [p["nis_accel"] for _, _, p in read_messages(str(replayed), ("/estimator",))
-           if p.get("nis_accel") is not None]
-    events = [p["text"] for _, _, p in read_messages(str(replayed), ("/events",))]
     resets = sum("reset (divergence)" in e for e in events)
     if not len(wt):  # the estimator never ran: no take-off
         return {"wind_samples": 0, "resets": resets, "events": events, "valid_on_ground": 0}
