@@ -385,3 +385,63 @@ def test_a_fix_is_weighed_by_the_receivers_own_accuracy_when_it_is_worse():
             assert est.counters["gps_gate"] == 0 and est.last_nis["gps"] < 1.0 and abs(moved) < 0.5, moved
         else:
             assert est.counters["gps_gate"] == 1, dict(est.counters)
+
+
+def _replay_with_gaps(est, rec, lost, fix_std=None):
+    """replay(), with the IMU samples whose index is in ``lost`` never arriving (lost datagrams)."""
+    arrivals = np.rint(rec.gps_t_arrival_s / rec.dt_s).astype(int)
+    for k in range(len(rec.imu_accel)):
+        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        if k not in lost:
+            est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+        for i in np.flatnonzero(arrivals == k + 1):
+            est.update(GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i].copy(), None, fix_std))
+
+
+def test_a_fix_inside_an_interval_lengthened_by_lost_samples_is_fused_at_its_time():
+    """Every fix is stamped inside a 60 ms gap of the IMU stream (12 samples lost around it): the interval
+    is split at the fix, which is fused, not dropped as stale; the wind stays as good as without gaps."""
+    from sitl_stub.sensors import GpsSpec
+
+    sc, rec = recorded(duration=8.0, gps=GpsSpec(rate_hz=10.0, latency_s=0.1))
+    k_fix = np.rint(rec.gps_t_sample_s / rec.dt_s).astype(int)
+    lost = {int(k) + d for k in k_fix[2:] for d in range(-7, 5)}  # t_s[k + 1] is the sample after k
+    est = make(sc, rec, UkfConfig(fusion_horizon_s=0.12))
+    _replay_with_gaps(est, rec, lost)
+    est.flush()
+    fused = [f for (_, _, _, f) in est.gps_innovations]
+    assert est.counters["gps_stale"] == 0 and est.counters["reset"] == 0
+    assert est.counters["imu_interval_split"] == len(k_fix) - 2 and len(fused) == len(k_fix) and all(fused)
+    whole = make(sc, rec, UkfConfig(fusion_horizon_s=0.12))
+    replay(whole, rec)
+    whole.flush()
+    truth = rec.wind_ned[-1]
+    err_gaps = np.linalg.norm(est.mean.wind_ned - truth)
+    err_whole = np.linalg.norm(whole.mean.wind_ned - truth)
+    assert err_gaps < max(2.0 * err_whole, 0.3), (err_gaps, err_whole)
+
+
+def test_splitting_an_interval_adds_no_information():
+    """A fix that says nothing (1 km 1-sigma) inside a gap splits the interval; the covariance after it is
+    that of the unsplit interval (the interpolated point only propagates, it is not fused)."""
+    from sitl_stub.sensors import GpsSpec
+
+    sc, rec = recorded(duration=3.0, gps=GpsSpec(rate_hz=10.0, latency_s=0.0))
+    k_fix = int(np.rint(rec.gps_t_sample_s[15] / rec.dt_s))
+    lost = set(range(k_fix - 7, k_fix + 5))
+    keep = [i for i in range(len(rec.gps_t_sample_s)) if i != 15]
+    split, plain = make(sc, rec), make(sc, rec)
+    for est, fixes in ((split, range(len(rec.gps_t_sample_s))), (plain, keep)):
+        arrivals = np.rint(rec.gps_t_arrival_s / rec.dt_s).astype(int)
+        for k in range(k_fix + 6):
+            est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+            if k not in lost:
+                est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+            for i in np.flatnonzero(arrivals == k + 1):
+                if i in fixes:
+                    std = (1000.0, 1000.0) if i == 15 else None
+                    est.update(GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i].copy(), None, std))
+    assert split.counters["imu_interval_split"] == 1 and plain.counters["imu_interval_split"] == 0
+    assert split.t_s == plain.t_s
+    np.testing.assert_allclose(np.diag(split.cov), np.diag(plain.cov), rtol=0.01)
+    np.testing.assert_allclose(split.mean.wind_ned, plain.mean.wind_ned, atol=0.02)

@@ -84,6 +84,7 @@ class _Event:
     gyro: np.ndarray
     thrust_n: float
     thrust_age_s: float  # of the motor report thrust_n comes from (NavNoise.thrust_hold_var)
+    measured: bool = True  # False: a point interpolated where a GPS fix splits an interval, not fused
 
 
 @dataclass
@@ -161,6 +162,7 @@ class WindUKF(WindEstimator):
         self._last_accel: np.ndarray | None = None  # the sample fused at the next interval
         self._last_accel_thrust = self._pending_thrust
         self._last_accel_thrust_age = 0.0
+        self._last_accel_measured = True  # False after a split point (_split_at): propagate only
         self._dt: float | None = None  # the last IMU interval
         self._last_gps: GpsMeasurement | None = None
         self._prev_gps: GpsMeasurement | None = None
@@ -357,11 +359,31 @@ class WindUKF(WindEstimator):
             self._run_interval(ev)
 
     def _run_interval(self, ev: _Event) -> None:
-        """The interval from the filter's time to this sample, then every fix it has reached."""
+        """The interval from the filter's time to this sample, then every fix it has reached. An interval
+        lengthened by lost samples is split at each queued fix inside it, so that the fix is fused at its
+        own time instead of being dropped as stale (``_split_at``)."""
+        tol = self._half_step()  # of the last interval: a fix's tolerance stays that of a real one here
+        while self._gps_queue and self._dt is not None and self.t_s + tol < self._gps_queue[0].t_s < ev.t_s - tol:
+            mid = self._split_at(ev, self._gps_queue[0].t_s)
+            self._imu_step(mid, mid.t_s - self.t_s)
+            self._fuse_due_gps()
         dt = ev.t_s - self.t_s
         self._dt = dt
         self._imu_step(ev, dt)
         self._fuse_due_gps()
+
+    def _split_at(self, ev: _Event, t_s: float) -> _Event:
+        """A point at ``t_s`` inside the interval to ``ev``: the gyro and accelerometer interpolated
+        linearly between the two real samples, the thrust held as it was at the interval's start (the
+        motor report the sample ``ev`` brings may be later than ``t_s``). The interpolated accelerometer
+        is not a measurement: the sub-interval that starts there only propagates (``measured``), so the
+        split adds no information, it only lets the fix in at its time."""
+        u = (t_s - self.t_s) / (ev.t_s - self.t_s)
+        gyro = self._last_gyro + u * (ev.gyro - self._last_gyro)
+        accel = self._last_accel + u * (ev.accel - self._last_accel)
+        self.counters["imu_interval_split"] += 1
+        return _Event(t_s, accel, gyro, self._last_accel_thrust, self._last_accel_thrust_age + (t_s - self.t_s),
+                      measured=False)
 
     def _fuse_due_gps(self) -> None:
         if not self._gps_queue:
@@ -390,6 +412,7 @@ class WindUKF(WindEstimator):
         accelerometer update, and the health checks around it.
         """
         t_k = self.t_s
+        accel_measured = self._last_accel_measured
         accel_k, thrust_k, thrust_age_k, gyro_mid = self._interval_inputs(ev)
         P_k = self._P
         S = self._sqrt_cov(P_k)
@@ -403,7 +426,7 @@ class WindUKF(WindEstimator):
         P_pred = C[:n, :n] + self._process_noise(dt)
         self.t_s = ev.t_s
         Z = self._Z
-        if self.config.kinematic:
+        if self.config.kinematic or not accel_measured:
             self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
             return
         self._accel_update(accel_k, means[n - 3 :], C, vec_mean, rot_mean, P_pred, t_k, P_k, S, Z, dt)
@@ -417,6 +440,7 @@ class WindUKF(WindEstimator):
         accel_k, thrust_k, thrust_age_k = self._last_accel, self._last_accel_thrust, self._last_accel_thrust_age
         self._last_accel, self._last_accel_thrust = ev.accel, ev.thrust_n
         self._last_accel_thrust_age = ev.thrust_age_s
+        self._last_accel_measured = ev.measured
         return accel_k, thrust_k, thrust_age_k, gyro_mid
 
     def _sqrt_cov(self, P: np.ndarray) -> np.ndarray:
