@@ -445,3 +445,41 @@ def test_splitting_an_interval_adds_no_information():
     assert split.t_s == plain.t_s
     np.testing.assert_allclose(np.diag(split.cov), np.diag(plain.cov), rtol=0.01)
     np.testing.assert_allclose(split.mean.wind_ned, plain.mean.wind_ned, atol=0.02)
+
+
+def test_the_accelerometer_update_keeps_a_positive_definite_factor_where_the_subtraction_loses_it():
+    """Ill-conditioned priors (eigenvalues 1e-6..1e6) measured almost exactly: ``P- - Kh Kh^T`` comes out
+    indefinite in many of them. The joint-factor update either refuses the sample or leaves a lower
+    triangular factor with a positive diagonal, which the next interval's sigma points use as it is."""
+    from scipy.linalg.lapack import dpotrf
+
+    from companion.estimation.unscented import cholesky_inverse3
+
+    sc, rec = recorded(duration=0.1)
+    est = make(sc, rec)
+    n = est.layout.dof
+    rng = np.random.default_rng(1)
+    indefinite_before = refused = kept = 0
+    for _ in range(200):
+        U, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        P = (U * 10.0 ** rng.uniform(-6, 6, n)) @ U.T
+        P = 0.5 * (P + P.T)
+        H = rng.normal(size=(3, n))
+        Pxy, Pyy = P @ H.T, H @ P @ H.T
+        Pyy = 0.5 * (Pyy + Pyy.T)
+        r = (1e-10,) * 3
+        L_inv = cholesky_inverse3(Pyy, *r)
+        if L_inv is None:
+            continue
+        Kh_old = Pxy @ L_inv.T
+        indefinite_before += dpotrf(P - Kh_old @ Kh_old.T, lower=1)[1] != 0
+        Kh, P_post = est._condition(Pxy, Pyy, r, P.copy())
+        if Kh is None:
+            refused += 1
+            continue
+        kept += 1
+        L = est._sqrt_cov(P_post) / est.weights.scale
+        assert np.all(np.diag(L) > 0) and np.array_equal(L, np.tril(L)) and np.array_equal(P_post, P_post.T)
+        np.testing.assert_allclose(L @ L.T, P_post, rtol=0, atol=1e-12 * np.abs(P_post).max())
+        np.testing.assert_allclose(Kh, Kh_old, rtol=1e-6, atol=1e-9 * np.abs(Kh_old).max())
+    assert indefinite_before >= 20 and kept >= 20 and refused >= 1, (indefinite_before, kept, refused)

@@ -8,7 +8,8 @@ Design (docs/estimator.md has the reasons and the figures):
 - one set of sigma points of x_k per IMU interval serves both the accelerometer sample of t_k and
   the propagation to t_k+1 (the drag is evaluated once per point; ``_imu_step``); process noise is
   added at the end of the interval; scaled weights alpha = 1, beta = 2, kappa = 0 (paper-notes
-  item 3) and ``P+ = P- - K Pyy K^T`` (item 4);
+  item 3) and ``P+ = P- - K Pyy K^T`` (item 4), computed as the square of a Cholesky factor so that it
+  is positive definite by construction (``_condition``);
 - all 2n + 1 sigma points go through the process and measurement models as one batch;
 - the accelerometer is fused as a measurement of the drag at every IMU sample, so all three wind
   components are estimated, vertical included (paper-notes item 6);
@@ -18,8 +19,9 @@ Design (docs/estimator.md has the reasons and the figures):
   its rate to the present;
 - health: chi-square innovation gates per sensor with counted rejections, a divergence check
   (consecutive GPS rejections, or a non-finite or non-positive covariance) with a clean reset, and a
-  wind-valid flag. The covariance is never symmetrised: every update writes it as a matrix minus a
-  product of a matrix with its own transpose, which numpy computes exactly symmetric.
+  wind-valid flag. The covariance is never symmetrised: every update writes it as the product of its
+  Cholesky factor with its own transpose (``_condition``), which numpy computes exactly symmetric, and
+  the next interval's sigma points are drawn from that factor.
 
 Fixed disturbances: Delta1 comes from a calibration (``force_dist_ned_n``). With
 ``estimate_force_disturbance`` it is also estimated online, starting from the calibration.
@@ -139,6 +141,9 @@ class WindUKF(WindEstimator):
         # square roots of the covariance weights, when none is negative (alpha = 1: W0 = 2)
         self._sqrt_wc = np.sqrt(self.weights.cov)[:, None] if np.all(self.weights.cov >= 0) else None
         self._Zs = np.empty_like(self._Z)
+        self._joint = np.empty((n + 3, n + 3), order="F")  # (y, x) joint covariance, factorised in place
+        self._factor_of: np.ndarray | None = None  # a posterior covariance whose Cholesky factor is kept
+        self._factor: np.ndarray | None = None
         self._accel_var = c.noise.accel_noise_mps2**2
         nz = c.noise
         self.accel_noise = (AccelNoiseAdapter(nz.accel_noise_mps2, nz.accel_noise_max_mps2, nz.accel_noise_tau_s)
@@ -212,6 +217,7 @@ class WindUKF(WindEstimator):
         self.cov = self._initial_cov()
         self.t_s = t_s
         self.t_reset_s = t_s
+        self._factor_of = None
         self._gps_rejections_in_row = 0
         if not first:
             self.counters["reset"] += 1
@@ -446,6 +452,8 @@ class WindUKF(WindEstimator):
     def _sqrt_cov(self, P: np.ndarray) -> np.ndarray:
         """The lower Cholesky factor of P, scaled for the sigma points (a repaired one, counted, if P is not
         numerically positive definite)."""
+        if P is self._factor_of:  # the accelerometer update left it (_condition)
+            return self._factor * self.weights.scale
         S, info = dpotrf(P, lower=1, clean=1)
         if info != 0:
             self.counters["covariance_repair"] += 1
@@ -500,14 +508,12 @@ class WindUKF(WindEstimator):
         that is not positive definite, or a non-finite result, resets the filter (counted). With an
         adapted noise (AccelNoiseAdapter) the sample's innovation then updates R for the next one."""
         n = self.layout.dof
-        # Pyy = L L^T: NIS = |L^-1 nu|^2, K Pyy K^T = Kh Kh^T with Kh = Pxy L^-T (exactly symmetric)
+        # Pyy + R = L L^T: NIS = |L^-1 nu|^2; R is the sample's noise before the adapter learns from it
         adapter = self.accel_noise
         Pyy = C[n:, n:]
-        if adapter is None:
-            L_inv = cholesky_inverse3(Pyy, self._accel_var)
-        else:
-            L_inv = cholesky_inverse3(Pyy, *adapter.var)
-        if L_inv is None:  # not positive definite, or not finite
+        r_diag = (self._accel_var,) * 3 if adapter is None else tuple(adapter.var)
+        L_inv = cholesky_inverse3(Pyy, *r_diag)
+        if L_inv is None:  # Pyy + R not positive definite, or not finite
             self.counters["covariance_repair"] += 1
             self.reset("covariance")
             return
@@ -523,15 +529,49 @@ class WindUKF(WindEstimator):
             self.counters["accel_gate"] += 1
             self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
             return
-        Kh = Pxy @ L_inv.T
-        P_pred -= Kh @ Kh.T
+        Kh, P_post = self._condition(Pxy, Pyy, r_diag, P_pred)
+        if Kh is None:  # the sample would take a variance to zero or below: refused, counted
+            self.counters["accel_update_not_pd"] += 1
+            self._finish(vec_mean, rot_mean, P_pred, t_k, P_k, S, Z)
+            return
         correction = Kh @ z
-        if not math.isfinite(float(correction @ correction) + P_pred[0, 0] + P_pred[-1, -1]):
+        if not math.isfinite(float(correction @ correction) + P_post[0, 0] + P_post[-1, -1]):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
             return
         vec, rot = self.space.retract(vec_mean, rot_mean, correction)
-        self._finish(vec, rot, P_pred, t_k, P_k, S, Z, (L_inv.T @ L_inv, nu, Pxy))
+        self._finish(vec, rot, P_post, t_k, P_k, S, Z, (L_inv.T @ L_inv, nu, Pxy))
+
+    def _condition(self, Pxy, Pyy, r_diag, P_pred):
+        """The posterior covariance in a form that is positive definite by construction (the
+        accelerometer's update and the GPS's, whose Pxy and Pyy are columns and a block of P-).
+
+        The Cholesky factor of the joint covariance of (y, x), measurement first,
+        ``[[Pyy + R, Pxy^T], [Pxy, P-]] = L L^T`` with ``L = [[L11, 0], [L21, L22]]``, holds the gain and
+        the posterior at once: ``L21 = Pxy L11^-T`` (Kh, so ``K nu = Kh L11^-1 nu``) and
+        ``L22 L22^T = P- - Pxy Pyy^-1 Pxy^T``, the Schur complement, which is ``P- - K Pyy K^T``
+        (paper-notes item 4). Where the factorisation succeeds every pivot of L22 is positive: L22 is
+        the lower Cholesky factor of a positive-definite posterior, and the next interval draws its sigma
+        points from it directly (it is kept, ``_sqrt_cov``, so the step still does one factorisation),
+        while P+ is stored as the Gram matrix ``L22 L22^T``, whose rounding is at the posterior's scale.
+        ``P- - Kh Kh^T`` rounds at the prior's scale and comes out indefinite when a sample takes out
+        nearly all of a direction's variance (found only at the next interval, and repaired there).
+        Where the factorisation fails, the caller refuses the sample, counted. Returns (Kh, P+), or
+        (None, None) when the joint matrix is not numerically positive definite."""
+        J = self._joint
+        J[:3, :3] = Pyy
+        J[0, 0] += r_diag[0]
+        J[1, 1] += r_diag[1]
+        J[2, 2] += r_diag[2]
+        J[3:, :3] = Pxy
+        J[3:, 3:] = P_pred
+        L, info = dpotrf(J, lower=1, clean=1, overwrite_a=1)
+        if info != 0:
+            return None, None
+        L22 = np.array(L[3:, 3:])  # contiguous: L22 @ L22.T is then one exactly symmetric product
+        P_post = L22 @ L22.T
+        self._factor_of, self._factor = P_post, L22
+        return L[3:, :3], P_post
 
     def _add_thrust_error(self, C: np.ndarray, var_n2: float, rot: np.ndarray, dt: float) -> None:
         """The held thrust's error delta (variance ``var_n2``) in the joint covariance of (x_k+1, y_k):
@@ -614,8 +654,10 @@ class WindUKF(WindEstimator):
                 self.reset("divergence")
             return
         self._gps_rejections_in_row = 0
-        Kh = P[:, i] @ L_inv.T
-        Pn = P - Kh @ Kh.T  # exactly symmetric
+        Kh, Pn = self._condition(P[:, i], P[i, i], (R[0, 0], R[1, 1], R[2, 2]), P)
+        if Kh is None:
+            self.counters["gps_update_not_pd"] += 1
+            return
         correction = Kh @ z  # filter order: [dtheta, Euclidean parts]
         if not math.isfinite(float(correction @ correction) + float(Pn.trace())):
             self.counters["nonfinite_state"] += 1
