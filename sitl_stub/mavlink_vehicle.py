@@ -32,12 +32,14 @@ MSG_HIGHRES_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
 MSG_GPS_RAW_INT = mavlink.MAVLINK_MSG_ID_GPS_RAW_INT
 MSG_SERVO_OUTPUT_RAW = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 MSG_ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+MSG_EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 STREAMS = (MSG_HEARTBEAT, MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW, MSG_ATTITUDE_QUATERNION)
 # The most the loop catches up in one go after falling behind its schedule (a loaded machine); beyond it
 # the schedule moves on, see run().
 MAX_CATCH_UP_S = 0.02
 NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW_INT: "GPS_RAW_INT",
-         MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION"}
+         MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",
+         MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE"}
 
 
 def open_link(url: str, sysid: int):
@@ -91,6 +93,7 @@ class SitlVehicle:
         self._last_fix = None
         self._last_pwm = np.full(4, 1000.0)
         self._last_imu = None
+        self._said_landed_state: int | None = None
         gps_period = 1.0 / scenario.gps.rate_hz
         motor_period = 1.0 / scenario.motors.rate_hz
         self.streams = {
@@ -100,6 +103,10 @@ class SitlVehicle:
             MSG_SERVO_OUTPUT_RAW: Stream(None),
             MSG_ATTITUDE_QUATERNION: Stream(0.02),
         }
+        if scenario.ground is not None:
+            # a vehicle with a ground phase has a land detector (PX4's vehicle_land_detected); one that
+            # starts in the air has none to stream, and refuses the request, as before
+            self.streams[MSG_EXTENDED_SYS_STATE] = Stream(1.0)
         self._native_period = {MSG_HIGHRES_IMU: scenario.dt_s, MSG_GPS_RAW_INT: gps_period,
                                MSG_SERVO_OUTPUT_RAW: motor_period}
         self.truth = JsonMcapWriter(truth_path, profile="sitl-truth") if truth_path else None
@@ -140,7 +147,7 @@ class SitlVehicle:
         k = 0
         try:
             while k < n:
-                self._step()
+                self.step()
                 k += 1
                 self._poll()
                 target = wall0 + sim.t_s / speed
@@ -173,7 +180,8 @@ class SitlVehicle:
         return RigidBodyState(x.pos_ned + self.nav_err[0:3], x.vel_ned + self.nav_err[3:6],
                               x.rot_body_to_ned @ so3.exp(self.nav_err[6:9]), x.rate_body)
 
-    def _step(self) -> None:
+    def step(self) -> None:
+        """One step of vehicle time: control, plant, sensors, and every stream that is due."""
         sim = self.sim
         cmd = self.controller.update(self._nav_state(), sim.reference(), sim.dt)
         samples = sim.step(cmd.thrust_n, cmd.moment_body_nm)
@@ -227,10 +235,14 @@ class SitlVehicle:
         self._send_sampled(MSG_HIGHRES_IMU, t)
         if samples.pwm_us is not None:
             self._send_sampled(MSG_SERVO_OUTPUT_RAW, t)
-        for mid in (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION):  # on the vehicle's clock
-            st = self.streams[mid]
+        for mid in (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION, MSG_EXTENDED_SYS_STATE):  # on the vehicle's clock
+            st = self.streams.get(mid)
+            if st is None:
+                continue
             if not st.enabled:
                 continue
+            if mid == MSG_EXTENDED_SYS_STATE and self.sim.landed_state != self._said_landed_state:
+                st.next_due_s = t  # a land detector's change goes out at once, as PX4 publishes it
             interval = st.interval_s if st.interval_s is not None else st.default_interval_s
             if t + tol >= st.next_due_s:
                 self._send_now(mid)
@@ -240,10 +252,17 @@ class SitlVehicle:
 
     def _send_now(self, mid: int) -> bool:
         if mid == MSG_HEARTBEAT:
+            armed = self.sim.armed
             self._send(self.mav.heartbeat_encode(
                 mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
-                mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
-                mavlink.MAV_STATE_ACTIVE), mid)
+                (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0) | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY), mid)
+        elif mid == MSG_EXTENDED_SYS_STATE:
+            if mid not in self.streams:
+                return False
+            self._said_landed_state = self.sim.landed_state
+            self._send(self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED,
+                                                          self._said_landed_state), mid)
         elif mid == MSG_HIGHRES_IMU:
             self._send_imu()
         elif mid == MSG_GPS_RAW_INT:

@@ -7,18 +7,26 @@ a scenario file (all tables optional except [trajectory]; see sitl_stub/scenario
     description = "..."
     duration_s = 15.0
     dt_s = 0.005
-    [trajectory]        kind = "lissajous" | "point_to_point" | "figure_eight"
+    [trajectory]        kind = "lissajous" | "point_to_point" | "figure_eight" | "mission" (a whole
+                        flight from the ground: takeoff_s, climb_s, altitude_m, blend_s, land_s,
+                        yaw_swing_rad, and the pattern in [trajectory.pattern])
     [initial]           pos_ned_m: start there at rest and level (default: in the state that
                         flies the reference exactly at t = 0)
     [wind]              constant_ned_mps, and tables sinusoid, dryden, [[wind.gust]]; all summed
     [disturbance]       force_ned_n (Delta1, world), torque_body_nm (Delta2, body)
     [airframe]          as companion.model.airframe
-    [sensors.imu]       accel_noise_mps2, gyro_noise_rps, accel_bias_mps2, gyro_bias_rps
+    [sensors.imu]       accel_noise_mps2, gyro_noise_rps, accel_bias_mps2, gyro_bias_rps,
+                        vibration_mps2, vibration_hz, vibration_bandwidth_hz, vibration_low_mps2,
+                        vibration_low_hz (sensors.Vibration)
     [sensors.gps]       rate_hz, pos_noise_m, alt_noise_m, vel_noise_mps, latency_s,
                         bias_sigma_m, bias_tau_s
     [sensors.motors]    rate_hz, realisation = "ideal" | "pwm"
     [controller]        bandwidths, dampings and integral times of ControllerGains.from_bandwidth
     [home]              lat_deg, lon_deg, alt_m: the NED origin, for GPS_RAW_INT
+    [ground]            arm_s, idle_thrust_fraction, disarm_after_landing_s: the vehicle boots on the
+                        ground (a mission trajectory's ground point), arms, idles, flies, lands, disarms
+    [battery]           thrust_loss_per_s: the thrust a given PWM gives falls by this fraction per
+                        second of flight (battery sag), the motor model never told
     [vehicle]           nav_pos_error_m, nav_vel_error_mps, nav_att_error_rad, nav_error_tau_s: the
                         errors of the estimate the vehicle's own controller flies on (SITL)
     [[faults]]          kind, start_s, duration_s, message, rate (see Fault)
@@ -82,6 +90,18 @@ class VehicleNavError:
 DEFAULT_HOME = GeoReference(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
 
 
+@dataclass(frozen=True)
+class GroundSpec:
+    """A flight that starts and ends on the ground (needs a mission trajectory): disarmed (motors off)
+    until ``arm_s``, armed with the rotors at ``idle_thrust_fraction`` of their maximum until the
+    mission's take-off, flown, and after touchdown idle again for ``disarm_after_landing_s`` (PX4's
+    COM_DISARM_LAND, 2 s by default) before it disarms."""
+
+    arm_s: float = 2.0
+    idle_thrust_fraction: float = 0.05
+    disarm_after_landing_s: float = 2.0
+
+
 @dataclass
 class Scenario:
     """A flight: trajectory, wind, fixed disturbances, airframe, sensors and controller."""
@@ -103,6 +123,8 @@ class Scenario:
     home: GeoReference = DEFAULT_HOME
     faults: tuple[Fault, ...] = ()
     nav_error: VehicleNavError = field(default_factory=VehicleNavError)
+    ground: GroundSpec | None = None
+    thrust_loss_per_s: float = 0.0  # battery sag ([battery])
 
     def copy(self, **changes: Any) -> Scenario:
         """A deep copy with fields replaced (the wind field holds run state, so never share it)."""
@@ -115,7 +137,8 @@ class Scenario:
 
 
 _TOP_KEYS = ("name", "description", "duration_s", "dt_s", "trajectory", "initial", "wind",
-             "disturbance", "airframe", "sensors", "controller", "home", "vehicle", "faults")
+             "disturbance", "airframe", "sensors", "controller", "home", "vehicle", "faults", "ground",
+             "battery")
 
 
 def scenario_from_table(data: Mapping[str, Any], origin: str = "scenario") -> Scenario:
@@ -148,6 +171,9 @@ def _scenario_from_table(data: Mapping[str, Any]) -> Scenario:
     imu, gps, motors = _sensors(sensors)
     if gps.rate_hz > 1.0 / dt + 1e-9 or motors.rate_hz > 1.0 / dt + 1e-9:
         raise ct.ConfigError(f"sensors: GPS and motor rates cannot exceed the step rate {1 / dt:g} Hz")
+    if imu.vibrates and not imu.vibration_hz < 0.5 / dt:
+        raise ct.ConfigError(f"sensors.imu.vibration_hz: below the IMU's Nyquist frequency {0.5 / dt:g} Hz "
+                             "(the rotor frequency as sampled, aliased)")
 
     return Scenario(
         name=name,
@@ -167,7 +193,30 @@ def _scenario_from_table(data: Mapping[str, Any]) -> Scenario:
         home=_home(ct.subtable(data, "home", "")),
         faults=_faults(data.get("faults", [])),
         nav_error=_nav_error(ct.subtable(data, "vehicle", "")),
+        ground=_ground(data),
+        thrust_loss_per_s=_battery(ct.subtable(data, "battery", "")),
     )
+
+
+def _ground(data: Mapping[str, Any]) -> GroundSpec | None:
+    if "ground" not in data:
+        return None
+    g, s, d = ct.subtable(data, "ground", ""), "ground", GroundSpec()
+    ct.reject_unknown(g, ("arm_s", "idle_thrust_fraction", "disarm_after_landing_s"), s)
+    if ct.subtable(data, "trajectory", "").get("kind") != "mission":
+        raise ct.ConfigError("ground: needs a mission trajectory (it says where the ground is and when to take off)")
+    spec = GroundSpec(ct.number(g, "arm_s", s, d.arm_s, minimum=0.0),
+                      ct.number(g, "idle_thrust_fraction", s, d.idle_thrust_fraction, minimum=0.0, maximum=0.5),
+                      ct.number(g, "disarm_after_landing_s", s, d.disarm_after_landing_s, minimum=0.0))
+    takeoff = ct.subtable(data, "trajectory", "").get("takeoff_s", 0.0)
+    if spec.arm_s > takeoff:
+        raise ct.ConfigError(f"ground.arm_s: the vehicle must arm before it takes off at {takeoff} s")
+    return spec
+
+
+def _battery(b: Mapping[str, Any]) -> float:
+    ct.reject_unknown(b, ("thrust_loss_per_s",), "battery")
+    return ct.number(b, "thrust_loss_per_s", "battery", 0.0, minimum=0.0, maximum=0.01)
 
 
 def _home(h: Mapping[str, Any]) -> GeoReference:
@@ -212,7 +261,9 @@ def fault_from_table(f: Mapping[str, Any], s: str = "fault") -> Fault:
 
 def _trajectory(t: Mapping[str, Any]) -> Callable[[float], FlatReference]:
     s = "trajectory"
-    kind = ct.string(t, "kind", s, choices=("lissajous", "point_to_point", "figure_eight"))
+    kind = ct.string(t, "kind", s, choices=("lissajous", "point_to_point", "figure_eight", "mission"))
+    if kind == "mission":
+        return _mission(t)
     if kind == "lissajous":
         ct.reject_unknown(t, ("kind", "amplitude_m", "angular_rate_rps", "phase_rad", "offset_ned_m",
                               "yaw_rad"), s)
@@ -235,6 +286,24 @@ def _trajectory(t: Mapping[str, Any]) -> Callable[[float], FlatReference]:
         ct.number(t, "mean_speed_mps", s, minimum=0.0, exclusive_minimum=True),
         ct.number(t, "altitude_m", s, 5.0), ct.number(t, "yaw_rad", s, 0.0),
     )
+
+
+def _mission(t: Mapping[str, Any]) -> tr.Mission:
+    s = "trajectory"
+    ct.reject_unknown(t, ("kind", "ground_ned_m", "altitude_m", "takeoff_s", "climb_s", "blend_s", "land_s",
+                          "sink_m", "yaw_swing_rad", "pattern"), s)
+    pattern = _trajectory(ct.subtable(t, "pattern", s))
+    if not isinstance(pattern, tr.Lissajous):
+        raise ct.ConfigError("trajectory.pattern: a lissajous or figure_eight pattern")
+    positive = {"minimum": 0.0, "exclusive_minimum": True}
+    m = tr.Mission(pattern, ct.vector(t, "ground_ned_m", s, np.zeros(3)), ct.number(t, "altitude_m", s, **positive),
+                   ct.number(t, "takeoff_s", s, minimum=0.0), ct.number(t, "climb_s", s, **positive),
+                   ct.number(t, "blend_s", s, **positive), ct.number(t, "land_s", s, **positive),
+                   ct.number(t, "sink_m", s, 0.3, minimum=0.0), ct.number(t, "yaw_swing_rad", s, 0.0))
+    if m.land_s < m.takeoff_s + m.climb_s + 2.0 * m.blend_s:
+        raise ct.ConfigError("trajectory.land_s: the descent starts after the climb and both blends "
+                             f"(at least {m.takeoff_s + m.climb_s + 2.0 * m.blend_s:g} s)")
+    return m
 
 
 def _wind(w: Mapping[str, Any]) -> wf.WindField:
@@ -282,12 +351,20 @@ def _wind(w: Mapping[str, Any]) -> wf.WindField:
 
 def _sensors(sensors: Mapping[str, Any]) -> tuple[ImuSpec, GpsSpec, MotorSpec]:
     i, s = ct.subtable(sensors, "imu", "sensors"), "sensors.imu"
-    ct.reject_unknown(i, ("accel_noise_mps2", "gyro_noise_rps", "accel_bias_mps2", "gyro_bias_rps"), s)
+    ct.reject_unknown(i, ("accel_noise_mps2", "gyro_noise_rps", "accel_bias_mps2", "gyro_bias_rps",
+                          "vibration_mps2", "vibration_hz", "vibration_bandwidth_hz", "vibration_low_mps2",
+                          "vibration_low_hz"), s)
     d = ImuSpec()
+    positive = {"minimum": 0.0, "exclusive_minimum": True}
     imu = ImuSpec(
         ct.number(i, "accel_noise_mps2", s, d.accel_noise_mps2, minimum=0.0),
         ct.number(i, "gyro_noise_rps", s, d.gyro_noise_rps, minimum=0.0),
         ct.vector(i, "accel_bias_mps2", s, np.zeros(3)), ct.vector(i, "gyro_bias_rps", s, np.zeros(3)),
+        ct.vector(i, "vibration_mps2", s, np.zeros(3), minimum=0.0),
+        ct.number(i, "vibration_hz", s, d.vibration_hz, **positive),
+        ct.number(i, "vibration_bandwidth_hz", s, d.vibration_bandwidth_hz, **positive),
+        ct.vector(i, "vibration_low_mps2", s, np.zeros(3), minimum=0.0),
+        ct.number(i, "vibration_low_hz", s, d.vibration_low_hz, **positive),
     )
     g, s = ct.subtable(sensors, "gps", "sensors"), "sensors.gps"
     dg = GpsSpec()

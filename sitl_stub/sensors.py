@@ -14,12 +14,64 @@ import numpy as np
 
 @dataclass(frozen=True)
 class ImuSpec:
-    """IMU at the simulation rate: white noise plus an optional constant bias, body FRD."""
+    """IMU at the simulation rate: white noise plus an optional constant bias, body FRD, and the
+    accelerometer vibration of spinning rotors (``Vibration``; zero by default, the paper's IMU)."""
 
     accel_noise_mps2: float = 0.097
     gyro_noise_rps: float = 0.009
     accel_bias_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gyro_bias_rps: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # the rotors' vibration as sampled: a narrow band near the sample rate's Nyquist frequency (the rotor
+    # frequency aliased), and a low band (thrust ripple, airframe modes); 1-sigma per body axis at hover
+    vibration_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vibration_hz: float = 95.0
+    vibration_bandwidth_hz: float = 10.0
+    vibration_low_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vibration_low_hz: float = 8.0
+
+    @property
+    def vibrates(self) -> bool:
+        return bool(np.any(self.vibration_mps2 > 0.0) or np.any(self.vibration_low_mps2 > 0.0))
+
+
+class Vibration:
+    """Accelerometer vibration, body FRD, shaped like the real PX4 logs' (``../shared/data/real-flights``:
+    at 222 Hz, a peak at 94-99 Hz of 0.9-1.5 m/s^2 per axis, and 0.7-1.2 m/s^2 below 20 Hz on z).
+
+    Per axis, a resonance (an AR(2) process with poles ``r e^(+-i w)``, ``w = 2 pi f0 dt``,
+    ``r = exp(-pi B dt)``) plus a first-order low-pass process (corner f_l), each scaled to its 1-sigma
+    by its stationary variance:
+
+        y_k = 2 r cos(w) y_k-1 - r^2 y_k-2 + e_k,
+        var(y) = sigma_e^2 (1 + r^2) / ((1 - r^2) ((1 + r^2)^2 - 4 r^2 cos^2 w))
+        l_k = phi l_k-1 + sqrt(1 - phi^2) sigma_l n_k,  phi = exp(-2 pi f_l dt)
+
+    and the sum multiplied by the rotors' effort (their thrust over the hover thrust): nothing while
+    the motors are off, a little at idle.
+    """
+
+    def __init__(self, spec: ImuSpec, dt_s: float, rng: np.random.Generator):
+        if not 0.0 < spec.vibration_hz < 0.5 / dt_s:
+            raise ValueError(f"vibration_hz must be inside (0, {0.5 / dt_s:g}) Hz at this sample rate")
+        self.rng = rng
+        w = 2.0 * math.pi * spec.vibration_hz * dt_s
+        r = math.exp(-math.pi * spec.vibration_bandwidth_hz * dt_s)
+        self.a1, self.a2 = 2.0 * r * math.cos(w), -r * r
+        var_unit = (1.0 + r * r) / ((1.0 - r * r) * ((1.0 + r * r) ** 2 - 4.0 * r * r * math.cos(w) ** 2))
+        self.e_sigma = np.asarray(spec.vibration_mps2, float) / math.sqrt(var_unit)
+        self.phi = math.exp(-2.0 * math.pi * spec.vibration_low_hz * dt_s)
+        self.l_sigma = np.asarray(spec.vibration_low_mps2, float) * math.sqrt(1.0 - self.phi ** 2)
+        # start in the stationary state, so that the first seconds are as loud as the rest
+        self.y1 = self.e_sigma * math.sqrt(var_unit) * rng.standard_normal(3)
+        self.y2 = self.y1 * r
+        self.low = np.asarray(spec.vibration_low_mps2, float) * rng.standard_normal(3)
+
+    def sample(self, effort: float) -> np.ndarray:
+        n = self.rng.standard_normal(6)
+        y = self.a1 * self.y1 + self.a2 * self.y2 + self.e_sigma * n[:3]
+        self.y2, self.y1 = self.y1, y
+        self.low = self.phi * self.low + self.l_sigma * n[3:]
+        return effort * (y + self.low)
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,12 @@ One step of ``dt``:
   3. the sensors sample the new state: the IMU every step (specific force with the thrust that
      acted over the step), GPS and motor outputs on their own schedules.
 
+A scenario with [ground] starts on the ground and ends there: the motors are off until it arms, idle
+until the mission's take-off, driven by the controller in flight, idle again after touchdown and off
+once it disarms. The ground holds the vehicle (zero velocity, level, the heading kept) while the
+thrust cannot lift it, and the accelerometer then reads the ground's reaction, ``R^T (-g e3)``. With
+[battery] the thrust a PWM gives falls with the time since arming.
+
 ``fly()`` runs it with the controller on truth. Same scenario and seed give the same run.
 """
 
@@ -22,11 +28,15 @@ import numpy as np
 
 from companion.control.geometric import GeometricController, flat_state
 from companion.control.reference import FlatReference
+from companion.model import so3
 from companion.model.dynamics import RATE, ROT, RigidBodyModel
 from companion.model.integrators import rk4_step_scalar
 from companion.model.state import RigidBodyState
 from sitl_stub.scenario import Scenario
-from sitl_stub.sensors import GpsReceiver
+from sitl_stub.sensors import GpsReceiver, Vibration
+
+MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR = 1, 2  # MAVLink MAV_LANDED_STATE
+LANDED_AFTER_S = 0.5  # on the ground this long after the descent began: landed (the land detector)
 
 
 @dataclass
@@ -68,6 +78,8 @@ class FlightRecord:
     motor_pwm_us: np.ndarray
     force_dist_ned: np.ndarray
     torque_dist_body: np.ndarray
+    on_ground: np.ndarray | None = None  # (K+1,) bool: the ground holds the vehicle
+    armed: np.ndarray | None = None  # (K+1,) bool
 
     @property
     def pos_ned(self) -> np.ndarray:
@@ -112,7 +124,19 @@ class Simulation:
         self._field = self.model.scalar_field()
         self._d1, self._d2 = self.delta1.tolist(), self.delta2.tolist()
         self.k = 0
-        if scenario.initial_pos_ned_m is None:
+        self.ground = scenario.ground
+        self.on_ground = self.ground is not None
+        self._landed_at_s: float | None = None
+        self._touchdown_s = -math.inf
+        self._lifted_off = False
+        self.vibration = (Vibration(scenario.imu, self.dt, np.random.default_rng([seed, 0x71B]))
+                          if scenario.imu.vibrates else None)
+        if self.ground is not None:
+            traj = scenario.trajectory
+            self._ground_ned = np.asarray(traj.ground_ned_m, float)
+            level = so3.exp(np.array([0.0, 0.0, traj(0.0).yaw_rad]))
+            start = RigidBodyState(self._ground_ned.copy(), np.zeros(3), level, np.zeros(3))
+        elif scenario.initial_pos_ned_m is None:
             # start in the state that flies the reference exactly (differential flatness)
             start = flat_state(scenario.trajectory(0.0), self.airframe)
         else:
@@ -147,11 +171,17 @@ class Simulation:
         k, dt = self.k, self.dt
         wind_now = self.wind_ned
         physical = self.scenario.motors.realisation == "pwm"
-        # a physical vehicle's mixer desaturates; the paper's ideal plant realises (f, M) as given
-        rotor_cmd = (self.motors.mix if physical else self.motors.wrench_to_rotor_thrust)(thrust_cmd_n, moment_cmd_nm)
+        mode = self.motor_mode
+        if mode == "fly":
+            # a physical vehicle's mixer desaturates; the paper's ideal plant realises (f, M) as given
+            rotor_cmd = (self.motors.mix if physical else self.motors.wrench_to_rotor_thrust)(thrust_cmd_n,
+                                                                                            moment_cmd_nm)
+        else:  # on the ground: the rotors off, or idling
+            idle = self.ground.idle_thrust_fraction if mode == "idle" else 0.0
+            rotor_cmd = np.full(4, idle * self.motors.thrust_max_n)
         pwm = self.motors.thrust_to_pwm(rotor_cmd, quantize=True)
-        if physical:
-            rotor = self.motors.pwm_to_rotor_thrust(pwm)
+        if physical or mode != "fly":
+            rotor = self.motors.pwm_to_rotor_thrust(pwm) * self._battery_factor()
             thrust, moment = self.motors.rotor_thrust_to_wrench(rotor)
             thrust = float(thrust)
         else:
@@ -164,15 +194,22 @@ class Simulation:
         # one Newton step of the polar decomposition keeps R on SO(3): R <- R (3 I - R^T R) / 2
         R = new[0, ROT].reshape(3, 3)
         new[0, ROT] = (R @ (1.5 * np.eye(3) - 0.5 * (R.T @ R))).reshape(9)
+        if self.ground is not None:
+            self._ground_contact(new)
         self._state = new
         self.k = k + 1
         t = self.k * dt
         self._record_truth(self.k)
 
-        sf = self.model.specific_force_body(new, thrust, self.wind_ned, self.delta1)[0]
+        if self.on_ground:  # the ground's reaction balances gravity
+            sf = new[0, ROT].reshape(3, 3).T @ np.array([0.0, 0.0, -self.airframe.gravity_mps2])
+        else:
+            sf = self.model.specific_force_body(new, thrust, self.wind_ned, self.delta1)[0]
         imu = self.scenario.imu
         noise = self.rng_imu.standard_normal(6)
         accel = sf + imu.accel_bias_mps2 + imu.accel_noise_mps2 * noise[:3]
+        if self.vibration is not None:
+            accel = accel + self.vibration.sample(thrust / self.airframe.hover_thrust_n)
         gyro = new[0, RATE] + imu.gyro_bias_rps + imu.gyro_noise_rps * noise[3:]
 
         tol = 0.5 * dt
@@ -203,6 +240,67 @@ class Simulation:
         self._gps.extend(fixes)
         return StepSamples(t, accel, gyro, fixes, pwm_out)
 
+    # ------------------------------------------------------------------ the ground phase
+    @property
+    def motor_mode(self) -> str:
+        """"fly" (the controller drives the motors), "idle" (armed on the ground) or "off" (disarmed)."""
+        g = self.ground
+        if g is None:
+            return "fly"
+        t = self.t_s
+        if self._landed_at_s is not None:
+            return "idle" if t < self._landed_at_s + g.disarm_after_landing_s else "off"
+        if t < g.arm_s:
+            return "off"
+        return "idle" if t < self.scenario.trajectory.takeoff_s else "fly"
+
+    @property
+    def armed(self) -> bool:
+        return self.motor_mode != "off"
+
+    @property
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE, as a land detector says it: IN_AIR from the first lift-off (the hops of a
+        take-off do not count) until landed (on the ground LANDED_AFTER_S into the descent), ON_GROUND
+        before and after."""
+        if self.ground is None:
+            return MAV_LANDED_STATE_IN_AIR
+        flying = self._lifted_off and self._landed_at_s is None
+        return MAV_LANDED_STATE_IN_AIR if flying else MAV_LANDED_STATE_ON_GROUND
+
+    def _battery_factor(self) -> float:
+        """The thrust a PWM gives now over what it gave when the vehicle armed (battery sag, [battery])."""
+        loss = self.scenario.thrust_loss_per_s
+        if loss <= 0.0:
+            return 1.0
+        armed_at = self.ground.arm_s if self.ground is not None else 0.0
+        return max(0.5, 1.0 - loss * max(self.t_s - armed_at, 0.0))
+
+    def _ground_contact(self, new: np.ndarray) -> None:
+        """The ground at the mission's ground point holds the vehicle while the thrust cannot lift it: it
+        leaves when the free dynamics move it up, and a descent that reaches the ground stops there (a
+        hard, level touchdown, the heading kept). Landed once on the ground LANDED_AFTER_S into the
+        descent."""
+        x = new[0]
+        z_ground = self._ground_ned[2]
+        if self.on_ground and x[5] < 0.0:  # climbing: lift-off
+            self.on_ground = False
+            self._lifted_off = True
+        elif not self.on_ground and x[2] >= z_ground and x[5] >= 0.0:
+            self.on_ground = True
+            self._touchdown_s = self.t_s + self.dt
+        if not self.on_ground:
+            return
+        R = x[ROT].reshape(3, 3)
+        x[ROT] = so3.exp(np.array([0.0, 0.0, math.atan2(R[1, 0], R[0, 0])])).reshape(9)
+        x[2] = z_ground
+        x[3:6] = 0.0
+        x[RATE] = 0.0
+        traj = self.scenario.trajectory
+        t = self.t_s + self.dt
+        if self._landed_at_s is None and t >= traj.land_s and t - self._touchdown_s >= LANDED_AFTER_S:
+            self._landed_at_s = t
+
     def record_thrust_n(self, k: int) -> float:
         """The thrust realised over step k (0-based), as the plant flew it."""
         return float(self._thrust[k])
@@ -229,12 +327,15 @@ class Simulation:
             gps_vel_ned=np.array([g[3] for g in gps]).reshape(-1, 3),
             motor_t_s=np.array(self._motor_t), motor_pwm_us=np.array(self._motor_pwm).reshape(-1, 4),
             force_dist_ned=self.delta1.copy(), torque_dist_body=self.delta2.copy(),
+            on_ground=self._on_ground[: k + 1].copy(), armed=self._armed[: k + 1].copy(),
         )
 
     # ------------------------------------------------------------------ internals
     def _alloc_record(self) -> None:
         K = self.n_steps
         self._truth = np.empty((K + 1, 18))
+        self._on_ground = np.zeros(K + 1, bool)
+        self._armed = np.zeros(K + 1, bool)
         self._wind = np.empty((K + 1, 3))
         self._ref = np.empty((K + 1, 3))
         self._thrust_cmd = np.empty(K)
@@ -254,6 +355,8 @@ class Simulation:
         self.wind_ned = self.wind.sample(t)
         if self.recording:
             self._truth[k] = self._state[0]
+            self._on_ground[k] = self.on_ground
+            self._armed[k] = self.armed
             self._wind[k] = self.wind_ned
             self._ref[k] = self.scenario.trajectory(t).pos_ned
 

@@ -103,3 +103,65 @@ def figure_eight(half_width_m: float, mean_speed_mps: float, altitude_m: float =
     w = 2.0 * math.pi * mean_speed_mps / length_m
     return Lissajous(np.array([half_width_m, 0.5 * half_width_m, 0.0]), np.array([w, 2.0 * w, 0.0]),
                      np.zeros(3), np.array([0.0, 0.0, -altitude_m]), yaw_rad)
+
+
+def _binomial_product(e: tuple[float, ...], p: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+    """Derivatives 0..4 of a product ``e(t) p(t)`` from those of its factors (Leibniz's rule)."""
+    binom = ((1,), (1, 1), (1, 2, 1), (1, 3, 3, 1), (1, 4, 6, 4, 1))
+    return [sum(c * e[j] * p[k - j] for j, c in enumerate(binom[k])) for k in range(5)]
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A whole flight from the ground, as a real vehicle flies one: on the ground at ``ground_ned_m``
+    until ``takeoff_s``, a climb to ``altitude_m`` over ``climb_s``, a pattern flown under an envelope
+    that fades it in over ``blend_s`` and out again before ``land_s``, then a descent of ``climb_s`` to
+    ``sink_m`` below the ground (so that the vehicle touches down with a small vertical speed, as a
+    land detector needs), and on the ground after.
+
+        x_d(t) = g + e(t) (p(t) - c) + z(t) e3
+        z(t)   = -h s((t - t_to) / T_c) + (h + d) s((t - t_land) / T_c)
+        e(t)   = s((t - t_to - T_c) / T_b) - s((t - t_land + T_b) / T_b)
+
+    with s the septic smoothstep, p the pattern and c its centre (its offset): every derivative up to
+    snap is analytic (Leibniz's rule for e p), so the geometric controller's feed-forward needs no
+    numerical differentiation. The heading swings with the same envelope, ``psi(t) = psi_p + Y e(t)``
+    (``yaw_swing_rad``), so that a body-fixed error and the wind can be told apart, as on real
+    flights that turn.
+    """
+
+    pattern: Lissajous
+    ground_ned_m: np.ndarray
+    altitude_m: float
+    takeoff_s: float
+    climb_s: float
+    blend_s: float
+    land_s: float
+    sink_m: float = 0.3
+    yaw_swing_rad: float = 0.0
+
+    @property
+    def landed_s(self) -> float:
+        """When the descent's reference reaches its end (below the ground)."""
+        return self.land_s + self.climb_s
+
+    def __call__(self, t_s: float) -> FlatReference:
+        tc, tb = self.climb_s, self.blend_s
+        h, d = self.altitude_m, self.sink_m
+        up = _septic_smoothstep((t_s - self.takeoff_s) / tc)
+        down = _septic_smoothstep((t_s - self.land_s) / tc)
+        z = [(-h * up[k] + (h + d) * down[k]) / tc**k for k in range(5)]
+        fade_in = _septic_smoothstep((t_s - self.takeoff_s - tc) / tb)
+        fade_out = _septic_smoothstep((t_s - self.land_s + tb) / tb)
+        e = tuple((fade_in[k] - fade_out[k]) / tb**k for k in range(5))
+        ref = self.pattern(t_s)
+        centre = np.asarray(self.pattern.offset_ned_m, float)
+        p = (ref.pos_ned - centre, ref.vel_ned, ref.acc_ned, ref.jerk_ned, ref.snap_ned)
+        p = tuple(np.array([v[0], v[1], 0.0]) for v in p)  # the pattern's horizontal part
+        x = _binomial_product(e, p)
+        e3 = np.array([0.0, 0.0, 1.0])
+        x[0] = x[0] + np.asarray(self.ground_ned_m, float)
+        for k in range(5):
+            x[k] = x[k] + z[k] * e3
+        Y = self.yaw_swing_rad
+        return FlatReference(x[0], x[1], x[2], x[3], x[4], self.pattern.yaw_rad + Y * e[0], Y * e[1], Y * e[2])
