@@ -9,23 +9,31 @@ from companion.analysis.replay import replay
 from companion.importers import import_log
 from companion.logs.reader import read_messages, stamp_s
 from companion.service.config import config_from_table
-from companion.service.phase import TAKEOFF_CLIMB_M, FlightPhase
+from companion.service.phase import ALTITUDE_MEDIAN_FIXES, TAKEOFF_CLIMB_M, FlightPhase
 
 ON_GROUND, IN_AIR = 1, 2  # MAV_LANDED_STATE
+
+
+def _fixes(p, down_m, n=ALTITUDE_MEDIAN_FIXES):
+    """``n`` fixes at one height; the last transition they make."""
+    out = None
+    for _ in range(n):
+        out = p.gps(down_m=down_m) or out
+    return out
 
 
 def test_the_land_detector_alone_does_not_make_a_take_off():
     p = FlightPhase(weight_n=20.0)
     p.report(armed=False, landed_state=ON_GROUND)
-    p.gps(down_m=0.0)
+    _fixes(p, 0.0)
     assert p.phase == FlightPhase.DISARMED
     assert p.report(armed=True, landed_state=None) == FlightPhase.ON_GROUND
     p.report(armed=None, landed_state=IN_AIR)  # PX4's detector on six ground logs: "not landed"
     p.thrust(30.0)  # and a thrust model that reads more than the weight
-    p.gps(down_m=-(TAKEOFF_CLIMB_M - 0.2))
+    _fixes(p, -(TAKEOFF_CLIMB_M - 0.2))
     assert not p.in_air
-    assert p.gps(down_m=-(TAKEOFF_CLIMB_M + 0.1)) == FlightPhase.IN_AIR
-    assert p.gps(down_m=0.0) is None and p.in_air  # back low: still flying until the detector says landed
+    assert _fixes(p, -(TAKEOFF_CLIMB_M + 0.1)) == FlightPhase.IN_AIR
+    assert _fixes(p, 0.0) is None and p.in_air  # back low: still flying until the detector says landed
     assert p.report(armed=None, landed_state=ON_GROUND) == FlightPhase.ON_GROUND
     assert p.report(armed=False, landed_state=None) == FlightPhase.DISARMED
 
@@ -41,13 +49,24 @@ def test_without_a_land_detector_the_thrust_carrying_the_weight_is_a_take_off():
 def test_the_climb_counts_from_where_the_vehicle_armed():
     p = FlightPhase(weight_n=20.0)
     p.report(armed=False, landed_state=ON_GROUND)
-    p.gps(down_m=-30.0)  # a high take-off site, or GPS altitude drift while disarmed
+    _fixes(p, -30.0)  # a high take-off site, or GPS altitude drift while disarmed
     p.report(armed=True, landed_state=IN_AIR)
     assert not p.in_air
-    p.gps(down_m=-30.5)
+    _fixes(p, -30.5)
     assert not p.in_air
-    p.gps(down_m=-31.2)
+    _fixes(p, -31.2)
     assert p.in_air
+
+
+def test_one_fix_is_not_a_climb():
+    """A receiver's altitude jumps by a metre now and then: the median of the last fixes must climb."""
+    p = FlightPhase(weight_n=20.0)
+    p.report(armed=True, landed_state=IN_AIR)
+    _fixes(p, 0.0)
+    for outlier in (-1.5, 0.0, -1.4, 0.0, 0.0, -2.0, 0.0):
+        p.gps(down_m=outlier)
+        assert not p.in_air
+    assert _fixes(p, -1.5, n=ALTITUDE_MEDIAN_FIXES // 2 + 1) == FlightPhase.IN_AIR
 
 
 def test_replay_gives_no_wind_on_the_ground_and_starts_at_take_off(tmp_path):
@@ -63,8 +82,10 @@ def test_replay_gives_no_wind_on_the_ground_and_starts_at_take_off(tmp_path):
               for _, _, p in read_messages(str(out), ("/events",))]
     texts = [e for _, e in events]
     take_off = next(t for t, e in events if e.startswith("take-off"))
-    # the climb reaches TAKEOFF_CLIMB_M one second after the land detector's "in air"
-    assert abs(take_off - (BOOT0_US * 1e-6 + TAKEOFF_AT_S + TAKEOFF_CLIMB_M)) < 0.25, events
+    # the climb reaches TAKEOFF_CLIMB_M one second after the land detector's "in air", and the median of the
+    # last fixes (5 Hz in the test log) a few fixes later
+    median_delay_s = (ALTITUDE_MEDIAN_FIXES // 2) * 0.2
+    assert abs(take_off - (BOOT0_US * 1e-6 + TAKEOFF_AT_S + TAKEOFF_CLIMB_M + median_delay_s)) < 0.25, events
     started = next(t for t, e in events if e.startswith("estimator started"))
     assert started >= take_off
     assert any(e.startswith("on ground") and "wind estimate ends" in e for e in texts)

@@ -305,22 +305,26 @@ def test_accelerometer_offset_and_thrust_scale_are_estimated():
 
 def test_a_reset_restarts_from_the_gps_velocity_not_the_diverged_one():
     """The ArduPilot flight of the real logs reset 80 times in a row: each reset kept the diverged
-    velocity. A reset now takes the receiver's horizontal velocity and the fixes' vertical rate."""
-    sc, rec = recorded(duration=6.0)
+    velocity. A reset now takes the receiver's horizontal velocity, the vertical rate of the fixes of the
+    last second (a straight line through them), and the attitude and thrust scale its owner hints."""
+    from sitl_stub.sensors import GpsSpec
+
+    sc, rec = recorded(duration=6.0, gps=GpsSpec(rate_hz=10.0, pos_noise_m=0.0, alt_noise_m=0.0, vel_noise_mps=0.0))
     est = make(sc, rec)
-    replay(est, rec, 0, 400)
-    fixes = []
-    for j in (402, 422):  # two exact fixes 0.1 s apart, fused as the IMU passes them
-        fixes.append(GpsMeasurement(rec.t_s[j], rec.pos_ned[j].copy(), np.r_[rec.vel_ned[j][:2], np.nan]))
-        est.update(fixes[-1])
-    for k in range(400, 430):
-        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
-        est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+    replay(est, rec, 0, 440)
+    t_fix, z_fix = rec.gps_t_sample_s, rec.gps_pos_ned[:, 2]
+    last = np.flatnonzero(t_fix <= est.t_s + 1e-9)[-1]
+    window = (t_fix >= t_fix[last] - 1.0) & (t_fix <= t_fix[last])
+    slope = np.polyfit(t_fix[window], z_fix[window], 1)[0]
+    est.update(GpsMeasurement(t_fix[last] + 0.0001, rec.gps_pos_ned[last], np.r_[rec.gps_vel_ned[last][:2], np.nan]))
     est.mean.vel_ned += np.array([25.0, -30.0, 12.0])  # diverged
+    R_hint = so3.exp(np.array([0.01, -0.02, 0.3]))
+    est.reset_hint = lambda: {"rot_body_to_ned": R_hint}
     est.reset("divergence")
-    assert np.allclose(est.mean.vel_ned[:2], rec.vel_ned[422][:2], atol=1e-9)
-    climb = (rec.pos_ned[422][2] - rec.pos_ned[402][2]) / (rec.t_s[422] - rec.t_s[402])
-    assert abs(est.mean.vel_ned[2] - climb) < 1e-9
+    assert np.allclose(est.mean.vel_ned[:2], rec.gps_vel_ned[last][:2], atol=1e-9)
+    assert abs(est.mean.vel_ned[2] - slope) < 0.02  # the same line (one more fix, 0.1 ms on)
+    assert abs(est.mean.vel_ned[2] - rec.vel_ned[int(round(t_fix[last] / rec.dt_s))][2]) < 0.3
+    assert np.allclose(est.mean.rot_body_to_ned, R_hint)
     assert np.allclose(np.sqrt(np.diag(est.cov)[3:6]), 2.0)
 
 

@@ -48,6 +48,8 @@ from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 
 RESET_VEL_STD_MPS = 2.0  # the velocity's 1-sigma after a reset from the GPS
+RESET_SLOPE_S = 1.0  # a reset's vertical velocity: the slope of the fixes this far back
+RESET_SLOPE_FIXES = 50
 
 
 @dataclass(frozen=True)
@@ -170,7 +172,10 @@ class WindUKF(WindEstimator):
         self._last_accel_measured = True  # False after a split point (_split_at): propagate only
         self._dt: float | None = None  # the last IMU interval
         self._last_gps: GpsMeasurement | None = None
-        self._prev_gps: GpsMeasurement | None = None
+        self._recent_fixes: deque[GpsMeasurement] = deque(maxlen=RESET_SLOPE_FIXES)
+        # what a reset restarts from besides the GPS (reset()): a callable returning a dict with
+        # "rot_body_to_ned" and "thrust_scale", each optional
+        self.reset_hint = None
         self._last_gps_fused_s = -math.inf
         self._gps_rejections_in_row = 0
         self._newest_imu_s = t0_s
@@ -210,10 +215,11 @@ class WindUKF(WindEstimator):
               "thrust_scale": c.init_thrust_scale_std}
         return np.diag(np.square([sd[name] for name, size in self.layout.blocks() for _ in range(size)]))
 
-    def _reset(self, pos, vel, rot, t_s: float, first: bool = False) -> None:
+    def _reset(self, pos, vel, rot, t_s: float, first: bool = False, thrust_scale: float | None = None) -> None:
+        scale = self._thrust_scale0 if thrust_scale is None else thrust_scale
         self.mean = NavState(np.array(pos, float), np.array(vel, float), np.array(rot, float), np.zeros(3),
                              np.zeros(3), self.calibrated_force_dist.copy(), self.layout,
-                             thrust_scale=np.array([self._thrust_scale0]))
+                             thrust_scale=np.array([scale]))
         self.cov = self._initial_cov()
         self.t_s = t_s
         self.t_reset_s = t_s
@@ -224,27 +230,54 @@ class WindUKF(WindEstimator):
 
     def reset(self, reason: str = "requested") -> None:
         """Clean reset from the GPS, never from the diverged state: position from the last fix; velocity
-        from the receiver's (GPS_RAW_INT vel and cog) horizontally and from the last two fixes' positions
-        vertically, with a wide sigma (init_vel_std_mps, at least RESET_VEL_STD_MPS); zero where the fixes
-        do not tell; wind forgotten."""
+        from the receiver's (GPS_RAW_INT vel and cog) horizontally and from the slope of the fixes of the
+        last RESET_SLOPE_S vertically (two fixes 0.1 s apart would give the vertical speed to 7 m/s with a
+        0.5 m receiver), with a wide sigma (init_vel_std_mps, at least RESET_VEL_STD_MPS, at least the
+        slope's own); zero where the fixes do not tell; wind forgotten. The attitude and the thrust scale
+        come from ``reset_hint()`` where the owner gives one (the service: the autopilot's attitude, the
+        thrust scale of the newest samples), else the attitude is kept if it is a rotation."""
         self.counters[f"reset_{reason}"] += 1
-        fix, prev = self._last_gps, self._prev_gps
+        fix = self._last_gps
+        hint = self.reset_hint() if self.reset_hint is not None else {}
         pos = fix.pos_ned_m if fix is not None else self.mean.pos_ned
         vel = np.zeros(3)
+        vel_sd = np.full(3, max(self.config.init_vel_std_mps, RESET_VEL_STD_MPS))
         if fix is not None and fix.vel_ned_mps is not None and np.all(np.isfinite(fix.vel_ned_mps[:2])):
             vel[:2] = fix.vel_ned_mps[:2]
-        if fix is not None and prev is not None and 0.05 <= fix.t_s - prev.t_s <= 1.0:
-            d = (np.asarray(fix.pos_ned_m, float) - np.asarray(prev.pos_ned_m, float)) / (fix.t_s - prev.t_s)
-            vel[2] = d[2]
-            if fix.vel_ned_mps is None or not np.all(np.isfinite(fix.vel_ned_mps[:2])):
-                vel[:2] = d[:2]
-        rot = self.mean.rot_body_to_ned
+            have_horizontal = True
+        else:
+            have_horizontal = False
+        slope = self._fix_slope()
+        if slope is not None:
+            v, sd = slope
+            vel[2] = v[2]
+            vel_sd[2] = max(vel_sd[2], sd[2])
+            if not have_horizontal:
+                vel[:2] = v[:2]
+                vel_sd[:2] = np.maximum(vel_sd[:2], sd[:2])
+        rot = hint.get("rot_body_to_ned", self.mean.rot_body_to_ned)
         if not (np.all(np.isfinite(rot)) and np.allclose(rot.T @ rot, np.eye(3), atol=1e-6)):
             rot = np.eye(3)
-        self._reset(pos, vel, rot, self.t_s)
+        self._reset(pos, vel, rot, self.t_s, thrust_scale=hint.get("thrust_scale"))
         i = self.space.index("vel")
-        sd = max(self.config.init_vel_std_mps, RESET_VEL_STD_MPS)
-        self._P[i, i] = np.eye(3) * sd * sd
+        self._P[i, i] = np.diag(vel_sd * vel_sd)
+
+    def _fix_slope(self):
+        """The velocity (NED) and its 1-sigma from a straight line through the fixes of the last
+        RESET_SLOPE_S (at least three fixes over 0.3 s), or None."""
+        fixes = [f for f in self._recent_fixes if f.t_s >= self._recent_fixes[-1].t_s - RESET_SLOPE_S] \
+            if self._recent_fixes else []
+        if len(fixes) < 3:
+            return None
+        t = np.array([f.t_s for f in fixes])
+        if t[-1] - t[0] < 0.3:
+            return None
+        p = np.array([f.pos_ned_m for f in fixes], float)
+        tc = t - t.mean()
+        v = tc @ (p - p.mean(axis=0)) / (tc @ tc)
+        resid = p - p.mean(axis=0) - np.outer(tc, v)
+        noise = np.sqrt(np.maximum(np.sum(resid**2, axis=0) / max(len(t) - 2, 1), 0.0))
+        return v, noise / math.sqrt(tc @ tc)
 
     # ------------------------------------------------------------------ WindEstimator
     def hold_thrust(self, thrust_n: float, thrust_age_s: float = 0.0) -> None:
@@ -627,7 +660,8 @@ class WindUKF(WindEstimator):
                                        space.cov_to_tangent(P_next), space.cov_to_tangent(G)))
 
     def _gps_update(self, fix: GpsMeasurement) -> None:
-        self._prev_gps, self._last_gps = self._last_gps, fix
+        self._last_gps = fix
+        self._recent_fixes.append(fix)
         P = self._P
         nu = np.asarray(fix.pos_ned_m, float) - self._vec[self._v_pos]
         i = self._i_pos

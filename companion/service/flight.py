@@ -38,6 +38,7 @@ MOTOR_STALE_S = 0.5
 # meaningless (the link was gone, or the vehicle's clock jumped ahead).
 MAX_IMU_GAP_S = 0.5
 START_FIX_AGE_S = 0.5  # the estimator starts only from a GPS fix this recent
+THRUST_SCALE_SAMPLES = 100  # the newest IMU samples (0.5 s at 200 Hz) the starting thrust scale comes from
 STATUS_NAMES = {mavlink.MAV_STATE_STANDBY: "STANDBY", mavlink.MAV_STATE_ACTIVE: "ACTIVE",
                 mavlink.MAV_STATE_CRITICAL: "CRITICAL"}
 
@@ -161,23 +162,38 @@ class FlightEstimator:
                                  force_dist_ned_n=self.cfg.airframe.disturbance_force_ned_n, t0_s=t_s,
                                  record_history=self.record_history, thrust_scale0=scale0,
                                  accel_noise_var0=self._vibration_now())
+        self.estimator.reset_hint = self._reset_hint
         self._resets_said, self._reset_reasons = 0, {}
         self.status = mavlink.MAV_STATE_ACTIVE
         how = "autopilot attitude" if self._attitude is not None else "LEVEL attitude (no ATTITUDE_QUATERNION yet)"
         self._event(f"estimator started at t={t_s:.2f} s from the GPS fix and {how}", mavlink.MAV_SEVERITY_INFO)
 
     def _thrust_scale_now(self) -> float:
-        """The thrust scale the last samples imply, ``k = m mean(-a_z) / mean(f)`` (the body-z specific
-        force is ``-k f / m`` plus a drag that is small at take-off; project model), within [0.5, 2]:
-        a motor model off by 40% (the real PX4 logs' thrust at hover reads 1.2-1.4 times the weight) would
-        otherwise be taken for a vertical wind of 30 m/s until the slow scale state has learnt it."""
-        if len(self._recent) < 50:
+        """The thrust scale the last THRUST_SCALE_SAMPLES samples imply, ``k = m mean(-a_z) / mean(f)``
+        (the body-z specific force is ``-k f / m`` plus a drag that is small at take-off; project model),
+        within [0.5, 2]: a motor model off by 40% (the real PX4 logs' thrust at hover reads 1.2-1.4 times
+        the weight) would otherwise be taken for a vertical wind of 30 m/s until the slow scale state has
+        learnt it. Only the newest samples: the take-off is detected after a climb of about a metre, and
+        older ones are of the ground, where it carries the weight and the ratio means nothing (from those,
+        the SITL's estimator started at twice the thrust and diverged at once)."""
+        recent = list(self._recent)[-THRUST_SCALE_SAMPLES:]
+        if len(recent) < THRUST_SCALE_SAMPLES // 2:
             return 1.0
-        f = float(np.mean([thrust for _, thrust in self._recent]))
+        f = float(np.mean([thrust for _, thrust in recent]))
         if not f > 0.0:
             return 1.0
-        az = float(np.mean([accel[2] for accel, _ in self._recent]))
+        az = float(np.mean([accel[2] for accel, _ in recent]))
         return float(np.clip(self.cfg.airframe.mass_kg * -az / f, 0.5, 2.0))
+
+    def _reset_hint(self) -> dict:
+        """What a filter reset restarts from besides the GPS (WindUKF.reset): the autopilot's attitude, and
+        the thrust scale the newest samples imply, never the diverged filter's."""
+        hint = {}
+        if self._attitude is not None:
+            hint["rot_body_to_ned"] = so3.from_quaternion_wxyz(self._attitude)
+        if self.cfg.estimator.estimate_thrust_scale:
+            hint["thrust_scale"] = self._thrust_scale_now()
+        return hint
 
     def _vibration_now(self) -> list[float] | None:
         """The accelerometer's variance per body axis over the last samples (about 1 s at 200 Hz, about

@@ -10,7 +10,9 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   TAKEOFF_CLIMB_M above where it armed (GPS altitude). The land detector alone is not enough: six real
   PX4 logs (../shared/data/real-flights/README.md) say "not landed" for minutes on the ground, with
   motors that barely turn; their GPS height moves at most 0.4 m above the arming point, the lowest
-  real flight climbs 1.9 m;
+  real flight climbs 1.9 m. Both heights are the median of the last ALTITUDE_MEDIAN_FIXES fixes: one
+  fix is not a climb (a receiver's altitude is good to 0.5 m; on the SITL's, single fixes 1.2 m off
+  made take-offs on the ground, and the estimator then started from the ground's thrust);
 - a vehicle that never sends a landed state (a SITL, an autopilot that does not stream it) and is armed
   is in the air as soon as its rotors carry TAKEOFF_THRUST_FRACTION of its weight, or it has climbed.
 """
@@ -18,9 +20,11 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
 from __future__ import annotations
 
 import math
+from collections import deque
 
 TAKEOFF_CLIMB_M = 1.0
 TAKEOFF_THRUST_FRACTION = 0.9
+ALTITUDE_MEDIAN_FIXES = 5
 MAV_LANDED_STATE_ON_GROUND = 1  # MAVLink MAV_LANDED_STATE
 
 
@@ -33,7 +37,8 @@ class FlightPhase:
         self.landed_state: int | None = None  # None: the vehicle never said
         self.phase = self.ON_GROUND
         self._ground_alt_m = math.nan  # GPS altitude (up) where the vehicle armed
-        self._alt_m = math.nan
+        self._alt_m = math.nan  # the median of the last fixes' altitudes
+        self._alts: deque[float] = deque(maxlen=ALTITUDE_MEDIAN_FIXES)
         self._thrust_n = 0.0
 
     @property
@@ -50,7 +55,10 @@ class FlightPhase:
         return self._decide()
 
     def gps(self, down_m: float) -> str | None:
-        self._alt_m = -down_m
+        self._alts.append(-down_m)
+        ordered = sorted(self._alts)
+        n = len(ordered)
+        self._alt_m = ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
         if self.phase != self.IN_AIR and (not math.isfinite(self._ground_alt_m) or not self.armed):
             self._ground_alt_m = self._alt_m  # no arming point yet: the ground is where a fix found it
         return self._decide()
