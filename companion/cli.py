@@ -178,13 +178,17 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     cfg, _ = _load_service_config(args)
     try:
         result, airframe, data = cal.calibrate(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise,
-                                               attitude=args.attitude)
+                                               attitude=args.attitude, method=args.method, knot_s=args.wind_knot_s)
     except (ValueError, OSError, LogError, LinAlgError) as exc:
         print(f"companion calibrate: {exc}", file=sys.stderr)
         return 2
-    for line in cal.report_lines(result, data):
+    source = ", ".join(Path(p).name for p in args.logs)
+    if args.method == "wind":
+        lines, text = cal.wind_report_lines(result, data), cal.wind_airframe_toml(airframe, result, source)
+    else:
+        lines, text = cal.report_lines(result, data), cal.airframe_toml(airframe, result, source)
+    for line in lines:
         print(line)
-    text = cal.airframe_toml(airframe, result, ", ".join(Path(p).name for p in args.logs))
     cal.write_airframe(args.out, text)
     print(f"airframe written to {args.out}: fly with `companion run --airframe {args.out}`")
     return 0
@@ -288,13 +292,19 @@ def build_parser() -> argparse.ArgumentParser:
     rev.add_argument("--out", required=True, metavar="DIR")
     rev.set_defaults(func=_cmd_review)
 
-    cal = sub.add_parser("calibrate", help="identify Delta1, Delta2, drag and thrust scale from a windless flight")
+    cal = sub.add_parser("calibrate", help="identify the drag, the thrust curve and scale and the accelerometer offset "
+                                           "from a flight in wind (or Delta1 and Delta2 from a windless one)")
     cal.add_argument("logs", nargs="+", metavar="LOG.mcap", help="one flight's service log file(s), in order")
     cal.add_argument("--out", default="airframe.toml", metavar="FILE", help="where the airframe TOML goes")
     cal.add_argument("--config", metavar="FILE", help="service config whose [airframe] is the prior")
     cal.add_argument("--airframe", metavar="FILE", help="airframe TOML to use as the prior (overrides --config)")
     cal.add_argument("--attitude", choices=("autopilot", "ins"), default="autopilot",
                      help="attitude for the fit: the autopilot's ATTITUDE_QUATERNION (default, if logged) or the INS's")
+    cal.add_argument("--method", choices=("wind", "still-air"), default="wind",
+                     help="wind (default): any flight, the wind fitted with the airframe; still-air: a windless "
+                          "flight, with Delta1 and Delta2")
+    cal.add_argument("--wind-knot-s", type=float, default=30.0, metavar="S",
+                     help="the fitted wind may change this often (method wind; default 30 s)")
     cal.set_defaults(func=_cmd_calibrate, connect=None)
 
     sig = sub.add_parser("signing", help="make a MAVLink 2 signing key file")

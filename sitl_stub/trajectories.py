@@ -114,7 +114,8 @@ def _binomial_product(e: tuple[float, ...], p: tuple[np.ndarray, ...]) -> list[n
 @dataclass(frozen=True)
 class Mission:
     """A whole flight from the ground, as a real vehicle flies one: on the ground at ``ground_ned_m``
-    until ``takeoff_s``, a climb to ``altitude_m`` over ``climb_s``, a pattern flown under an envelope
+    until ``takeoff_s``, a climb to ``altitude_m`` over ``climb_s``, a pattern (its deviation from its
+    centre, so a pattern may climb and sink about the mission's altitude) flown under an envelope
     that fades it in over ``blend_s`` and out again before ``land_s``, then a descent of ``climb_s`` to
     ``sink_m`` below the ground (so that the vehicle touches down with a small vertical speed, as a
     land detector needs), and on the ground after.
@@ -157,7 +158,6 @@ class Mission:
         ref = self.pattern(t_s)
         centre = np.asarray(self.pattern.offset_ned_m, float)
         p = (ref.pos_ned - centre, ref.vel_ned, ref.acc_ned, ref.jerk_ned, ref.snap_ned)
-        p = tuple(np.array([v[0], v[1], 0.0]) for v in p)  # the pattern's horizontal part
         x = _binomial_product(e, p)
         e3 = np.array([0.0, 0.0, 1.0])
         x[0] = x[0] + np.asarray(self.ground_ned_m, float)

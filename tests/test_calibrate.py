@@ -58,7 +58,8 @@ def calibrated(tmp_path_factory):
     prior.write_text(SENSORS + PRIOR)
     out = tmp / "airframe.toml"
     done = subprocess.run([sys.executable, "-m", "companion", "calibrate", *map(str, logs), "--config", str(prior),
-                           "--out", str(out)], env=ENV, capture_output=True, text=True, timeout=300)
+                           "--method", "still-air", "--out", str(out)], env=ENV, capture_output=True, text=True,
+                          timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     return {"airframe": load_airframe(out), "stdout": done.stdout, "file": out, "tmp": tmp}
 

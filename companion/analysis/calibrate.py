@@ -27,6 +27,7 @@ from companion.estimation.identification import (
     identify_airframe,
     states_for_identification,
 )
+from companion.estimation.identification_wind import WindFitData, WindFitResult, fit_airframe_with_wind
 from companion.estimation.nav_models import NavNoise
 from companion.logs.reader import read_messages, stamp_s
 from companion.model import so3
@@ -39,6 +40,7 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
     """The flight on the IMU grid, and the state to start the INS from (first estimator record)."""
     imu_t, accel, gyro, mot_t, pwm, gps_t, geo = [], [], [], [], [], [], []
     first_state = None
+    est_t = []
     for path in paths:
         for topic, _, p in read_messages(str(path), ("/imu", "/motors", "/gps", "/estimator")):
             if topic == "/imu":
@@ -51,8 +53,10 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
             elif topic == "/gps":
                 gps_t.append(stamp_s(p))
                 geo.append((p["latitude"], p["longitude"], p["altitude"]))
-            elif first_state is None:
-                first_state = p
+            else:
+                est_t.append(stamp_s(p))
+                if first_state is None:
+                    first_state = p
     if len(imu_t) < 1000 or len(mot_t) < 10 or len(gps_t) < 10 or first_state is None:
         raise ValueError(f"{', '.join(map(str, paths))}: too little to calibrate from ({len(imu_t)} IMU samples, "
                          f"{len(mot_t)} motor outputs, {len(gps_t)} GPS fixes, estimator "
@@ -81,6 +85,14 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
     moment = np.column_stack([np.interp(imu_t[sl], mot_t, m_all[:, i]) for i in range(3)])
     data = FlightData(imu_t[sl], np.array(accel)[sl], np.array(gyro)[sl], thrust, moment, gps_t, gps_ned)
     data.warnings = warnings
+    mot = prior.motors
+    u_all = np.clip((np.array(pwm, float) - mot.pwm_min_us) / (mot.pwm_max_us - mot.pwm_min_us), 0.0, 1.0)
+    data.rotor_u = np.column_stack([np.interp(imu_t[sl], mot_t, u_all[:, i]) for i in range(u_all.shape[1])])
+    # in the air: where the estimator ran (the service runs it from take-off to landing), 50 Hz records
+    est_t = np.sort(np.array(est_t))
+    j = np.clip(np.searchsorted(est_t, data.t_s), 1, len(est_t) - 1)
+    gap = np.minimum(np.abs(est_t[j] - data.t_s), np.abs(est_t[j - 1] - data.t_s))
+    data.airborne = gap <= 0.1
     # the estimator's state is in the service's NED frame, whose origin is its first fix as here
     g0 = int(np.clip(np.searchsorted(gps_t, data.t_s[0]), 0, len(gps_t) - 1))
     initial = RigidBodyState(gps_ned[g0].copy(), np.array(first_state["vel_ned_mps"], float),
@@ -112,10 +124,22 @@ def autopilot_attitude(paths: list[str], t_s: np.ndarray) -> np.ndarray | None:
     return Slerp(times, Rotation.from_quat(quats))(t_s).as_matrix()
 
 
-def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, attitude: str = "autopilot"
-              ) -> tuple[IdentificationResult, Airframe, FlightData]:
+METHODS = ("wind", "still-air")
+TRIM_AFTER_TAKEOFF_S = 3.0  # the estimator's start and the climb-out's transients
+TRIM_BEFORE_LANDING_S = 2.0  # the flare and the touchdown
+
+
+def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, attitude: str = "autopilot",
+              method: str = "wind", knot_s: float = 30.0):
     """``noise``: the IMU's and GPS receiver's noise (the service config's [estimator] values); the INS
-    that gives the fit its velocity (and attitude, with ``attitude="ins"``) weighs the GPS by it."""
+    that gives the fit its velocity (and attitude, with ``attitude="ins"``) weighs the GPS by it.
+
+    ``method``: "wind" (an ordinary flight: the drag, the thrust curve and scale, the accelerometer
+    offset and the thrust tilt, jointly with a slow wind whose knots are ``knot_s`` apart;
+    identification_wind), or "still-air" (a windless flight: Delta1, Delta2, the drag and the thrust
+    scale; identification). Returns (result, airframe, data)."""
+    if method not in METHODS:
+        raise ValueError(f"method: one of {', '.join(METHODS)}, got {method!r}")
     data, initial = flight_data_from_log(paths, prior)
     vel, rot = states_for_identification(data, prior, initial, noise)
     data.attitude_source = "the INS"
@@ -127,8 +151,27 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
         else:
             data.warnings.append("the log does not cover the flight with ATTITUDE_QUATERNION at 5 Hz or more: "
                                  "the INS's attitude was used, which can bias Delta1 by a few percent")
-    result = identify_airframe(data, vel, rot, prior)
+    if method == "still-air":
+        result = identify_airframe(data, vel, rot, prior)
+        return result, result.airframe(prior), data
+    use = _trimmed(data.t_s, data.airborne)
+    data.fit_samples, data.fit_mask = int(use.sum()), use
+    result = fit_airframe_with_wind(WindFitData(data.t_s, data.accel_body_mps2, data.rotor_u, vel, rot, use), prior,
+                                    knot_s=knot_s)
     return result, result.airframe(prior), data
+
+
+def _trimmed(t_s: np.ndarray, airborne: np.ndarray) -> np.ndarray:
+    """The airborne samples without the first TRIM_AFTER_TAKEOFF_S and last TRIM_BEFORE_LANDING_S of each
+    flight."""
+    use = np.zeros(len(t_s), bool)
+    idx = np.flatnonzero(airborne)
+    for run in np.split(idx, np.flatnonzero(np.diff(idx) != 1) + 1):
+        if len(run) == 0:
+            continue
+        t0, t1 = t_s[run[0]] + TRIM_AFTER_TAKEOFF_S, t_s[run[-1]] - TRIM_BEFORE_LANDING_S
+        use[run] = (t_s[run] >= t0) & (t_s[run] <= t1)
+    return use
 
 
 def _vec(v) -> str:
@@ -181,6 +224,91 @@ def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> st
         "",
     ]
     return "\n".join(lines)
+
+
+def wind_airframe_toml(af: Airframe, result: WindFitResult, source: str) -> str:
+    """An [airframe] table from the fit in wind, the 1-sigma of each parameter, what was not identified and
+    the fitted wind as comments."""
+    v, sd, ok = result.values, result.std, result.identified
+
+    def note(name):
+        flags = np.atleast_1d(ok[name])
+        if flags.all():
+            return f"identified, 1-sigma {_vec(sd[name])}"
+        if not flags.any():
+            return "NOT identified (prior kept)"
+        return f"1-sigma {_vec(sd[name])}; identified per axis {[bool(x) for x in flags]} (prior kept elsewhere)"
+
+    inertia = af.inertia_kgm2
+    inertia_text = _vec(np.diag(inertia)) if np.allclose(inertia, np.diag(np.diag(inertia))) else \
+        "[" + ", ".join(_vec(row) for row in inertia) + "]"
+    m = af.motors
+    wind = "; ".join(f"t={t:.0f} s [{n:+.2f}, {e:+.2f}]" for t, (n, e) in zip(result.knots_s, result.wind_knots_ne,
+                                                                           strict=True))
+    lines = [
+        f"# companion calibrate (in wind): from {source}",
+        f"# {result.blocks} blocks of the specific force; block residual 1-sigma "
+        f"{_vec(result.residual_std_mps2)} m/s^2; accelerometer noise at the IMU rate "
+        f"{_vec(result.accel_noise_mps2)} m/s^2",
+        f"# the fitted wind (N, E m/s; the vertical taken as zero): {wind}",
+        "# thrust scale "
+        + (f"{float(v['thrust_scale']):.4f} +- {float(sd['thrust_scale']):.4f} at the start, applied to thrust_max_n; "
+           f"drift {float(v['thrust_scale_rate_ps']) * 60.0:+.4f} per minute (the filter's thrust scale follows it)"
+           if ok["thrust_scale"] else "NOT identified (prior kept)"),
+        "# thrust axis tilt from body z " + (f"{_vec(v['thrust_tilt_rad'])} rad ({note('thrust_tilt_rad')}), "
+                                            "folded into accel_offset_body_mps2 at hover"),
+        "[airframe]",
+        f"mass_kg = {af.mass_kg:.6g}",
+        f"inertia_kgm2 = {inertia_text}",
+        f"gravity_mps2 = {af.gravity_mps2:.6g}",
+        f"air_density_kgm3 = {af.air_density_kgm3:.6g}",
+        "",
+        "[airframe.drag]",
+        f"quadratic_m2 = {_vec(af.drag_quadratic_m2)}  # {note('drag_quadratic_m2')}",
+        f"linear_kgps = {_vec(af.drag_linear_kgps)}  # {note('drag_linear_kgps')}",
+        "",
+        "[airframe.motors]",
+        f"arm_length_m = {m.arm_length_m:.6g}",
+        f"thrust_max_n = {m.thrust_max_n:.6g}",
+        f"yaw_moment_coeff_m = {m.yaw_moment_coeff_m:.6g}",
+        f"pwm_min_us = {m.pwm_min_us:.6g}",
+        f"pwm_max_us = {m.pwm_max_us:.6g}",
+        f"thrust_curve_fac = {m.thrust_curve_fac:.6g}  # "
+        + (f"identified, 1-sigma {float(sd['thrust_curve_fac']):.4f}" if ok["thrust_curve_fac"]
+           else "NOT identified (prior kept): fly climbs and sinks"),
+        "",
+        "[airframe.disturbance]",
+        f"force_ned_n = {_vec(af.disturbance_force_ned_n)}",
+        f"torque_body_nm = {_vec(af.disturbance_torque_body_nm)}",
+        "",
+        "[airframe.imu]",
+        f"accel_offset_body_mps2 = {_vec(af.accel_offset_body_mps2)}  # {note('accel_offset_body_mps2')} (x, y)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def wind_report_lines(result: WindFitResult, data: FlightData) -> list[str]:
+    v, sd, ok = result.values, result.std, result.identified
+    span = data.t_s[-1] - data.t_s[0]
+    out = [f"calibrate (in wind): {getattr(data, 'fit_samples', 0)} airborne IMU samples of {len(data.t_s)} over "
+           f"{span:.1f} s, {len(data.gps_t_s)} GPS fixes, attitude from {getattr(data, 'attitude_source', 'the INS')}; "
+           f"block residual {_vec(result.residual_std_mps2)} m/s^2"]
+    labels = {"thrust_scale": ("thrust scale", ""), "thrust_scale_rate_ps": ("thrust scale drift", "1/s"),
+              "thrust_curve_fac": ("thrust curve fac", ""), "drag_quadratic_m2": ("drag C_d x y z", "m^2"),
+              "drag_linear_kgps": ("drag k_lin x y z", "kg/s"),
+              "accel_offset_body_mps2": ("accel offset x y", "m/s^2"), "thrust_tilt_rad": ("thrust tilt x y", "rad")}
+    for name, (label, unit) in labels.items():
+        vals, sds, flags = np.atleast_1d(v[name]), np.atleast_1d(sd[name]), np.atleast_1d(ok[name])
+        cells = [f"{a:+.4f} +- {b:.4f}" if f else f"{a:+.4f} (prior)" for a, b, f in
+                 zip(vals, sds, flags, strict=True)]
+        out.append(f"  {label:18s} {'   '.join(cells)} {unit}")
+    out.append(f"  accelerometer noise at the IMU rate {_vec(result.accel_noise_mps2)} m/s^2")
+    knots = zip(result.knots_s, result.wind_knots_ne, strict=True)
+    out.append("  wind N E (m/s) at " + "; ".join(f"{t:.0f} s {n:+.2f} {e:+.2f}" for t, (n, e) in knots))
+    out += [f"  {m}" for m in result.messages]
+    out += [f"  warning: {w}" for w in getattr(data, "warnings", [])]
+    return out
 
 
 def report_lines(result: IdentificationResult, data: FlightData) -> list[str]:

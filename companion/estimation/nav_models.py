@@ -21,10 +21,11 @@ every point shares the gyro input, ``(R E)^T R exp(dtheta) E = exp(E^T dtheta)``
 
 Accelerometer (paper-notes item 1; fused as a measurement of the drag, paper-notes item 6):
 
-    a_imu = (-k f e3 + D(R^T (v - v_w)) + R^T Delta1) / m + b + n_a,   D as in companion.model.dynamics
+    a_imu = (-k f e3 + D(R^T (v - v_w)) + R^T Delta1) / m + b + b_0 + n_a,   D as in companion.model.dynamics
 
 with, where the layout carries them, the accelerometer offset b (body; else 0) and the thrust scale k
-(else 1), both random walks; the propagation then uses ``a = R (s - b + k (f_s e3 - f E_half e3) / m)
+(else 1), both random walks, and b_0 the airframe's calibrated offset (``accel_offset_body_mps2``,
+companion calibrate); the propagation then uses ``a = R (s - b - b_0 + k (f_s e3 - f E_half e3) / m)
 + g e3`` and the thrust ``k f`` (project model for issue 14: the real logs' residual body-fixed specific
 force and thrust error).
 
@@ -110,6 +111,8 @@ class NavProcessModel:
         self._pos, self._vel = layout.vector_slice("pos"), layout.vector_slice("vel")
         self._bias = layout.vector_slice("accel_bias") if layout.accel_bias else None
         self._scale = layout.vector_slice("thrust_scale") if layout.thrust_scale else None
+        offset = np.asarray(airframe.accel_offset_body_mps2, float)
+        self._offset = offset if np.any(offset != 0.0) else None  # the calibrated sensor offset
 
     def _transition(self, dt: float):
         # IMU intervals differ in the last bits; a microsecond is the vehicle clock's resolution
@@ -164,6 +167,8 @@ class NavProcessModel:
             return Xn, rot @ E, E
         PhiT, GT, _ = self._transition(dt)
         E_half = so3.exp(0.5 * gyro_rps * dt)
+        if self._offset is not None:
+            accel_input_body = accel_input_body - self._offset
         acc = rot @ (E_half @ accel_input_body)
         acc[:, 2] += self.g
         Xn = X @ PhiT
@@ -191,6 +196,8 @@ class NavProcessModel:
             body = specific_force_body + offset
         if self._bias is not None:
             body -= X[:, self._bias]
+        if self._offset is not None:
+            body -= self._offset
         acc = np.einsum("nij,nj->ni", rot, body)
         acc[:, 2] += self.g
         Xn = np.matmul(X, PhiT, out=out)
@@ -213,8 +220,9 @@ class NavProcessModel:
 
 
 class AccelerometerModel:
-    """``a_imu = (-k f e3 + D(R^T (v - v_w)) + R^T Delta1) / m + b`` for every sigma point (k = 1 and b = 0
-    where the layout does not carry them)."""
+    """``a_imu = (-k f e3 + D(R^T (v - v_w)) + R^T Delta1) / m + b + b_0`` for every sigma point (k = 1 and
+    b = 0 where the layout does not carry them; b_0 the airframe's calibrated ``accel_offset_body_mps2``,
+    a sensor offset: the propagation takes it out again, as it does b)."""
 
     def __init__(self, airframe: Airframe, layout: NavLayout, noise: NavNoise):
         self.body = RigidBodyModel(airframe)
@@ -226,6 +234,8 @@ class AccelerometerModel:
         self._dist = layout.vector_slice("force_dist") if layout.force_disturbance else None
         self._bias = layout.vector_slice("accel_bias") if layout.accel_bias else None
         self._scale = layout.vector_slice("thrust_scale").start if layout.thrust_scale else None
+        offset = np.asarray(airframe.accel_offset_body_mps2, float)
+        self._offset = offset if np.any(offset != 0.0) else None
         self._world = np.zeros((0, 2, 3))  # per point: [v - v_w, Delta1], rotated to body in one product
 
     def set_force_disturbance(self, force_dist_ned: np.ndarray) -> None:
@@ -256,6 +266,8 @@ class AccelerometerModel:
         a = np.multiply(a, self.inv_mass, out=out)
         if self._bias is not None:
             a += X[:, self._bias]
+        if self._offset is not None:
+            a += self._offset
         return a
 
 

@@ -79,10 +79,16 @@ class RealVehicleRun:
     estimators: int
     accel_nis_mean: float  # over the estimator steps, per degree of freedom (3)
     events: list[str] = field(default_factory=list)
+    truth_wind_ned: np.ndarray | None = None  # (K+1, 3) at every vehicle step, t = k dt
+    truth_on_ground: np.ndarray | None = None  # (K+1,)
+    dt_s: float = 0.005
 
 
 def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: ServiceConfig | None = None,
-                     duration_s: float | None = None, quiet_events: bool = True) -> RealVehicleRun:
+                     duration_s: float | None = None, quiet_events: bool = True,
+                     log_path: str | None = None) -> RealVehicleRun:
+    """One flight of ``scenario`` (default real-vehicle) with ``seed``, the service configured by
+    ``config`` (default px4_config()); its log is kept at ``log_path`` when given."""
     sc = scenario or load_scenario(SCENARIO)
     cfg = config or px4_config()
     link = _Loopback(cfg.link.vehicle_sysid)
@@ -97,7 +103,8 @@ def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: Se
     rows: list[tuple] = []
     nis: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
-        service = WindService(cfg, log_file=os.path.join(tmp, "real-vehicle.mcap"), clock_ns=lambda: clock[0])
+        service = WindService(cfg, log_file=log_path or os.path.join(tmp, "real-vehicle.mcap"),
+                              clock_ns=lambda: clock[0])
         quiet = contextlib.redirect_stderr(io.StringIO()) if quiet_events else contextlib.nullcontext()
         with quiet:  # the service prints every event; a Monte Carlo run would print hundreds
             _fly(vehicle, service, link, clock, n_steps, truth_wind, truth_ground, rows, nis)
@@ -115,7 +122,8 @@ def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: Se
     return RealVehicleRun(seed, a[:, 0], a[:, 1:4], a[:, 4:7], truth_wind[idx], valid, a[:, 8] > 0.5, ground,
                           takeoff, touchdown, int(np.sum(valid & ground)),
                           sum(e.counters["reset"] for e in estimators), len(estimators),
-                          float(np.mean(finite_nis) / 3.0) if len(finite_nis) else math.nan, service.events)
+                          float(np.mean(finite_nis) / 3.0) if len(finite_nis) else math.nan, service.events,
+                          truth_wind, truth_ground, dt)
 
 
 def _fly(vehicle, service, link, clock, n_steps, truth_wind, truth_ground, rows, nis) -> None:

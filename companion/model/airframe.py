@@ -22,6 +22,8 @@ TOML shape (every key optional)::
     [disturbance]                               # Delta1, Delta2 as calibrated (default none)
     force_ned_n = [0.0, 0.0, 0.0]
     torque_body_nm = [0.0, 0.0, 0.0]
+    [imu]                                       # as calibrated (companion calibrate; default none)
+    accel_offset_body_mps2 = [0.0, 0.0, 0.0]    # what the accelerometer reads beyond the model, body FRD
 """
 
 from __future__ import annotations
@@ -53,6 +55,9 @@ class Airframe:
     motors: MotorModel = field(default_factory=MotorModel)
     disturbance_force_ned_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
     disturbance_torque_body_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # the accelerometer's offset beyond the model (its bias after the autopilot's correction, and the
+    # thrust axis's tilt at hover), body FRD: the wind filter subtracts it (nav_models)
+    accel_offset_body_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def inertia_inv(self) -> np.ndarray:
@@ -68,7 +73,7 @@ class Airframe:
 
 
 _TOP_KEYS = ("mass_kg", "inertia_kgm2", "gravity_mps2", "air_density_kgm3", "drag", "motors",
-             "disturbance")
+             "disturbance", "imu")
 
 
 def airframe_from_table(table: Mapping[str, Any], section: str = "airframe") -> Airframe:
@@ -100,13 +105,19 @@ def airframe_from_table(table: Mapping[str, Any], section: str = "airframe") -> 
     ct.reject_unknown(dist, ("force_ned_n", "torque_body_nm"), dist_section)
     delta1 = ct.vector(dist, "force_ned_n", dist_section, np.zeros(3))
     delta2 = ct.vector(dist, "torque_body_nm", dist_section, np.zeros(3))
+    imu_section = f"{section}.imu"
+    imu = ct.subtable(table, "imu", section)
+    ct.reject_unknown(imu, ("accel_offset_body_mps2",), imu_section)
+    offset = ct.vector(imu, "accel_offset_body_mps2", imu_section, np.zeros(3))
+    if np.any(np.abs(offset) > 3.0):
+        raise ct.ConfigError(f"{imu_section}.accel_offset_body_mps2: at most 3 m/s^2 per axis, got {offset.tolist()}")
 
     if motors.thrust_max_n * 4 <= mass * gravity:
         raise ct.ConfigError(
             f"{section}.motors.thrust_max_n: four rotors at {motors.thrust_max_n} N cannot lift "
             f"{mass} kg"
         )
-    return Airframe(mass, inertia, gravity, rho, cd, k_lin, motors, delta1, delta2)
+    return Airframe(mass, inertia, gravity, rho, cd, k_lin, motors, delta1, delta2, offset)
 
 
 def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") -> MotorModel:
