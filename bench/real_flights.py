@@ -2,7 +2,9 @@
 
 For each PX4 flight (and the ArduPilot one): ``companion import``, then ``companion replay`` with the
 vehicle's example config (companion/data/px4-quad.toml, the motor outputs the import found, the vehicle's
-system id learned from its HEARTBEAT), then a table of what issue 14's acceptance asks:
+system id learned from its HEARTBEAT) and, for the PX4 quad, one airframe that ``companion calibrate``
+(in wind) fitted from one of its flights (``--calibrate-from``, replayed first with the example config;
+``--calibrate-from none``: the example's airframe), then a table of what issue 14's acceptance asks:
 - valid wind samples while landed or disarmed (must be 0), and divergence resets (must be 0);
 - the share of airborne time with a valid horizontal wind, after the first 15 s in the air (>= 90%);
 - the accelerometer NIS mean over its 3 degrees of freedom (within 0.5..2);
@@ -12,7 +14,8 @@ system id learned from its HEARTBEAT), then a table of what issue 14's acceptanc
 "Airborne" here is PX4's land detector saying in air while armed and the autopilot's own height more than
 1 m above where it armed (the README: six logs never leave the ground although the detector says so).
 
-    python bench/real_flights.py [--flights DIR] [--config FILE] [--only SUBSTRING] [--out DIR]
+    python bench/real_flights.py [--flights DIR] [--config FILE] [--calibrate-from SUBSTRING] [--only SUBSTRING]
+                                 [--out DIR]
 """
 
 from __future__ import annotations
@@ -23,15 +26,18 @@ import platform
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from companion import config_tables as ct
+from companion.analysis.calibrate import calibrate, wind_airframe_toml, wind_report_lines
 from companion.analysis.frames import logged_frames
 from companion.analysis.replay import replay
 from companion.importers import import_log
 from companion.logs.reader import read_messages, read_metadata, stamp_s
+from companion.model.airframe import load_airframe
 from companion.service.config import config_from_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -148,6 +154,26 @@ def flight_config(imported: Path, base_config: Path):
     return config_from_table(data, f"{base_config} + {imported.name}'s outputs"), text
 
 
+def calibrate_from(flights: Path, name: str, base_config: Path, work: Path):
+    """The PX4 quad's airframe from one of its flights: imported, replayed with the example config, and
+    ``companion calibrate`` (in wind) on the replay's log; the report printed, the file kept in ``work``."""
+    log = next((p for p in sorted(flights.glob("px4-quad/*.ulg")) if name in p.name), None)
+    if log is None:
+        raise SystemExit(f"--calibrate-from {name}: no such PX4 flight under {flights}")
+    imported, replayed = work / (log.stem + ".cal.mcap"), work / (log.stem + ".cal.replay.mcap")
+    import_log(log, imported)
+    cfg, text = flight_config(imported, base_config)
+    replay(str(imported), str(replayed), cfg, text, progress=False)
+    result, airframe, data = calibrate([str(replayed)], cfg.airframe, cfg.estimator.ukf_config().noise)
+    out = work / "airframe-calibrated.toml"
+    out.write_text(wind_airframe_toml(airframe, result, log.name))
+    print(f"\n## the airframe, calibrated from {log.stem} (`companion calibrate`, in wind): {out}\n")
+    for line in wind_report_lines(result, data):
+        print(f"    {line}")
+    print()
+    return load_airframe(out)
+
+
 def fmt(x, spec=".2f") -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
 
@@ -156,6 +182,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flights", default=str(FLIGHTS))
     ap.add_argument("--config", default=str(ROOT / "companion" / "data" / "px4-quad.toml"))
+    ap.add_argument("--calibrate-from", default="log_30",
+                    help="the PX4 flight the airframe is calibrated from (default log_30, the longest; 'none': "
+                         "the config's airframe)")
     ap.add_argument("--only", default="", help="only the logs whose name holds this")
     ap.add_argument("--out", help="keep the imported and replayed logs here")
     args = ap.parse_args(argv)
@@ -168,6 +197,9 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     print(f"# real flights through the service: {platform.machine()}, {platform.python_version()}; "
           f"config {args.config}")
+    calibrated = None
+    if args.calibrate_from != "none":
+        calibrated = calibrate_from(flights, args.calibrate_from, Path(args.config), work)
     print("| flight | airborne s | resets | valid on ground | valid horiz. (air, after 15 s) | NIS/dof | "
           "heading-locked m/s | mean wind N, E | reference N, E | mean w_z | vert. valid |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -177,6 +209,8 @@ def main(argv=None) -> int:
         replayed = work / (log.stem + ".replay.mcap")
         res = import_log(log, imported)
         cfg, text = flight_config(imported, Path(args.config))
+        if calibrated is not None and log.parent.name == "px4-quad":
+            cfg = replace(cfg, airframe=calibrated)
         replay(str(imported), str(replayed), cfg, text, progress=False)
         s = score(imported, replayed)
         ref = next((v for k, v in REFERENCE.items() if k in log.name), None)
@@ -189,7 +223,8 @@ def main(argv=None) -> int:
               + (f" damage: {res.damage}" if res.damage else ""))
         sys.stdout.flush()
     print(f"\n{len(logs)} logs in {time.monotonic() - t0:.0f} s; logs kept in {work}")
-    print("command: python bench/real_flights.py" + (f" --only {args.only}" if args.only else ""))
+    print("command: python bench/real_flights.py" + (f" --only {args.only}" if args.only else "")
+          + (f" --calibrate-from {args.calibrate_from}" if args.calibrate_from != "log_30" else ""))
     return 0
 
 

@@ -9,16 +9,20 @@ from companion.analysis.replay import replay
 from companion.importers import import_log
 from companion.logs.reader import read_messages, stamp_s
 from companion.service.config import config_from_table
-from companion.service.phase import ALTITUDE_MEDIAN_FIXES, TAKEOFF_CLIMB_M, FlightPhase
+from companion.service.phase import ALTITUDE_WINDOW_S, TAKEOFF_CLIMB_M, FlightPhase
 
 ON_GROUND, IN_AIR = 1, 2  # MAV_LANDED_STATE
 
 
-def _fixes(p, down_m, n=ALTITUDE_MEDIAN_FIXES):
-    """``n`` fixes at one height; the last transition they make."""
+_clock = [0.0]
+
+
+def _fixes(p, down_m, seconds=ALTITUDE_WINDOW_S + 0.1, rate_hz=10.0):
+    """Fixes at one height for ``seconds`` at ``rate_hz``; the last transition they make."""
     out = None
-    for _ in range(n):
-        out = p.gps(down_m=down_m) or out
+    for _ in range(max(int(round(seconds * rate_hz)), 1)):
+        _clock[0] += 1.0 / rate_hz
+        out = p.gps(down_m=down_m, t_s=_clock[0]) or out
     return out
 
 
@@ -41,7 +45,7 @@ def test_the_land_detector_alone_does_not_make_a_take_off():
 def test_without_a_land_detector_the_thrust_carrying_the_weight_is_a_take_off():
     p = FlightPhase(weight_n=20.0)
     p.report(armed=True, landed_state=None)
-    p.gps(down_m=-50.0)
+    _fixes(p, -50.0)
     assert p.thrust(5.0) is None and not p.in_air
     assert p.thrust(19.0) == FlightPhase.IN_AIR
 
@@ -59,14 +63,19 @@ def test_the_climb_counts_from_where_the_vehicle_armed():
 
 
 def test_one_fix_is_not_a_climb():
-    """A receiver's altitude jumps by a metre now and then: the median of the last fixes must climb."""
+    """A 10 Hz receiver's altitude jumps by a metre and a half now and then: the mean of its last half
+    second must climb. A 2 Hz receiver's single fix still counts at once (it is all there is)."""
     p = FlightPhase(weight_n=20.0)
     p.report(armed=True, landed_state=IN_AIR)
     _fixes(p, 0.0)
-    for outlier in (-1.5, 0.0, -1.4, 0.0, 0.0, -2.0, 0.0):
-        p.gps(down_m=outlier)
+    for outlier in (-1.5, 0.0, 0.0, 0.0, 0.0, -2.0, 0.0, 0.0, 0.0, 0.0):
+        _fixes(p, outlier, seconds=0.1)
         assert not p.in_air
-    assert _fixes(p, -1.5, n=ALTITUDE_MEDIAN_FIXES // 2 + 1) == FlightPhase.IN_AIR
+    assert _fixes(p, -1.5) == FlightPhase.IN_AIR
+    slow = FlightPhase(weight_n=20.0)
+    slow.report(armed=True, landed_state=IN_AIR)
+    _fixes(slow, 0.0, seconds=2.0, rate_hz=2.0)
+    assert _fixes(slow, -1.5, seconds=0.5, rate_hz=2.0) == FlightPhase.IN_AIR
 
 
 def test_replay_gives_no_wind_on_the_ground_and_starts_at_take_off(tmp_path):
@@ -82,10 +91,9 @@ def test_replay_gives_no_wind_on_the_ground_and_starts_at_take_off(tmp_path):
               for _, _, p in read_messages(str(out), ("/events",))]
     texts = [e for _, e in events]
     take_off = next(t for t, e in events if e.startswith("take-off"))
-    # the climb reaches TAKEOFF_CLIMB_M one second after the land detector's "in air", and the median of the
-    # last fixes (5 Hz in the test log) a few fixes later
-    median_delay_s = (ALTITUDE_MEDIAN_FIXES // 2) * 0.2
-    assert abs(take_off - (BOOT0_US * 1e-6 + TAKEOFF_AT_S + TAKEOFF_CLIMB_M + median_delay_s)) < 0.25, events
+    # the climb reaches TAKEOFF_CLIMB_M one second after the land detector's "in air", and the mean of the
+    # fixes of the last half second (5 Hz in the test log: three) one fix later
+    assert abs(take_off - (BOOT0_US * 1e-6 + TAKEOFF_AT_S + TAKEOFF_CLIMB_M + 0.2)) < 0.25, events
     started = next(t for t, e in events if e.startswith("estimator started"))
     assert started >= take_off
     assert any(e.startswith("on ground") and "wind estimate ends" in e for e in texts)

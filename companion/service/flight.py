@@ -89,7 +89,7 @@ class FlightEstimator:
             if self.estimator is not None:
                 self.estimator.update(item)
                 self._say_resets(self.estimator)
-            self._phase_change(self.phase.gps(float(item.pos_ned_m[2])), item.t_s)
+            self._phase_change(self.phase.gps(float(item.pos_ned_m[2]), item.t_s), item.t_s)
         elif kind is AttitudeMeasurement:
             self._attitude = item.quat_wxyz
         elif kind is FlightStateReport:

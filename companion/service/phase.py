@@ -10,9 +10,12 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   TAKEOFF_CLIMB_M above where it armed (GPS altitude). The land detector alone is not enough: six real
   PX4 logs (../shared/data/real-flights/README.md) say "not landed" for minutes on the ground, with
   motors that barely turn; their GPS height moves at most 0.4 m above the arming point, the lowest
-  real flight climbs 1.9 m. Both heights are the median of the last ALTITUDE_MEDIAN_FIXES fixes: one
-  fix is not a climb (a receiver's altitude is good to 0.5 m; on the SITL's, single fixes 1.2 m off
-  made take-offs on the ground, and the estimator then started from the ground's thrust);
+  real flight climbs 1.9 m. Both heights are the mean of the fixes of the last ALTITUDE_WINDOW_S: a
+  single fix is not a climb where the receiver gives several in that time (a receiver's altitude is
+  good to 0.5 m; on the SITL's 10 Hz fixes, single fixes 1.2 m off made take-offs on the ground, and
+  the estimator then started from the ground's thrust), and a 2 Hz receiver (the real PX4 logs') is
+  not made later (a median of five of its fixes started the estimator a second late, mid-climb, and
+  its accelerometer NIS doubled);
 - a vehicle that never sends a landed state (a SITL, an autopilot that does not stream it) and is armed
   is in the air as soon as its rotors carry TAKEOFF_THRUST_FRACTION of its weight, or it has climbed.
 """
@@ -24,7 +27,7 @@ from collections import deque
 
 TAKEOFF_CLIMB_M = 1.0
 TAKEOFF_THRUST_FRACTION = 0.9
-ALTITUDE_MEDIAN_FIXES = 5
+ALTITUDE_WINDOW_S = 0.5
 MAV_LANDED_STATE_ON_GROUND = 1  # MAVLink MAV_LANDED_STATE
 
 
@@ -37,8 +40,8 @@ class FlightPhase:
         self.landed_state: int | None = None  # None: the vehicle never said
         self.phase = self.ON_GROUND
         self._ground_alt_m = math.nan  # GPS altitude (up) where the vehicle armed
-        self._alt_m = math.nan  # the median of the last fixes' altitudes
-        self._alts: deque[float] = deque(maxlen=ALTITUDE_MEDIAN_FIXES)
+        self._alt_m = math.nan  # the mean altitude of the fixes of the last ALTITUDE_WINDOW_S
+        self._alts: deque[tuple[float, float]] = deque()  # (t_s, altitude up)
         self._thrust_n = 0.0
 
     @property
@@ -54,11 +57,14 @@ class FlightPhase:
             self.landed_state = landed_state
         return self._decide()
 
-    def gps(self, down_m: float) -> str | None:
-        self._alts.append(-down_m)
-        ordered = sorted(self._alts)
-        n = len(ordered)
-        self._alt_m = ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
+    def gps(self, down_m: float, t_s: float) -> str | None:
+        alts = self._alts
+        if alts and t_s < alts[-1][0]:
+            alts.clear()  # the clock went back (a reboot): the old fixes are of another time
+        alts.append((t_s, -down_m))
+        while alts[0][0] <= t_s - ALTITUDE_WINDOW_S:
+            alts.popleft()
+        self._alt_m = sum(a for _, a in alts) / len(alts)
         if self.phase != self.IN_AIR and (not math.isfinite(self._ground_alt_m) or not self.armed):
             self._ground_alt_m = self._alt_m  # no arming point yet: the ground is where a fix found it
         return self._decide()
