@@ -131,3 +131,30 @@ def test_the_gustiness_starts_again_with_each_estimator():
     got = [var_horiz(new, 0.1 * k) for k in range(2, 120)]
     first = next(k for k, v in enumerate(got) if np.isfinite(v))
     assert 9.0 < 0.1 * (first + 2) < 10.5
+
+
+def test_a_touchdown_is_the_rotors_no_longer_carrying_the_weight():
+    """Near the take-off height, the rotors carrying under 60% of the weight (the thrust as the thrust scale
+    corrects it) for 0.1 s is a touchdown, before any land detector says so; high up, or briefly, it is not
+    (a steep descent)."""
+    from companion.service.phase import UNLOADED_FRACTION, UNLOADED_S
+
+    p = FlightPhase(weight_n=20.0)
+    p.report(armed=True, landed_state=IN_AIR)
+    _fixes(p, 0.0)
+    assert _fixes(p, -1.5) == FlightPhase.IN_AIR
+    t = _clock[0]
+    low = UNLOADED_FRACTION * 20.0 * 0.9
+    assert p.thrust(low, t, scale=1.0) is None and p.thrust(low, t + UNLOADED_S / 2) is None  # brief
+    assert p.thrust(25.0, t + UNLOADED_S) is None and p.in_air
+    # the motor model reads high: a scale of 0.5 makes 22 N of model thrust 11 N, 55% of 20 N
+    assert p.thrust(22.0, t + 0.2, scale=0.5) is None
+    assert p.thrust(22.0, t + 0.21 + UNLOADED_S, scale=0.5) == FlightPhase.ON_GROUND
+    # high up, a long low-thrust descent is not a touchdown
+    q = FlightPhase(weight_n=20.0)
+    q.report(armed=True, landed_state=IN_AIR)
+    _fixes(q, 0.0)
+    assert _fixes(q, -10.0) == FlightPhase.IN_AIR
+    for k in range(10):
+        assert q.thrust(low, _clock[0] + 0.05 * k) is None
+    assert q.in_air

@@ -352,6 +352,12 @@ class WindUKF(WindEstimator):
         Pw = F @ P[i, i] @ F.T + Q
         return Pw[0:3, 0:3]
 
+    def thrust_scale(self) -> float:
+        """The thrust scale the filter holds now (1 where the layout does not carry it)."""
+        if not self.layout.thrust_scale:
+            return 1.0
+        return float(self._vec[self.space.vector_slice("thrust_scale")][0])
+
     def flush(self) -> None:
         """Process every queued measurement regardless of the fusion horizon (end of a log)."""
         self._advance(math.inf)

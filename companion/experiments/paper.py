@@ -44,7 +44,7 @@ CASES = ("case1", "case2", "case3")
 IDENTIFICATION_FLIGHTS = ("ident-hover", "ident-line", "ident-lissajous")
 FILTERS = {"paper-ukf": PaperUKF, "paper-ekf": PaperEKF}
 ESTIMATORS = ("paper-ukf", "paper-ekf", "oracle", "ukf")
-UNITS = ("paper-ukf", "paper-ekf", "oracle", "ukf", "ukf-realistic")
+UNITS = ("paper-ukf", "paper-ekf", "oracle", "ukf", "ukf-realistic", "real-vehicle")
 PAPER_ROW = {"paper-ukf": "UKF", "paper-ekf": "EKF"}
 REALISTIC_HORIZON_S = 0.12  # fusion horizon for GPS with 100 ms latency
 
@@ -84,6 +84,7 @@ class PaperSettings:
     estimators: tuple[str, ...] = UNITS
     first_seed: int = 0
     sensitivity_cutoffs_hz: tuple[float, ...] = field(default=SENSITIVITY_CUTOFFS_HZ)
+    real_vehicle_airframe: object = None  # the calibrated airframe of the real-vehicle row (run_monte_carlo)
 
     @property
     def full_window_s(self) -> tuple[float, float]:
@@ -107,6 +108,10 @@ def run_unit(seed: int, estimator: str, settings: PaperSettings) -> dict:
     cut, sens = settings.cutoff_hz, settings.sensitivity_cutoffs_hz
     if estimator in ("ukf", "ukf-realistic"):
         return _run_ukf_unit(seed, estimator == "ukf-realistic", settings, out)
+    if estimator == "real-vehicle":
+        from companion.experiments import real_vehicle
+
+        return real_vehicle.run_unit(seed, settings.real_vehicle_airframe)
     if estimator == "oracle":
         for case in CASES:
             run = fly_with_oracle(_scenario(case, settings), seed, oracle_tuning())
@@ -228,6 +233,17 @@ def nees_band(seeds: int, dof: int = 3, probability: float = 0.95) -> tuple[floa
 def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress="stderr") -> dict:
     if progress == "stderr":
         progress = sys.stderr
+    calibration: list[str] = []
+    if "real-vehicle" in settings.estimators and settings.real_vehicle_airframe is None:
+        from dataclasses import replace
+
+        from companion.experiments import real_vehicle
+
+        if progress is not None:
+            print("  real-vehicle row: calibrating the airframe from one calibration flight in wind", file=progress,
+                  flush=True)
+        airframe, calibration = real_vehicle.calibrated_airframe()
+        settings = replace(settings, real_vehicle_airframe=airframe)
     units = [(s, e) for s in range(settings.first_seed, settings.first_seed + settings.seeds)
              for e in settings.estimators]
     results: list[dict] = []
@@ -250,7 +266,10 @@ def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress="stderr") -
             futures = [pool.submit(run_unit, seed, est, settings) for seed, est in units]
             for fut in as_completed(futures):
                 report(fut.result())
-    return aggregate(results, settings, time.perf_counter() - t0)
+    out = aggregate(results, settings, time.perf_counter() - t0)
+    if calibration:
+        out["real_vehicle_calibration"] = calibration
+    return out
 
 
 def _band_share(mine: list[dict], case: str, out: dict) -> float:
@@ -273,6 +292,11 @@ def aggregate(results: list[dict], settings: PaperSettings, elapsed_s: float) ->
     out["nees_band_95"] = list(nees_band(settings.seeds))
     for est in settings.estimators:
         mine = [r for r in results if r["estimator"] == est]
+        if est == "real-vehicle":
+            from companion.experiments import real_vehicle
+
+            out["real_vehicle"] = real_vehicle.pool([r["sums"] for r in mine])
+            continue
         if est == "ukf-realistic":
             for case in CASES:
                 out["realistic"].setdefault(case, {})["ukf"] = pool_wind([r["cases"][case]["window"] for r in mine])
@@ -427,6 +451,12 @@ def print_tables(res: dict, out=None) -> None:
 
     if res.get("realistic"):
         _print_realistic(res, p)
+    if res.get("real_vehicle"):
+        from companion.experiments import real_vehicle
+
+        real_vehicle.print_block(res["real_vehicle"], res["seeds"], p)
+        for line in res.get("real_vehicle_calibration", []):
+            p(f"    {line}")
     if "ukf" in ests:
         _print_targets(res, p)
 

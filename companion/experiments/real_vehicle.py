@@ -21,7 +21,7 @@ import io
 import math
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 
 import numpy as np
@@ -181,10 +181,30 @@ def pool(sums: list[dict]) -> dict:
             "nis_per_dof": [s["nis_per_dof"] for s in sums]}
 
 
-def run_unit(seed: int) -> dict:
-    """``companion paper``'s unit for the real-vehicle row."""
-    run = fly_real_vehicle(seed)
-    return {"seed": seed, "estimator": "real-vehicle", "sums": error_sums(run)}
+CALIBRATION_SCENARIO = "real-vehicle-calibration"
+CALIBRATION_SEED = 1000  # apart from the Monte Carlo's seeds
+
+
+def calibrated_airframe(seed: int = CALIBRATION_SEED):
+    """What an operator does before trusting the wind: one calibration flight in wind
+    (real-vehicle-calibration) with the PX4 example config, and ``companion calibrate`` (in wind) on its
+    log. Returns (airframe, the calibration's report lines)."""
+    from companion.analysis.calibrate import calibrate, wind_report_lines
+
+    cfg = px4_config()
+    with tempfile.TemporaryDirectory() as tmp:
+        log = os.path.join(tmp, "calibration.mcap")
+        fly_real_vehicle(seed, load_scenario(CALIBRATION_SCENARIO), cfg, log_path=log)
+        result, airframe, data = calibrate([log], cfg.airframe, cfg.estimator.ukf_config().noise)
+    return airframe, wind_report_lines(result, data)
+
+
+def run_unit(seed: int, airframe=None) -> dict:
+    """``companion paper``'s unit for the real-vehicle row: one flight, the service configured as the PX4
+    example with ``airframe`` (the calibrated one) in place of its own."""
+    cfg = px4_config() if airframe is None else replace(px4_config(), airframe=airframe)
+    run = fly_real_vehicle(seed, config=cfg)
+    return {"seed": seed, "estimator": "real-vehicle", "sums": error_sums(run), "step_us": []}
 
 
 def print_block(pooled: dict, seeds: int, p) -> None:
@@ -193,8 +213,10 @@ def print_block(pooled: dict, seeds: int, p) -> None:
     rmse, cov = r["wind_rmse"], r["coverage_2sigma"]
     h = math.hypot(rmse[0], rmse[1]) / math.sqrt(2.0)
     p(f"\nReal-vehicle block ({SCENARIO}, {seeds} seed(s)): the SITL's MAVLink vehicle through the live service, "
-      "configured as companion/data/px4-quad.toml;")
-    p("on the ground from boot, vibrating IMU; thrust curve, battery sag and drag not told; scored where vouched for")
+      "configured as companion/data/px4-quad.toml")
+    p(f"with the airframe `companion calibrate` fitted from one {CALIBRATION_SCENARIO} flight in wind; on the "
+      "ground from boot, a vibrating IMU,")
+    p("battery sag and turbulence; scored where vouched for, against the truth at the estimate's time")
     p(f"  RMSE N E D {rmse[0]:.3f} {rmse[1]:.3f} {rmse[2]:.3f} m/s (horizontal per axis {h:.3f}, target <= 0.5; "
       f"vertical target <= 0.7)")
     p(f"  inside 2 sigma N E D {cov[0]:.1%} {cov[1]:.1%} {cov[2]:.1%} (target 85% to 99% on each axis)")

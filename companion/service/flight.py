@@ -82,7 +82,8 @@ class FlightEstimator:
             self._held_thrust_n = item.thrust_n
             self._last_motor_t_s = item.t_s
             self.recorder.motors(t_ns, item)
-            self._phase_change(self.phase.thrust(item.thrust_n), item.t_s)
+            scale = self.estimator.thrust_scale() if self.estimator is not None else 1.0
+            self._phase_change(self.phase.thrust(item.thrust_n, item.t_s, scale), item.t_s)
         elif kind is GpsMeasurement:
             self._last_fix = item
             self.recorder.gps(t_ns, item, self._origin())
@@ -107,7 +108,9 @@ class FlightEstimator:
         ended = self.estimator is not None
         if ended:
             self._stop()
-        self._event(f"{new} at t={t_s:.2f} s: no wind while on the ground"
+        unloaded = self.phase.landed_state != 1 and new == FlightPhase.ON_GROUND and self.phase.armed
+        why = f" (the rotors carry {self.phase.load_fraction:.0%} of the weight)" if unloaded else ""
+        self._event(f"{new} at t={t_s:.2f} s{why}: no wind while on the ground"
                     + ("; the wind estimate ends" if ended else ""), mavlink.MAV_SEVERITY_INFO)
 
     def _imu(self, item: ImuMeasurement, arrival_ns: int, t_ns: int) -> None:

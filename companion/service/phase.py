@@ -17,7 +17,13 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   not made later (a median of five of its fixes started the estimator a second late, mid-climb, and
   its accelerometer NIS doubled);
 - a vehicle that never sends a landed state (a SITL, an autopilot that does not stream it) and is armed
-  is in the air as soon as its rotors carry TAKEOFF_THRUST_FRACTION of its weight, or it has climbed.
+  is in the air as soon as its rotors carry TAKEOFF_THRUST_FRACTION of its weight, or it has climbed;
+- in the air, a touchdown is the rotors carrying less than UNLOADED_FRACTION of the weight for
+  UNLOADED_S within TOUCHDOWN_HEIGHT_M of where the vehicle took off (the thrust as the estimator's
+  thrust scale corrects it): the ground is carrying the rest. A land detector takes a second or more to
+  say so (PX4's needs its criteria to hold for a while; the SITL's 0.5 s), and in that time the filter
+  read the ground's reaction as an updraft: on the SITL's landings its wind went 3-4 m/s off
+  horizontally and 30 m/s vertically while still valid.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ from collections import deque
 TAKEOFF_CLIMB_M = 1.0
 TAKEOFF_THRUST_FRACTION = 0.9
 ALTITUDE_WINDOW_S = 0.5
+UNLOADED_FRACTION = 0.6
+UNLOADED_S = 0.1
+TOUCHDOWN_HEIGHT_M = 2.0
 MAV_LANDED_STATE_ON_GROUND = 1  # MAVLink MAV_LANDED_STATE
 
 
@@ -43,6 +52,9 @@ class FlightPhase:
         self._alt_m = math.nan  # the mean altitude of the fixes of the last ALTITUDE_WINDOW_S
         self._alts: deque[tuple[float, float]] = deque()  # (t_s, altitude up)
         self._thrust_n = 0.0
+        self._unloaded_since: float | None = None
+        self._touched_down = False
+        self.load_fraction = math.nan  # of the weight, the rotors' last (scaled) thrust
 
     @property
     def in_air(self) -> bool:
@@ -69,8 +81,18 @@ class FlightPhase:
             self._ground_alt_m = self._alt_m  # no arming point yet: the ground is where a fix found it
         return self._decide()
 
-    def thrust(self, thrust_n: float) -> str | None:
+    def thrust(self, thrust_n: float, t_s: float | None = None, scale: float = 1.0) -> str | None:
+        """A motor report's thrust (N, from the motor model), and the estimator's thrust scale for it."""
         self._thrust_n = thrust_n
+        self.load_fraction = thrust_n * scale / self.weight_n
+        if (t_s is not None and self.phase == self.IN_AIR and self.load_fraction < UNLOADED_FRACTION
+                and self.climb_m() < TOUCHDOWN_HEIGHT_M):
+            if self._unloaded_since is None:
+                self._unloaded_since = t_s
+            elif t_s - self._unloaded_since >= UNLOADED_S:
+                self._touched_down = True
+        else:
+            self._unloaded_since = None
         return self._decide()
 
     def climb_m(self) -> float:
@@ -80,7 +102,7 @@ class FlightPhase:
         """The new phase if it changed, else None."""
         if self.armed is False:
             new = self.DISARMED
-        elif self.landed_state == MAV_LANDED_STATE_ON_GROUND:
+        elif self.landed_state == MAV_LANDED_STATE_ON_GROUND or self._touched_down:
             new = self.ON_GROUND
         elif self.phase == self.IN_AIR:
             new = self.IN_AIR  # until a disarm or the land detector says otherwise
@@ -93,6 +115,7 @@ class FlightPhase:
         if new == self.phase:
             return None
         self.phase = new
+        self._touched_down, self._unloaded_since = False, None
         if new != self.IN_AIR:
             self._ground_alt_m = self._alt_m
         return new
