@@ -161,12 +161,19 @@ def test_the_sitl_vehicle_says_when_it_is_armed_and_in_the_air():
         SitlVehicle(load_scenario("case3"), 0, link), link, 2.0))
 
 
-def test_the_real_vehicle_flight_through_the_service():
+@pytest.fixture(scope="module")
+def service_run():
+    return fly_real_vehicle(0)
+
+
+def test_the_real_vehicle_flight_through_the_service(service_run):
     """The whole flight through the live service: no wind before take-off, the estimator started once,
-    after the take-off, ended at the landing; no reset; the accelerometer NIS honest; the horizontal wind
-    valid most of the time in the air (the accuracy figures are companion paper's real-vehicle row)."""
-    run = fly_real_vehicle(0)
+    after the take-off, ended at the touchdown (no valid sample while the ground holds the vehicle); no
+    reset; the accelerometer NIS honest; the horizontal wind valid most of the time in the air (the
+    accuracy figures are companion paper's real-vehicle row)."""
+    run = service_run
     sc = load_scenario("real-vehicle")
+    assert run.valid_on_ground_steps == 0
     assert run.estimators == 1 and run.resets == 0
     assert run.t_s[0] > sc.trajectory.takeoff_s and run.t_s[-1] < sc.trajectory.landed_s + 2.0
     assert 0.5 <= run.accel_nis_mean <= 2.0
@@ -174,3 +181,22 @@ def test_the_real_vehicle_flight_through_the_service():
     assert sums["settled_valid"] >= 0.8 * sums["settled"]
     assert any("take-off" in e for e in run.events) and any("on ground" in e for e in run.events)
     assert not any("reset" in e for e in run.events)
+
+
+def test_companion_paper_pools_and_prints_the_real_vehicle_row(service_run):
+    """The row's units pool over seeds (samples add up) and the block is printed with its targets."""
+    import io
+
+    from companion.experiments import paper
+
+    sums = error_sums(service_run)
+    units = [{"seed": s, "estimator": "real-vehicle", "sums": sums, "step_us": []} for s in (0, 1)]
+    settings = paper.PaperSettings(seeds=2, estimators=("real-vehicle",))
+    res = paper.aggregate(units, settings, 1.0)
+    rv = res["real_vehicle"]
+    assert rv["samples_horizontal"] == 2 * sums["n_h"] and rv["resets"] == 0
+    np.testing.assert_allclose(rv["wind_rmse"][0], np.sqrt(sums["sq"][0] / sums["n_h"]))
+    out = io.StringIO()
+    paper.print_tables({**res, "real_vehicle_calibration": ["calibrate (in wind): ..."]}, out)
+    text = out.getvalue()
+    assert "Real-vehicle block" in text and "target <= 0.5" in text and "calibrate (in wind)" in text
