@@ -178,9 +178,9 @@ def _vec(v) -> str:
     return "[" + ", ".join(f"{float(x):.6g}" for x in np.atleast_1d(v)) + "]"
 
 
-def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> str:
-    """An [airframe] table with the identified values, their standard deviations as comments."""
-    v, sd, ok = result.values, result.std, result.identified
+def _noter(result):
+    """``note(name)``: a parameter's comment in the file, its 1-sigma or that the prior was kept."""
+    sd, ok = result.std, result.identified
 
     def note(name):
         flags = np.atleast_1d(ok[name])
@@ -189,17 +189,20 @@ def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> st
         if not flags.any():
             return "NOT identified (prior kept)"
         return f"1-sigma {_vec(sd[name])}; identified per axis {[bool(x) for x in flags]} (prior kept elsewhere)"
+    return note
+
+
+def _airframe_tables(af: Airframe, drag_notes: tuple[str, str], curve_note: str = "",
+                     disturbance_notes: tuple[str, str] = ("", ""), imu_note: str | None = None) -> list[str]:
+    """The [airframe] tables of a calibrated file, each value with its comment (none where empty)."""
+    def c(note: str) -> str:
+        return f"  # {note}" if note else ""
 
     inertia = af.inertia_kgm2
     inertia_text = _vec(np.diag(inertia)) if np.allclose(inertia, np.diag(np.diag(inertia))) else \
         "[" + ", ".join(_vec(row) for row in inertia) + "]"
     m = af.motors
     lines = [
-        f"# companion calibrate: from {source}",
-        f"# accelerometer fit residual {result.residual_std_mps2:.4f} m/s^2 (1-sigma)",
-        "# thrust scale "
-        + (f"{float(v['thrust_scale']):.4f} +- {float(sd['thrust_scale']):.4f}, applied to thrust_max_n"
-           if ok["thrust_scale"] else "NOT identified (prior kept)"),
         "[airframe]",
         f"mass_kg = {af.mass_kg:.6g}",
         f"inertia_kgm2 = {inertia_text}",
@@ -207,8 +210,8 @@ def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> st
         f"air_density_kgm3 = {af.air_density_kgm3:.6g}",
         "",
         "[airframe.drag]",
-        f"quadratic_m2 = {_vec(af.drag_quadratic_m2)}  # {note('drag_quadratic_m2')}",
-        f"linear_kgps = {_vec(af.drag_linear_kgps)}  # {note('drag_linear_kgps')}",
+        f"quadratic_m2 = {_vec(af.drag_quadratic_m2)}{c(drag_notes[0])}",
+        f"linear_kgps = {_vec(af.drag_linear_kgps)}{c(drag_notes[1])}",
         "",
         "[airframe.motors]",
         f"arm_length_m = {m.arm_length_m:.6g}",
@@ -216,13 +219,31 @@ def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> st
         f"yaw_moment_coeff_m = {m.yaw_moment_coeff_m:.6g}",
         f"pwm_min_us = {m.pwm_min_us:.6g}",
         f"pwm_max_us = {m.pwm_max_us:.6g}",
-        f"thrust_curve_fac = {m.thrust_curve_fac:.6g}",
+        f"thrust_curve_fac = {m.thrust_curve_fac:.6g}{c(curve_note)}",
         "",
         "[airframe.disturbance]",
-        f"force_ned_n = {_vec(af.disturbance_force_ned_n)}  # {note('force_dist_ned_n')}",
-        f"torque_body_nm = {_vec(af.disturbance_torque_body_nm)}  # {note('torque_dist_body_nm')}",
+        f"force_ned_n = {_vec(af.disturbance_force_ned_n)}{c(disturbance_notes[0])}",
+        f"torque_body_nm = {_vec(af.disturbance_torque_body_nm)}{c(disturbance_notes[1])}",
         "",
     ]
+    if imu_note is not None:
+        lines += ["[airframe.imu]", f"accel_offset_body_mps2 = {_vec(af.accel_offset_body_mps2)}{c(imu_note)}", ""]
+    return lines
+
+
+def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> str:
+    """An [airframe] table with the identified values, their standard deviations as comments."""
+    v, sd, ok = result.values, result.std, result.identified
+    note = _noter(result)
+    lines = [
+        f"# companion calibrate: from {source}",
+        f"# accelerometer fit residual {result.residual_std_mps2:.4f} m/s^2 (1-sigma)",
+        "# thrust scale "
+        + (f"{float(v['thrust_scale']):.4f} +- {float(sd['thrust_scale']):.4f}, applied to thrust_max_n"
+           if ok["thrust_scale"] else "NOT identified (prior kept)"),
+    ]
+    lines += _airframe_tables(af, (note("drag_quadratic_m2"), note("drag_linear_kgps")),
+                              disturbance_notes=(note("force_dist_ned_n"), note("torque_dist_body_nm")))
     return "\n".join(lines)
 
 
@@ -230,19 +251,7 @@ def wind_airframe_toml(af: Airframe, result: WindFitResult, source: str) -> str:
     """An [airframe] table from the fit in wind, the 1-sigma of each parameter, what was not identified and
     the fitted wind as comments."""
     v, sd, ok = result.values, result.std, result.identified
-
-    def note(name):
-        flags = np.atleast_1d(ok[name])
-        if flags.all():
-            return f"identified, 1-sigma {_vec(sd[name])}"
-        if not flags.any():
-            return "NOT identified (prior kept)"
-        return f"1-sigma {_vec(sd[name])}; identified per axis {[bool(x) for x in flags]} (prior kept elsewhere)"
-
-    inertia = af.inertia_kgm2
-    inertia_text = _vec(np.diag(inertia)) if np.allclose(inertia, np.diag(np.diag(inertia))) else \
-        "[" + ", ".join(_vec(row) for row in inertia) + "]"
-    m = af.motors
+    note = _noter(result)
     wind = "; ".join(f"t={t:.0f} s [{n:+.2f}, {e:+.2f}]" for t, (n, e) in zip(result.knots_s, result.wind_knots_ne,
                                                                            strict=True))
     lines = [
@@ -257,34 +266,11 @@ def wind_airframe_toml(af: Airframe, result: WindFitResult, source: str) -> str:
            if ok["thrust_scale"] else "NOT identified (prior kept)"),
         "# thrust axis tilt from body z " + (f"{_vec(v['thrust_tilt_rad'])} rad ({note('thrust_tilt_rad')}), "
                                             "folded into accel_offset_body_mps2 at hover"),
-        "[airframe]",
-        f"mass_kg = {af.mass_kg:.6g}",
-        f"inertia_kgm2 = {inertia_text}",
-        f"gravity_mps2 = {af.gravity_mps2:.6g}",
-        f"air_density_kgm3 = {af.air_density_kgm3:.6g}",
-        "",
-        "[airframe.drag]",
-        f"quadratic_m2 = {_vec(af.drag_quadratic_m2)}  # {note('drag_quadratic_m2')}",
-        f"linear_kgps = {_vec(af.drag_linear_kgps)}  # {note('drag_linear_kgps')}",
-        "",
-        "[airframe.motors]",
-        f"arm_length_m = {m.arm_length_m:.6g}",
-        f"thrust_max_n = {m.thrust_max_n:.6g}",
-        f"yaw_moment_coeff_m = {m.yaw_moment_coeff_m:.6g}",
-        f"pwm_min_us = {m.pwm_min_us:.6g}",
-        f"pwm_max_us = {m.pwm_max_us:.6g}",
-        f"thrust_curve_fac = {m.thrust_curve_fac:.6g}  # "
-        + (f"identified, 1-sigma {float(sd['thrust_curve_fac']):.4f}" if ok["thrust_curve_fac"]
-           else "NOT identified (prior kept): fly climbs and sinks"),
-        "",
-        "[airframe.disturbance]",
-        f"force_ned_n = {_vec(af.disturbance_force_ned_n)}",
-        f"torque_body_nm = {_vec(af.disturbance_torque_body_nm)}",
-        "",
-        "[airframe.imu]",
-        f"accel_offset_body_mps2 = {_vec(af.accel_offset_body_mps2)}  # {note('accel_offset_body_mps2')} (x, y)",
-        "",
     ]
+    curve = (f"identified, 1-sigma {float(sd['thrust_curve_fac']):.4f}" if ok["thrust_curve_fac"]
+             else "NOT identified (prior kept): fly climbs and sinks")
+    lines += _airframe_tables(af, (note("drag_quadratic_m2"), note("drag_linear_kgps")), curve,
+                              imu_note=f"{note('accel_offset_body_mps2')} (x, y)")
     return "\n".join(lines)
 
 
