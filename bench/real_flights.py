@@ -31,16 +31,18 @@ from pathlib import Path
 
 import numpy as np
 
-from companion import config_tables as ct
-from companion.analysis.calibrate import calibrate, wind_airframe_toml, wind_report_lines
-from companion.analysis.frames import logged_frames
-from companion.analysis.replay import replay
-from companion.importers import import_log
-from companion.logs.reader import read_messages, read_metadata, stamp_s
-from companion.model.airframe import load_airframe
-from companion.service.config import config_from_table
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's companion, not whichever one is installed
+
+from companion import config_tables as ct  # noqa: E402
+from companion.analysis.calibrate import calibrate, wind_airframe_toml, wind_report_lines  # noqa: E402
+from companion.analysis.frames import logged_frames  # noqa: E402
+from companion.analysis.replay import replay  # noqa: E402
+from companion.importers import import_log  # noqa: E402
+from companion.logs.reader import read_messages, read_metadata, stamp_s  # noqa: E402
+from companion.model.airframe import load_airframe  # noqa: E402
+from companion.service.config import config_from_table  # noqa: E402
+
 FLIGHTS = ROOT.parent / "shared" / "data" / "real-flights"
 # the drag-fit reference winds (N, E, m/s) of the folder's README, for the table
 REFERENCE = {"1x_wo_Last_5m": (1.0, 4.5), "Luca_uebt_Fliegen": (0.8, 1.0), "log_27": (2.0, -0.2),
