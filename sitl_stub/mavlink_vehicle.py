@@ -33,13 +33,14 @@ MSG_GPS_RAW_INT = mavlink.MAVLINK_MSG_ID_GPS_RAW_INT
 MSG_SERVO_OUTPUT_RAW = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 MSG_ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 MSG_EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+MSG_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 STREAMS = (MSG_HEARTBEAT, MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW, MSG_ATTITUDE_QUATERNION)
 # The most the loop catches up in one go after falling behind its schedule (a loaded machine); beyond it
 # the schedule moves on, see run().
 MAX_CATCH_UP_S = 0.02
 NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW_INT: "GPS_RAW_INT",
          MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",
-         MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE"}
+         MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE", MSG_LOCAL_POSITION_NED: "LOCAL_POSITION_NED"}
 
 
 def open_link(url: str, sysid: int):
@@ -94,6 +95,7 @@ class SitlVehicle:
         self._last_pwm = np.full(4, 1000.0)
         self._last_imu = None
         self._said_landed_state: int | None = None
+        self._last_nav: RigidBodyState | None = None
         gps_period = 1.0 / scenario.gps.rate_hz
         motor_period = 1.0 / scenario.motors.rate_hz
         self.streams = {
@@ -102,6 +104,7 @@ class SitlVehicle:
             MSG_GPS_RAW_INT: Stream(None),
             MSG_SERVO_OUTPUT_RAW: Stream(None),
             MSG_ATTITUDE_QUATERNION: Stream(0.02),
+            MSG_LOCAL_POSITION_NED: Stream(0.1),  # the vehicle's own estimate, as PX4 streams it (10 Hz)
         }
         if scenario.ground is not None:
             # a vehicle with a ground phase has a land detector (PX4's vehicle_land_detected); one that
@@ -183,7 +186,8 @@ class SitlVehicle:
     def step(self) -> None:
         """One step of vehicle time: control, plant, sensors, and every stream that is due."""
         sim = self.sim
-        cmd = self.controller.update(self._nav_state(), sim.reference(), sim.dt)
+        self._last_nav = nav = self._nav_state()
+        cmd = self.controller.update(nav, sim.reference(), sim.dt)
         samples = sim.step(cmd.thrust_n, cmd.moment_body_nm)
         t = samples.t_s
         for f in self.faults:
@@ -235,7 +239,8 @@ class SitlVehicle:
         self._send_sampled(MSG_HIGHRES_IMU, t)
         if samples.pwm_us is not None:
             self._send_sampled(MSG_SERVO_OUTPUT_RAW, t)
-        for mid in (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION, MSG_EXTENDED_SYS_STATE):  # on the vehicle's clock
+        for mid in (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION, MSG_EXTENDED_SYS_STATE,
+                    MSG_LOCAL_POSITION_NED):  # on the vehicle's clock
             st = self.streams.get(mid)
             if st is None:
                 continue
@@ -257,6 +262,12 @@ class SitlVehicle:
                 mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
                 (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0) | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
                 mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY), mid)
+        elif mid == MSG_LOCAL_POSITION_NED:
+            x = self._last_nav  # what the controller flies on: truth plus the estimate's errors
+            if x is None:
+                return False
+            self._send(self.mav.local_position_ned_encode(
+                self.boot_us(self.sim.t_s) // 1000 & 0xFFFFFFFF, *x.pos_ned.tolist(), *x.vel_ned.tolist()), mid)
         elif mid == MSG_EXTENDED_SYS_STATE:
             if mid not in self.streams:
                 return False

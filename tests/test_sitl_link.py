@@ -141,9 +141,16 @@ def test_decoded_messages_match_the_truth_file(realtime_flight):
     for _, m in servo:
         r = motors_truth[m.time_usec]
         assert [m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw] == [int(p) for p in r["pwm_us"]]
-    # the truth is never on the link: only the contract's messages arrive
+    # the truth is never on the link: only the contract's messages arrive, and the vehicle's own estimate of
+    # its velocity (LOCAL_POSITION_NED, as PX4 streams it: truth plus the estimate's error, not the truth)
     assert {m.get_type() for _, m in msgs} <= {"HEARTBEAT", "HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW",
-                                               "ATTITUDE_QUATERNION"}
+                                               "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"}
+    state_truth = {r["boot_us"] // 1000: r for r in truth["/truth/state"]}
+    local = by_type(msgs, "LOCAL_POSITION_NED")
+    assert len(local) > 90
+    diffs = np.array([[m.vx, m.vy, m.vz] for _, m in local]) - \
+        np.array([state_truth[m.time_boot_ms]["vel_ned"] for _, m in local])
+    assert 0.0 < np.abs(diffs).max() < 0.15
     hb = by_type(msgs, "HEARTBEAT")[0][1]
     assert hb.type == mavutil.mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
     assert hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED

@@ -65,6 +65,7 @@ class NavNoise:
     accel_noise_tau_s: float = 5.0  # the adaptation's time constant
     gps_pos_noise_m: float = 0.1
     gps_alt_noise_m: float = 0.1
+    autopilot_velocity_noise_mps: float = 0.0  # > 0: the autopilot's velocity is fused with this 1-sigma
     # the held thrust between motor reports (thrust_hold_var; measured by bench/thrust_hold.py)
     thrust_hold_q_n2ps: float = 1.2  # N^2/s: its random walk
     thrust_hold_rate_nps: float = 2.5  # N/s: its unknown rate of change

@@ -44,7 +44,7 @@ from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
 from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
 from companion.estimation.wind_process import WindProcess
 from companion.model.airframe import Airframe
-from companion.model.measurements import GpsMeasurement, ImuMeasurement
+from companion.model.measurements import GpsMeasurement, ImuMeasurement, VelocityMeasurement
 from companion.model.state import RigidBodyState
 
 RESET_VEL_STD_MPS = 2.0  # the velocity's 1-sigma after a reset from the GPS
@@ -131,8 +131,9 @@ class WindUKF(WindEstimator):
         self.accel_model.set_force_disturbance(self.calibrated_force_dist)
         n = self.layout.dof
         # where the filter's blocks sit, in the filter order [dtheta, Euclidean parts] and in the flat mean
-        self._i_pos, self._i_wind = space.index("pos"), space.index("wind")
+        self._i_pos, self._i_wind, self._i_vel = space.index("pos"), space.index("wind"), space.index("vel")
         self._v_pos, self._v_wind = space.vector_slice("pos"), space.vector_slice("wind")
+        self._v_vel = space.vector_slice("vel")
         self._v_rate = space.vector_slice("wind_rate") if self.layout.wind_rate else None
         self._i_wind_rate = slice(self._i_wind.start, space.index("wind_rate").stop) if self.layout.wind_rate \
             else self._i_wind
@@ -312,7 +313,11 @@ class WindUKF(WindEstimator):
             self._imu_queue.append(ev)
             self._advance(measurement.t_s - self.config.fusion_horizon_s)
         else:
-            if not (np.all(np.isfinite(measurement.pos_ned_m)) and np.isfinite(measurement.t_s)):
+            if isinstance(measurement, VelocityMeasurement):
+                if not (np.all(np.isfinite(measurement.vel_ned_mps)) and np.isfinite(measurement.t_s)):
+                    self.counters["velocity_nonfinite"] += 1
+                    return
+            elif not (np.all(np.isfinite(measurement.pos_ned_m)) and np.isfinite(measurement.t_s)):
                 self.counters["gps_nonfinite"] += 1
                 return
             tol = self._half_step()
@@ -436,10 +441,14 @@ class WindUKF(WindEstimator):
         tol = self._half_step()
         while self._gps_queue and self._gps_queue[0].t_s <= self.t_s + tol:
             fix = self._gps_queue.pop(0)
+            velocity = type(fix) is VelocityMeasurement
             if fix.t_s < self.t_s - tol:
-                self.counters["gps_stale"] += 1
+                self.counters["velocity_stale" if velocity else "gps_stale"] += 1
                 continue
-            self._gps_update(fix)
+            if velocity:
+                self._velocity_update(fix)
+            else:
+                self._gps_update(fix)
 
     def _imu_step(self, ev: _Event, dt: float) -> None:
         """One IMU interval t_k -> t_k+1, fusing the accelerometer sample of t_k.
@@ -706,6 +715,30 @@ class WindUKF(WindEstimator):
         self._set_mean_flat(*self.space.retract(self._vec, self._rot, correction))
         self._P = Pn
         self._last_gps_fused_s = self.t_s
+
+    def _velocity_update(self, meas: VelocityMeasurement) -> None:
+        """The autopilot's velocity, ``v_ap = v + n_v`` (linear: the exact update in factor form, as GPS), with
+        the configured 1-sigma, behind a chi-square gate (counted ``velocity_gate``). Aided mode only."""
+        nu = np.asarray(meas.vel_ned_mps, float) - self._vec[self._v_vel]
+        i = self._i_vel
+        P = self._P
+        r = self.config.noise.autopilot_velocity_noise_mps ** 2
+        L_inv = cholesky_inverse3(P[i, i], r)
+        if L_inv is None:
+            self.counters["covariance_repair"] += 1
+            return
+        z = L_inv @ nu
+        nis = float(z @ z)
+        self.last_nis["velocity"] = nis
+        if not nis <= self.gate_gps:
+            self.counters["velocity_gate"] += 1
+            return
+        Kh, Pn = self._condition(P[:, i], P[i, i], (r, r, r), P)
+        if Kh is None:
+            self.counters["velocity_update_not_pd"] += 1
+            return
+        self._set_mean_flat(*self.space.retract(self._vec, self._rot, Kh @ z))
+        self._P = Pn
 
     # ------------------------------------------------------------------ smoothing
     def smooth(self) -> list[tuple[float, NavState, np.ndarray]]:

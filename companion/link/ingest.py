@@ -30,6 +30,7 @@ from companion.model.measurements import (  # noqa: E402
     GpsMeasurement,
     ImuMeasurement,
     MotorMeasurement,
+    VelocityMeasurement,
 )
 from companion.model.motors import MotorModel  # noqa: E402
 
@@ -39,7 +40,8 @@ PWM_RANGE_US = (800, 2200)
 REBOOT_BACKSTEP_S = 1.0
 # A forward step longer than this needs the next sample to confirm it (per stream: a few of its intervals
 # at the lowest rate the service asks for, so an ordinary dropout is not one).
-JUMP_CONFIRM_S = {"imu": 0.5, "gps": 2.0, "motors": 1.0}
+JUMP_CONFIRM_S = {"imu": 0.5, "gps": 2.0, "motors": 1.0, "velocity": 1.0}
+VELOCITY_LIMIT_MPS = 100.0
 _U32 = 1 << 32
 
 
@@ -112,7 +114,7 @@ class Ingest:
                 return self.reject("wrong_source")
             self.accepted[kind] += 1
             return [FlightStateReport(self._last_t.get("imu", 0.0), landed_state=int(msg.landed_state))]
-        if kind not in ("HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_QUATERNION"):
+        if kind not in ("HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
             return out  # not ours to act on
         if self.sysid == 0:
             return self.reject("before_vehicle_heartbeat")
@@ -225,6 +227,18 @@ class Ingest:
         f, M = self.motors.pwm_to_wrench(pwm)
         self.accepted["SERVO_OUTPUT_RAW"] += 1
         return events + [MotorMeasurement(t, pwm, float(f), np.asarray(M))]
+
+    def _local_position_ned(self, m) -> list:
+        """The autopilot's velocity; its position is in the autopilot's own local frame, not ours: unused."""
+        v = [float(m.vx), float(m.vy), float(m.vz)]
+        if not math.isfinite(sum(v)) or max(map(abs, v)) > VELOCITY_LIMIT_MPS:
+            return self.reject("velocity_invalid")
+        t = m.time_boot_ms * 1e-3
+        ok, events = self._check_time("velocity", t)
+        if not ok:
+            return []
+        self.accepted["LOCAL_POSITION_NED"] += 1
+        return events + [VelocityMeasurement(t, np.array(v))]
 
     def _attitude_quaternion(self, m) -> list:
         q = np.array([m.q1, m.q2, m.q3, m.q4], dtype=float)

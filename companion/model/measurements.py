@@ -30,6 +30,15 @@ class GpsMeasurement:
 
 
 @dataclass(frozen=True)
+class VelocityMeasurement:
+    """The autopilot's own velocity estimate (NED, m/s) at vehicle time t_s (LOCAL_POSITION_NED: PX4's
+    vehicle_local_position, ArduPilot's EKF), which fuses the receiver at its full rate and the barometer."""
+
+    t_s: float
+    vel_ned_mps: np.ndarray
+
+
+@dataclass(frozen=True)
 class MotorMeasurement:
     """The motor outputs at vehicle time t_s (PWM, us) and the collective thrust (N) and body FRD moment
     (N m) they command (companion.model.motors)."""

@@ -39,6 +39,7 @@ from companion.service.systemd import sd_notify  # noqa: E402
 WATCHDOG_PERIOD_S = 0.5
 HEARTBEAT_PERIOD_S = 1.0
 HEALTH_PERIOD_S = 1.0
+AIDING_VELOCITY_RATE_HZ = 50.0  # LOCAL_POSITION_NED, when the estimator is aided by the autopilot's velocity
 
 
 class WindService:
@@ -63,7 +64,9 @@ class WindService:
         }, rotate_bytes=config.logging.rotate_mb * 1e6, rotate_s=config.logging.rotate_s,
             queue_size=config.logging.queue_size, file_path=log_file, synchronous=self._replay)
         self.outputs = Outputs(config.output, config.link.vehicle_sysid, self.put, self._clock_ns)
-        self.supervisor = StreamSupervisor(config.link, self.outputs.send, self.outputs.mav, self.event)
+        self.supervisor = StreamSupervisor(config.link, self.outputs.send, self.outputs.mav, self.event,
+                                           AIDING_VELOCITY_RATE_HZ if config.estimator.autopilot_velocity_noise_mps > 0
+                                           else 0.0)
         self.recorder = FlightRecorder(self.put, config.estimator.gps_pos_noise_m, config.estimator.gps_alt_noise_m,
                                        record_history)
         imu_fresh = (lambda: True) if self._replay else self.supervisor.imu_fresh

@@ -42,6 +42,7 @@ q_wind_rate = 1.5                  # m/s^2/sqrt(s)
 accel_noise_mps2 = 0.097            # 1-sigma per sample: the floor of the noise measured from the innovations
 accel_noise_max_mps2 = 6.0         # its ceiling (a real quad vibrates 1-3 m/s^2); = the floor: a fixed noise
 accel_noise_tau_s = 5.0            # how fast the measured noise follows the vibration
+autopilot_velocity_noise_mps = 0.0 # > 0: the aided mode, the autopilot's own velocity (LOCAL_POSITION_NED) fused
 gyro_noise_rps = 0.009
 gps_pos_noise_m = 0.3
 gps_alt_noise_m = 0.5
@@ -122,6 +123,8 @@ class EstimatorConfig:
     thrust_hold_q_n2ps: float = 1.2
     thrust_hold_rate_nps: float = 2.5
     thrust_hold_max_std_n: float = 2.5
+    # > 0: the autopilot's own velocity (LOCAL_POSITION_NED) is fused with this 1-sigma (the aided mode)
+    autopilot_velocity_noise_mps: float = 0.0
 
     def ukf_config(self) -> UkfConfig:
         return UkfConfig(wind=WindProcess("constant_rate", q_wind=self.q_wind, q_rate=self.q_wind_rate),
@@ -131,7 +134,8 @@ class EstimatorConfig:
                                         gps_pos_noise_m=self.gps_pos_noise_m, gps_alt_noise_m=self.gps_alt_noise_m,
                                         thrust_hold_q_n2ps=self.thrust_hold_q_n2ps,
                                         thrust_hold_rate_nps=self.thrust_hold_rate_nps,
-                                        thrust_hold_max_std_n=self.thrust_hold_max_std_n),
+                                        thrust_hold_max_std_n=self.thrust_hold_max_std_n,
+                                        autopilot_velocity_noise_mps=self.autopilot_velocity_noise_mps),
                          estimate_force_disturbance=self.estimate_force_disturbance,
                          estimate_accel_bias=self.estimate_accel_bias,
                          estimate_thrust_scale=self.estimate_thrust_scale,
@@ -219,7 +223,7 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
             "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),
             "estimate_accel_bias": ("bool",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
-            "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG})
+            "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG})
         out = _section(data, "output", OutputConfig, {"wind_cov_rate_hz": POS, "gustiness_window_s": POS})
         if out.wind_cov_rate_hz > 200.0:
             raise ct.ConfigError(f"output.wind_cov_rate_hz: at most 200 Hz, got {out.wind_cov_rate_hz}")

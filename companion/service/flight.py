@@ -25,6 +25,7 @@ from companion.model.measurements import (  # noqa: E402
     GpsMeasurement,
     ImuMeasurement,
     MotorMeasurement,
+    VelocityMeasurement,
 )
 from companion.model.state import RigidBodyState  # noqa: E402
 from companion.service.config import ServiceConfig  # noqa: E402
@@ -93,6 +94,9 @@ class FlightEstimator:
             self._phase_change(self.phase.gps(float(item.pos_ned_m[2]), item.t_s), item.t_s)
         elif kind is AttitudeMeasurement:
             self._attitude = item.quat_wxyz
+        elif kind is VelocityMeasurement:
+            if self.estimator is not None and self.cfg.estimator.autopilot_velocity_noise_mps > 0.0:
+                self.estimator.update(item)
         elif kind is FlightStateReport:
             self._phase_change(self.phase.report(item.armed, item.landed_state), item.t_s)
 

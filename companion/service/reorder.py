@@ -15,10 +15,11 @@ from companion.model.measurements import (
     GpsMeasurement,
     ImuMeasurement,
     MotorMeasurement,
+    VelocityMeasurement,
 )
 
 _PRIORITY = {MotorMeasurement: 0, AttitudeMeasurement: 1, ImuMeasurement: 2, GpsMeasurement: 3,
-             FlightStateReport: 4}
+             VelocityMeasurement: 4, FlightStateReport: 5}
 
 
 class ReorderWindow:

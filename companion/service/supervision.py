@@ -21,21 +21,25 @@ from companion.model.measurements import (  # noqa: E402
     GpsMeasurement,
     ImuMeasurement,
     MotorMeasurement,
+    VelocityMeasurement,
 )
 from companion.service.config import LinkConfig  # noqa: E402
 
 STREAMS = {"imu": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, "gps": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
            "motors": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "attitude": mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
 _STREAM_OF = {ImuMeasurement: "imu", GpsMeasurement: "gps", MotorMeasurement: "motors",
-              AttitudeMeasurement: "attitude", FlightStateReport: "state"}
+              AttitudeMeasurement: "attitude", FlightStateReport: "state", VelocityMeasurement: "velocity"}
 # The estimate is not vouched for when the IMU is this old on the wall clock (live only).
 IMU_STALE_WALL_S = 0.25
 
 
 class StreamSupervisor:
-    def __init__(self, link: LinkConfig, send: Callable, encoder, event: Callable[[str, int], None]):
-        """``send(msg)`` puts a message on the link; ``encoder`` is the MAVLink encoder it packs with."""
+    def __init__(self, link: LinkConfig, send: Callable, encoder, event: Callable[[str, int], None],
+                 velocity_rate_hz: float = 0.0):
+        """``send(msg)`` puts a message on the link; ``encoder`` is the MAVLink encoder it packs with;
+        ``velocity_rate_hz``: LOCAL_POSITION_NED is requested at this rate too (0: not at all)."""
         self.cfg = link
+        self.velocity_rate_hz = velocity_rate_hz
         self._send = send
         self._encoder = encoder
         self._event = event
@@ -63,6 +67,10 @@ class StreamSupervisor:
         # the land detector's state (service.phase), at 1 Hz; optional: a vehicle without it is not "lost"
         self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                                                      0, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6, 0, 0, 0, 0, 0))
+        if self.velocity_rate_hz > 0.0:  # the autopilot's velocity, where the estimator is aided by it
+            self._send(self._encoder.command_long_encode(
+                sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.velocity_rate_hz, 0, 0, 0, 0, 0))
 
     def check(self, sysid: int) -> None:
         """Every half second: say which streams went quiet or came back, and request them again."""
