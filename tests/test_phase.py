@@ -158,3 +158,21 @@ def test_a_touchdown_is_the_rotors_no_longer_carrying_the_weight():
     for k in range(10):
         assert q.thrust(low, _clock[0] + 0.05 * k) is None
     assert q.in_air
+
+
+def test_the_touchdown_is_said_only_for_a_touchdown():
+    """The phase says why it went to the ground: the rotors' load (touchdown), not an arming on the ground
+    of a vehicle without a land detector, nor the land detector itself."""
+    p = FlightPhase(weight_n=20.0)
+    p.report(armed=False, landed_state=None)
+    _fixes(p, 0.0)
+    assert p.report(armed=True, landed_state=None) == FlightPhase.ON_GROUND and not p.touchdown
+    assert _fixes(p, -1.5) == FlightPhase.IN_AIR
+    t = _clock[0]
+    p.thrust(5.0, t)
+    assert p.thrust(5.0, t + 0.2) == FlightPhase.ON_GROUND and p.touchdown
+    q = FlightPhase(weight_n=20.0)
+    q.report(armed=True, landed_state=IN_AIR)
+    _fixes(q, 0.0)
+    assert _fixes(q, -1.5) == FlightPhase.IN_AIR
+    assert q.report(armed=None, landed_state=ON_GROUND) == FlightPhase.ON_GROUND and not q.touchdown

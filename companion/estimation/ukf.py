@@ -677,9 +677,7 @@ class WindUKF(WindEstimator):
     def _gps_update(self, fix: GpsMeasurement) -> None:
         self._last_gps = fix
         self._recent_fixes.append(fix)
-        P = self._P
         nu = np.asarray(fix.pos_ned_m, float) - self._vec[self._v_pos]
-        i = self._i_pos
         R = self.R_gps
         if fix.pos_std_m is not None:
             # the receiver's own accuracy where it is worse than the configured noise (as PX4 EKF2 takes
@@ -687,58 +685,56 @@ class WindUKF(WindEstimator):
             h, v = fix.pos_std_m
             if h * h > R[0, 0] or v * v > R[2, 2]:
                 R = np.diag([max(h * h, R[0, 0])] * 2 + [max(v * v, R[2, 2])])
-        L_inv = cholesky_inverse3(P[i, i] + R)
-        if L_inv is None:
-            self.counters["covariance_repair"] += 1
+        outcome, nis = self._linear_update(self._i_pos, nu, (R[0, 0], R[1, 1], R[2, 2]), "gps")
+        if outcome == "singular":
             self.reset("covariance")
             return
-        z = L_inv @ nu
-        nis = float(z @ z)
-        self.last_nis["gps"] = nis
         self.gps_innovations.append((fix.t_s, nu, nis, nis <= self.gate_gps))
-        if not nis <= self.gate_gps:
-            self.counters["gps_gate"] += 1
+        if outcome == "gated":
             self._gps_rejections_in_row += 1
             if self._gps_rejections_in_row >= self.config.divergence_gps_rejections:
                 self.reset("divergence")
             return
         self._gps_rejections_in_row = 0
-        Kh, Pn = self._condition(P[:, i], P[i, i], (R[0, 0], R[1, 1], R[2, 2]), P)
+        if outcome == "fused":
+            self._last_gps_fused_s = self.t_s
+
+    def _velocity_update(self, meas: VelocityMeasurement) -> None:
+        """The autopilot's velocity, ``v_ap = v + n_v``, with the configured 1-sigma (aided mode only)."""
+        nu = np.asarray(meas.vel_ned_mps, float) - self._vec[self._v_vel]
+        r = self.config.noise.autopilot_velocity_noise_mps ** 2
+        self._linear_update(self._i_vel, nu, (r, r, r), "velocity")
+
+    def _linear_update(self, i: slice, nu: np.ndarray, r_diag: tuple[float, float, float], kind: str):
+        """A measurement of one Euclidean block, ``y = x[i] + n`` with ``n ~ N(0, diag(r_diag))`` and the
+        innovation ``nu``: the exact Kalman update, in the factor form (``_condition``), behind the
+        chi-square gate. Counted by ``kind``: ``{kind}_gate``, ``{kind}_update_not_pd``, and
+        ``covariance_repair`` (Pyy + R not positive definite) or ``nonfinite_state``, after which a non-finite
+        correction resets the filter. Returns (outcome, NIS): "fused", "gated", "not_pd", "nonfinite" (the
+        filter was reset) or "singular" (the caller decides)."""
+        P = self._P
+        L_inv = cholesky_inverse3(P[i, i], *r_diag)
+        if L_inv is None:
+            self.counters["covariance_repair"] += 1
+            return "singular", math.nan
+        z = L_inv @ nu
+        nis = float(z @ z)
+        self.last_nis[kind] = nis
+        if not nis <= self.gate_gps:  # also catches NaN
+            self.counters[f"{kind}_gate"] += 1
+            return "gated", nis
+        Kh, Pn = self._condition(P[:, i], P[i, i], r_diag, P)
         if Kh is None:
-            self.counters["gps_update_not_pd"] += 1
-            return
+            self.counters[f"{kind}_update_not_pd"] += 1
+            return "not_pd", nis
         correction = Kh @ z  # filter order: [dtheta, Euclidean parts]
         if not math.isfinite(float(correction @ correction) + float(Pn.trace())):
             self.counters["nonfinite_state"] += 1
             self.reset("nonfinite")
-            return
+            return "nonfinite", nis
         self._set_mean_flat(*self.space.retract(self._vec, self._rot, correction))
         self._P = Pn
-        self._last_gps_fused_s = self.t_s
-
-    def _velocity_update(self, meas: VelocityMeasurement) -> None:
-        """The autopilot's velocity, ``v_ap = v + n_v`` (linear: the exact update in factor form, as GPS), with
-        the configured 1-sigma, behind a chi-square gate (counted ``velocity_gate``). Aided mode only."""
-        nu = np.asarray(meas.vel_ned_mps, float) - self._vec[self._v_vel]
-        i = self._i_vel
-        P = self._P
-        r = self.config.noise.autopilot_velocity_noise_mps ** 2
-        L_inv = cholesky_inverse3(P[i, i], r)
-        if L_inv is None:
-            self.counters["covariance_repair"] += 1
-            return
-        z = L_inv @ nu
-        nis = float(z @ z)
-        self.last_nis["velocity"] = nis
-        if not nis <= self.gate_gps:
-            self.counters["velocity_gate"] += 1
-            return
-        Kh, Pn = self._condition(P[:, i], P[i, i], (r, r, r), P)
-        if Kh is None:
-            self.counters["velocity_update_not_pd"] += 1
-            return
-        self._set_mean_flat(*self.space.retract(self._vec, self._rot, Kh @ z))
-        self._P = Pn
+        return "fused", nis
 
     # ------------------------------------------------------------------ smoothing
     def smooth(self) -> list[tuple[float, NavState, np.ndarray]]:

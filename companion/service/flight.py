@@ -112,8 +112,7 @@ class FlightEstimator:
         ended = self.estimator is not None
         if ended:
             self._stop()
-        unloaded = self.phase.landed_state != 1 and new == FlightPhase.ON_GROUND and self.phase.armed
-        why = f" (the rotors carry {self.phase.load_fraction:.0%} of the weight)" if unloaded else ""
+        why = f" (the rotors carry {self.phase.load_fraction:.0%} of the weight)" if self.phase.touchdown else ""
         self._event(f"{new} at t={t_s:.2f} s{why}: no wind while on the ground"
                     + ("; the wind estimate ends" if ended else ""), mavlink.MAV_SEVERITY_INFO)
 

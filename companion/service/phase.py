@@ -54,6 +54,7 @@ class FlightPhase:
         self._thrust_n = 0.0
         self._unloaded_since: float | None = None
         self._touched_down = False
+        self.touchdown = False  # the last change to ON_GROUND was the rotors' load, not the land detector
         self.load_fraction = math.nan  # of the weight, the rotors' last (scaled) thrust
 
     @property
@@ -115,6 +116,8 @@ class FlightPhase:
         if new == self.phase:
             return None
         self.phase = new
+        self.touchdown = new == self.ON_GROUND and self._touched_down and \
+            self.landed_state != MAV_LANDED_STATE_ON_GROUND
         self._touched_down, self._unloaded_since = False, None
         if new != self.IN_AIR:
             self._ground_alt_m = self._alt_m
