@@ -27,7 +27,7 @@ from companion.estimation.identification import (
     identify_airframe,
     states_for_identification,
 )
-from companion.estimation.identification_wind import WindFitData, WindFitResult, fit_airframe_with_wind
+from companion.estimation.identification_wind import WindFitData, WindFitResult, fit_airframe_with_wind, runs
 from companion.estimation.nav_models import NavNoise
 from companion.logs.reader import read_messages, stamp_s
 from companion.model import so3
@@ -165,10 +165,7 @@ def _trimmed(t_s: np.ndarray, airborne: np.ndarray) -> np.ndarray:
     """The airborne samples without the first TRIM_AFTER_TAKEOFF_S and last TRIM_BEFORE_LANDING_S of each
     flight."""
     use = np.zeros(len(t_s), bool)
-    idx = np.flatnonzero(airborne)
-    for run in np.split(idx, np.flatnonzero(np.diff(idx) != 1) + 1):
-        if len(run) == 0:
-            continue
+    for run in runs(airborne):
         t0, t1 = t_s[run[0]] + TRIM_AFTER_TAKEOFF_S, t_s[run[-1]] - TRIM_BEFORE_LANDING_S
         use[run] = (t_s[run] >= t0) & (t_s[run] <= t1)
     return use

@@ -110,19 +110,19 @@ def _layout(prior: Airframe):
     ], half_rho
 
 
+def runs(mask: np.ndarray) -> list[np.ndarray]:
+    """The indices of each run of consecutive true entries of ``mask``."""
+    idx = np.flatnonzero(mask)
+    return [run for run in np.split(idx, np.flatnonzero(np.diff(idx) != 1) + 1) if len(run)]
+
+
 def _blocks(data: WindFitData, block_s: float):
     """Block means over runs of airborne samples ``block_s`` long (a block never spans unused samples)."""
     dt = float(np.median(np.diff(data.t_s)))
     n = max(int(round(block_s / dt)), 1)
-    idx = np.flatnonzero(data.use)
-    if len(idx) < n:
+    starts = np.array([run[j] for run in runs(data.use) for j in range(0, len(run) - n + 1, n)], int)
+    if not len(starts):
         return None
-    # runs of consecutive used samples, cut into whole blocks
-    breaks = np.flatnonzero(np.diff(idx) != 1) + 1
-    starts = []
-    for run in np.split(idx, breaks):
-        starts.extend(run[j] for j in range(0, len(run) - n + 1, n))
-    starts = np.array(starts, int)
     sel = starts[:, None] + np.arange(n)[None, :]
 
     def mean(x):
@@ -133,7 +133,7 @@ def _blocks(data: WindFitData, block_s: float):
     R = U @ Vt
     u = data.rotor_u[sel]
     return {"t": mean(data.t_s), "a": mean(data.accel_body_mps2), "v": mean(data.vel_ned_mps), "R": R,
-            "s1": u.sum(axis=2).mean(axis=1), "s2": (u * u).sum(axis=2).mean(axis=1), "n": n, "sel": sel}
+            "s1": u.sum(axis=2).mean(axis=1), "s2": (u * u).sum(axis=2).mean(axis=1), "sel": sel}
 
 
 def fit_airframe_with_wind(data: WindFitData, prior: Airframe, knot_s: float = 30.0, block_s: float = 0.1,

@@ -74,7 +74,6 @@ class RealVehicleRun:
     on_ground: np.ndarray  # (N,) the truth: the ground held the vehicle at the estimate's time
     takeoff_s: float
     touchdown_s: float
-    valid_on_ground_steps: int  # estimates vouched for while the truth was on the ground
     resets: int
     estimators: int
     accel_nis_mean: float  # over the estimator steps, per degree of freedom (3)
@@ -82,6 +81,11 @@ class RealVehicleRun:
     truth_wind_ned: np.ndarray | None = None  # (K+1, 3) at every vehicle step, t = k dt
     truth_on_ground: np.ndarray | None = None  # (K+1,)
     dt_s: float = 0.005
+
+    @property
+    def valid_on_ground_steps(self) -> int:
+        """Estimates vouched for while the truth was on the ground."""
+        return int(np.sum(self.valid & self.on_ground))
 
 
 def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: ServiceConfig | None = None,
@@ -120,8 +124,7 @@ def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: Se
     touchdown = float(t_grid[air[-1]]) if len(air) else math.nan
     finite_nis = np.array([x for x in nis if math.isfinite(x)])
     return RealVehicleRun(seed, a[:, 0], a[:, 1:4], a[:, 4:7], truth_wind[idx], valid, a[:, 8] > 0.5, ground,
-                          takeoff, touchdown, int(np.sum(valid & ground)),
-                          sum(e.counters["reset"] for e in estimators), len(estimators),
+                          takeoff, touchdown, sum(e.counters["reset"] for e in estimators), len(estimators),
                           float(np.mean(finite_nis) / 3.0) if len(finite_nis) else math.nan, service.events,
                           truth_wind, truth_ground, dt)
 
