@@ -98,7 +98,8 @@ def test_any_field_values_are_taken_finite_or_counted(msgs):
     parser, ingest = _ingest()
     n = _run(parser, ingest, b"".join(_frame(m) for m in msgs))
     assert n == len(msgs)
-    handled = sum(ingest.accepted.values()) - 1 + sum(ingest.rejections.values())  # less the HEARTBEAT
+    handled = (sum(ingest.accepted.values()) - 1 + sum(ingest.rejections.values())  # less the HEARTBEAT
+               + sum(ingest.repeated.values()))  # a GPS fix sent again: counted, not an error
     assert handled == len(msgs)  # every frame was used or its rejection counted, none vanished
 
 

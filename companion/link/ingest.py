@@ -6,7 +6,11 @@ its reason (``Ingest.rejections``):
 - framing: corrupt bytes and CRC errors (pymavlink's robust parser);
 - source: only the vehicle's system id (learned from its HEARTBEAT when not configured) and component;
 - values: finite and in range in every field the service reads;
-- time: per-stream timestamps must increase. SERVO_OUTPUT_RAW's uint32 is unwrapped; the vehicle
+- time: per-stream timestamps must increase, except that a sample a little older than its stream's
+  newest (within the reorder window: the link reordered it) is let through for the window to put in
+  place; a repeat of a recent timestamp is a duplicate (GPS: a stream faster than its receiver repeats
+  its last fix; counted in ``repeated``, not an error). SERVO_OUTPUT_RAW's uint32 is unwrapped against
+  the motor (or IMU) clock already accepted, so a late frame at the wrap cannot move it; the vehicle
   clock going back by more than a second is a reboot, reported as an event;
 - GPS: fix_type >= 3 for a position.
 """
@@ -15,7 +19,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,9 +72,11 @@ class FrameParser:
 
 class Ingest:
     def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
-                 motor_outputs: tuple[int, ...] = (1, 2, 3, 4)):
+                 motor_outputs: tuple[int, ...] = (1, 2, 3, 4), reorder_window_s: float = 0.0):
         """``motor_port``, ``motor_outputs``: the SERVO_OUTPUT_RAW port that carries the motors and the
-        1-based output channel of motor 1, 2, ... (frames of other ports are not motors: not ours)."""
+        1-based output channel of motor 1, 2, ... (frames of other ports are not motors: not ours).
+        ``reorder_window_s``: how much older than its stream's newest a sample may be and still be passed
+        on (the service's reorder window puts it back in place)."""
         self.motors = motors
         self.motor_port = motor_port
         self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
@@ -82,8 +88,9 @@ class Ingest:
         self.last_gps_alt_m = math.nan
         self._last_t: dict[str, float] = {}
         self._pending_t: dict[str, float] = {}  # a suspicious timestamp, waiting for the next to confirm it
-        self._servo_wraps = 0
-        self._servo_last32: int | None = None
+        self.reorder_window_s = reorder_window_s
+        self._recent_t: dict[str, deque] = {}  # each stream's latest accepted timestamps: duplicates
+        self.repeated: Counter[str] = Counter()  # GPS fixes sent again unchanged: not errors
 
     def reject(self, reason: str) -> list:
         self.rejections[reason] += 1
@@ -136,6 +143,7 @@ class Ingest:
         last = self._last_t.get(stream)
         if last is None:
             self._last_t[stream] = t_s
+            self._recent_t[stream] = deque([t_s], maxlen=16)
             return True, []
         jump = JUMP_CONFIRM_S[stream]
         step_back = last - t_s
@@ -150,17 +158,42 @@ class Ingest:
             self._pending_t.pop(stream, None)
             if step_back > REBOOT_BACKSTEP_S:
                 self._last_t.clear()
-                self._servo_wraps, self._servo_last32 = 0, None
+                self._recent_t.clear()
                 self._last_t[stream] = t_s
+                self._recent_t[stream] = deque([t_s], maxlen=16)
                 return True, [VehicleEvent("reboot", f"vehicle clock went back {step_back:.1f} s: reboot")]
-            self._last_t[stream] = t_s
+            self._accept_time(stream, t_s)
             return True, [VehicleEvent("time_jump", f"{stream} clock jumped {t_s - last:+.1f} s")]
         self._pending_t.pop(stream, None)
         if t_s <= last:
+            recent = self._recent_t[stream]
+            if t_s in recent:
+                if stream == "gps":
+                    self.repeated[stream] += 1  # a fix sent twice (ArduPilot's stream faster than the receiver)
+                else:
+                    self.rejections[f"{stream}_time_not_increasing"] += 1  # a duplicated frame
+                return False, []
+            if last - t_s < self.reorder_window_s:
+                recent.append(t_s)  # reordered on the link: the reorder window puts it back in place
+                return True, []
             self.rejections[f"{stream}_time_not_increasing"] += 1
             return False, []
-        self._last_t[stream] = t_s
+        self._accept_time(stream, t_s)
         return True, []
+
+    def _accept_time(self, stream: str, t_s: float) -> None:
+        self._last_t[stream] = t_s
+        self._recent_t.setdefault(stream, deque(maxlen=16)).append(t_s)
+
+    def _unwrap_u32_us(self, t32_us: int) -> float:
+        """A uint32 microsecond time (wraps every 71.6 min) as seconds on the vehicle clock: the wrap count
+        that puts it nearest the motor clock already accepted (or the IMU's, or none before either). Nothing
+        is stored here: only an accepted sample moves the clock."""
+        ref_s = self._last_t.get("motors", self._last_t.get("imu"))
+        if ref_s is None:
+            return t32_us * 1e-6
+        wraps = round((ref_s * 1e6 - t32_us) / _U32)
+        return (t32_us + wraps * _U32) * 1e-6
 
     # -------------------------------------------------------------- messages
     def _highres_imu(self, m) -> list:
@@ -213,14 +246,7 @@ class Ingest:
         if min(raw) < PWM_RANGE_US[0] or max(raw) > PWM_RANGE_US[1]:
             return self.reject("motor_out_of_range")
         pwm = np.array(raw, dtype=float)
-        t32 = int(m.time_usec)
-        if self._servo_last32 is not None and t32 < self._servo_last32 and self._servo_last32 - t32 > _U32 // 2:
-            self._servo_wraps += 1  # uint32 microseconds wrap after 71.6 min
-        self._servo_last32 = t32
-        t = (self._servo_wraps * _U32 + t32) * 1e-6
-        imu_t = self._last_t.get("imu")
-        if imu_t is not None and imu_t - t > _U32 * 1e-6 / 2:  # joined after a wrap: align to the IMU clock
-            t += round((imu_t - t) / (_U32 * 1e-6)) * _U32 * 1e-6
+        t = self._unwrap_u32_us(int(m.time_usec))
         ok, events = self._check_time("motors", t)
         if not ok:
             return []

@@ -29,11 +29,15 @@ class LinkStats:
     connected: bool = False
     receive_buffer_bytes: int = 0  # UDP: the receive buffer the kernel set, in the units it was asked in
     kernel_drops: int = 0  # UDP: datagrams the kernel dropped because the socket's buffer was full
+    send_dropped: int = 0  # messages not sent because the peer (a TCP client, a serial port) fell behind
 
 
 # A burst or a stall (a log rotation, a busy CPU) must not overflow the socket: 4 MiB holds seconds of a
 # 200 Hz stream. The kernel caps it at net.core.rmem_max (212992 on a stock Debian or Raspberry Pi OS).
 UDP_RECEIVE_BUFFER_BYTES = 4 << 20
+# What a peer that does not keep up may have waiting, at most: a TCP client that stopped reading, a serial
+# port slower than what is sent. Past it, messages are dropped (counted), never queued without bound.
+SEND_BUFFER_BYTES = 256 << 10
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -73,6 +77,7 @@ class Link:
         self._closing = False
         self._server = None
         self._serial_done: asyncio.Future | None = None
+        self._serial_out = bytearray()  # what the port has not taken yet (a write takes what fits)
 
     # -------------------------------------------------------------- start / stop
     async def start(self) -> None:
@@ -189,8 +194,43 @@ class Link:
         if self._serial_done and not self._serial_done.done():
             self._serial_done.set_result(None)
 
+    def _serial_write(self, data: bytes) -> None:
+        """Write what the port takes now; the rest waits for the port to be writable, in order."""
+        if self._serial_out:
+            if len(self._serial_out) + len(data) > SEND_BUFFER_BYTES:
+                self.stats.send_dropped += 1
+                return
+            self._serial_out += data
+            self.stats.bytes_out += len(data)
+            return
+        try:
+            n = os.write(self._serial.fileno(), data)
+        except BlockingIOError:
+            n = 0
+        self.stats.bytes_out += len(data)
+        if n < len(data):
+            self._serial_out += data[n:]
+            asyncio.get_running_loop().add_writer(self._serial.fileno(), self._serial_writable)
+
+    def _serial_writable(self) -> None:
+        try:
+            n = os.write(self._serial.fileno(), self._serial_out)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self._serial_out.clear()
+            asyncio.get_running_loop().remove_writer(self._serial.fileno())
+            self._serial_lost(exc)
+            return
+        del self._serial_out[:n]
+        if not self._serial_out:
+            asyncio.get_running_loop().remove_writer(self._serial.fileno())
+
     def _close_serial(self) -> None:
+        self._serial_out.clear()
         if self._serial is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_writer(self._serial.fileno())
             with contextlib.suppress(Exception):
                 asyncio.get_running_loop().remove_reader(self._serial.fileno())
             with contextlib.suppress(Exception):
@@ -217,13 +257,17 @@ class Link:
                     return  # udpin before anyone spoke: nobody to send to
             elif self._tcp_transports:
                 for tr in self._tcp_transports:
+                    if tr.get_write_buffer_size() + len(data) > SEND_BUFFER_BYTES:
+                        self.stats.send_dropped += 1  # this client stopped reading: it misses this one
+                        continue
                     tr.write(data)
             elif self._serial is not None:
-                os.write(self._serial.fileno(), data)
+                self._serial_write(data)
+                return
             else:
                 return
             self.stats.bytes_out += len(data)
-        except (OSError, BlockingIOError):
+        except OSError:
             self.stats.send_errors += 1
 
 

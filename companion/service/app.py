@@ -52,8 +52,8 @@ class WindService:
         self.output_urls = outputs
         self.parser = FrameParser()
         self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid,
-                             config.link.motor_port, config.link.motor_outputs)
-        self.reorder = ReorderWindow(config.estimator.reorder_window_s)
+                             config.link.motor_port, config.link.motor_outputs, config.estimator.reorder_window_s)
+        self.reorder = ReorderWindow(config.estimator.reorder_window_s, self.ingest.reject)
         self.frames_in = 0
         self.events: list[str] = []
         self._replay = clock_ns is not None
@@ -133,8 +133,8 @@ class WindService:
                 if isinstance(item, VehicleEvent):
                     self._on_vehicle_event(item)
                     continue
-                self.reorder.push(item)
-                self.supervisor.heard(item)
+                if self.reorder.push(item):
+                    self.supervisor.heard(item)
         for item in self.reorder.pop_due():
             self.flight.process(item, arrival, self._clock_ns())
 
@@ -182,7 +182,10 @@ class WindService:
         next_t = time.monotonic()
         while True:
             next_t += period
-            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+            now = time.monotonic()
+            if next_t < now:  # a stall: the ticks it missed are gone, not sent in a burst to catch up
+                next_t = now + period
+            await asyncio.sleep(next_t - now)
             if self.ingest.sysid == 0:
                 continue
             self.outputs.send(self.wind_cov_message())
