@@ -4,9 +4,10 @@ its instant); each item waits until the newest IMU sample is ``window_s`` past i
 motor report comes first, then the attitude, the IMU sample and the fix (the thrust acts on the sample
 of its own instant).
 
-The window is bounded: an item more than ``MAX_AHEAD_OF_IMU_S`` ahead of the newest IMU sample would
-never be released in time (a clock that is not the IMU's), and one older than what its own stream has
-already released would reach the estimator out of order; both are refused and counted. Before any IMU
+The window is bounded: an item of another stream more than ``MAX_AHEAD_OF_IMU_S`` ahead of the newest
+IMU sample (the IMU sets the clock) would never be released in time (a clock that is not the IMU's), and
+one older than what its own stream has already released would reach the estimator out of order; both
+are refused and counted. Before any IMU
 sample (nothing is released then) it holds at most ``MAX_ITEMS``, dropping the oldest."""
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ class ReorderWindow:
         """Hold ``item`` until the window passes it; False (counted) when it is refused."""
         kind = type(item)
         t = item.t_s
-        if t > self.newest_imu_s + MAX_AHEAD_OF_IMU_S and self.newest_imu_s > -math.inf:
+        if kind is not ImuMeasurement and t > self.newest_imu_s + MAX_AHEAD_OF_IMU_S and self.newest_imu_s > -math.inf:
             self._reject("ahead_of_imu_clock")
             return False
         if t < self._released_s.get(kind, -math.inf):
