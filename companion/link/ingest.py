@@ -12,7 +12,11 @@ its reason (``Ingest.rejections``):
   its last fix; counted in ``repeated``, not an error). SERVO_OUTPUT_RAW's uint32 is unwrapped against
   the motor (or IMU) clock already accepted, so a late frame at the wrap cannot move it; the vehicle
   clock going back by more than a second is a reboot, reported as an event;
-- GPS: fix_type >= 3 for a position.
+- GPS: fix_type >= 3 for a position. Its time base is told by magnitude, as the MAVLink definition
+  says: boot time, or UTC (current PX4 main stamps fixes in UTC once it knows the time). A UTC fix is
+  mapped onto the vehicle clock with SYSTEM_TIME's offset (time_unix_usec - time_boot_ms) where it is
+  streamed, else with the largest (UTC - newest IMU time) seen at a fix's arrival, which is short of the
+  true offset by the fix's latency; each fix is told apart on its own, so a switch mid-flight is seamless.
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ REBOOT_BACKSTEP_S = 1.0
 JUMP_CONFIRM_S = {"imu": 0.5, "gps": 2.0, "motors": 1.0, "velocity": 1.0}
 VELOCITY_LIMIT_MPS = 100.0
 _U32 = 1 << 32
+# A GPS_RAW_INT time_usec above this is UTC (2001-09-09), below it boot time (31 years of uptime).
+UTC_THRESHOLD_US = 1_000_000_000_000_000
 
 
 @dataclass(frozen=True)
@@ -91,6 +97,9 @@ class Ingest:
         self.reorder_window_s = reorder_window_s
         self._recent_t: dict[str, deque] = {}  # each stream's latest accepted timestamps: duplicates
         self.repeated: Counter[str] = Counter()  # GPS fixes sent again unchanged: not errors
+        self.gps_time_base = "boot"  # of the newest fix: "boot" or "utc"
+        self.utc_offset_source = ""  # "SYSTEM_TIME" or "arrival": how a UTC fix is put on the vehicle clock
+        self._utc_offset_us: float | None = None  # UTC minus vehicle boot time, us
 
     def reject(self, reason: str) -> list:
         self.rejections[reason] += 1
@@ -121,6 +130,21 @@ class Ingest:
                 return self.reject("wrong_source")
             self.accepted[kind] += 1
             return [FlightStateReport(self._last_t.get("imu", 0.0), landed_state=int(msg.landed_state))]
+        if kind == "SYSTEM_TIME":
+            if self.sysid == 0:
+                return self.reject("before_vehicle_heartbeat")
+            if src_sys != self.sysid or src_comp != self.compid:
+                return self.reject("wrong_source")
+            self.accepted[kind] += 1
+            unix_us = int(msg.time_unix_usec)  # 0 until the vehicle knows the time
+            if unix_us > UTC_THRESHOLD_US:
+                self._utc_offset_us = float(unix_us - int(msg.time_boot_ms) * 1000)
+                if self.utc_offset_source != "SYSTEM_TIME":
+                    self.utc_offset_source = "SYSTEM_TIME"
+                    if self.gps_time_base == "utc":
+                        out.append(VehicleEvent("gps_time", "GPS fixes in UTC now mapped onto the vehicle clock "
+                                                            "by SYSTEM_TIME"))
+            return out
         if kind not in ("HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
             return out  # not ours to act on
         if self.sysid == 0:
@@ -159,6 +183,7 @@ class Ingest:
             if step_back > REBOOT_BACKSTEP_S:
                 self._last_t.clear()
                 self._recent_t.clear()
+                self._utc_offset_us, self.utc_offset_source = None, ""  # boot time restarted
                 self._last_t[stream] = t_s
                 self._recent_t[stream] = deque([t_s], maxlen=16)
                 return True, [VehicleEvent("reboot", f"vehicle clock went back {step_back:.1f} s: reboot")]
@@ -219,8 +244,11 @@ class Ingest:
         if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 20000.0) or \
                 (m.lat == 0 and m.lon == 0):
             return self.reject("gps_out_of_range")
-        t = m.time_usec * 1e-6
-        ok, events = self._check_time("gps", t)
+        t, events = self._gps_time_s(int(m.time_usec))
+        if t is None:
+            return self.reject("gps_utc_unmapped")
+        ok, more = self._check_time("gps", t)
+        events += more
         if not ok:
             return []
         if self.origin is None:
@@ -238,6 +266,30 @@ class Ingest:
             std = (h_acc * 1e-3, v_acc * 1e-3)
         self.accepted["GPS_RAW_INT"] += 1
         return events + [GpsMeasurement(t, np.array([n, e, d]), vel, std)]
+
+    def _gps_time_s(self, time_us: int) -> tuple[float | None, list]:
+        """A fix's time on the vehicle clock (s), from boot time as is or from UTC through the offset
+        (None while there is nothing to map UTC with: no SYSTEM_TIME and no IMU sample yet)."""
+        events = []
+        if time_us <= UTC_THRESHOLD_US:
+            if self.gps_time_base != "boot":
+                self.gps_time_base = "boot"
+                events.append(VehicleEvent("gps_time", "GPS fixes stamped in boot time again"))
+            return time_us * 1e-6, events
+        if self.gps_time_base != "utc":
+            self.gps_time_base = "utc"
+            events.append(VehicleEvent("gps_time", "GPS fixes stamped in UTC: mapped onto the vehicle clock by "
+                                       + ("SYSTEM_TIME" if self.utc_offset_source == "SYSTEM_TIME"
+                                          else "their arrival (until SYSTEM_TIME is heard)")))
+        if self.utc_offset_source != "SYSTEM_TIME":
+            imu_t = self._last_t.get("imu")
+            if imu_t is None:
+                return None, events
+            by_arrival = time_us - imu_t * 1e6  # short of the true offset by the fix's latency
+            if self._utc_offset_us is None or by_arrival > self._utc_offset_us:
+                self._utc_offset_us = by_arrival
+            self.utc_offset_source = "arrival"
+        return (time_us - self._utc_offset_us) * 1e-6, events
 
     def _servo_output_raw(self, m) -> list:
         if m.port != self.motor_port:

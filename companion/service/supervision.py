@@ -67,6 +67,9 @@ class StreamSupervisor:
         # the land detector's state (service.phase), at 1 Hz; optional: a vehicle without it is not "lost"
         self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                                                      0, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6, 0, 0, 0, 0, 0))
+        # the vehicle's UTC against its boot time, at 1 Hz: maps fixes stamped in UTC (link.ingest); optional
+        self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                                     0, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6, 0, 0, 0, 0, 0))
         if self.velocity_rate_hz > 0.0:  # the autopilot's velocity, where the estimator is aided by it
             self._send(self._encoder.command_long_encode(
                 sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
