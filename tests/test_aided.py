@@ -51,8 +51,12 @@ def test_the_velocity_is_requested_only_in_the_aided_mode():
     sent = []
     for rate in (0.0, 50.0):
         sent.clear()
-        sup = StreamSupervisor(LinkConfig(), sent.append, mavlink.MAVLink(None, 250, 191), lambda *a: None, rate)
+        enc = mavlink.MAVLink(None, 250, 191)
+        sup = StreamSupervisor(LinkConfig(), sent.append, enc, lambda *a: None, rate)
         sup.request_streams(1)
+        for _ in range(20):  # one request at a time: each is sent once the one before is answered
+            sup.on_ack(mavlink.MAVLink_command_ack_message(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                                           mavlink.MAV_RESULT_ACCEPTED, 0, 0, 250, 191))
         asked = {int(m.param1): m.param2 for m in sent if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
         lp = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
         assert (lp in asked) == (rate > 0) and (rate == 0 or asked[lp] == 1e6 / rate)

@@ -42,6 +42,13 @@ from companion.model.measurements import (  # noqa: E402
 )
 from companion.model.motors import MotorModel  # noqa: E402
 
+# How each motor output encoding reads: (stop, low, high), the output at zero and full throttle; a value
+# outside [stop, high] is refused. PX4's driver units (vehicle-interface.md, "Real autopilots differ"):
+# DShot 0 stop, 1..1999; DroneCAN ESC raw command 0..8191; "range" is [link] motor_range (Gazebo 150..1000).
+MOTOR_ENCODINGS = {"dshot": (0.0, 1.0, 1999.0), "dronecan": (0.0, 0.0, 8191.0)}
+IMU_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
+MOTOR_MESSAGES = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS")
+G_MPS2 = 9.80665  # ArduPilot's GRAVITY_MSS: its mG are of this g
 ACCEL_LIMIT_MPS2 = 160.0  # 16 g
 GYRO_LIMIT_RPS = 35.0  # 2000 deg/s
 PWM_RANGE_US = (800, 2200)
@@ -78,14 +85,26 @@ class FrameParser:
 
 class Ingest:
     def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
-                 motor_outputs: tuple[int, ...] = (1, 2, 3, 4), reorder_window_s: float = 0.0):
+                 motor_outputs: tuple[int, ...] = (1, 2, 3, 4), reorder_window_s: float = 0.0,
+                 motor_encoding: str = "pwm", motor_range: tuple[float, float] = (1000.0, 2000.0)):
         """``motor_port``, ``motor_outputs``: the SERVO_OUTPUT_RAW port that carries the motors and the
         1-based output channel of motor 1, 2, ... (frames of other ports are not motors: not ours).
         ``reorder_window_s``: how much older than its stream's newest a sample may be and still be passed
-        on (the service's reorder window puts it back in place)."""
+        on (the service's reorder window puts it back in place). ``motor_encoding``: "pwm" (us, within the
+        motor model's PWM range), "dshot", "dronecan", or "range" (``motor_range`` = zero and full
+        throttle): read into the motor model's PWM range."""
         self.motors = motors
         self.motor_port = motor_port
         self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
+        self._motor_index = tuple(c - 1 for c in motor_outputs)
+        self.motor_encoding = motor_encoding
+        self._motor_code = None if motor_encoding == "pwm" else \
+            MOTOR_ENCODINGS.get(motor_encoding, (motor_range[0], motor_range[0], motor_range[1]))
+        # the messages that carry the IMU and the motors (the stream negotiation may fall back to others);
+        # frames of the others are not ours
+        self.imu_message = "HIGHRES_IMU"
+        self.motor_message = "SERVO_OUTPUT_RAW"
+        self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
         self.sysid = vehicle_sysid
         self.compid = vehicle_compid
         self.rejections: Counter[str] = Counter()
@@ -117,6 +136,7 @@ class Ingest:
             if self.sysid == 0 and src_comp == self.compid and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID \
                     and msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
                 self.sysid = src_sys
+                self.autopilot = int(msg.autopilot)
                 out.append(VehicleEvent("sysid", f"vehicle is system {src_sys}"))
             if src_sys != self.sysid:
                 return self.reject("wrong_source")
@@ -145,14 +165,23 @@ class Ingest:
                         out.append(VehicleEvent("gps_time", "GPS fixes in UTC now mapped onto the vehicle clock "
                                                             "by SYSTEM_TIME"))
             return out
-        if kind not in ("HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+        if kind in IMU_MESSAGES:
+            if kind != self.imu_message:
+                return out  # another IMU message than the one the IMU stream is read from
+            handler = self._highres_imu if kind == "HIGHRES_IMU" else self._scaled_imu
+        elif kind in MOTOR_MESSAGES:
+            if kind != self.motor_message:
+                return out
+            handler = self._servo_output_raw if kind == "SERVO_OUTPUT_RAW" else self._actuator_output_status
+        elif kind in ("GPS_RAW_INT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+            handler = getattr(self, "_" + kind.lower())
+        else:
             return out  # not ours to act on
         if self.sysid == 0:
             return self.reject("before_vehicle_heartbeat")
         if src_sys != self.sysid or src_comp != self.compid:
             return self.reject("wrong_source")
         try:
-            handler = getattr(self, "_" + kind.lower())
             out.extend(handler(msg))
         except (TypeError, ValueError, OverflowError):
             return self.reject("bad_value")
@@ -237,6 +266,20 @@ class Ingest:
         self.accepted["HIGHRES_IMU"] += 1
         return events + [ImuMeasurement(t, np.array(acc), np.array(gyro))]
 
+    def _scaled_imu(self, m) -> list:
+        """RAW_IMU and SCALED_IMU/2/3 as ArduPilot fills them (GCS_Common.cpp send_raw_imu, send_scaled_imu):
+        int16 mG and mrad/s, body FRD; RAW_IMU stamped in us, SCALED_IMU* in ms since boot."""
+        acc = [m.xacc * (G_MPS2 * 1e-3), m.yacc * (G_MPS2 * 1e-3), m.zacc * (G_MPS2 * 1e-3)]
+        gyro = [m.xgyro * 1e-3, m.ygyro * 1e-3, m.zgyro * 1e-3]
+        if max(map(abs, acc)) > ACCEL_LIMIT_MPS2 or max(map(abs, gyro)) > GYRO_LIMIT_RPS:
+            return self.reject("imu_out_of_range")
+        t = m.time_usec * 1e-6 if m.get_type() == "RAW_IMU" else m.time_boot_ms * 1e-3
+        ok, events = self._check_time("imu", t)
+        if not ok:
+            return []
+        self.accepted[m.get_type()] += 1
+        return events + [ImuMeasurement(t, np.array(acc), np.array(gyro))]
+
     def _gps_raw_int(self, m) -> list:
         if m.fix_type < mavlink.GPS_FIX_TYPE_3D_FIX:
             return self.reject("gps_no_fix")
@@ -294,16 +337,41 @@ class Ingest:
     def _servo_output_raw(self, m) -> list:
         if m.port != self.motor_port:
             return []  # another bank of outputs (servos, or PX4's other port): not the motors
-        raw = tuple(getattr(m, f) for f in self._motor_fields)
-        if min(raw) < PWM_RANGE_US[0] or max(raw) > PWM_RANGE_US[1]:
+        pwm = self._motor_pwm([getattr(m, f) for f in self._motor_fields])
+        if pwm is None:
             return self.reject("motor_out_of_range")
-        pwm = np.array(raw, dtype=float)
-        t = self._unwrap_u32_us(int(m.time_usec))
+        return self._motors_at(self._unwrap_u32_us(int(m.time_usec)), pwm, "SERVO_OUTPUT_RAW")
+
+    def _actuator_output_status(self, m) -> list:
+        """ACTUATOR_OUTPUT_STATUS (375): PX4's outputs 1..32 in the driver's units, with a uint64 time."""
+        values = [m.actuator[i] for i in self._motor_index]
+        if not math.isfinite(sum(values)):
+            return self.reject("motor_out_of_range")
+        pwm = self._motor_pwm(values)
+        if pwm is None:
+            return self.reject("motor_out_of_range")
+        return self._motors_at(m.time_usec * 1e-6, pwm, "ACTUATOR_OUTPUT_STATUS")
+
+    def _motor_pwm(self, raw: list) -> np.ndarray | None:
+        """The outputs as PWM in the motor model's range (None when one is out of its encoding's range)."""
+        if self._motor_code is None:
+            if min(raw) < PWM_RANGE_US[0] or max(raw) > PWM_RANGE_US[1]:
+                return None
+            return np.array(raw, dtype=float)
+        stop, low, high = self._motor_code
+        v = np.array(raw, dtype=float)
+        if v.min() < stop or v.max() > high:
+            return None
+        throttle = np.clip((v - low) / (high - low), 0.0, 1.0)
+        mm = self.motors
+        return mm.pwm_min_us + (mm.pwm_max_us - mm.pwm_min_us) * throttle
+
+    def _motors_at(self, t: float, pwm: np.ndarray, kind: str) -> list:
         ok, events = self._check_time("motors", t)
         if not ok:
             return []
         f, M = self.motors.pwm_to_wrench(pwm)
-        self.accepted["SERVO_OUTPUT_RAW"] += 1
+        self.accepted[kind] += 1
         return events + [MotorMeasurement(t, pwm, float(f), np.asarray(M))]
 
     def _local_position_ned(self, m) -> list:

@@ -24,6 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion import __version__  # noqa: E402
 from companion.link.ingest import FrameParser, Ingest, VehicleEvent  # noqa: E402
+from companion.link.profiles import profile_for  # noqa: E402
 from companion.link.signing import SignatureVerifier, enable_outgoing, load_key  # noqa: E402
 from companion.link.transport import Link  # noqa: E402
 from companion.logs.channels import CHANNELS, timestamp  # noqa: E402
@@ -52,7 +53,8 @@ class WindService:
         self.output_urls = outputs
         self.parser = FrameParser()
         self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid,
-                             config.link.motor_port, config.link.motor_outputs, config.estimator.reorder_window_s)
+                             config.link.motor_port, config.link.motor_outputs, config.estimator.reorder_window_s,
+                             config.link.motor_encoding, config.link.motor_range)
         self.reorder = ReorderWindow(config.estimator.reorder_window_s, self.ingest.reject)
         self.frames_in = 0
         self.events: list[str] = []
@@ -66,7 +68,8 @@ class WindService:
         self.outputs = Outputs(config.output, config.link.vehicle_sysid, self.put, self._clock_ns)
         self.supervisor = StreamSupervisor(config.link, self.outputs.send, self.outputs.mav, self.event,
                                            AIDING_VELOCITY_RATE_HZ if config.estimator.autopilot_velocity_noise_mps > 0
-                                           else 0.0)
+                                           else 0.0, profile_for(config.link.autopilot, None), self._select)
+        self._said_motor_range = False
         self.recorder = FlightRecorder(self.put, config.estimator.gps_pos_noise_m, config.estimator.gps_alt_noise_m,
                                        record_history)
         imu_fresh = (lambda: True) if self._replay else self.supervisor.imu_fresh
@@ -109,6 +112,18 @@ class WindService:
     def send(self, msg) -> None:
         self.outputs.send(msg)
 
+    def _select(self, stream: str, message: str) -> None:
+        """The stream negotiation chose the message a stream is read from."""
+        if stream == "imu":
+            self.ingest.imu_message = message
+        elif stream == "motors":
+            self.ingest.motor_message = message
+
+    def send_wind_message(self) -> bool:
+        """ArduPilot's WIND beside WIND_COV: ``[output] wind_message``, on for ArduPilot vehicles by default."""
+        setting = self.cfg.output.wind_message
+        return setting == "on" or setting == "auto" and self.supervisor.profile.wind_message
+
     def wind_cov_message(self):
         origin = self.ingest.origin
         return self.outputs.wind_cov_message(self.flight.estimator, self.flight.wind_trusted(),
@@ -129,6 +144,12 @@ class WindService:
                 if reason is not None:
                     self.ingest.reject(reason)  # logged above, counted, never acted on
                     continue
+            if not bad and msg.get_srcSystem() == self.ingest.sysid:
+                kind = msg.get_type()
+                if kind == "COMMAND_ACK":
+                    self.supervisor.on_ack(msg)
+                else:
+                    self.supervisor.frame(kind)
             for item in self.ingest.handle(msg):
                 if isinstance(item, VehicleEvent):
                     self._on_vehicle_event(item)
@@ -141,12 +162,16 @@ class WindService:
     def _on_vehicle_event(self, ev: VehicleEvent) -> None:
         if ev.kind == "sysid":
             self.outputs.mav.srcSystem = self.ingest.sysid
-            self.event(ev.text, mavlink.MAV_SEVERITY_INFO)
+            profile = profile_for(self.cfg.link.autopilot, self.ingest.autopilot)
+            if profile is not self.supervisor.profile:
+                self.supervisor.set_profile(profile)
+            self.event(f"{ev.text} ({profile.name} profile)", mavlink.MAV_SEVERITY_INFO)
             self.supervisor.request_streams(self.ingest.sysid)
         elif ev.kind == "reboot":
             self.reorder.clear()
             self.flight.on_reboot()
             self.event(f"{ev.text}; estimator restarts", mavlink.MAV_SEVERITY_WARNING)
+            self.supervisor.request_streams(self.ingest.sysid)  # a rebooted vehicle forgets what it was asked
         else:
             self.event(ev.text, mavlink.MAV_SEVERITY_INFO)
 
@@ -188,7 +213,12 @@ class WindService:
             await asyncio.sleep(next_t - now)
             if self.ingest.sysid == 0:
                 continue
-            self.outputs.send(self.wind_cov_message())
+            wind_cov = self.wind_cov_message()
+            self.outputs.send(wind_cov)
+            if self.send_wind_message():
+                wind = self.outputs.wind_message(wind_cov)
+                if wind is not None:
+                    self.outputs.send(wind)
 
     async def _heartbeat_loop(self) -> None:
         while True:
@@ -215,8 +245,15 @@ class WindService:
             if dropped:
                 self.event(f"link {link.url}: the kernel dropped {dropped} datagrams (the service fell behind; "
                            f"{link.stats.kernel_drops} in all)", mavlink.MAV_SEVERITY_WARNING)
+        rejected_motors = self.ingest.rejections.get("motor_out_of_range", 0)
+        if rejected_motors >= 50 and not self._said_motor_range:
+            self._said_motor_range = True
+            self.event(f"{rejected_motors} motor reports out of the {self.cfg.link.motor_encoding} range: check "
+                       "[link] motor_encoding (PX4 DShot: dshot) and motor_outputs", mavlink.MAV_SEVERITY_ERROR)
         self.put("/health", self._clock_ns(), {
             "timestamp": timestamp(t), "status": STATUS_NAMES.get(self.flight.status, "?"),
-            "phase": self.flight.phase.phase,
+            "phase": self.flight.phase.phase, "profile": self.supervisor.profile.name,
+            "streams": self.supervisor.health(), "gps_time_base": self.ingest.gps_time_base,
+            "repeated": dict(self.ingest.repeated),
             "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
             "link": {link.url: asdict(link.stats) for link in self.links}, "log_dropped": self.log.dropped})

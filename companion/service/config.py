@@ -32,6 +32,9 @@ stream_timeout_s = 2.0             # a stream quiet this long is requested again
 signing_key_file = ""              # MAVLink 2 signing: a 32-byte key, mode 0600; unsigned frames are then refused
 motor_port = 0                     # the SERVO_OUTPUT_RAW port of the motors (PX4: 1 for AUX on a board with IO)
 motor_outputs = [1, 2, 3, 4]       # the output channel of motor 1..4 (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn = 101..)
+motor_encoding = "pwm"             # pwm (us), dshot (PX4: 0 stop, 1..1999), dronecan (0..8191), range (motor_range)
+motor_range = [1000.0, 2000.0]     # for motor_encoding = "range": the output at zero and at full throttle
+autopilot = "auto"                 # auto (from the HEARTBEAT), px4, ardupilot, generic: what to ask for, and how
 
 [estimator]
 name = "ukf"
@@ -57,6 +60,7 @@ thrust_hold_max_std_n = 2.5        # N
 [output]
 wind_cov_rate_hz = 10.0
 gustiness_window_s = 10.0
+wind_message = "auto"              # ArduPilot's WIND (168) beside WIND_COV (Mission Planner): auto, on, off
 
 [logging]
 dir = "logs"
@@ -102,6 +106,9 @@ class LinkConfig:
     # (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn; `companion import` prints them for a logged vehicle)
     motor_port: int = 0
     motor_outputs: tuple[int, ...] = (1, 2, 3, 4)
+    motor_encoding: str = "pwm"
+    motor_range: tuple[float, float] = (1000.0, 2000.0)
+    autopilot: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -146,6 +153,7 @@ class EstimatorConfig:
 class OutputConfig:
     wind_cov_rate_hz: float = 10.0
     gustiness_window_s: float = 10.0
+    wind_message: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -211,8 +219,13 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "connect": ("str",), "vehicle_sysid": ("int", 0, 255), "vehicle_compid": ("int", 0, 255),
             "imu_rate_hz": POS, "gps_rate_hz": POS, "motor_rate_hz": POS, "attitude_rate_hz": POS,
             "stream_timeout_s": POS, "signing_key_file": ("str",), "motor_port": ("int", 0, 255),
-            "motor_outputs": ("custom",)})
-        link = replace(link, motor_outputs=_motor_outputs(ct.subtable(data, "link", "")))
+            "motor_outputs": ("custom",), "motor_encoding": ("str", ("pwm", "dshot", "dronecan", "range")),
+            "motor_range": ("custom",), "autopilot": ("str", ("auto", "px4", "ardupilot", "generic"))})
+        link_table = ct.subtable(data, "link", "")
+        motor_range = ct.vector(link_table, "motor_range", "link", LinkConfig().motor_range, length=2)
+        if not motor_range[1] > motor_range[0]:
+            raise ct.ConfigError(f"link.motor_range: [zero throttle, full throttle], increasing, got {motor_range}")
+        link = replace(link, motor_outputs=_motor_outputs(link_table), motor_range=tuple(float(v) for v in motor_range))
         if link.signing_key_file:
             from companion.link.signing import load_key
 
@@ -224,7 +237,8 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),
             "estimate_accel_bias": ("bool",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
             "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG})
-        out = _section(data, "output", OutputConfig, {"wind_cov_rate_hz": POS, "gustiness_window_s": POS})
+        out = _section(data, "output", OutputConfig, {"wind_cov_rate_hz": POS, "gustiness_window_s": POS,
+                                                       "wind_message": ("str", ("auto", "on", "off"))})
         if out.wind_cov_rate_hz > 200.0:
             raise ct.ConfigError(f"output.wind_cov_rate_hz: at most 200 Hz, got {out.wind_cov_rate_hz}")
         log = _section(data, "logging", LoggingConfig, {"dir": ("str",), "rotate_mb": POS, "rotate_s": POS,

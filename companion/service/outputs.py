@@ -72,6 +72,18 @@ class Outputs:
         self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                             0, 0, status))
 
+    def wind_message(self, wind_cov):
+        """ArduPilot's WIND (168, ardupilotmega) from the WIND_COV just made, as ArduPilot fills it
+        (GCS_MAVLINK::send_wind: direction the wind comes *from* in degrees, atan2(-w_e, -w_n), -180..180;
+        speed_z the NED down component); speed is the horizontal speed, as the message defines it (ArduPilot
+        sends the 3-D length). None while the wind is not vouched for (ArduPilot sends no WIND then either)."""
+        w_n, w_e, w_d = wind_cov.wind_x, wind_cov.wind_y, wind_cov.wind_z
+        if not (math.isfinite(w_n) and math.isfinite(w_e)):
+            return None
+        from pymavlink.dialects.v20 import ardupilotmega  # here: only ArduPilot vehicles need the dialect
+
+        return ardupilotmega.MAVLink_wind_message(math.degrees(math.atan2(-w_e, -w_n)), math.hypot(w_n, w_e), w_d)
+
     def wind_cov_message(self, estimator, trusted: bool, newest_imu_s: float, origin_alt_m: float | None,
                          vertical_trusted: bool | None = None):
         """WIND_COV as the contract fills it: NaN wind and zero accuracies while not ``trusted``; wind_z

@@ -1,8 +1,21 @@
-"""Stream supervision: the service asks the vehicle for its streams, watches that each keeps coming,
-and asks again when one goes quiet, saying so once per outage.
+"""Stream supervision: the service asks the vehicle for its streams, knows what each request got, measures
+what arrives, and asks again only for a stream that went quiet.
 
-The freshness of a stream is kept on the wall clock (``time.monotonic``): with the IMU gone the
-vehicle clock the estimator runs on stops, so only the wall clock shows it.
+- **Negotiation.** Each stream is asked for with MAV_CMD_SET_MESSAGE_INTERVAL, one command at a time
+  (COMMAND_ACK names the command, not the message, so two in flight could not be told apart; MAVSDK
+  keeps one per command id for the same reason). An unanswered request is sent again with a growing
+  back-off (confirmation counting up, as the command protocol asks); ACCEPTED ends it; DENIED or
+  UNSUPPORTED moves to the profile's next message for that stream (ArduPilot 4.5: RAW_IMU when
+  HIGHRES_IMU is refused), and with none left the stream is said to be missing and why.
+- **Rates.** Every frame of a stream's message counts, on the wall clock, whatever its content (a GPS
+  without a fix still arrives: it is not a quiet stream). The achieved rate is in ``health()`` (logged on
+  ``/health``); below the floor the wind needs (IMU 100 Hz, motors 20 Hz, GPS 4 Hz) a warning names the
+  stream, its rate and the vehicle parameter that limits it.
+- **Quiet streams.** A stream heard before and quiet for ``stream_timeout_s`` is "lost", and only it is
+  asked for again, with back-off; one never heard is "missing", not lost.
+
+Freshness is kept on the wall clock (``time.monotonic``): with the IMU gone the vehicle clock the
+estimator runs on stops, so only the wall clock shows it.
 """
 
 from __future__ import annotations
@@ -10,11 +23,14 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.link.profiles import GENERIC, RATE_FLOOR_HZ, AutopilotProfile, message_id  # noqa: E402
 from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
     FlightStateReport,
@@ -25,67 +41,247 @@ from companion.model.measurements import (  # noqa: E402
 )
 from companion.service.config import LinkConfig  # noqa: E402
 
-STREAMS = {"imu": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, "gps": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
-           "motors": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, "attitude": mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
+REQUIRED = ("imu", "gps", "motors", "attitude")
 _STREAM_OF = {ImuMeasurement: "imu", GpsMeasurement: "gps", MotorMeasurement: "motors",
               AttitudeMeasurement: "attitude", FlightStateReport: "state", VelocityMeasurement: "velocity"}
 # The estimate is not vouched for when the IMU is this old on the wall clock (live only).
 IMU_STALE_WALL_S = 0.25
+ACK_TIMEOUT_S = 1.0  # a request unanswered this long is sent again
+MAX_BACKOFF_S = 8.0
+RATE_WINDOW_S = 2.0  # the achieved rate is measured over this much wall time
+RATE_SETTLE_S = 3.0  # a stream is judged on its rate only this long after it was first heard
+_RESULT_NAMES = {mavlink.MAV_RESULT_ACCEPTED: "accepted",
+                 mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected", mavlink.MAV_RESULT_DENIED: "denied",
+                 mavlink.MAV_RESULT_UNSUPPORTED: "unsupported",
+                 mavlink.MAV_RESULT_FAILED: "failed", mavlink.MAV_RESULT_IN_PROGRESS: "in progress"}
+
+
+@dataclass
+class StreamState:
+    """What the service knows of one stream."""
+
+    candidates: tuple[str, ...]
+    rate_hz: float  # asked for
+    choice: int = 0  # index into candidates: the message in use
+    request: str = "not sent"  # the last answer: accepted, denied, unsupported, no answer, ...
+    attempts: int = 0
+    next_request_wall: float = 0.0  # a request is not sent before this (back-off after no or a bad answer)
+    rerequest_wall: float = 0.0  # a quiet stream is not asked for again before this
+    quiet_requests: int = 0  # how often it was asked for again while quiet
+    first_heard_wall: float | None = None
+    last_heard_wall: float = -math.inf
+    frames: int = 0
+    counts: deque = field(default_factory=lambda: deque(maxlen=64))  # (wall, frames) snapshots
+    achieved_hz: float = 0.0
+    state: str = "missing"  # ok, low, lost, missing
+    said: str = ""  # what was last said of it, so each change is said once
+
+    @property
+    def message(self) -> str | None:
+        return self.candidates[self.choice] if self.choice < len(self.candidates) else None
 
 
 class StreamSupervisor:
     def __init__(self, link: LinkConfig, send: Callable, encoder, event: Callable[[str, int], None],
-                 velocity_rate_hz: float = 0.0):
+                 velocity_rate_hz: float = 0.0, profile: AutopilotProfile = GENERIC,
+                 on_select: Callable[[str, str], None] = lambda stream, message: None,
+                 clock: Callable[[], float] = time.monotonic):
         """``send(msg)`` puts a message on the link; ``encoder`` is the MAVLink encoder it packs with;
-        ``velocity_rate_hz``: LOCAL_POSITION_NED is requested at this rate too (0: not at all)."""
+        ``velocity_rate_hz``: LOCAL_POSITION_NED is requested at this rate too (0: not at all);
+        ``on_select(stream, message)``: told which message now carries a stream (a fallback taken)."""
         self.cfg = link
         self.velocity_rate_hz = velocity_rate_hz
         self._send = send
         self._encoder = encoder
         self._event = event
-        self.last_data_wall: dict[str, float] = {}
-        self._quiet: set[str] = set()
+        self._on_select = on_select
+        self._clock = clock
+        self.last_data_wall: dict[str, float] = {}  # measurements, per stream (the IMU's freshness)
+        self.sysid = 0
+        self._requested_wall: float | None = None  # when the streams were first asked for
+        self.set_profile(profile)
 
-    def heard(self, item) -> None:
-        """A measurement of one of the streams came in (wall clock)."""
-        self.last_data_wall[_STREAM_OF[type(item)]] = time.monotonic()
-
-    def imu_fresh(self) -> bool:
-        return time.monotonic() - self.last_data_wall.get("imu", -math.inf) <= IMU_STALE_WALL_S
-
-    def request_streams(self, sysid: int) -> None:
-        """MAV_CMD_SET_MESSAGE_INTERVAL for each stream at its configured rate."""
-        if sysid == 0:
-            return
+    # ------------------------------------------------------------------ configuration
+    def set_profile(self, profile: AutopilotProfile) -> None:
+        """The streams and their candidate messages, from the autopilot's profile."""
+        self.profile = profile
         lc = self.cfg
         rates = {"imu": lc.imu_rate_hz, "gps": lc.gps_rate_hz, "motors": lc.motor_rate_hz,
                  "attitude": lc.attitude_rate_hz}
-        for name, mid in STREAMS.items():
-            self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid,
-                                                         mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
-                                                         1e6 / rates[name], 0, 0, 0, 0, 0))
-        # the land detector's state (service.phase), at 1 Hz; optional: a vehicle without it is not "lost"
-        self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                                     0, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6, 0, 0, 0, 0, 0))
-        # the vehicle's UTC against its boot time, at 1 Hz: maps fixes stamped in UTC (link.ingest); optional
-        self._send(self._encoder.command_long_encode(sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                                     0, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6, 0, 0, 0, 0, 0))
-        if self.velocity_rate_hz > 0.0:  # the autopilot's velocity, where the estimator is aided by it
-            self._send(self._encoder.command_long_encode(
-                sysid, lc.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.velocity_rate_hz, 0, 0, 0, 0, 0))
+        self.streams: dict[str, StreamState] = {k: StreamState(profile.candidates[k], rates[k]) for k in REQUIRED}
+        # optional: the land detector (service.phase) and the vehicle's UTC (link.ingest), at 1 Hz; the
+        # autopilot's velocity where the estimator is aided by it
+        self.streams["state"] = StreamState(("EXTENDED_SYS_STATE",), 1.0)
+        self.streams["time"] = StreamState(("SYSTEM_TIME",), 1.0)
+        if self.velocity_rate_hz > 0.0:
+            self.streams["velocity"] = StreamState(("LOCAL_POSITION_NED",), self.velocity_rate_hz)
+        self._by_message = {s.message: name for name, s in self.streams.items()}
+        self._queue: deque[str] = deque()  # streams waiting for their request to be sent
+        self._in_flight: tuple[str, float] | None = None  # (stream, wall time sent)
+        for name, s in self.streams.items():
+            self._on_select(name, s.message)
 
-    def check(self, sysid: int) -> None:
-        """Every half second: say which streams went quiet or came back, and request them again."""
+    def selected(self, stream: str) -> str | None:
+        return self.streams[stream].message
+
+    # ------------------------------------------------------------------ what arrives
+    def heard(self, item) -> None:
+        """A measurement of one of the streams came in (wall clock)."""
+        self.last_data_wall[_STREAM_OF[type(item)]] = self._clock()
+
+    def frame(self, kind: str) -> None:
+        """A frame from the vehicle (any content, before its checks): counted for its stream's rate."""
+        name = self._by_message.get(kind)
+        if name is None:
+            return
+        s = self.streams[name]
+        now = self._clock()
+        s.frames += 1
+        s.last_heard_wall = now
+        if s.first_heard_wall is None:
+            s.first_heard_wall = now
+
+    def imu_fresh(self) -> bool:
+        return self._clock() - self.last_data_wall.get("imu", -math.inf) <= IMU_STALE_WALL_S
+
+    def on_ack(self, msg) -> None:
+        """A COMMAND_ACK from the vehicle: the answer to the request in flight."""
+        if msg.command != mavlink.MAV_CMD_SET_MESSAGE_INTERVAL or self._in_flight is None:
+            return
+        if msg.target_system not in (0, self._encoder.srcSystem) or \
+                msg.target_component not in (0, self._encoder.srcComponent):
+            return  # the answer to someone else's request (a ground station on the same link)
+        name, _ = self._in_flight
+        self._in_flight = None
+        s = self.streams[name]
+        result = int(msg.result)
+        s.request = _RESULT_NAMES.get(result, f"result {result}")
+        now = self._clock()
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            s.attempts = 0
+        elif result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED) and name in REQUIRED:
+            refused = s.message
+            s.choice += 1
+            s.attempts = 0
+            if s.message is not None:
+                self._event(f"{refused} {s.request}: {name} from {s.message} instead", mavlink.MAV_SEVERITY_WARNING)
+                self._by_message = {st.message: k for k, st in self.streams.items()}
+                self._on_select(name, s.message)
+                self._queue.appendleft(name)
+            else:
+                s.choice = 0  # none left: start again from the best, later
+                s.next_request_wall = s.rerequest_wall = now + 30.0
+                self._by_message = {st.message: k for k, st in self.streams.items()}
+                self._on_select(name, s.message)
+                self._event(f"stream {name} missing: {refused} {s.request} and no other message carries it",
+                            mavlink.MAV_SEVERITY_ERROR)
+        elif result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED):
+            s.next_request_wall = math.inf  # an optional stream the vehicle does not have: not asked again
+        else:  # temporarily rejected, failed, in progress: again, after a while
+            s.attempts += 1
+            s.next_request_wall = now + min(0.5 * 2 ** s.attempts, MAX_BACKOFF_S)
+            self._queue.append(name)
+        self._send_next()
+
+    # ------------------------------------------------------------------ requests
+    def request_streams(self, sysid: int) -> None:
+        """Ask for every stream (the vehicle was found, or rebooted)."""
+        self.sysid = sysid
         if sysid == 0:
             return
-        now = time.monotonic()
+        if self._requested_wall is None:
+            self._requested_wall = self._clock()
+        self._queue = deque(n for n in self.streams if self.streams[n].next_request_wall != math.inf)
+        self._in_flight = None
+        for s in self.streams.values():
+            s.next_request_wall = min(s.next_request_wall, 0.0)
+        self._send_next()
+
+    def _send_next(self) -> None:
+        if self._in_flight is not None or not self._queue or self.sysid == 0:
+            return
+        now = self._clock()
+        for _ in range(len(self._queue)):
+            name = self._queue.popleft()
+            s = self.streams[name]
+            if s.next_request_wall <= now:
+                break
+            self._queue.append(name)  # still backing off
+        else:
+            return
+        self._send(self._encoder.command_long_encode(
+            self.sysid, self.cfg.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, min(s.attempts, 255),
+            message_id(s.message), 1e6 / s.rate_hz, 0, 0, 0, 0, 0))
+        self._in_flight = (name, now)
+
+    def check(self, sysid: int) -> None:
+        """Every half second: time out an unanswered request, measure the rates, say what changed, and
+        ask again for a quiet stream."""
+        self.sysid = sysid
+        if sysid == 0:
+            return
+        now = self._clock()
+        if self._in_flight is not None and now - self._in_flight[1] > ACK_TIMEOUT_S:
+            name = self._in_flight[0]
+            s = self.streams[name]
+            self._in_flight = None
+            s.attempts += 1
+            s.request = "no answer"
+            s.next_request_wall = now + min(0.5 * 2 ** s.attempts, MAX_BACKOFF_S)
+            if s.attempts < 4 or s.frames == 0:
+                self._queue.append(name)
+        for name, s in self.streams.items():
+            self._measure(s, now)
+            self._judge(name, s, now)
+        self._send_next()
+
+    def _measure(self, s: StreamState, now: float) -> None:
+        s.counts.append((now, s.frames))
+        while len(s.counts) > 1 and now - s.counts[0][0] > RATE_WINDOW_S:
+            s.counts.popleft()
+        t0, n0 = s.counts[0]
+        s.achieved_hz = (s.frames - n0) / (now - t0) if now > t0 else 0.0
+
+    def _judge(self, name: str, s: StreamState, now: float) -> None:
         timeout = self.cfg.stream_timeout_s
-        gone = {k for k in STREAMS if now - self.last_data_wall.get(k, -math.inf) > timeout}
-        for name in gone - self._quiet:
+        if s.first_heard_wall is None:
+            state = "missing"
+        elif now - s.last_heard_wall > timeout:
+            state = "lost"
+        elif name in RATE_FLOOR_HZ and now - s.first_heard_wall >= RATE_SETTLE_S \
+                and s.achieved_hz < RATE_FLOOR_HZ[name]:
+            state = "low"
+        else:
+            state = "ok"
+        s.state = state
+        if name not in REQUIRED:
+            return  # optional: measured and reported, never warned of
+        if state in ("lost", "missing") and now >= s.rerequest_wall and name not in self._queue and \
+                (self._in_flight is None or self._in_flight[0] != name):
+            s.quiet_requests += 1  # only this stream is asked for again, less and less often
+            s.rerequest_wall = now + min(timeout * 2 ** (s.quiet_requests - 1), MAX_BACKOFF_S * 4)
+            self._queue.append(name)
+        elif state in ("ok", "low"):
+            s.quiet_requests, s.rerequest_wall = 0, 0.0
+        if state == s.said:
+            return
+        if state == "lost":
             self._event(f"stream {name} lost", mavlink.MAV_SEVERITY_WARNING)
-        for name in self._quiet - gone:
-            self._event(f"stream {name} back", mavlink.MAV_SEVERITY_INFO)
-        if gone:
-            self.request_streams(sysid)
-        self._quiet = gone
+        elif state == "missing" and self._requested_wall is not None and now - self._requested_wall > timeout:
+            self._event(f"stream {name} missing: no {s.message} heard (request {s.request})",
+                        mavlink.MAV_SEVERITY_WARNING)
+        elif state == "low":
+            self._event(f"stream {name} at {s.achieved_hz:.0f} Hz, under {RATE_FLOOR_HZ[name]:.0f}: raise "
+                        f"{self.profile.rate_parameter[name]}", mavlink.MAV_SEVERITY_WARNING)
+        elif state == "ok" and s.said in ("lost", "low", "missing"):
+            self._event(f"stream {name} back" if s.said == "lost" else f"stream {name} at {s.achieved_hz:.0f} Hz",
+                        mavlink.MAV_SEVERITY_INFO)
+        else:
+            return
+        s.said = state
+
+    # ------------------------------------------------------------------ report
+    def health(self) -> dict:
+        """Per stream: the message, the request's answer, the achieved rate and the state (for /health)."""
+        return {name: {"message": s.message, "request": s.request, "rate_hz": round(s.achieved_hz, 1),
+                       "state": s.state} for name, s in self.streams.items()}

@@ -1,0 +1,229 @@
+"""Autopilot profiles and stream negotiation (issue 15, parts 1, 2, 3, 5, 7), in-process: the requests and
+what each answer leads to, the achieved rates and their warnings, the IMU and motor messages of real
+autopilots read in SI units, and ArduPilot's WIND for Mission Planner."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from companion.link.ingest import FrameParser, Ingest  # noqa: E402
+from companion.link.profiles import ARDUPILOT, PX4, profile_for  # noqa: E402
+from companion.model.measurements import ImuMeasurement, MotorMeasurement  # noqa: E402
+from companion.model.motors import MotorModel  # noqa: E402
+from companion.service.config import LinkConfig, ServiceConfig  # noqa: E402
+from companion.service.outputs import Outputs  # noqa: E402
+from companion.service.supervision import StreamSupervisor  # noqa: E402
+
+ENC = mavlink.MAVLink(None, 250, 191)
+SET_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+
+
+class Clock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        return self.t
+
+
+def supervisor(profile, events=None, selected=None):
+    sent, clock = [], Clock()
+    events = [] if events is None else events
+    sup = StreamSupervisor(LinkConfig(), sent.append, ENC, lambda text, sev: events.append(text), 0.0, profile,
+                           (lambda s, m: selected.__setitem__(s, m)) if selected is not None else (lambda s, m: None),
+                           clock)
+    return sup, sent, clock, events
+
+
+def ack(result, target=(250, 191)):
+    return mavlink.MAVLink_command_ack_message(SET_INTERVAL, result, 0, 0, *target)
+
+
+def asked(msg):
+    return {v: k for k, v in vars(mavlink).items() if k.startswith("MAVLINK_MSG_ID_")}[int(msg.param1)][15:]
+
+
+def test_the_profile_follows_the_heartbeat_unless_the_config_names_one():
+    assert profile_for("auto", mavlink.MAV_AUTOPILOT_PX4) is PX4
+    assert profile_for("auto", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA) is ARDUPILOT
+    assert profile_for("auto", mavlink.MAV_AUTOPILOT_GENERIC).name == "generic"
+    assert profile_for("px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA) is PX4
+
+
+def test_requests_go_one_at_a_time_and_a_denied_imu_falls_back_to_raw_imu():
+    selected, events = {}, []
+    sup, sent, clock, _ = supervisor(ARDUPILOT, events, selected)
+    sup.request_streams(1)
+    assert len(sent) == 1 and asked(sent[0]) == "HIGHRES_IMU"  # one in flight: an ACK names no message
+    sup.on_ack(ack(mavlink.MAV_RESULT_DENIED))  # ArduCopter 4.5: no HIGHRES_IMU
+    assert asked(sent[-1]) == "RAW_IMU" and selected["imu"] == "RAW_IMU"
+    assert any("HIGHRES_IMU denied" in e and "RAW_IMU" in e for e in events)
+    sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    assert sup.health()["imu"] == {"message": "RAW_IMU", "request": "accepted", "rate_hz": 0.0, "state": "missing"}
+    for _ in range(10):
+        sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    assert [asked(m) for m in sent] == ["HIGHRES_IMU", "RAW_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW",
+                                        "ATTITUDE_QUATERNION", "EXTENDED_SYS_STATE", "SYSTEM_TIME"]
+
+
+def test_an_ack_to_someone_else_is_not_ours():
+    sup, sent, clock, _ = supervisor(PX4)
+    sup.request_streams(1)
+    sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED, target=(255, 190)))  # the ground station's request
+    assert len(sent) == 1 and sup.health()["imu"]["request"] == "not sent"
+
+
+def test_an_unanswered_request_is_sent_again_with_back_off():
+    sup, sent, clock, _ = supervisor(PX4)
+    sup.request_streams(1)
+    times = [clock.t]
+    for _ in range(80):  # 40 s, never an answer
+        clock.t += 0.5
+        n = len(sent)
+        sup.check(1)
+        if len(sent) > n and asked(sent[-1]) == "HIGHRES_IMU":
+            times.append(clock.t)
+    gaps = np.diff(times)
+    assert len(times) >= 4 and all(b >= a for a, b in zip(gaps, gaps[1:], strict=False))  # growing
+    confirmations = [m.confirmation for m in sent if asked(m) == "HIGHRES_IMU"]
+    assert confirmations[:3] == [0, 1, 2]  # a retransmission counts up, as the command protocol asks
+
+
+def test_rates_are_measured_and_a_slow_stream_is_named_with_its_parameter():
+    events = []
+    sup, sent, clock, _ = supervisor(PX4, events)
+    sup.request_streams(1)
+    for _ in range(8):
+        sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))  # PX4 accepts whatever rate it can reach
+    for step in range(1000):  # 10 s: the IMU at 50 Hz (IMU_INTEG_RATE too low), the rest as asked
+        clock.t += 0.01
+        if step % 2 == 0:
+            sup.frame("HIGHRES_IMU")
+        sup.frame("SERVO_OUTPUT_RAW")
+        if step % 10 == 0:
+            sup.frame("GPS_RAW_INT")  # whatever its fix: the stream arrives
+        sup.frame("ATTITUDE_QUATERNION")
+        if step % 50 == 0:
+            sup.check(1)
+    h = sup.health()
+    assert h["imu"]["rate_hz"] == pytest.approx(50, abs=3) and h["imu"]["state"] == "low"
+    assert h["motors"]["rate_hz"] == pytest.approx(100, abs=5) and h["motors"]["state"] == "ok"
+    assert h["gps"]["state"] == "ok"
+    low = [e for e in events if e.startswith("stream imu at")]
+    assert len(low) == 1 and "IMU_INTEG_RATE" in low[0], events
+
+
+def test_a_stream_never_heard_is_missing_and_one_gone_quiet_is_lost_and_asked_for_alone():
+    events = []
+    sup, sent, clock, _ = supervisor(PX4, events)
+    sup.request_streams(1)
+    for _ in range(8):
+        sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    for step in range(500):  # 5 s with everything but the motors
+        clock.t += 0.01
+        for kind in ("HIGHRES_IMU", "GPS_RAW_INT", "ATTITUDE_QUATERNION"):
+            sup.frame(kind)
+        if step % 50 == 0:
+            sup.check(1)
+            for _ in range(3):
+                sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    assert sup.health()["motors"]["state"] == "missing"
+    assert any(e.startswith("stream motors missing") for e in events) and not any("lost" in e for e in events)
+    n = len(sent)
+    for step in range(400):  # the GPS goes quiet
+        clock.t += 0.01
+        for kind in ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "SERVO_OUTPUT_RAW"):
+            sup.frame(kind)
+        if step % 50 == 0:
+            sup.check(1)
+            for _ in range(3):
+                sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    assert "stream gps lost" in events
+    again = {asked(m) for m in sent[n:]}
+    assert "GPS_RAW_INT" in again and "HIGHRES_IMU" not in again and "ATTITUDE_QUATERNION" not in again
+
+
+def _frames(ingest, msgs, sysid=1):
+    mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    parser, out = FrameParser(), []
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0, 3)
+    for m in [hb] + msgs:
+        for f in parser.feed(bytes(m.pack(mav))):
+            out += ingest.handle(f)
+    return out
+
+
+def test_raw_imu_and_scaled_imu_are_read_in_si_units_and_only_the_selected_one():
+    ingest = Ingest(MotorModel())
+    ingest.imu_message = "RAW_IMU"
+    raw = mavlink.MAVLink_raw_imu_message(5_000_000, 12, -25, -1000, 100, -200, 300, 0, 0, 0)
+    scaled = mavlink.MAVLink_scaled_imu2_message(5_010, 0, 0, -1000, 0, 0, 0, 0, 0, 0)
+    out = [x for x in _frames(ingest, [raw, scaled]) if isinstance(x, ImuMeasurement)]
+    assert ingest.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert len(out) == 1 and out[0].t_s == 5.0  # SCALED_IMU2 is not the IMU stream here
+    assert np.allclose(out[0].accel_body_mps2, np.array([12, -25, -1000]) * 9.80665e-3)
+    assert np.allclose(out[0].gyro_body_rps, [0.1, -0.2, 0.3])
+    ingest.imu_message = "SCALED_IMU2"
+    out = [x for x in _frames(ingest, [mavlink.MAVLink_scaled_imu2_message(5_010, 0, 0, -1000, 0, 0, 0, 0, 0, 0)])
+           if isinstance(x, ImuMeasurement)]
+    assert len(out) == 1 and out[0].t_s == pytest.approx(5.01)  # ms since boot
+
+
+@pytest.mark.parametrize("encoding, half, stop", [("dshot", 1000, 0), ("dronecan", 4096, 0), ("range", 575, 150)])
+def test_motor_encodings_are_read_into_the_motor_model(encoding, half, stop):
+    mm = MotorModel()
+    ingest = Ingest(mm, motor_encoding=encoding, motor_range=(150.0, 1000.0))
+    out = _frames(ingest, [mavlink.MAVLink_servo_output_raw_message(1_000_000, 0, half, half, half, half, 0, 0, 0, 0),
+                           mavlink.MAVLink_servo_output_raw_message(1_020_000, 0, stop, stop, stop, stop, 0, 0, 0, 0)])
+    motors = [x for x in out if isinstance(x, MotorMeasurement)]
+    assert len(motors) == 2 and not ingest.rejections
+    assert np.allclose(motors[0].pwm_us, 1500.0, atol=1.0)  # about half throttle, as in PWM
+    assert motors[0].thrust_n == pytest.approx(float(mm.pwm_to_wrench(np.full(4, 1500.0))[0]), rel=0.01)
+    assert motors[1].thrust_n == pytest.approx(0.0, abs=1e-9)
+    _frames(ingest, [mavlink.MAVLink_servo_output_raw_message(1_040_000, 0, 9000, 9000, 9000, 9000, 0, 0, 0, 0)])
+    assert ingest.rejections["motor_out_of_range"] == 1
+
+
+def test_dshot_read_as_pwm_is_refused_not_taken_for_zero_thrust():
+    ingest = Ingest(MotorModel())
+    _frames(ingest, [mavlink.MAVLink_servo_output_raw_message(1_000_000, 0, 1000, 1000, 1000, 1000, 0, 0, 0, 0),
+                     mavlink.MAVLink_servo_output_raw_message(1_020_000, 0, 400, 400, 400, 400, 0, 0, 0, 0)])
+    assert ingest.rejections["motor_out_of_range"] == 1
+
+
+def test_actuator_output_status_carries_the_motors_when_selected():
+    ingest = Ingest(MotorModel(), motor_outputs=(5, 6, 8, 7))
+    ingest.motor_message = "ACTUATOR_OUTPUT_STATUS"
+    values = [0.0] * 32
+    values[4:8] = [1500.0, 1600.0, 1700.0, 1800.0]
+    out = _frames(ingest, [mavlink.MAVLink_actuator_output_status_message(7_000_000, 0xFF, values)])
+    motors = [x for x in out if isinstance(x, MotorMeasurement)]
+    assert len(motors) == 1 and motors[0].t_s == 7.0
+    assert motors[0].pwm_us.tolist() == [1500.0, 1600.0, 1800.0, 1700.0]
+
+
+def test_the_wind_message_is_filled_as_the_ardupilot_definition_says():
+    cls = ardupilotmega.MAVLink_wind_message
+    assert cls.id == 168 and cls.fieldnames == ["direction", "speed", "speed_z"]
+    units = cls.fieldunits_by_name
+    assert units["direction"] == "deg" and units["speed"] == "m/s" and units["speed_z"] == "m/s"
+    outputs = Outputs(ServiceConfig().output, 1, lambda *a: None, lambda: 0)
+    nan = float("nan")
+    # a wind blowing toward the east (from the west, 270 degrees) at 3 m/s, and 0.5 m/s down
+    cov = mavlink.MAVLink_wind_cov_message(0, 0.0, 3.0, 0.5, 0.1, 0.1, 100.0, 0.5, 0.5)
+    wind = outputs.wind_message(cov)
+    buf = bytes(wind.pack(mavlink.MAVLink(None, 1, 191)))
+    decoded = ardupilotmega.MAVLink(None).parse_buffer(buf)[0]
+    assert decoded.get_type() == "WIND"
+    assert (decoded.direction % 360.0) == pytest.approx(270.0) and decoded.speed == pytest.approx(3.0)
+    assert decoded.speed_z == pytest.approx(0.5)
+    north = outputs.wind_message(mavlink.MAVLink_wind_cov_message(0, -2.0, 0.0, 0.0, 0, 0, 0, 0, 0))
+    assert north.direction % 360.0 == pytest.approx(0.0)  # blowing south: from the north
+    assert outputs.wind_message(mavlink.MAVLink_wind_cov_message(0, nan, nan, nan, nan, nan, 0, 0, 0)) is None
+    assert math.isnan(outputs.wind_message(mavlink.MAVLink_wind_cov_message(0, 1.0, 1.0, nan, 0, 0, 0, 0, 0)).speed_z)
