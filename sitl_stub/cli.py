@@ -47,6 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speed", type=float, default=1.0, help="vehicle time per wall time (default 1, realtime)")
     parser.add_argument("--truth", metavar="FILE.mcap", help="write ground truth here (never on the link)")
     parser.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    parser.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                        help="speak as this autopilot does (default px4)")
+    parser.add_argument("--firmware", default=None,
+                        help="its release: px4 1.14 (default; boot-time GPS, PWM) or main (UTC GPS, DShot); "
+                             "ardupilot 4.5 (no HIGHRES_IMU: RAW_IMU) or 4.6 (default)")
     parser.add_argument("--fault", action="append", default=[], metavar="KIND[:k=v,...]",
                         help="inject a fault (drop_stream, gps_fix_loss, reboot, corrupt, duplicate, reorder)")
     parser.add_argument("--list", action="store_true", help="list the shipped scenarios and exit")
@@ -86,14 +91,21 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run_link(args, scenario, faults, duration) -> int:
-    from sitl_stub.mavlink_vehicle import SitlVehicle, open_link
+    from sitl_stub.mavlink_vehicle import SITL_PROFILES, SitlVehicle, open_link
 
     try:
         link = open_link(args.connect, args.sysid)
     except Exception as exc:  # pymavlink raises plain Exceptions for bad URLs and busy ports
         print(f"sitl-stub: cannot open {args.connect}: {exc}", file=sys.stderr)
         return 2
-    vehicle = SitlVehicle(scenario, args.seed, link, args.sysid, args.truth, faults)
+    firmware = args.firmware or ("1.14" if args.autopilot == "px4" else "4.6")
+    profile = SITL_PROFILES.get((args.autopilot, firmware))
+    if profile is None:
+        known = ", ".join(f"{a} {f}" for a, f in SITL_PROFILES)
+        print(f"sitl-stub: --autopilot {args.autopilot} --firmware {firmware}: not a profile ({known})",
+              file=sys.stderr)
+        return 2
+    vehicle = SitlVehicle(scenario, args.seed, link, args.sysid, args.truth, faults, profile)
 
     def stop(signum, frame):
         raise KeyboardInterrupt

@@ -34,13 +34,35 @@ MSG_SERVO_OUTPUT_RAW = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 MSG_ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 MSG_EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 MSG_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+MSG_RAW_IMU = mavlink.MAVLINK_MSG_ID_RAW_IMU
+MSG_SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
 STREAMS = (MSG_HEARTBEAT, MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW, MSG_ATTITUDE_QUATERNION)
 # The most the loop catches up in one go after falling behind its schedule (a loaded machine); beyond it
 # the schedule moves on, see run().
 MAX_CATCH_UP_S = 0.02
 NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW_INT: "GPS_RAW_INT",
          MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",
-         MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE", MSG_LOCAL_POSITION_NED: "LOCAL_POSITION_NED"}
+         MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE", MSG_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
+         MSG_RAW_IMU: "RAW_IMU", MSG_SYSTEM_TIME: "SYSTEM_TIME"}
+UTC_AT_BOOT_US = 1_797_000_000_000_000  # the time a "px4 main" vehicle has from its receiver (December 2026)
+
+
+@dataclass(frozen=True)
+class AutopilotProfile:
+    """How the SITL's MAVLink differs from the contract, as a real autopilot's does (vehicle-interface.md,
+    "Real autopilots differ"); the default is the contract itself (PX4 1.14 with PWM outputs)."""
+
+    autopilot: str = "px4"  # px4 or ardupilot: the HEARTBEAT's autopilot field
+    firmware: str = "1.14"
+    gps_utc: bool = False  # GPS_RAW_INT stamped in UTC (PX4 main), with SYSTEM_TIME at 1 Hz
+    motor_encoding: str = "pwm"  # pwm or dshot (PX4: 0 stop, 1..1999)
+    highres_imu: bool = True  # ArduPilot 4.5: no HIGHRES_IMU (the request is DENIED), RAW_IMU instead
+
+
+SITL_PROFILES = {("px4", "1.14"): AutopilotProfile(), ("px4", "main"): AutopilotProfile(firmware="main", gps_utc=True,
+                                                                                       motor_encoding="dshot"),
+                 ("ardupilot", "4.5"): AutopilotProfile("ardupilot", "4.5", highres_imu=False),
+                 ("ardupilot", "4.6"): AutopilotProfile("ardupilot", "4.6")}
 
 
 def open_link(url: str, sysid: int):
@@ -74,11 +96,12 @@ class LinkStats:
 
 class SitlVehicle:
     def __init__(self, scenario: Scenario, seed: int, link, sysid: int = 1, truth_path: str | None = None,
-                 extra_faults: tuple[Fault, ...] = ()):
+                 extra_faults: tuple[Fault, ...] = (), profile: AutopilotProfile = AutopilotProfile()):
         # the SITL's plant is physical: it flies the thrust of the PWM it reports
         scenario = scenario.copy(duration_s=math.inf,
                                  motors=MotorSpec(rate_hz=scenario.motors.rate_hz, realisation="pwm"))
         self.scenario = scenario
+        self.profile = profile
         self.sim = Simulation(scenario, seed, record=False)
         self.controller = self.sim.make_controller()
         self.link = link
@@ -106,11 +129,16 @@ class SitlVehicle:
             MSG_ATTITUDE_QUATERNION: Stream(0.02),
             MSG_LOCAL_POSITION_NED: Stream(0.1),  # the vehicle's own estimate, as PX4 streams it (10 Hz)
         }
+        if not profile.highres_imu:  # ArduPilot 4.5: RAW_IMU (asked for, it comes at the IMU's rate)
+            del self.streams[MSG_HIGHRES_IMU]
+            self.streams[MSG_RAW_IMU] = Stream(None, enabled=False)
+        if profile.gps_utc:
+            self.streams[MSG_SYSTEM_TIME] = Stream(1.0)
         if scenario.ground is not None:
             # a vehicle with a ground phase has a land detector (PX4's vehicle_land_detected); one that
             # starts in the air has none to stream, and refuses the request, as before
             self.streams[MSG_EXTENDED_SYS_STATE] = Stream(1.0)
-        self._native_period = {MSG_HIGHRES_IMU: scenario.dt_s, MSG_GPS_RAW_INT: gps_period,
+        self._native_period = {MSG_HIGHRES_IMU: scenario.dt_s, MSG_RAW_IMU: scenario.dt_s, MSG_GPS_RAW_INT: gps_period,
                                MSG_SERVO_OUTPUT_RAW: motor_period}
         self.truth = JsonMcapWriter(truth_path, profile="sitl-truth") if truth_path else None
         if self.truth:
@@ -225,8 +253,8 @@ class SitlVehicle:
     def _send_sampled(self, mid: int, t: float) -> None:
         """A sensor stream sends each sample as it is produced, decimated to the requested interval
         (never a stale sample on a clock of its own: that would add latency)."""
-        st = self.streams[mid]
-        if not st.enabled:
+        st = self.streams.get(mid)
+        if st is None or not st.enabled:
             return
         if st.interval_s is not None and t + 0.5 * self.sim.dt < st.next_due_s:
             return
@@ -237,10 +265,11 @@ class SitlVehicle:
     def _send_due(self, t: float, samples) -> None:
         tol = 0.5 * self.sim.dt
         self._send_sampled(MSG_HIGHRES_IMU, t)
+        self._send_sampled(MSG_RAW_IMU, t)
         if samples.pwm_us is not None:
             self._send_sampled(MSG_SERVO_OUTPUT_RAW, t)
         for mid in (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION, MSG_EXTENDED_SYS_STATE,
-                    MSG_LOCAL_POSITION_NED):  # on the vehicle's clock
+                    MSG_LOCAL_POSITION_NED, MSG_SYSTEM_TIME):  # on the vehicle's clock
             st = self.streams.get(mid)
             if st is None:
                 continue
@@ -259,7 +288,8 @@ class SitlVehicle:
         if mid == MSG_HEARTBEAT:
             armed = self.sim.armed
             self._send(self.mav.heartbeat_encode(
-                mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA if self.profile.autopilot == "ardupilot"
+                else mavlink.MAV_AUTOPILOT_PX4,
                 (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0) | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
                 mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY), mid)
         elif mid == MSG_LOCAL_POSITION_NED:
@@ -276,6 +306,11 @@ class SitlVehicle:
                                                           self._said_landed_state), mid)
         elif mid == MSG_HIGHRES_IMU:
             self._send_imu()
+        elif mid == MSG_RAW_IMU:
+            self._send_raw_imu()
+        elif mid == MSG_SYSTEM_TIME:
+            boot = self.boot_us(self.sim.t_s)
+            self._send(self.mav.system_time_encode(UTC_AT_BOOT_US + boot, boot // 1000 & 0xFFFFFFFF), mid)
         elif mid == MSG_GPS_RAW_INT:
             self._send_gps()
         elif mid == MSG_SERVO_OUTPUT_RAW:
@@ -297,9 +332,20 @@ class SitlVehicle:
         self._send(self.mav.highres_imu_encode(boot, a[0], a[1], a[2], g[0], g[1], g[2], 0.0, 0.0, 0.0,
                                                1013.25, 0.0, 0.0, 20.0, 0x3F), MSG_HIGHRES_IMU)
 
+    def _send_raw_imu(self) -> None:
+        """RAW_IMU as ArduPilot fills it: int16 mG (of 9.80665) and mrad/s, time in us."""
+        if self._last_imu is None:
+            return
+        boot, a, g = self._last_imu
+        mg = [int(np.clip(round(v / 9.80665e-3), -32768, 32767)) for v in a]
+        mrad = [int(np.clip(round(v * 1e3), -32768, 32767)) for v in g]
+        self._send(self.mav.raw_imu_encode(boot, *mg, *mrad, 0, 0, 0), MSG_RAW_IMU)
+
     def _send_servo(self) -> None:
         # the outputs at the instant of the stamp, as an autopilot reports them (not the last sample's)
         p = [int(v) for v in getattr(self.sim, "pwm_us", self._last_pwm)]
+        if self.profile.motor_encoding == "dshot":  # PX4's DShot driver units: 0 stop, 1..1999 over the range
+            p = [0 if v <= 1000 else int(round(1 + (min(v, 2000) - 1000) / 1000 * 1998)) for v in p]
         self._send(self.mav.servo_output_raw_encode(self.boot_us(self.sim.t_s) & 0xFFFFFFFF, 0,
                                                     p[0], p[1], p[2], p[3], 0, 0, 0, 0), MSG_SERVO_OUTPUT_RAW)
 
@@ -307,6 +353,8 @@ class SitlVehicle:
         if self._last_fix is None:
             return
         boot, pos, vel, lat, lon, alt = self._last_fix
+        if self.profile.gps_utc:
+            boot += UTC_AT_BOOT_US  # PX4 main: the fix's UTC
         t = self.sim.t_s
         if any(f.kind == "gps_fix_loss" and f.active(t) for f in self.faults):
             msg = self.mav.gps_raw_int_encode(boot, mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 0, 0, 0)

@@ -1,0 +1,112 @@
+"""The service against the SITL's autopilot profiles (issue 15), in-process on a two-way loopback so that
+requests and their answers go both ways: PX4 main (GPS in UTC with SYSTEM_TIME, DShot outputs) and
+ArduPilot 4.5 (HIGHRES_IMU refused, RAW_IMU instead) against PX4 1.14 (the contract) on the same flight
+and seed. The stream supervisor runs on the vehicle's clock, so the test does not depend on the load."""
+
+import os
+from collections import deque
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from companion.service.app import WindService  # noqa: E402
+from companion.service.config import ServiceConfig  # noqa: E402
+from sitl_stub.mavlink_vehicle import SITL_PROFILES, SitlVehicle  # noqa: E402
+from sitl_stub.scenario import load_scenario  # noqa: E402
+
+FLIGHT_S = 30.0
+
+
+class VehicleEnd:
+    """The SITL's side: what it writes is collected; what the service sent waits in ``inbox``."""
+
+    def __init__(self):
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.out: list[bytes] = []
+        self.inbox: deque = deque()
+
+    def write(self, data):
+        self.out.append(bytes(data))
+
+    def recv_match(self, blocking=False):
+        return self.inbox.popleft() if self.inbox else None
+
+
+class ServiceEnd:
+    """The service's side: what it sends is parsed into the vehicle's inbox."""
+
+    url = "loopback"
+
+    def __init__(self, vehicle_end):
+        self.parser = mavlink.MAVLink(None)
+        self.vehicle_end = vehicle_end
+
+    def send(self, data):
+        self.vehicle_end.inbox.extend(self.parser.parse_buffer(bytes(data)) or [])
+
+
+def fly(tmp_path, autopilot, firmware, **link):
+    sc = load_scenario("case3")
+    cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
+    cfg = replace(cfg, link=replace(cfg.link, **link))
+    end = VehicleEnd()
+    vehicle = SitlVehicle(sc, 3, end, profile=SITL_PROFILES[(autopilot, firmware)])
+    svc = WindService(cfg, str(tmp_path / f"{autopilot}-{firmware}"))
+    svc.outputs.links = [ServiceEnd(end)]
+    svc.supervisor._clock = lambda: vehicle.sim.t_s  # its wall clock is the vehicle's here
+    first_fix_s = start_s = None
+    errors = []
+    steps = int(FLIGHT_S / vehicle.sim.dt)
+    for k in range(steps):
+        vehicle.step()
+        vehicle._poll()
+        for d in end.out:
+            svc.on_bytes(d)
+        end.out.clear()
+        t = vehicle.sim.t_s
+        if first_fix_s is None and svc.ingest.accepted["GPS_RAW_INT"]:
+            first_fix_s = t
+        if start_s is None and svc.estimator is not None:
+            start_s = t
+        if k % 100 == 0:
+            svc.supervisor.check(svc.ingest.sysid)
+        if t > 10.0 and svc.estimator is not None and svc.wind_trusted():
+            errors.append(svc.estimator.mean.wind_ned - vehicle.sim.wind_ned)
+    svc.log.close()
+    rmse = np.sqrt(np.mean(np.square(errors), axis=0))
+    return svc, first_fix_s, start_s, rmse, len(errors)
+
+
+@pytest.fixture(scope="module")
+def ideal(tmp_path_factory):
+    return fly(tmp_path_factory.mktemp("ideal"), "px4", "1.14")
+
+
+@pytest.mark.parametrize("autopilot, firmware, link", [
+    ("px4", "main", {"motor_encoding": "dshot"}),
+    ("ardupilot", "4.5", {}),
+])
+def test_the_service_against_an_autopilot_profile(tmp_path, ideal, autopilot, firmware, link):
+    svc, first_fix_s, start_s, rmse, n = fly(tmp_path, autopilot, firmware, **link)
+    _, _, _, ideal_rmse, ideal_n = ideal
+    print(f"\n{autopilot} {firmware}: first fix {first_fix_s:.2f} s, estimator {start_s:.2f} s, RMSE "
+          f"{np.round(rmse, 3)} against {np.round(ideal_rmse, 3)} (ideal profile), {n} valid steps; "
+          f"streams {svc.supervisor.health()}")
+    assert start_s is not None and start_s - first_fix_s <= 3.0
+    assert n > 0.8 * ideal_n
+    assert np.all(rmse <= 1.3 * ideal_rmse + 1e-3), (rmse, ideal_rmse)
+    health = svc.supervisor.health()
+    for stream in ("imu", "gps", "motors", "attitude"):
+        assert health[stream]["state"] == "ok" and health[stream]["rate_hz"] > 0, health
+    assert health["imu"]["rate_hz"] > 150 and health["motors"]["rate_hz"] > 40
+    if autopilot == "ardupilot":
+        assert svc.supervisor.profile.name == "ardupilot"
+        assert health["imu"]["message"] == "RAW_IMU" and svc.ingest.accepted["RAW_IMU"] > 1000
+        assert any("HIGHRES_IMU denied" in e for e in svc.events)
+    else:
+        assert svc.ingest.gps_time_base == "utc" and svc.ingest.utc_offset_source == "SYSTEM_TIME"
+        assert not svc.ingest.rejections.get("motor_out_of_range")
