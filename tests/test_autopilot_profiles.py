@@ -119,31 +119,29 @@ def test_rates_are_measured_and_a_slow_stream_is_named_with_its_parameter():
     assert len(low) == 1 and "IMU_INTEG_RATE" in low[0], events
 
 
+def _stream_for(sup, clock, seconds, kinds):
+    """``seconds`` of 100 Hz frames of ``kinds``, checked every half second, every request accepted."""
+    for step in range(int(seconds * 100)):
+        clock.t += 0.01
+        for kind in kinds:
+            sup.frame(kind)
+        if step % 50 == 0:
+            sup.check(1)
+            for _ in range(3):
+                sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+
+
 def test_a_stream_never_heard_is_missing_and_one_gone_quiet_is_lost_and_asked_for_alone():
     events = []
     sup, sent, clock, _ = supervisor(PX4, events)
     sup.request_streams(1)
     for _ in range(8):
         sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
-    for step in range(500):  # 5 s with everything but the motors
-        clock.t += 0.01
-        for kind in ("HIGHRES_IMU", "GPS_RAW_INT", "ATTITUDE_QUATERNION"):
-            sup.frame(kind)
-        if step % 50 == 0:
-            sup.check(1)
-            for _ in range(3):
-                sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    _stream_for(sup, clock, 5.0, ("HIGHRES_IMU", "GPS_RAW_INT", "ATTITUDE_QUATERNION"))  # all but the motors
     assert sup.health()["motors"]["state"] == "missing"
     assert any(e.startswith("stream motors missing") for e in events) and not any("lost" in e for e in events)
     n = len(sent)
-    for step in range(400):  # the GPS goes quiet
-        clock.t += 0.01
-        for kind in ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "SERVO_OUTPUT_RAW"):
-            sup.frame(kind)
-        if step % 50 == 0:
-            sup.check(1)
-            for _ in range(3):
-                sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    _stream_for(sup, clock, 4.0, ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "SERVO_OUTPUT_RAW"))  # the GPS goes quiet
     assert "stream gps lost" in events
     again = {asked(m) for m in sent[n:]}
     assert "GPS_RAW_INT" in again and "HIGHRES_IMU" not in again and "ATTITUDE_QUATERNION" not in again
