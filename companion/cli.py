@@ -194,6 +194,41 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_setup(args: argparse.Namespace) -> int:
+    from companion.service.setup import parameters_of_log, setup_from_parameters, write_setup
+
+    try:
+        if args.log:
+            autopilot, params = parameters_of_log(args.log)
+            source = args.log
+        else:
+            import asyncio
+
+            from companion.link.parameters import ParameterError, fetch_parameters
+            from companion.link.profiles import profile_for
+
+            try:
+                _, heartbeat_autopilot, params = asyncio.run(fetch_parameters(args.connect, args.timeout))
+            except ParameterError as exc:
+                print(f"companion setup: {exc}", file=sys.stderr)
+                return 2
+            autopilot = profile_for("auto", heartbeat_autopilot).name
+            source = args.connect
+        result = setup_from_parameters(params, autopilot)
+    except (ValueError, OSError) as exc:
+        print(f"companion setup: {exc}", file=sys.stderr)
+        return 2
+    print(f"{len(params)} parameters of a {result.autopilot} vehicle from {source}")
+    for note in result.notes:
+        print(f"  {note}")
+    for warning in result.warnings:
+        print(f"  change on the vehicle: {warning}")
+    write_setup(args.out, result.toml(source))
+    print(f"configuration written to {args.out}: `companion config --check {args.out}`, then "
+          f"`companion run --config {args.out}`")
+    return 0
+
+
 def _cmd_signing(args: argparse.Namespace) -> int:
     from companion.link import signing
 
@@ -258,6 +293,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", action="append", default=[], metavar="URL",
                      help="also send everything the service sends here (a ground station); repeatable")
     run.set_defaults(func=_cmd_run)
+
+    stp = sub.add_parser("setup", help="write the link and motor settings from the autopilot's parameters "
+                                       "(read only), and name the vehicle settings to change")
+    src = stp.add_mutually_exclusive_group(required=True)
+    src.add_argument("--connect", metavar="URL", help="the autopilot's link (as for run)")
+    src.add_argument("--log", metavar="FLIGHT.mcap", help="an imported log's parameters (companion import)")
+    stp.add_argument("--out", required=True, metavar="FILE", help="the configuration to write (TOML)")
+    stp.add_argument("--timeout", type=float, default=60.0, help="seconds to read the parameters in (default 60)")
+    stp.set_defaults(func=_cmd_setup)
 
     cfg = sub.add_parser("config", help="print the default configuration, or check a file")
     cfg.add_argument("--print-default", action="store_true")

@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     parser.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
                         help="speak as this autopilot does (default px4)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="a parameter of the vehicle's set changed or added (repeatable)")
     parser.add_argument("--firmware", default=None,
                         help="its release: px4 1.14 (default; boot-time GPS, PWM) or main (UTC GPS, DShot); "
                              "ardupilot 4.5 (no HIGHRES_IMU: RAW_IMU) or 4.6 (default)")
@@ -105,7 +107,12 @@ def _run_link(args, scenario, faults, duration) -> int:
         print(f"sitl-stub: --autopilot {args.autopilot} --firmware {firmware}: not a profile ({known})",
               file=sys.stderr)
         return 2
-    vehicle = SitlVehicle(scenario, args.seed, link, args.sysid, args.truth, faults, profile)
+    try:
+        overrides = {k: float(v) for k, _, v in (p.partition("=") for p in args.param)}
+    except ValueError:
+        print(f"sitl-stub: --param NAME=VALUE with a number, got {args.param}", file=sys.stderr)
+        return 2
+    vehicle = SitlVehicle(scenario, args.seed, link, args.sysid, args.truth, faults, profile, overrides)
 
     def stop(signum, frame):
         raise KeyboardInterrupt

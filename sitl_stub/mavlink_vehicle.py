@@ -22,6 +22,7 @@ from pymavlink import mavutil  # noqa: E402
 from companion.logs.writer import JsonMcapWriter, vector_schema  # noqa: E402
 from companion.model import so3  # noqa: E402
 from companion.model.state import RigidBodyState  # noqa: E402
+from sitl_stub.parameters import param_value_message, vehicle_parameters  # noqa: E402
 from sitl_stub.scenario import Fault, Scenario  # noqa: E402
 from sitl_stub.sensors import MotorSpec  # noqa: E402
 from sitl_stub.simulation import Simulation  # noqa: E402
@@ -96,12 +97,17 @@ class LinkStats:
 
 class SitlVehicle:
     def __init__(self, scenario: Scenario, seed: int, link, sysid: int = 1, truth_path: str | None = None,
-                 extra_faults: tuple[Fault, ...] = (), profile: AutopilotProfile = AutopilotProfile()):
+                 extra_faults: tuple[Fault, ...] = (), profile: AutopilotProfile = AutopilotProfile(),
+                 parameter_overrides: dict | None = None):
+        """``parameter_overrides``: parameters of the vehicle's set changed or added (sitl-stub --param)."""
         # the SITL's plant is physical: it flies the thrust of the PWM it reports
         scenario = scenario.copy(duration_s=math.inf,
                                  motors=MotorSpec(rate_hz=scenario.motors.rate_hz, realisation="pwm"))
         self.scenario = scenario
         self.profile = profile
+        params = vehicle_parameters(profile.autopilot, scenario.airframe.motors, scenario.gps.latency_s,
+                                    profile.motor_encoding, parameter_overrides)
+        self.parameters = list(params.items())
         self.sim = Simulation(scenario, seed, record=False)
         self.controller = self.sim.make_controller()
         self.link = link
@@ -415,6 +421,24 @@ class SitlVehicle:
             self.stats.received += 1
             if msg.get_type() == "COMMAND_LONG":
                 self._on_command(msg)
+            elif msg.get_type() in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ"):
+                self._on_parameter_request(msg)
+
+    def _on_parameter_request(self, m) -> None:
+        """The parameter protocol, read only: the whole list, or one by index or name."""
+        if m.target_system not in (0, self.sysid) or m.target_component not in (0, 1):
+            return
+        n = len(self.parameters)
+        if m.get_type() == "PARAM_REQUEST_LIST":
+            wanted = range(n)
+        else:
+            name = m.param_id.rstrip("\0") if isinstance(m.param_id, str) else m.param_id.decode().rstrip("\0")
+            by_name = [i for i, (k, _) in enumerate(self.parameters) if k == name]
+            wanted = by_name if m.param_index < 0 else [m.param_index] if m.param_index < n else []
+        bytewise = self.profile.autopilot == "px4"
+        for i in wanted:
+            name, (value, kind) = self.parameters[i]
+            self._send(param_value_message(name, value, kind, i, n, bytewise), mavlink.MAVLINK_MSG_ID_PARAM_VALUE)
 
     def _on_command(self, m) -> None:
         if m.target_system not in (0, self.sysid) or m.target_component not in (0, 1):

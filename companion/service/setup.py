@@ -1,0 +1,261 @@
+"""``companion setup``: the service's [link], [estimator] and [airframe.motors] settings from the autopilot's
+own parameters (read over MAVLink, or from an imported log's ``parameters`` record), and each vehicle
+setting that would starve or hide the service, with the value to set.
+
+What each parameter holds, from the autopilots' sources and docs (docs/autopilots.md):
+- PX4: CA_ROTOR_COUNT; CA_ROTORn_PX, _PY (m, body FRD), _KM (yaw moment per thrust, m; positive for a
+  CCW rotor), _CT (thrust at full command, N) for rotor n = 0..; PWM_MAIN_FUNCn / PWM_AUX_FUNCn (101 is
+  motor 1); PWM_MAIN_TIMn / PWM_AUX_TIMn (-5..-2: DShot150..1200); PWM_MAIN_MINn/MAXn; UAVCAN_EC_FUNCn
+  (DroneCAN ESCs); THR_MDL_FAC; IMU_INTEG_RATE (Hz; HIGHRES_IMU cannot be faster); EKF2_GPS_DELAY (ms);
+  MAV_n_CONFIG, MAV_n_MODE (2: onboard), MAV_n_RATE (B/s, 0: half the link's), MAV_n_FORWARD.
+- ArduPilot: FRAME_CLASS (1 quad), FRAME_TYPE (1 X: the same motor order as PX4's quad X); SERVOn_FUNCTION
+  (33 is motor 1); MOT_PWM_MIN/MAX (0: RC3_MIN/MAX); MOT_SPIN_MIN/MAX (the share of the PWM range where
+  the thrust curve starts and ends); MOT_THST_EXPO (the curve, PX4's THR_MDL_FAC form);
+  SCHED_LOOP_RATE (Hz; intervals faster than 0.8 x it are refused); GPS_DELAY_MS / GPS1_DELAY_MS (ms).
+
+The motor model is the 45-degree quad X (companion.model.motors); a geometry it cannot hold is said,
+and its motor section is left out rather than written wrong.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.model.motors import ROTOR_COUNT, ROTOR_SPIN, rotor_positions
+from companion.service.config import LinkConfig
+
+# What the service asks for, in bytes per second of MAVLink 2 (payload + 12 bytes of framing):
+# HIGHRES_IMU 62 B at 200 Hz, SERVO_OUTPUT_RAW 37 B at 50 Hz, GPS_RAW_INT 52 B at 10 Hz,
+# ATTITUDE_QUATERNION 48 B at 50 Hz, EXTENDED_SYS_STATE and SYSTEM_TIME at 1 Hz.
+SERVICE_LINK_BPS = 74 * 200 + 49 * 50 + 64 * 10 + 60 * 50 + 14 + 24
+PX4_MOTOR_FUNCTION = 101  # PWM_*_FUNCn: Motor 1
+ARDUPILOT_MOTOR_FUNCTION = 33  # SERVOn_FUNCTION: Motor 1
+GEOMETRY_TOLERANCE = 1e-3  # relative: a rotor position or coefficient that differs by more is not the quad X
+
+
+@dataclass
+class Setup:
+    autopilot: str  # "px4" or "ardupilot"
+    link: dict = field(default_factory=dict)
+    estimator: dict = field(default_factory=dict)
+    motors: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)  # what was read, and from which parameter
+    warnings: list[str] = field(default_factory=list)  # settings that starve or hide the service
+
+    def toml(self, source: str) -> str:
+        lines = [f"# companion-wind configuration from the {self.autopilot} parameters of {source}",
+                 "# (companion setup). Check the [airframe] mass, inertia and drag: parameters do not hold them.", ""]
+        for section, values in (("link", self.link), ("estimator", self.estimator), ("airframe.motors", self.motors)):
+            if not values:
+                continue
+            lines.append(f"[{section}]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+            lines.append("")
+        if self.warnings:
+            lines.append("# settings on the vehicle to change:")
+            lines += [f"#   {w}" for w in self.warnings]
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def setup_from_parameters(params: dict, autopilot: str, link: LinkConfig | None = None) -> Setup:
+    """The settings for a vehicle with these parameters (``autopilot`` "px4" or "ardupilot"); ``link``: the
+    rates the service will ask for (the defaults without one)."""
+    link = link or LinkConfig()
+    if autopilot == "px4":
+        return _px4(params, link)
+    if autopilot == "ardupilot":
+        return _ardupilot(params, link)
+    raise ValueError(f"autopilot {autopilot!r}: setup knows px4 and ardupilot")
+
+
+def _quad_x(px, py, km, ct, s: Setup, source: str) -> None:
+    """The motor model's geometry from rotor positions, yaw coefficients (signed: CCW positive) and full
+    thrusts, if they are the 45-degree quad X in PX4 order; otherwise said, and left out."""
+    pos = np.column_stack([px, py])
+    arm = float(np.mean(np.hypot(pos[:, 0], pos[:, 1])))
+    expected = rotor_positions(arm)[:, :2]
+    km_abs = float(np.mean(np.abs(km)))
+    if len(px) != ROTOR_COUNT or arm <= 0 or np.max(np.abs(pos - expected)) > GEOMETRY_TOLERANCE * arm or \
+            np.any(np.sign(km) != ROTOR_SPIN) or np.max(np.abs(np.abs(km) - km_abs)) > GEOMETRY_TOLERANCE * km_abs:
+        s.warnings.append(f"{source}: not the 45-degree quad X in PX4 order that the motor model holds; "
+                          "[airframe.motors] geometry not written (hexa-, octo- and other frames: not yet)")
+        return
+    s.motors["arm_length_m"] = round(arm, 6)
+    s.motors["yaw_moment_coeff_m"] = round(km_abs, 6)
+    s.notes.append(f"geometry from {source}: arm {arm:.4f} m, yaw moment {km_abs:.4f} m")
+    if ct is not None:
+        if np.max(np.abs(np.asarray(ct) - ct[0])) <= GEOMETRY_TOLERANCE * abs(ct[0]) and ct[0] > 0:
+            s.motors["thrust_max_n"] = round(float(ct[0]), 6)
+        else:
+            s.warnings.append(f"{source}: rotors of different thrust ({list(ct)}): thrust_max_n not written")
+
+
+def _px4(p: dict, link: LinkConfig) -> Setup:
+    s = Setup("px4")
+    s.link["autopilot"] = "px4"
+    count = int(p.get("CA_ROTOR_COUNT", 0))
+    if count:
+        rotors = range(count)
+        ct = [float(p[f"CA_ROTOR{i}_CT"]) for i in rotors] if all(f"CA_ROTOR{i}_CT" in p for i in rotors) else None
+        _quad_x([float(p.get(f"CA_ROTOR{i}_PX", 0.0)) for i in rotors],
+                [float(p.get(f"CA_ROTOR{i}_PY", 0.0)) for i in rotors],
+                np.array([float(p.get(f"CA_ROTOR{i}_KM", 0.0)) for i in rotors]), ct, s,
+                f"CA_ROTOR_COUNT = {count}, CA_ROTORn_PX/PY/KM/CT")
+    else:
+        s.warnings.append("no CA_ROTOR_COUNT: not a PX4 multicopter with control allocation (v1.13+)")
+    if "THR_MDL_FAC" in p:
+        s.motors["thrust_curve_fac"] = round(float(p["THR_MDL_FAC"]), 6)
+    _px4_outputs(p, s)
+    rate = float(p.get("IMU_INTEG_RATE", 200))
+    if rate < link.imu_rate_hz:
+        s.warnings.append(f"IMU_INTEG_RATE = {rate:g}: HIGHRES_IMU cannot be faster; set IMU_INTEG_RATE = "
+                          f"{link.imu_rate_hz:g}")
+    if "EKF2_GPS_DELAY" in p:
+        delay_s = float(p["EKF2_GPS_DELAY"]) * 1e-3
+        s.estimator["fusion_horizon_s"] = round(max(0.12, delay_s + 0.02), 3)
+        s.notes.append(f"EKF2_GPS_DELAY = {p['EKF2_GPS_DELAY']:g} ms: the fusion horizon covers it")
+    _px4_mavlink_instances(p, s)
+    return s
+
+
+def _px4_outputs(p: dict, s: Setup) -> None:
+    """The motors' output bank, channels and encoding from the output functions and timers."""
+    for group, port, timers in (("PWM_MAIN", 0, "PWM_MAIN_TIM"), ("PWM_AUX", 1, "PWM_AUX_TIM")):
+        motors = {int(v) - PX4_MOTOR_FUNCTION + 1: int(k[len(group) + 5:]) for k, v in p.items()
+                  if k.startswith(group + "_FUNC") and k[len(group) + 5:].isdigit()
+                  and PX4_MOTOR_FUNCTION <= int(v) < PX4_MOTOR_FUNCTION + 12}
+        if not motors:
+            continue
+        s.link["motor_port"] = port
+        s.link["motor_outputs"] = [motors[m] for m in sorted(motors)][:ROTOR_COUNT]
+        s.notes.append(f"motors on {group} outputs {s.link['motor_outputs']} ({group}_FUNCn = 101..)")
+        protocols = {int(v) for k, v in p.items() if k.startswith(timers) and k[len(timers):].isdigit()}
+        dshot = {v for v in protocols if -5 <= v <= -2}
+        if dshot:
+            s.link["motor_encoding"] = "dshot"
+            if protocols - dshot:
+                s.warnings.append(f"{timers}n mix DShot and other protocols: check that the motors' timer "
+                                  "groups are the DShot ones")
+        else:
+            s.link["motor_encoding"] = "pwm"
+            mins = [float(p[f"{group}_MIN{c}"]) for c in s.link["motor_outputs"] if f"{group}_MIN{c}" in p]
+            maxs = [float(p[f"{group}_MAX{c}"]) for c in s.link["motor_outputs"] if f"{group}_MAX{c}" in p]
+            if mins and maxs:
+                s.motors["pwm_min_us"] = float(np.median(mins))
+                s.motors["pwm_max_us"] = float(np.median(maxs))
+        return
+    can = {int(v) - PX4_MOTOR_FUNCTION + 1: int(k[len("UAVCAN_EC_FUNC"):]) for k, v in p.items()
+           if k.startswith("UAVCAN_EC_FUNC") and PX4_MOTOR_FUNCTION <= int(v) < PX4_MOTOR_FUNCTION + 12}
+    if can:
+        s.link["motor_encoding"] = "dronecan"
+        s.link["motor_outputs"] = [can[m] for m in sorted(can)][:ROTOR_COUNT]
+        s.warnings.append("motors on DroneCAN ESCs (UAVCAN_EC_FUNCn): check [link] motor_port, the "
+                          "SERVO_OUTPUT_RAW port of the UAVCAN outputs")
+        return
+    s.warnings.append("no output function is a motor (PWM_MAIN_FUNCn, PWM_AUX_FUNCn, UAVCAN_EC_FUNCn = 101..)")
+
+
+def _px4_mavlink_instances(p: dict, s: Setup) -> None:
+    onboard = [n for n in range(4) if int(p.get(f"MAV_{n}_CONFIG", 0)) and int(p.get(f"MAV_{n}_MODE", -1)) == 2]
+    if not onboard:
+        s.warnings.append("no MAVLink instance in onboard mode (MAV_n_MODE = 2): set one on the companion's port")
+    for n in onboard:
+        budget = float(p.get(f"MAV_{n}_RATE", 0))
+        if 0 < budget < 1.5 * SERVICE_LINK_BPS:
+            s.warnings.append(f"MAV_{n}_RATE = {budget:g} B/s: the streams the service asks for need about "
+                              f"{SERVICE_LINK_BPS} B/s besides PX4's own; set MAV_{n}_RATE = 0 (half the link's) "
+                              f"or at least {int(math.ceil(2 * SERVICE_LINK_BPS / 1000.0) * 1000)}")
+        if not int(p.get(f"MAV_{n}_FORWARD", 0)):
+            s.notes.append(f"MAV_{n}_FORWARD = 0: QGroundControl sees our WIND_COV only on a link of its own "
+                           "(companion run --out); set 1 to forward it through the autopilot")
+
+
+def _ardupilot(p: dict, link: LinkConfig) -> Setup:
+    s = Setup("ardupilot")
+    s.link["autopilot"] = "ardupilot"
+    s.estimator["estimate_accel_bias"] = True  # ArduPilot's IMU messages are not bias-corrected
+    s.notes.append("RAW_IMU, SCALED_IMU and HIGHRES_IMU are not bias-corrected: the accelerometer offset is "
+                   "estimated")
+    frame_class, frame_type = int(p.get("FRAME_CLASS", 0)), int(p.get("FRAME_TYPE", 0))
+    motors = {int(v) - ARDUPILOT_MOTOR_FUNCTION + 1: int(k[5:-9]) for k, v in p.items()
+              if k.startswith("SERVO") and k.endswith("_FUNCTION") and k[5:-9].isdigit()
+              and ARDUPILOT_MOTOR_FUNCTION <= int(v) < ARDUPILOT_MOTOR_FUNCTION + 8}
+    if frame_class != 1 or frame_type != 1:
+        s.warnings.append(f"FRAME_CLASS = {frame_class}, FRAME_TYPE = {frame_type}: the motor model is the quad X "
+                          "(1, 1); [airframe.motors] geometry not written")
+    elif motors:
+        outputs = [motors[m] for m in sorted(motors)][:ROTOR_COUNT]
+        ports = {(c - 1) // 16 for c in outputs}
+        if len(ports) != 1:
+            s.warnings.append(f"motors on outputs {outputs}: across SERVO_OUTPUT_RAW ports 0 and 1, which the "
+                              "service cannot read as one report")
+        s.link["motor_port"] = ports.pop()
+        s.link["motor_outputs"] = [(c - 1) % 16 + 1 for c in outputs]
+        s.link["motor_encoding"] = "pwm"  # ArduPilot reports PWM us even with DShot ESCs
+        s.notes.append(f"motors on outputs {outputs} (SERVOn_FUNCTION = 33..)")
+    lo = float(p.get("MOT_PWM_MIN", 0)) or float(p.get("RC3_MIN", 1000))
+    hi = float(p.get("MOT_PWM_MAX", 0)) or float(p.get("RC3_MAX", 2000))
+    spin_min, spin_max = float(p.get("MOT_SPIN_MIN", 0.15)), float(p.get("MOT_SPIN_MAX", 0.95))
+    s.motors["pwm_min_us"] = round(lo + spin_min * (hi - lo), 3)
+    s.motors["pwm_max_us"] = round(lo + spin_max * (hi - lo), 3)
+    s.notes.append(f"PWM range {lo:g}..{hi:g} us with MOT_SPIN_MIN/MAX {spin_min:g}/{spin_max:g}: the thrust "
+                   "curve spans the spin range")
+    if "MOT_THST_EXPO" in p:
+        s.motors["thrust_curve_fac"] = round(float(p["MOT_THST_EXPO"]), 6)
+    loop = float(p.get("SCHED_LOOP_RATE", 400))
+    if 0.8 * loop < link.imu_rate_hz:
+        s.warnings.append(f"SCHED_LOOP_RATE = {loop:g}: ArduPilot refuses intervals faster than 0.8 x it "
+                          f"({0.8 * loop:g} Hz), the IMU is asked at {link.imu_rate_hz:g} Hz; "
+                          "set SCHED_LOOP_RATE = 400")
+    for name in ("GPS1_DELAY_MS", "GPS_DELAY_MS"):
+        if name in p:
+            delay_s = float(p[name]) * 1e-3
+            s.estimator["fusion_horizon_s"] = round(max(0.12, delay_s + 0.02), 3)
+            s.notes.append(f"{name} = {p[name]:g} ms: the fusion horizon covers it")
+            break
+    return s
+
+
+def parameters_of_log(path: str) -> tuple[str, dict]:
+    """(autopilot, parameters) of a log made by ``companion import`` (its import and parameters records)."""
+    from companion.logs.reader import read_metadata
+
+    meta = read_metadata(path)
+    if "parameters" not in meta or "import" not in meta:
+        raise ValueError(f"{path}: no parameters record (a log made by `companion import` has one)")
+    autopilot = meta["import"].get("autopilot", "").lower()
+    autopilot = "px4" if "px4" in autopilot else "ardupilot" if "ardupilot" in autopilot else autopilot
+    return autopilot, {k: float(v) for k, v in meta["parameters"].items() if _is_number(v)}
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def write_setup(path: str, text: str) -> None:
+    """The configuration, checked by the service's own reader before it is written."""
+    from companion.config_tables import parse_toml
+    from companion.service.config import config_from_table
+
+    config_from_table(parse_toml(text), path)
+    with open(path, "w") as fh:
+        fh.write(text)

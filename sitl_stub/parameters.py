@@ -1,0 +1,66 @@
+"""The SITL's parameter server: the parameters a PX4 or ArduPilot vehicle with the scenario's airframe
+would hold, answered to PARAM_REQUEST_LIST and PARAM_REQUEST_READ (read only: PARAM_SET is not
+served). PX4 sends an integer parameter's bytes in PARAM_VALUE's float field, ArduPilot casts it.
+
+``overrides`` (``sitl-stub --param NAME=VALUE``) give a vehicle a setting to find, a starving one say.
+"""
+
+from __future__ import annotations
+
+import struct
+
+from pymavlink import mavutil
+
+from companion.model.motors import ROTOR_COUNT, ROTOR_SPIN, rotor_positions
+
+mavlink = mavutil.mavlink
+INT32, REAL32 = mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
+
+
+def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encoding: str = "pwm",
+                       overrides: dict | None = None) -> dict[str, tuple[float, int]]:
+    """{name: (value, MAV_PARAM_TYPE)} for this airframe's ``motors`` (companion.model.motors.MotorModel)."""
+    p: dict[str, tuple[float, int]] = {}
+    if autopilot == "px4":
+        pos = rotor_positions(motors.arm_length_m)
+        p["CA_ROTOR_COUNT"] = (ROTOR_COUNT, INT32)
+        for i in range(ROTOR_COUNT):
+            p[f"CA_ROTOR{i}_PX"] = (float(pos[i, 0]), REAL32)
+            p[f"CA_ROTOR{i}_PY"] = (float(pos[i, 1]), REAL32)
+            p[f"CA_ROTOR{i}_KM"] = (float(ROTOR_SPIN[i] * motors.yaw_moment_coeff_m), REAL32)
+            p[f"CA_ROTOR{i}_CT"] = (float(motors.thrust_max_n), REAL32)
+            p[f"PWM_MAIN_FUNC{i + 1}"] = (101 + i, INT32)
+            p[f"PWM_MAIN_MIN{i + 1}"] = (int(motors.pwm_min_us), INT32)
+            p[f"PWM_MAIN_MAX{i + 1}"] = (int(motors.pwm_max_us), INT32)
+        p["PWM_MAIN_TIM0"] = (-3 if motor_encoding == "dshot" else 400, INT32)  # DShot600, or 400 Hz PWM
+        p["THR_MDL_FAC"] = (float(motors.thrust_curve_fac), REAL32)
+        p["IMU_INTEG_RATE"] = (200, INT32)
+        p["EKF2_GPS_DELAY"] = (gps_latency_s * 1e3, REAL32)
+        p["MAV_0_CONFIG"] = (102, INT32)  # TELEM 2
+        p["MAV_0_MODE"] = (2, INT32)  # onboard
+        p["MAV_0_RATE"] = (0, INT32)
+        p["MAV_0_FORWARD"] = (0, INT32)
+    else:
+        p["FRAME_CLASS"] = (1, INT32)  # quad
+        p["FRAME_TYPE"] = (1, INT32)  # X
+        for i in range(ROTOR_COUNT):
+            p[f"SERVO{i + 1}_FUNCTION"] = (33 + i, INT32)
+        p["MOT_PWM_MIN"] = (int(motors.pwm_min_us), INT32)
+        p["MOT_PWM_MAX"] = (int(motors.pwm_max_us), INT32)
+        p["MOT_SPIN_MIN"] = (0.0, REAL32)  # the thrust curve over the whole PWM range, as the SITL's motors
+        p["MOT_SPIN_MAX"] = (1.0, REAL32)
+        p["MOT_THST_EXPO"] = (float(motors.thrust_curve_fac), REAL32)
+        p["SCHED_LOOP_RATE"] = (400, INT32)
+        p["GPS_DELAY_MS"] = (gps_latency_s * 1e3, INT32)
+        p["INS_ACCEL_FILTER"] = (20, INT32)
+    for name, value in (overrides or {}).items():
+        kind = p.get(name, (0, REAL32 if isinstance(value, float) and not value.is_integer() else INT32))[1]
+        p[name] = (value, kind)
+    return p
+
+
+def param_value_message(name: str, value: float, param_type: int, index: int, count: int, bytewise: bool):
+    field = float(value)
+    if param_type != REAL32:
+        field = struct.unpack("<f", struct.pack("<i", int(value)))[0] if bytewise else float(int(value))
+    return mavlink.MAVLink_param_value_message(name.encode(), field, param_type, count, index)

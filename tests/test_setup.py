@@ -1,0 +1,104 @@
+"""`companion setup` (issue 15, part 6): the parameters read over MAVLink from the SITL's PX4 and ArduPilot
+parameter servers give a config whose motors, geometry and thrust curve are the SITL airframe's, and the
+starving settings the vehicle was given are named; the same parameters from an imported log give the
+same file."""
+
+import os
+import struct
+import subprocess
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _peer import free_port  # noqa: E402
+
+from companion.config_tables import parse_toml  # noqa: E402
+from companion.link.parameters import decode_value, encode_value  # noqa: E402
+from companion.logs.writer import JsonMcapWriter  # noqa: E402
+from companion.service.config import config_from_table  # noqa: E402
+from companion.service.setup import setup_from_parameters  # noqa: E402
+from sitl_stub.parameters import vehicle_parameters  # noqa: E402
+from sitl_stub.scenario import load_scenario  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
+
+
+def test_parameter_values_decode_bytewise_and_cast():
+    from pymavlink.dialects.v20 import common as mavlink
+
+    for bytewise in (True, False):
+        field = encode_value(-3, mavlink.MAV_PARAM_TYPE_INT32, bytewise)
+        msg = mavlink.MAVLink_param_value_message(b"PWM_MAIN_TIM0", field, mavlink.MAV_PARAM_TYPE_INT32, 1, 0)
+        assert decode_value(msg, bytewise) == -3
+    assert encode_value(101, mavlink.MAV_PARAM_TYPE_INT32, True) == struct.unpack("<f", struct.pack("<i", 101))[0]
+
+
+def _setup_live(tmp_path, autopilot, firmware, params):
+    port = free_port()
+    out = tmp_path / f"{autopilot}.toml"
+    sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}",
+                             "--scenario", "case3", "--duration", "60", "--autopilot", autopilot,
+                             "--firmware", firmware] + [a for p in params for a in ("--param", p)],
+                            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        res = subprocess.run([sys.executable, "-m", "companion", "setup", "--connect", f"udpin:127.0.0.1:{port}",
+                              "--out", str(out), "--timeout", "60"], env=ENV, capture_output=True, text=True,
+                             timeout=120)
+    finally:
+        sitl.terminate()
+        sitl.wait(timeout=10)
+    assert res.returncode == 0, res.stderr + res.stdout
+    return out, res.stdout
+
+
+@pytest.mark.parametrize("autopilot, firmware, params, starving, link", [
+    ("px4", "main", ["IMU_INTEG_RATE=100", "MAV_0_RATE=5000"], ["IMU_INTEG_RATE", "MAV_0_RATE"],
+     {"motor_encoding": "dshot", "motor_port": 0, "motor_outputs": (1, 2, 3, 4), "autopilot": "px4"}),
+    ("ardupilot", "4.5", ["SCHED_LOOP_RATE=200"], ["SCHED_LOOP_RATE"],
+     {"motor_encoding": "pwm", "motor_port": 0, "motor_outputs": (1, 2, 3, 4), "autopilot": "ardupilot"}),
+])
+def test_setup_against_the_sitl_gives_its_airframe_and_names_the_starving_settings(
+        tmp_path, autopilot, firmware, params, starving, link):
+    out, printed = _setup_live(tmp_path, autopilot, firmware, params)
+    cfg = config_from_table(parse_toml(out.read_text()), str(out))
+    truth = load_scenario("case3").airframe.motors
+    got = cfg.airframe.motors
+    for name in ("arm_length_m", "yaw_moment_coeff_m", "thrust_max_n", "pwm_min_us", "pwm_max_us",
+                 "thrust_curve_fac"):
+        if autopilot == "ardupilot" and name in ("arm_length_m", "yaw_moment_coeff_m", "thrust_max_n"):
+            continue  # ArduPilot's parameters hold no geometry or thrust: FRAME_CLASS/TYPE name the layout
+        assert getattr(got, name) == pytest.approx(getattr(truth, name), rel=1e-6), name
+    for key, value in link.items():
+        assert getattr(cfg.link, key) == value, key
+    for name in starving:
+        assert f"change on the vehicle: {name}" in printed, printed
+        assert name in out.read_text()
+
+
+def test_the_same_parameters_from_an_imported_log_give_the_same_file(tmp_path):
+    motors = load_scenario("case3").airframe.motors
+    params = {k: v for k, (v, _) in vehicle_parameters("px4", motors, 0.1, "dshot").items()}
+    log = tmp_path / "imported.mcap"
+    w = JsonMcapWriter(str(log))
+    w.add_metadata("import", {"autopilot": "PX4", "format": "PX4 ULog"})
+    w.add_metadata("parameters", {k: repr(float(v)) for k, v in params.items()})
+    w.close()
+    res = subprocess.run([sys.executable, "-m", "companion", "setup", "--log", str(log), "--out",
+                          str(tmp_path / "from-log.toml")], env=ENV, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    from_log = (tmp_path / "from-log.toml").read_text().splitlines()[1:]
+    direct = setup_from_parameters(params, "px4").toml("x").splitlines()[1:]
+    assert from_log == direct
+    assert "motor_encoding = \"dshot\"" in from_log
+
+
+def test_a_geometry_the_motor_model_cannot_hold_is_said_and_not_written():
+    motors = load_scenario("case3").airframe.motors
+    params = {k: v for k, (v, _) in vehicle_parameters("px4", motors, 0.1).items()}
+    params["CA_ROTOR_COUNT"] = 6  # a hexacopter
+    for i in (4, 5):
+        params[f"CA_ROTOR{i}_PX"], params[f"CA_ROTOR{i}_PY"], params[f"CA_ROTOR{i}_KM"] = 0.2, 0.0, 0.05
+    s = setup_from_parameters(params, "px4")
+    assert "arm_length_m" not in s.motors and any("not the 45-degree quad X" in w for w in s.warnings)
