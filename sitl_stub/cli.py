@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     parser.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
                         help="speak as this autopilot does (default px4)")
+    parser.add_argument("--outputs", choices=("pwm", "dshot", "dronecan"),
+                        help="the motor outputs' encoding, whatever the release's default (px4 main: dshot)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="a parameter of the vehicle's set changed or added (repeatable)")
     parser.add_argument("--firmware", default=None,
@@ -107,6 +109,10 @@ def _run_link(args, scenario, faults, duration) -> int:
         print(f"sitl-stub: --autopilot {args.autopilot} --firmware {firmware}: not a profile ({known})",
               file=sys.stderr)
         return 2
+    if args.outputs:
+        from dataclasses import replace
+
+        profile = replace(profile, motor_encoding=args.outputs)
     try:
         overrides = {k: float(v) for k, _, v in (p.partition("=") for p in args.param)}
     except ValueError:

@@ -56,7 +56,7 @@ class AutopilotProfile:
     autopilot: str = "px4"  # px4 or ardupilot: the HEARTBEAT's autopilot field
     firmware: str = "1.14"
     gps_utc: bool = False  # GPS_RAW_INT stamped in UTC (PX4 main), with SYSTEM_TIME at 1 Hz
-    motor_encoding: str = "pwm"  # pwm or dshot (PX4: 0 stop, 1..1999)
+    motor_encoding: str = "pwm"  # pwm, dshot (PX4: 0 stop, 1..1999) or dronecan (PX4's ESC command 0..8191)
     highres_imu: bool = True  # ArduPilot 4.5: no HIGHRES_IMU (the request is DENIED), RAW_IMU instead
 
 
@@ -121,7 +121,7 @@ class SitlVehicle:
         self.boot_origin_s = 0.0
         self._held: bytes | None = None
         self._last_fix = None
-        self._last_pwm = np.full(4, 1000.0)
+        self._last_pwm = np.full(scenario.airframe.motors.rotor_count, scenario.airframe.motors.pwm_min_us)
         self._last_imu = None
         self._said_landed_state: int | None = None
         self._last_nav: RigidBodyState | None = None
@@ -351,9 +351,14 @@ class SitlVehicle:
         # the outputs at the instant of the stamp, as an autopilot reports them (not the last sample's)
         p = [int(v) for v in getattr(self.sim, "pwm_us", self._last_pwm)]
         if self.profile.motor_encoding == "dshot":  # PX4's DShot driver units: 0 stop, 1..1999 over the range
-            p = [0 if v <= 1000 else int(round(1 + (min(v, 2000) - 1000) / 1000 * 1998)) for v in p]
-        self._send(self.mav.servo_output_raw_encode(self.boot_us(self.sim.t_s) & 0xFFFFFFFF, 0,
-                                                    p[0], p[1], p[2], p[3], 0, 0, 0, 0), MSG_SERVO_OUTPUT_RAW)
+            lo, hi = self.scenario.airframe.motors.pwm_min_us, self.scenario.airframe.motors.pwm_max_us
+            p = [0 if v <= lo else int(round(1 + (min(v, hi) - lo) / (hi - lo) * 1998)) for v in p]
+        elif self.profile.motor_encoding == "dronecan":
+            lo, hi = self.scenario.airframe.motors.pwm_min_us, self.scenario.airframe.motors.pwm_max_us
+            p = [int(round(min(max((v - lo) / (hi - lo), 0.0), 1.0) * 8191)) for v in p]
+        p = (p + [0] * 16)[:16]
+        self._send(self.mav.servo_output_raw_encode(self.boot_us(self.sim.t_s) & 0xFFFFFFFF, 0, *p[:8],
+                                                    *p[8:16]), MSG_SERVO_OUTPUT_RAW)
 
     def _send_gps(self) -> None:
         if self._last_fix is None:

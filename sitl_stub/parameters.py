@@ -11,8 +11,6 @@ import struct
 
 from pymavlink import mavutil
 
-from companion.model.motors import ROTOR_COUNT, ROTOR_SPIN, rotor_positions
-
 mavlink = mavutil.mavlink
 INT32, REAL32 = mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
 
@@ -22,16 +20,21 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
     """{name: (value, MAV_PARAM_TYPE)} for this airframe's ``motors`` (companion.model.motors.MotorModel)."""
     p: dict[str, tuple[float, int]] = {}
     if autopilot == "px4":
-        pos = rotor_positions(motors.arm_length_m)
-        p["CA_ROTOR_COUNT"] = (ROTOR_COUNT, INT32)
-        for i in range(ROTOR_COUNT):
+        pos, km = motors.rotor_positions_body_m, motors.rotor_km_signed_m
+        p["CA_ROTOR_COUNT"] = (motors.rotor_count, INT32)
+        for i in range(motors.rotor_count):
             p[f"CA_ROTOR{i}_PX"] = (float(pos[i, 0]), REAL32)
             p[f"CA_ROTOR{i}_PY"] = (float(pos[i, 1]), REAL32)
-            p[f"CA_ROTOR{i}_KM"] = (float(ROTOR_SPIN[i] * motors.yaw_moment_coeff_m), REAL32)
+            p[f"CA_ROTOR{i}_KM"] = (float(km[i]), REAL32)
             p[f"CA_ROTOR{i}_CT"] = (float(motors.thrust_max_n), REAL32)
-            p[f"PWM_MAIN_FUNC{i + 1}"] = (101 + i, INT32)
-            p[f"PWM_MAIN_MIN{i + 1}"] = (int(motors.pwm_min_us), INT32)
-            p[f"PWM_MAIN_MAX{i + 1}"] = (int(motors.pwm_max_us), INT32)
+            if motor_encoding == "dronecan":
+                p[f"UAVCAN_EC_FUNC{i + 1}"] = (101 + i, INT32)
+            else:
+                p[f"PWM_MAIN_FUNC{i + 1}"] = (101 + i, INT32)
+                p[f"PWM_MAIN_MIN{i + 1}"] = (int(motors.pwm_min_us), INT32)
+                p[f"PWM_MAIN_MAX{i + 1}"] = (int(motors.pwm_max_us), INT32)
+        if motor_encoding == "dronecan":
+            p["UAVCAN_ENABLE"] = (3, INT32)  # sensors and ESCs
         p["PWM_MAIN_TIM0"] = (-3 if motor_encoding == "dshot" else 400, INT32)  # DShot600, or 400 Hz PWM
         p["THR_MDL_FAC"] = (float(motors.thrust_curve_fac), REAL32)
         p["IMU_INTEG_RATE"] = (200, INT32)
@@ -41,9 +44,10 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
         p["MAV_0_RATE"] = (0, INT32)
         p["MAV_0_FORWARD"] = (0, INT32)
     else:
-        p["FRAME_CLASS"] = (1, INT32)  # quad
-        p["FRAME_TYPE"] = (1, INT32)  # X
-        for i in range(ROTOR_COUNT):
+        # FRAME_CLASS 1 quad, 2 hexa, 3 octa (AP_Motors_Class.h); X
+        p["FRAME_CLASS"] = ({4: 1, 6: 2, 8: 3}.get(motors.rotor_count, 0), INT32)
+        p["FRAME_TYPE"] = (1, INT32)
+        for i in range(motors.rotor_count):
             p[f"SERVO{i + 1}_FUNCTION"] = (33 + i, INT32)
         p["MOT_PWM_MIN"] = (int(motors.pwm_min_us), INT32)
         p["MOT_PWM_MAX"] = (int(motors.pwm_max_us), INT32)

@@ -66,7 +66,7 @@ class FlightRecord:
     moment_cmd_nm: np.ndarray  # (K, 3)
     thrust_n: np.ndarray  # (K,) realised
     moment_nm: np.ndarray  # (K, 3) realised
-    rotor_thrust_n: np.ndarray  # (K, 4) realised
+    rotor_thrust_n: np.ndarray  # (K, rotors) realised
     specific_force_true: np.ndarray  # (K, 3) at t_s[1:]
     imu_accel: np.ndarray  # (K, 3)
     imu_gyro: np.ndarray  # (K, 3)
@@ -178,7 +178,7 @@ class Simulation:
                                                                                             moment_cmd_nm)
         else:  # on the ground: the rotors off, or idling
             idle = self.ground.idle_thrust_fraction if mode == "idle" else 0.0
-            rotor_cmd = np.full(4, idle * self.motors.thrust_max_n)
+            rotor_cmd = np.full(self.motors.rotor_count, idle * self.motors.thrust_max_n)
         pwm = self.motors.thrust_to_pwm(rotor_cmd, quantize=True)
         if physical or mode != "fly":
             rotor = self.motors.pwm_to_rotor_thrust(pwm) * self._battery_factor()
@@ -325,7 +325,8 @@ class Simulation:
             gps_t_sample_s=np.array([g[0] for g in gps]), gps_t_arrival_s=np.array([g[1] for g in gps]),
             gps_pos_ned=np.array([g[2] for g in gps]).reshape(-1, 3),
             gps_vel_ned=np.array([g[3] for g in gps]).reshape(-1, 3),
-            motor_t_s=np.array(self._motor_t), motor_pwm_us=np.array(self._motor_pwm).reshape(-1, 4),
+            motor_t_s=np.array(self._motor_t),
+            motor_pwm_us=np.array(self._motor_pwm).reshape(-1, self.motors.rotor_count),
             force_dist_ned=self.delta1.copy(), torque_dist_body=self.delta2.copy(),
             on_ground=self._on_ground[: k + 1].copy(), armed=self._armed[: k + 1].copy(),
         )
@@ -342,7 +343,7 @@ class Simulation:
         self._moment_cmd = np.empty((K, 3))
         self._thrust = np.empty(K)
         self._moment = np.empty((K, 3))
-        self._rotor = np.empty((K, 4))
+        self._rotor = np.empty((K, self.motors.rotor_count))
         self._sf = np.empty((K, 3))
         self._accel = np.empty((K, 3))
         self._gyro = np.empty((K, 3))

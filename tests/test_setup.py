@@ -8,6 +8,7 @@ import struct
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -94,11 +95,27 @@ def test_the_same_parameters_from_an_imported_log_give_the_same_file(tmp_path):
     assert "motor_encoding = \"dshot\"" in from_log
 
 
-def test_a_geometry_the_motor_model_cannot_hold_is_said_and_not_written():
-    motors = load_scenario("case3").airframe.motors
+@pytest.mark.parametrize("rotors, first_deg", [(6, 30.0), (8, 22.5)])
+def test_a_hexa_and_an_octo_are_written_rotor_by_rotor(rotors, first_deg):
+    from dataclasses import replace
+
+    from companion.model.motors import symmetric_frame
+
+    quad = load_scenario("case3").airframe.motors
+    motors = replace(quad, **symmetric_frame(rotors, 0.3, 0.016, first_deg))
     params = {k: v for k, (v, _) in vehicle_parameters("px4", motors, 0.1).items()}
-    params["CA_ROTOR_COUNT"] = 6  # a hexacopter
-    for i in (4, 5):
-        params[f"CA_ROTOR{i}_PX"], params[f"CA_ROTOR{i}_PY"], params[f"CA_ROTOR{i}_KM"] = 0.2, 0.0, 0.05
-    s = setup_from_parameters(params, "px4")
-    assert "arm_length_m" not in s.motors and any("not the 45-degree quad X" in w for w in s.warnings)
+    text = setup_from_parameters(params, "px4").toml("test")
+    cfg = config_from_table(parse_toml(text))
+    got = cfg.airframe.motors
+    assert got.rotor_count == rotors and cfg.link.motor_outputs == tuple(range(1, rotors + 1))
+    assert np.allclose(got.rotor_positions_body_m, motors.rotor_positions_body_m, rtol=0, atol=1e-7)
+    assert np.allclose(got.rotor_km_signed_m, motors.rotor_km_signed_m, rtol=0, atol=1e-9)
+    assert np.allclose(got.allocation, motors.allocation, atol=1e-6)
+
+
+def test_an_ardupilot_frame_other_than_the_quad_x_is_said_and_not_written():
+    motors = load_scenario("case3").airframe.motors
+    params = {k: v for k, (v, _) in vehicle_parameters("ardupilot", motors, 0.1).items()}
+    params["FRAME_CLASS"] = 2  # a hexa
+    s = setup_from_parameters(params, "ardupilot")
+    assert "motor_outputs" not in s.link and any("FRAME_CLASS = 2" in w for w in s.warnings)

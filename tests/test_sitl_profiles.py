@@ -1,7 +1,7 @@
 """The service against the SITL's autopilot profiles (issue 15), in-process on a two-way loopback so that
-requests and their answers go both ways: PX4 main (GPS in UTC with SYSTEM_TIME, DShot outputs) and
-ArduPilot 4.5 (HIGHRES_IMU refused, RAW_IMU instead) against PX4 1.14 (the contract) on the same flight
-and seed. The stream supervisor runs on the vehicle's clock, so the test does not depend on the load."""
+requests and their answers go both ways: PX4 main (GPS in UTC with SYSTEM_TIME, DShot outputs), a PX4
+hexacopter on DroneCAN ESCs, ArduPilot 4.5 (HIGHRES_IMU refused, RAW_IMU instead) and an ArduPilot 4.6
+octocopter, each against PX4 1.14 with PWM (the contract) on the same airframe, flight and seed. The stream supervisor runs on the vehicle's clock, so the test does not depend on the load."""
 
 import os
 from collections import deque
@@ -13,6 +13,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.model.motors import symmetric_frame  # noqa: E402
 from companion.service.app import WindService  # noqa: E402
 from companion.service.config import ServiceConfig  # noqa: E402
 from sitl_stub.mavlink_vehicle import SITL_PROFILES, SitlVehicle  # noqa: E402
@@ -49,13 +50,24 @@ class ServiceEnd:
         self.vehicle_end.inbox.extend(self.parser.parse_buffer(bytes(data)) or [])
 
 
-def fly(tmp_path, autopilot, firmware, **link):
+def scenario(rotors=4):
     sc = load_scenario("case3")
+    if rotors == 4:
+        return sc
+    frame = symmetric_frame(rotors, 0.25, sc.airframe.motors.yaw_moment_coeff_m, 180.0 / rotors)
+    return sc.copy(airframe=sc.airframe.with_changes(motors=replace(sc.airframe.motors, **frame)))
+
+
+def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, **link):
+    sc = scenario(rotors)
     cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
     cfg = replace(cfg, link=replace(cfg.link, **link))
     end = VehicleEnd()
-    vehicle = SitlVehicle(sc, 3, end, profile=SITL_PROFILES[(autopilot, firmware)])
-    svc = WindService(cfg, str(tmp_path / f"{autopilot}-{firmware}"))
+    profile = SITL_PROFILES[(autopilot, firmware)]
+    if outputs:
+        profile = replace(profile, motor_encoding=outputs)
+    vehicle = SitlVehicle(sc, 3, end, profile=profile)
+    svc = WindService(cfg, str(tmp_path / f"{autopilot}-{firmware}-{rotors}"))
     svc.outputs.links = [ServiceEnd(end)]
     svc.supervisor._clock = lambda: vehicle.sim.t_s  # its wall clock is the vehicle's here
     first_fix_s = start_s = None
@@ -81,19 +93,27 @@ def fly(tmp_path, autopilot, firmware, **link):
     return svc, first_fix_s, start_s, rmse, len(errors)
 
 
-@pytest.fixture(scope="module")
-def ideal(tmp_path_factory):
-    return fly(tmp_path_factory.mktemp("ideal"), "px4", "1.14")
+IDEAL: dict = {}
 
 
-@pytest.mark.parametrize("autopilot, firmware, link", [
-    ("px4", "main", {"motor_encoding": "dshot"}),
-    ("ardupilot", "4.5", {}),
+def ideal(tmp_path, rotors):
+    """PX4 1.14 with PWM outputs (the contract) on the same airframe, flight and seed."""
+    if rotors not in IDEAL:
+        IDEAL[rotors] = fly(tmp_path, "px4", "1.14", rotors)
+    return IDEAL[rotors]
+
+
+@pytest.mark.parametrize("autopilot, firmware, rotors, outputs, link", [
+    ("px4", "main", 4, None, {"motor_encoding": "dshot"}),
+    ("px4", "1.14", 6, "dronecan", {"motor_encoding": "dronecan"}),
+    ("ardupilot", "4.5", 4, None, {}),
+    ("ardupilot", "4.6", 8, None, {}),
 ])
-def test_the_service_against_an_autopilot_profile(tmp_path, ideal, autopilot, firmware, link):
-    svc, first_fix_s, start_s, rmse, n = fly(tmp_path, autopilot, firmware, **link)
-    _, _, _, ideal_rmse, ideal_n = ideal
-    print(f"\n{autopilot} {firmware}: first fix {first_fix_s:.2f} s, estimator {start_s:.2f} s, RMSE "
+def test_the_service_against_an_autopilot_profile(tmp_path, autopilot, firmware, rotors, outputs, link):
+    svc, first_fix_s, start_s, rmse, n = fly(tmp_path, autopilot, firmware, rotors, outputs, **link)
+    _, _, _, ideal_rmse, ideal_n = ideal(tmp_path, rotors)
+    print(f"\n{autopilot} {firmware} {rotors} rotors {outputs or ''}: first fix {first_fix_s:.2f} s, "
+          f"estimator {start_s:.2f} s, RMSE "
           f"{np.round(rmse, 3)} against {np.round(ideal_rmse, 3)} (ideal profile), {n} valid steps; "
           f"streams {svc.supervisor.health()}")
     assert start_s is not None and start_s - first_fix_s <= 3.0
@@ -103,10 +123,11 @@ def test_the_service_against_an_autopilot_profile(tmp_path, ideal, autopilot, fi
     for stream in ("imu", "gps", "motors", "attitude"):
         assert health[stream]["state"] == "ok" and health[stream]["rate_hz"] > 0, health
     assert health["imu"]["rate_hz"] > 150 and health["motors"]["rate_hz"] > 40
+    assert not svc.ingest.rejections.get("motor_out_of_range")
     if autopilot == "ardupilot":
         assert svc.supervisor.profile.name == "ardupilot"
+    if (autopilot, firmware) == ("ardupilot", "4.5"):
         assert health["imu"]["message"] == "RAW_IMU" and svc.ingest.accepted["RAW_IMU"] > 1000
         assert any("HIGHRES_IMU denied" in e for e in svc.events)
-    else:
+    if (autopilot, firmware) == ("px4", "main"):
         assert svc.ingest.gps_time_base == "utc" and svc.ingest.utc_offset_source == "SYSTEM_TIME"
-        assert not svc.ingest.rejections.get("motor_out_of_range")

@@ -217,6 +217,8 @@ def _airframe_tables(af: Airframe, drag_notes: tuple[str, str], curve_note: str 
         f"pwm_min_us = {m.pwm_min_us:.6g}",
         f"pwm_max_us = {m.pwm_max_us:.6g}",
         f"thrust_curve_fac = {m.thrust_curve_fac:.6g}{c(curve_note)}",
+    ] + ([f"{k} = [{', '.join(repr(float(x)) for x in getattr(m, k))}]"
+          for k in ("rotor_px_m", "rotor_py_m", "rotor_km_m")] if m.rotor_px_m else []) + [
         "",
         "[airframe.disturbance]",
         f"force_ned_n = {_vec(af.disturbance_force_ned_n)}{c(disturbance_notes[0])}",

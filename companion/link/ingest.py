@@ -31,6 +31,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.config_tables import ConfigError  # noqa: E402
 from companion.model.geo import GeoReference  # noqa: E402
 from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
@@ -85,16 +86,20 @@ class FrameParser:
 
 class Ingest:
     def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
-                 motor_outputs: tuple[int, ...] = (1, 2, 3, 4), reorder_window_s: float = 0.0,
+                 motor_outputs: tuple[int, ...] = (), reorder_window_s: float = 0.0,
                  motor_encoding: str = "pwm", motor_range: tuple[float, float] = (1000.0, 2000.0)):
         """``motor_port``, ``motor_outputs``: the SERVO_OUTPUT_RAW port that carries the motors and the
-        1-based output channel of motor 1, 2, ... (frames of other ports are not motors: not ours).
+        1-based output channel of motor 1, 2, ... (default 1..n for the motor model's n rotors; frames of
+        other ports are not motors: not ours).
         ``reorder_window_s``: how much older than its stream's newest a sample may be and still be passed
         on (the service's reorder window puts it back in place). ``motor_encoding``: "pwm" (us, within the
         motor model's PWM range), "dshot", "dronecan", or "range" (``motor_range`` = zero and full
         throttle): read into the motor model's PWM range."""
         self.motors = motors
         self.motor_port = motor_port
+        motor_outputs = tuple(motor_outputs) or tuple(range(1, motors.rotor_count + 1))
+        if len(motor_outputs) != motors.rotor_count:
+            raise ConfigError(f"link.motor_outputs: {len(motor_outputs)} outputs for {motors.rotor_count} rotors")
         self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
         self._motor_index = tuple(c - 1 for c in motor_outputs)
         self.motor_encoding = motor_encoding

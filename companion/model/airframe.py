@@ -112,9 +112,9 @@ def airframe_from_table(table: Mapping[str, Any], section: str = "airframe") -> 
     if np.any(np.abs(offset) > 3.0):
         raise ct.ConfigError(f"{imu_section}.accel_offset_body_mps2: at most 3 m/s^2 per axis, got {offset.tolist()}")
 
-    if motors.thrust_max_n * 4 <= mass * gravity:
+    if motors.thrust_max_n * motors.rotor_count <= mass * gravity:
         raise ct.ConfigError(
-            f"{section}.motors.thrust_max_n: four rotors at {motors.thrust_max_n} N cannot lift "
+            f"{section}.motors.thrust_max_n: {motors.rotor_count} rotors at {motors.thrust_max_n} N cannot lift "
             f"{mass} kg"
         )
     return Airframe(mass, inertia, gravity, rho, cd, k_lin, motors, delta1, delta2, offset)
@@ -125,7 +125,7 @@ def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") ->
     d = MotorModel()
     ct.reject_unknown(
         table, ("arm_length_m", "thrust_max_n", "yaw_moment_coeff_m", "pwm_min_us", "pwm_max_us",
-                "thrust_curve_fac"),
+                "thrust_curve_fac", "rotor_px_m", "rotor_py_m", "rotor_km_m"),
         section,
     )
     pos = {"minimum": 0.0, "exclusive_minimum": True}
@@ -139,7 +139,21 @@ def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") ->
     fac = ct.number(table, "thrust_curve_fac", section, d.thrust_curve_fac, minimum=0.0)
     if fac > 1.0:
         raise ct.ConfigError(f"{section}.thrust_curve_fac: in [0, 1] (PX4's THR_MDL_FAC), got {fac}")
-    return MotorModel(arm, t_max, c_tau, pwm_min, pwm_max, fac)
+    layout = [k for k in ("rotor_px_m", "rotor_py_m", "rotor_km_m") if k in table]
+    if not layout:
+        return MotorModel(arm, t_max, c_tau, pwm_min, pwm_max, fac)
+    if len(layout) != 3:
+        raise ct.ConfigError(f"{section}: rotor_px_m, rotor_py_m and rotor_km_m go together (one rotor each), "
+                             f"got only {', '.join(layout)}")
+    n = len(table["rotor_px_m"]) if isinstance(table["rotor_px_m"], list) else 0
+    if not 4 <= n <= 12:
+        raise ct.ConfigError(f"{section}.rotor_px_m: 4 to 12 rotors, got {table['rotor_px_m']!r}")
+    px, py, km = (tuple(ct.vector(table, k, section, length=n).tolist()) for k in layout)
+    model = MotorModel(arm, t_max, c_tau, pwm_min, pwm_max, fac, px, py, km)
+    if np.linalg.matrix_rank(model.allocation) < 4:
+        raise ct.ConfigError(f"{section}: this rotor layout cannot make every thrust and torque (its "
+                             "allocation matrix has rank under 4)")
+    return model
 
 
 def load_airframe(path: str | Path) -> Airframe:

@@ -1,7 +1,9 @@
 """Motor model and mixer of the vehicle interface (spec/vehicle-interface.md, "Motor model").
 
-Quad X in PX4 order: 1 front-right (CCW), 2 rear-left (CCW), 3 front-left (CW), 4 rear-right (CW),
-rotors at 45 degrees and distance d from the centre of mass, body FRD.
+By default the quad X in PX4 order: 1 front-right (CCW), 2 rear-left (CCW), 3 front-left (CW), 4 rear-right
+(CW), rotors at 45 degrees and distance d from the centre of mass, body FRD. Any other layout (a hexa-, an
+octo-, a coaxial or an uneven frame) is given rotor by rotor as PX4 gives it (CA_ROTORn_PX, _PY, _KM):
+position in body FRD, and the yaw moment per thrust, positive for a CCW rotor.
 
 - normalised command ``u = clamp((pwm - pwm_min) / (pwm_max - pwm_min), 0, 1)``
 - rotor thrust ``T = T_max (a u^2 + (1 - a) u)``, ``a`` the thrust curve factor: 1 (the default) is
@@ -12,8 +14,9 @@ rotors at 45 degrees and distance d from the centre of mass, body FRD.
   from above, which is +z in FRD).
 
 Both directions are provided: (f, M) -> rotor thrust -> PWM (with clamping and 1 us quantisation),
-and PWM -> rotor thrust -> (f, M). All functions accept a trailing axis of 4 rotors and any
-leading batch shape.
+and PWM -> rotor thrust -> (f, M). All functions accept a trailing axis of the rotors and any
+leading batch shape. With more than four rotors, A^-1 is the pseudo-inverse (PX4's allocation:
+the least-squares rotor thrusts that give the wrench).
 """
 
 from __future__ import annotations
@@ -39,18 +42,39 @@ class MotorModel:
     pwm_min_us: float = 1000.0
     pwm_max_us: float = 2000.0
     thrust_curve_fac: float = 1.0
+    # a layout other than the quad X, rotor by rotor (PX4's CA_ROTORn_PX, _PY, _KM); empty: the quad X
+    rotor_px_m: tuple[float, ...] = ()
+    rotor_py_m: tuple[float, ...] = ()
+    rotor_km_m: tuple[float, ...] = ()
     allocation: np.ndarray = field(init=False, repr=False, compare=False)
     allocation_inv: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        A = allocation_matrix(self.arm_length_m, self.yaw_moment_coeff_m)
+        if self.rotor_px_m:
+            r = self.rotor_positions_body_m
+            A = np.vstack([np.ones(len(r)), -r[:, 1], r[:, 0], np.asarray(self.rotor_km_m, dtype=float)])
+        else:
+            A = allocation_matrix(self.arm_length_m, self.yaw_moment_coeff_m)
         object.__setattr__(self, "allocation", A)
-        object.__setattr__(self, "allocation_inv", np.linalg.inv(A))
+        object.__setattr__(self, "allocation_inv", np.linalg.inv(A) if A.shape[1] == 4 else np.linalg.pinv(A))
+
+    @property
+    def rotor_count(self) -> int:
+        return len(self.rotor_px_m) or ROTOR_COUNT
 
     @property
     def rotor_positions_body_m(self) -> np.ndarray:
-        """Rotor positions r_i in body FRD, metres, shape (4, 3)."""
+        """Rotor positions r_i in body FRD, metres, shape (rotors, 3)."""
+        if self.rotor_px_m:
+            return np.column_stack([self.rotor_px_m, self.rotor_py_m, np.zeros(len(self.rotor_px_m))])
         return rotor_positions(self.arm_length_m)
+
+    @property
+    def rotor_km_signed_m(self) -> np.ndarray:
+        """Each rotor's yaw moment per thrust (m), positive for a CCW rotor (PX4's CA_ROTORn_KM)."""
+        if self.rotor_km_m:
+            return np.asarray(self.rotor_km_m, dtype=float)
+        return ROTOR_SPIN * self.yaw_moment_coeff_m
 
     # -- (f, M) -> PWM -----------------------------------------------------------------------
     def wrench_to_rotor_thrust(self, thrust_n, moment_body_nm) -> np.ndarray:
@@ -157,3 +181,16 @@ def allocation_matrix(arm_length_m: float, yaw_moment_coeff_m: float) -> np.ndar
     """
     r = rotor_positions(arm_length_m)
     return np.vstack([np.ones(ROTOR_COUNT), -r[:, 1], r[:, 0], ROTOR_SPIN * yaw_moment_coeff_m])
+
+
+def symmetric_frame(rotors: int, arm_length_m: float, yaw_moment_coeff_m: float,
+                    first_azimuth_deg: float) -> dict[str, tuple[float, ...]]:
+    """A flat frame of ``rotors`` evenly spaced at ``arm_length_m``, the first at ``first_azimuth_deg`` from
+    the nose towards the right, spins alternating CCW, CW around the frame: the ``rotor_px_m``,
+    ``rotor_py_m`` and ``rotor_km_m`` of a MotorModel (a hexa X: 6 rotors from 30 degrees; an octo X: 8
+    from 22.5)."""
+    az = np.deg2rad(first_azimuth_deg + 360.0 / rotors * np.arange(rotors))
+    spin = np.where(np.arange(rotors) % 2 == 0, 1.0, -1.0)
+    return {"rotor_px_m": tuple((arm_length_m * np.cos(az)).tolist()),
+            "rotor_py_m": tuple((arm_length_m * np.sin(az)).tolist()),
+            "rotor_km_m": tuple((spin * yaw_moment_coeff_m).tolist())}

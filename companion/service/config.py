@@ -31,7 +31,7 @@ attitude_rate_hz = 50.0
 stream_timeout_s = 2.0             # a stream quiet this long is requested again, and flagged
 signing_key_file = ""              # MAVLink 2 signing: a 32-byte key, mode 0600; unsigned frames are then refused
 motor_port = 0                     # the SERVO_OUTPUT_RAW port of the motors (PX4: 1 for AUX on a board with IO)
-motor_outputs = [1, 2, 3, 4]       # the output channel of motor 1..4 (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn = 101..)
+motor_outputs = [1, 2, 3, 4]       # the output channel of motor 1..n (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn = 101..)
 motor_encoding = "pwm"             # pwm (us), dshot (PX4: 0 stop, 1..1999), dronecan (0..8191), range (motor_range)
 motor_range = [1000.0, 2000.0]     # for motor_encoding = "range": the output at zero and at full throttle
 autopilot = "auto"                 # auto (from the HEARTBEAT), px4, ardupilot, generic: what to ask for, and how
@@ -105,7 +105,7 @@ class LinkConfig:
     # which SERVO_OUTPUT_RAW carries the motors: its port, and the 1-based output channel of motor 1..4
     # (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn; `companion import` prints them for a logged vehicle)
     motor_port: int = 0
-    motor_outputs: tuple[int, ...] = (1, 2, 3, 4)
+    motor_outputs: tuple[int, ...] = ()  # empty: outputs 1..n for the airframe's n rotors
     motor_encoding: str = "pwm"
     motor_range: tuple[float, float] = (1000.0, 2000.0)
     autopilot: str = "auto"
@@ -202,13 +202,14 @@ POS = ("num", 0.0, True)
 NONNEG = ("num", 0.0, False)
 
 
-def _motor_outputs(table: Mapping[str, Any]) -> tuple[int, ...]:
-    """link.motor_outputs: the output channel (1..16) of each motor, all different."""
-    default = LinkConfig().motor_outputs
-    values = ct.vector(table, "motor_outputs", "link", default, length=len(default), minimum=1)
+def _motor_outputs(table: Mapping[str, Any], rotors: int) -> tuple[int, ...]:
+    """link.motor_outputs: the output channel (1..16) of each of the airframe's ``rotors``, all different
+    (default 1..rotors)."""
+    default = tuple(range(1, rotors + 1))
+    values = ct.vector(table, "motor_outputs", "link", default, length=rotors, minimum=1)
     if any(v != int(v) or v > 16 for v in values) or len(set(values)) != len(values):
-        raise ct.ConfigError(f"link.motor_outputs: {len(default)} different whole channel numbers 1..16, "
-                             f"got {table.get('motor_outputs')!r}")
+        raise ct.ConfigError(f"link.motor_outputs: {rotors} different whole channel numbers 1..16 (one per rotor "
+                             f"of the airframe), got {table.get('motor_outputs')!r}")
     return tuple(int(v) for v in values)
 
 
@@ -225,7 +226,9 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
         motor_range = ct.vector(link_table, "motor_range", "link", LinkConfig().motor_range, length=2)
         if not motor_range[1] > motor_range[0]:
             raise ct.ConfigError(f"link.motor_range: [zero throttle, full throttle], increasing, got {motor_range}")
-        link = replace(link, motor_outputs=_motor_outputs(link_table), motor_range=tuple(float(v) for v in motor_range))
+        airframe = airframe_from_table(ct.subtable(data, "airframe", ""), "airframe")
+        link = replace(link, motor_outputs=_motor_outputs(link_table, airframe.motors.rotor_count),
+                       motor_range=tuple(float(v) for v in motor_range))
         if link.signing_key_file:
             from companion.link.signing import load_key
 
@@ -243,7 +246,6 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             raise ct.ConfigError(f"output.wind_cov_rate_hz: at most 200 Hz, got {out.wind_cov_rate_hz}")
         log = _section(data, "logging", LoggingConfig, {"dir": ("str",), "rotate_mb": POS, "rotate_s": POS,
                                                          "queue_size": ("int", 100, 10_000_000)})
-        airframe = airframe_from_table(ct.subtable(data, "airframe", ""), "airframe")
     except ct.ConfigError as exc:
         raise ct.ConfigError(f"{source}: {exc}") from exc
     return ServiceConfig(link, est, out, log, airframe, source)

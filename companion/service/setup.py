@@ -13,8 +13,10 @@ What each parameter holds, from the autopilots' sources and docs (docs/autopilot
   the thrust curve starts and ends); MOT_THST_EXPO (the curve, PX4's THR_MDL_FAC form);
   SCHED_LOOP_RATE (Hz; intervals faster than 0.8 x it are refused); GPS_DELAY_MS / GPS1_DELAY_MS (ms).
 
-The motor model is the 45-degree quad X (companion.model.motors); a geometry it cannot hold is said,
-and its motor section is left out rather than written wrong.
+PX4 gives any layout rotor by rotor (CA_ROTORn_*), written as the motor model's rotor_px_m, rotor_py_m and
+rotor_km_m (the quad X in PX4 order as arm_length_m and yaw_moment_coeff_m). ArduPilot names its layout
+(FRAME_CLASS, FRAME_TYPE) without positions: the quad X is written; another is said and left out rather
+than written wrong.
 """
 
 from __future__ import annotations
@@ -83,21 +85,26 @@ def setup_from_parameters(params: dict, autopilot: str, link: LinkConfig | None 
     raise ValueError(f"autopilot {autopilot!r}: setup knows px4 and ardupilot")
 
 
-def _quad_x(px, py, km, ct, s: Setup, source: str) -> None:
-    """The motor model's geometry from rotor positions, yaw coefficients (signed: CCW positive) and full
-    thrusts, if they are the 45-degree quad X in PX4 order; otherwise said, and left out."""
+def _geometry(px, py, km, ct, s: Setup, source: str) -> None:
+    """The motor model's layout from rotor positions (body FRD, m), yaw moments per thrust (m, positive
+    CCW) and full thrusts (N): the quad X as arm length and yaw coefficient when it is one (PX4 order),
+    else rotor by rotor."""
+    n = len(px)
     pos = np.column_stack([px, py])
     arm = float(np.mean(np.hypot(pos[:, 0], pos[:, 1])))
-    expected = rotor_positions(arm)[:, :2]
     km_abs = float(np.mean(np.abs(km)))
-    if len(px) != ROTOR_COUNT or arm <= 0 or np.max(np.abs(pos - expected)) > GEOMETRY_TOLERANCE * arm or \
-            np.any(np.sign(km) != ROTOR_SPIN) or np.max(np.abs(np.abs(km) - km_abs)) > GEOMETRY_TOLERANCE * km_abs:
-        s.warnings.append(f"{source}: not the 45-degree quad X in PX4 order that the motor model holds; "
-                          "[airframe.motors] geometry not written (hexa-, octo- and other frames: not yet)")
-        return
-    s.motors["arm_length_m"] = round(arm, 6)
-    s.motors["yaw_moment_coeff_m"] = round(km_abs, 6)
-    s.notes.append(f"geometry from {source}: arm {arm:.4f} m, yaw moment {km_abs:.4f} m")
+    quad_x = n == ROTOR_COUNT and arm > 0 and \
+        np.max(np.abs(pos - rotor_positions(arm)[:, :2])) <= GEOMETRY_TOLERANCE * arm and \
+        np.all(np.sign(km) == ROTOR_SPIN) and np.max(np.abs(np.abs(km) - km_abs)) <= GEOMETRY_TOLERANCE * km_abs
+    if quad_x:
+        s.motors["arm_length_m"] = round(arm, 6)
+        s.motors["yaw_moment_coeff_m"] = round(km_abs, 6)
+        s.notes.append(f"quad X from {source}: arm {arm:.4f} m, yaw moment {km_abs:.4f} m")
+    else:
+        s.motors["rotor_px_m"] = [float(v) for v in px]
+        s.motors["rotor_py_m"] = [float(v) for v in py]
+        s.motors["rotor_km_m"] = [float(v) for v in km]
+        s.notes.append(f"{n} rotors from {source}, rotor by rotor")
     if ct is not None:
         if np.max(np.abs(np.asarray(ct) - ct[0])) <= GEOMETRY_TOLERANCE * abs(ct[0]) and ct[0] > 0:
             s.motors["thrust_max_n"] = round(float(ct[0]), 6)
@@ -112,7 +119,7 @@ def _px4(p: dict, link: LinkConfig) -> Setup:
     if count:
         rotors = range(count)
         ct = [float(p[f"CA_ROTOR{i}_CT"]) for i in rotors] if all(f"CA_ROTOR{i}_CT" in p for i in rotors) else None
-        _quad_x([float(p.get(f"CA_ROTOR{i}_PX", 0.0)) for i in rotors],
+        _geometry([float(p.get(f"CA_ROTOR{i}_PX", 0.0)) for i in rotors],
                 [float(p.get(f"CA_ROTOR{i}_PY", 0.0)) for i in rotors],
                 np.array([float(p.get(f"CA_ROTOR{i}_KM", 0.0)) for i in rotors]), ct, s,
                 f"CA_ROTOR_COUNT = {count}, CA_ROTORn_PX/PY/KM/CT")
@@ -142,7 +149,7 @@ def _px4_outputs(p: dict, s: Setup) -> None:
         if not motors:
             continue
         s.link["motor_port"] = port
-        s.link["motor_outputs"] = [motors[m] for m in sorted(motors)][:ROTOR_COUNT]
+        s.link["motor_outputs"] = [motors[m] for m in sorted(motors)]
         s.notes.append(f"motors on {group} outputs {s.link['motor_outputs']} ({group}_FUNCn = 101..)")
         protocols = {int(v) for k, v in p.items() if k.startswith(timers) and k[len(timers):].isdigit()}
         dshot = {v for v in protocols if -5 <= v <= -2}
@@ -163,7 +170,7 @@ def _px4_outputs(p: dict, s: Setup) -> None:
            if k.startswith("UAVCAN_EC_FUNC") and PX4_MOTOR_FUNCTION <= int(v) < PX4_MOTOR_FUNCTION + 12}
     if can:
         s.link["motor_encoding"] = "dronecan"
-        s.link["motor_outputs"] = [can[m] for m in sorted(can)][:ROTOR_COUNT]
+        s.link["motor_outputs"] = [can[m] for m in sorted(can)]
         s.warnings.append("motors on DroneCAN ESCs (UAVCAN_EC_FUNCn): check [link] motor_port, the "
                           "SERVO_OUTPUT_RAW port of the UAVCAN outputs")
         return
@@ -196,10 +203,11 @@ def _ardupilot(p: dict, link: LinkConfig) -> Setup:
               if k.startswith("SERVO") and k.endswith("_FUNCTION") and k[5:-9].isdigit()
               and ARDUPILOT_MOTOR_FUNCTION <= int(v) < ARDUPILOT_MOTOR_FUNCTION + 8}
     if frame_class != 1 or frame_type != 1:
-        s.warnings.append(f"FRAME_CLASS = {frame_class}, FRAME_TYPE = {frame_type}: the motor model is the quad X "
-                          "(1, 1); [airframe.motors] geometry not written")
+        s.warnings.append(f"FRAME_CLASS = {frame_class}, FRAME_TYPE = {frame_type}: setup knows ArduPilot's quad X "
+                          "(1, 1) only; give [airframe.motors] rotor_px_m, rotor_py_m, rotor_km_m and "
+                          "[link] motor_outputs by hand")
     elif motors:
-        outputs = [motors[m] for m in sorted(motors)][:ROTOR_COUNT]
+        outputs = [motors[m] for m in sorted(motors)]
         ports = {(c - 1) // 16 for c in outputs}
         if len(ports) != 1:
             s.warnings.append(f"motors on outputs {outputs}: across SERVO_OUTPUT_RAW ports 0 and 1, which the "
