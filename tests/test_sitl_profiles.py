@@ -1,7 +1,8 @@
 """The service against the SITL's autopilot profiles (issue 15), in-process on a two-way loopback so that
 requests and their answers go both ways: PX4 main (GPS in UTC with SYSTEM_TIME, DShot outputs), a PX4
 hexacopter on DroneCAN ESCs, ArduPilot 4.5 (HIGHRES_IMU refused, RAW_IMU instead) and an ArduPilot 4.6
-octocopter, each against PX4 1.14 with PWM (the contract) on the same airframe, flight and seed. The stream supervisor runs on the vehicle's clock, so the test does not depend on the load."""
+octocopter, each against PX4 1.14 with PWM (the contract) on the same airframe, flight and seed. The
+stream supervisor runs on the vehicle's clock, so the test does not depend on the load."""
 
 import os
 from collections import deque
