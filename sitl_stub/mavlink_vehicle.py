@@ -58,12 +58,17 @@ class AutopilotProfile:
     gps_utc: bool = False  # GPS_RAW_INT stamped in UTC (PX4 main), with SYSTEM_TIME at 1 Hz
     motor_encoding: str = "pwm"  # pwm, dshot (PX4: 0 stop, 1..1999) or dronecan (PX4's ESC command 0..8191)
     highres_imu: bool = True  # ArduPilot 4.5: no HIGHRES_IMU (the request is DENIED), RAW_IMU instead
+    # ArduPilot: GPS_RAW_INT on the vehicle's clock at the requested rate, repeating the last fix when the
+    # receiver is slower, stamped with the fix's boot time in whole ms; SERVO_OUTPUT_RAW of port 1 too
+    gps_clocked: bool = False
+    servo_port1: bool = False
 
 
 SITL_PROFILES = {("px4", "1.14"): AutopilotProfile(), ("px4", "main"): AutopilotProfile(firmware="main", gps_utc=True,
                                                                                        motor_encoding="dshot"),
-                 ("ardupilot", "4.5"): AutopilotProfile("ardupilot", "4.5", highres_imu=False),
-                 ("ardupilot", "4.6"): AutopilotProfile("ardupilot", "4.6")}
+                 ("ardupilot", "4.5"): AutopilotProfile("ardupilot", "4.5", highres_imu=False, gps_clocked=True,
+                                                        servo_port1=True),
+                 ("ardupilot", "4.6"): AutopilotProfile("ardupilot", "4.6", gps_clocked=True, servo_port1=True)}
 
 
 def open_link(url: str, sysid: int):
@@ -108,6 +113,10 @@ class SitlVehicle:
         params = vehicle_parameters(profile.autopilot, scenario.airframe.motors, scenario.gps.latency_s,
                                     profile.motor_encoding, parameter_overrides)
         self.parameters = list(params.items())
+        # PX4: HIGHRES_IMU is the box-car mean over 1/IMU_INTEG_RATE, and cannot come faster
+        integ_rate = params.get("IMU_INTEG_RATE", (1.0 / scenario.dt_s, 0))[0]
+        self._imu_box = max(1, int(round(1.0 / (float(integ_rate) * scenario.dt_s))))
+        self._imu_sum: list = [np.zeros(3), np.zeros(3), 0]
         self.sim = Simulation(scenario, seed, record=False)
         self.controller = self.sim.make_controller()
         self.link = link
@@ -144,8 +153,11 @@ class SitlVehicle:
             # a vehicle with a ground phase has a land detector (PX4's vehicle_land_detected); one that
             # starts in the air has none to stream, and refuses the request, as before
             self.streams[MSG_EXTENDED_SYS_STATE] = Stream(1.0)
-        self._native_period = {MSG_HIGHRES_IMU: scenario.dt_s, MSG_RAW_IMU: scenario.dt_s, MSG_GPS_RAW_INT: gps_period,
-                               MSG_SERVO_OUTPUT_RAW: motor_period}
+        self._native_period = {MSG_HIGHRES_IMU: scenario.dt_s * self._imu_box, MSG_RAW_IMU: scenario.dt_s,
+                               MSG_GPS_RAW_INT: gps_period, MSG_SERVO_OUTPUT_RAW: motor_period}
+        if profile.gps_clocked:  # sent at whatever rate is asked, the last fix again if no new one
+            del self._native_period[MSG_GPS_RAW_INT]
+            self.streams[MSG_GPS_RAW_INT] = Stream(0.2)
         self.truth = JsonMcapWriter(truth_path, profile="sitl-truth") if truth_path else None
         if self.truth:
             self._open_truth()
@@ -228,7 +240,14 @@ class SitlVehicle:
             if f.kind == "reboot" and f.start_s <= t < f.start_s + sim.dt - 1e-9:
                 self.boot_origin_s = t  # the boot clock restarts at 0
         boot = self.boot_us(t)
-        self._last_imu = (boot, samples.accel_body_mps2, samples.gyro_body_rps)
+        box = self._imu_sum
+        box[0] = box[0] + samples.accel_body_mps2
+        box[1] = box[1] + samples.gyro_body_rps
+        box[2] += 1
+        imu_ready = box[2] == self._imu_box
+        if imu_ready:
+            self._last_imu = (boot, box[0] / box[2], box[1] / box[2])
+            self._imu_sum = [np.zeros(3), np.zeros(3), 0]
         if samples.pwm_us is not None:
             self._last_pwm = samples.pwm_us
         truth = self.truth
@@ -252,8 +271,9 @@ class SitlVehicle:
                 truth.write("/truth/gps", int(round(t * 1e9)), {
                     "t_sample_s": t_fix, "t_arrival_s": t_arr, "boot_us": self.boot_us(t_fix), "pos_ned": pos.tolist(),
                     "vel_ned": vel.tolist(), "lat_deg": lat, "lon_deg": lon, "alt_m": alt})
-            self._send_sampled(MSG_GPS_RAW_INT, t)
-        self._send_due(t, samples)
+            if not self.profile.gps_clocked:
+                self._send_sampled(MSG_GPS_RAW_INT, t)
+        self._send_due(t, samples, imu_ready)
 
     # ------------------------------------------------------------------ streams
     def _send_sampled(self, mid: int, t: float) -> None:
@@ -268,14 +288,16 @@ class SitlVehicle:
             st.next_due_s = max(st.next_due_s + st.interval_s, t + 0.5 * self.sim.dt)
         self._send_now(mid)
 
-    def _send_due(self, t: float, samples) -> None:
+    def _send_due(self, t: float, samples, imu_ready: bool = True) -> None:
         tol = 0.5 * self.sim.dt
-        self._send_sampled(MSG_HIGHRES_IMU, t)
-        self._send_sampled(MSG_RAW_IMU, t)
+        if imu_ready:
+            self._send_sampled(MSG_HIGHRES_IMU, t)
+            self._send_sampled(MSG_RAW_IMU, t)
         if samples.pwm_us is not None:
             self._send_sampled(MSG_SERVO_OUTPUT_RAW, t)
-        for mid in (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION, MSG_EXTENDED_SYS_STATE,
-                    MSG_LOCAL_POSITION_NED, MSG_SYSTEM_TIME):  # on the vehicle's clock
+        clocked = (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION, MSG_EXTENDED_SYS_STATE, MSG_LOCAL_POSITION_NED,
+                   MSG_SYSTEM_TIME) + ((MSG_GPS_RAW_INT,) if self.profile.gps_clocked else ())
+        for mid in clocked:  # on the vehicle's clock
             st = self.streams.get(mid)
             if st is None:
                 continue
@@ -357,13 +379,17 @@ class SitlVehicle:
             lo, hi = self.scenario.airframe.motors.pwm_min_us, self.scenario.airframe.motors.pwm_max_us
             p = [int(round(min(max((v - lo) / (hi - lo), 0.0), 1.0) * 8191)) for v in p]
         p = (p + [0] * 16)[:16]
-        self._send(self.mav.servo_output_raw_encode(self.boot_us(self.sim.t_s) & 0xFFFFFFFF, 0, *p[:8],
-                                                    *p[8:16]), MSG_SERVO_OUTPUT_RAW)
+        t_us = self.boot_us(self.sim.t_s) & 0xFFFFFFFF
+        self._send(self.mav.servo_output_raw_encode(t_us, 0, *p[:8], *p[8:16]), MSG_SERVO_OUTPUT_RAW)
+        if self.profile.servo_port1:  # a large ArduPilot board's outputs 17-32: servos, not motors
+            self._send(self.mav.servo_output_raw_encode(t_us, 1, *([1500] * 16)), MSG_SERVO_OUTPUT_RAW)
 
     def _send_gps(self) -> None:
         if self._last_fix is None:
             return
         boot, pos, vel, lat, lon, alt = self._last_fix
+        if self.profile.gps_clocked:
+            boot = boot // 1000 * 1000  # ArduPilot: the fix's time in ms
         if self.profile.gps_utc:
             boot += UTC_AT_BOOT_US  # PX4 main: the fix's UTC
         t = self.sim.t_s

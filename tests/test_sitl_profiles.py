@@ -59,15 +59,17 @@ def scenario(rotors=4):
     return sc.copy(airframe=sc.airframe.with_changes(motors=replace(sc.airframe.motors, **frame)))
 
 
-def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, **link):
+def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_rate_hz=None, **link):
     sc = scenario(rotors)
+    if gps_rate_hz:
+        sc = sc.copy(gps=replace(sc.gps, rate_hz=gps_rate_hz))
     cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
     cfg = replace(cfg, link=replace(cfg.link, **link))
     end = VehicleEnd()
     profile = SITL_PROFILES[(autopilot, firmware)]
     if outputs:
         profile = replace(profile, motor_encoding=outputs)
-    vehicle = SitlVehicle(sc, 3, end, profile=profile)
+    vehicle = SitlVehicle(sc, 3, end, profile=profile, parameter_overrides=params)
     svc = WindService(cfg, str(tmp_path / f"{autopilot}-{firmware}-{rotors}"))
     svc.outputs.links = [ServiceEnd(end)]
     svc.supervisor._clock = lambda: vehicle.sim.t_s  # its wall clock is the vehicle's here
@@ -132,3 +134,28 @@ def test_the_service_against_an_autopilot_profile(tmp_path, autopilot, firmware,
         assert any("HIGHRES_IMU denied" in e for e in svc.events)
     if (autopilot, firmware) == ("px4", "main"):
         assert svc.ingest.gps_time_base == "utc" and svc.ingest.utc_offset_source == "SYSTEM_TIME"
+
+
+def test_px4_accepts_a_rate_its_imu_cannot_reach_and_the_service_names_the_parameter(tmp_path):
+    """IMU_INTEG_RATE = 50: PX4 answers ACCEPTED to 200 Hz and sends the 20 ms box-car mean at 50 Hz."""
+    svc, _, start_s, rmse, n = fly(tmp_path, "px4", "1.14", params={"IMU_INTEG_RATE": 50})
+    health = svc.supervisor.health()["imu"]
+    print(f"\nIMU_INTEG_RATE 50: {health}; RMSE {np.round(rmse, 3)}; events "
+          f"{[e for e in svc.events if 'stream' in e]}")
+    assert health["request"] == "accepted" and health["rate_hz"] == pytest.approx(50, abs=2)
+    assert health["state"] == "low"
+    assert any(e.startswith("stream imu at 50 Hz") and "IMU_INTEG_RATE" in e for e in svc.events)
+
+
+def test_ardupilot_repeats_fixes_faster_than_its_receiver_and_sends_port_1(tmp_path):
+    """A 5 Hz receiver, GPS_RAW_INT asked at 10 Hz: every fix twice, each counted as repeated, none refused;
+    the servos of SERVO_OUTPUT_RAW port 1 are not taken for motors."""
+    svc, first_fix_s, start_s, rmse, n = fly(tmp_path, "ardupilot", "4.6", gps_rate_hz=5.0)
+    ingest = svc.ingest
+    print(f"\nrepeated {dict(ingest.repeated)}, accepted {ingest.accepted['GPS_RAW_INT']} fixes, "
+          f"rejections {dict(ingest.rejections)}")
+    assert ingest.repeated["gps"] == pytest.approx(ingest.accepted["GPS_RAW_INT"], rel=0.1)
+    assert not any(k.startswith("gps") for k in ingest.rejections)
+    assert not ingest.rejections.get("motor_out_of_range")
+    assert ingest.accepted["SERVO_OUTPUT_RAW"] == pytest.approx(50 * FLIGHT_S, rel=0.05)
+    assert svc.estimator is not None and start_s - first_fix_s <= 3.0
