@@ -1,12 +1,15 @@
 """The service against sitl-stub's autopilot profiles over UDP, as two processes (issue 15's acceptance):
-PX4 main (GPS in UTC, DShot) and ArduPilot 4.5 (HIGHRES_IMU refused: RAW_IMU), each against PX4 1.14 with
-PWM (the contract) on the same flight and seed. The estimator runs on the vehicle's clock, so the
-accuracy does not depend on the machine's load; the rates are measured on the wall clock, at 2x."""
+PX4 1.14 with PWM, PX4 main (GPS in UTC, DShot), a PX4 hexacopter on DroneCAN ESCs, ArduPilot 4.5
+(HIGHRES_IMU refused: RAW_IMU), ArduPilot 4.6 (HIGHRES_IMU, repeated fixes, port 1) and an ArduPilot
+octocopter, each against PX4 1.14 with PWM (the contract) on the same airframe, flight and seed. The
+estimator runs on the vehicle's clock, so the accuracy does not depend on the machine's load; the rates
+are measured on the wall clock, at 2x."""
 
 import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,16 +19,33 @@ from _peer import free_port, wait_udp_bound  # noqa: E402
 
 from companion.analysis.scoring import score  # noqa: E402
 from companion.logs.reader import read_messages, stamp_s  # noqa: E402
+from companion.model.motors import symmetric_frame  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
 SPEED = 2.0
 
 
-def fly(tmp_path, autopilot, firmware, link=""):
+def layout_toml(rotors: int) -> str:
+    """[airframe.motors] of a symmetric frame of ``rotors`` (nothing for the default quad X)."""
+    if rotors == 4:
+        return ""
+    frame = symmetric_frame(rotors, 0.25, 0.0135, 180.0 / rotors)
+    return "[airframe.motors]\n" + "".join(f"{k} = {list(v)}\n" for k, v in frame.items())
+
+
+def fly(tmp_path, autopilot, firmware, link="", rotors=4, outputs=None):
+    layout = layout_toml(rotors)
     cfg = tmp_path / "service.toml"
     cfg.write_text(f"[link]\n{link}\n[estimator]\ngps_pos_noise_m = 0.1\ngps_alt_noise_m = 0.1\n"
-                   "fusion_horizon_s = 0.02\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n")
+                   "fusion_horizon_s = 0.02\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + layout)
+    scenario = "case3"
+    if layout:
+        from importlib import resources
+
+        scenario = str(tmp_path / "scenario.toml")
+        Path(scenario).write_text((resources.files("sitl_stub") / "scenarios" / "case3.toml").read_text()
+                                  + "\n" + layout)
     port = free_port()
     service = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
                                 f"udpin:127.0.0.1:{port}", "--log-dir", str(tmp_path / "logs")], env=ENV,
@@ -33,8 +53,9 @@ def fly(tmp_path, autopilot, firmware, link=""):
     wait_udp_bound(port, service)
     truth = tmp_path / "truth.mcap"
     sitl = subprocess.run([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}",
-                           "--scenario", "case3", "--duration", "20", "--speed", str(SPEED), "--seed", "3",
-                           "--truth", str(truth), "--autopilot", autopilot, "--firmware", firmware],
+                           "--scenario", scenario, "--duration", "20", "--speed", str(SPEED), "--seed", "3",
+                           "--truth", str(truth), "--autopilot", autopilot, "--firmware", firmware]
+                          + (["--outputs", outputs] if outputs else []),
                           env=ENV, capture_output=True, text=True, timeout=120)
     assert sitl.returncode == 0, sitl.stderr[-2000:]
     service.send_signal(signal.SIGTERM)
@@ -46,30 +67,36 @@ def fly(tmp_path, autopilot, firmware, link=""):
     return np.array(score(logs, truth)["rmse"]), events, health, err
 
 
-@pytest.fixture(scope="module")
-def ideal(tmp_path_factory):
-    return fly(tmp_path_factory.mktemp("px4-1.14"), "px4", "1.14")
+IDEAL: dict = {}
 
 
-@pytest.mark.parametrize("autopilot, firmware, link", [
-    ("px4", "main", 'motor_encoding = "dshot"'),
-    ("ardupilot", "4.5", ""),
+@pytest.mark.parametrize("autopilot, firmware, rotors, outputs, link", [
+    ("px4", "1.14", 4, None, ""),
+    ("px4", "main", 4, None, 'motor_encoding = "dshot"'),
+    ("px4", "1.14", 6, "dronecan", 'motor_encoding = "dronecan"'),
+    ("ardupilot", "4.5", 4, None, ""),
+    ("ardupilot", "4.6", 4, None, ""),
+    ("ardupilot", "4.6", 8, None, ""),
 ])
-def test_the_service_against_a_profile_over_udp(tmp_path, ideal, autopilot, firmware, link):
-    rmse, events, health, err = fly(tmp_path, autopilot, firmware, link)
-    ideal_rmse = ideal[0]
+def test_the_service_against_a_profile_over_udp(tmp_path_factory, autopilot, firmware, rotors, outputs, link):
+    if rotors not in IDEAL:  # PX4 1.14 with PWM, the contract, on the same airframe, flight and seed
+        IDEAL[rotors] = fly(tmp_path_factory.mktemp(f"ideal-{rotors}"), "px4", "1.14", rotors=rotors)[0]
+    ideal_rmse = IDEAL[rotors]
+    rmse, events, health, err = fly(tmp_path_factory.mktemp(f"{autopilot}-{firmware}-{rotors}"), autopilot,
+                                    firmware, link, rotors, outputs)
     first_fix = next(t for t, text in events if text.startswith("NED origin"))
     started = next(t for t, text in events if text.startswith("estimator started"))
     streams = health[-2]["streams"]
-    print(f"\n{autopilot} {firmware} over UDP: estimator {started - first_fix:.2f} s after the first fix; RMSE "
+    print(f"\n{autopilot} {firmware} {rotors} rotors {outputs or ''} over UDP: estimator "
+          f"{started - first_fix:.2f} s after the first fix; RMSE "
           f"{np.round(rmse, 3)} against {np.round(ideal_rmse, 3)} (PX4 1.14); streams {streams}")
     assert started - first_fix <= 3.0
     assert np.all(rmse <= 1.3 * ideal_rmse), (rmse, ideal_rmse)
     for name in ("imu", "gps", "motors", "attitude"):
         assert streams[name]["state"] == "ok" and streams[name]["rate_hz"] > 0, streams
     assert health[-2]["profile"] == autopilot
-    if autopilot == "ardupilot":
+    if (autopilot, firmware) == ("ardupilot", "4.5"):
         assert streams["imu"]["message"] == "RAW_IMU" and streams["imu"]["request"] == "accepted"
         assert any("HIGHRES_IMU denied" in text for _, text in events)
-    else:
+    if (autopilot, firmware) == ("px4", "main"):
         assert health[-2]["gps_time_base"] == "utc"
