@@ -59,12 +59,15 @@ def scenario(rotors=4):
     return sc.copy(airframe=sc.airframe.with_changes(motors=replace(sc.airframe.motors, **frame)))
 
 
-def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_rate_hz=None, **link):
+def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_rate_hz=None, auto_bias=False,
+        **link):
     sc = scenario(rotors)
     if gps_rate_hz:
         sc = sc.copy(gps=replace(sc.gps, rate_hz=gps_rate_hz))
     cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
     cfg = replace(cfg, link=replace(cfg.link, **link))
+    if auto_bias:
+        cfg = replace(cfg, estimator=replace(cfg.estimator, estimate_accel_bias="auto"))
     end = VehicleEnd()
     profile = SITL_PROFILES[(autopilot, firmware)]
     if outputs:
@@ -159,3 +162,16 @@ def test_ardupilot_repeats_fixes_faster_than_its_receiver_and_sends_port_1(tmp_p
     assert not ingest.rejections.get("motor_out_of_range")
     assert ingest.accepted["SERVO_OUTPUT_RAW"] == pytest.approx(50 * FLIGHT_S, rel=0.05)
     assert svc.estimator is not None and start_s - first_fix_s <= 3.0
+
+
+def test_auto_estimates_the_accelerometer_offset_only_where_the_imu_is_not_bias_corrected(tmp_path):
+    """``estimate_accel_bias = "auto"``: on for ArduPilot's RAW_IMU, off for PX4's HIGHRES_IMU; its cost on
+    this flight is printed (it is not the default for that reason: docs/autopilots.md)."""
+    sc = load_scenario("case3")
+    rmse = {}
+    for autopilot, firmware in (("px4", "1.14"), ("ardupilot", "4.5")):
+        svc, _, _, rmse[autopilot], _ = fly(tmp_path / autopilot, autopilot, firmware, auto_bias=True)
+        assert svc.estimator.mean.layout.accel_bias == (autopilot == "ardupilot")
+        assert any("accelerometer offset estimated" in e for e in svc.events) == (autopilot == "ardupilot")
+    print(f"\nwith estimate_accel_bias = auto: RMSE PX4 1.14 {np.round(rmse['px4'], 3)}, ArduPilot 4.5 "
+          f"{np.round(rmse['ardupilot'], 3)} (case 3, {sc.name}, seed 3)")

@@ -74,7 +74,7 @@ class WindService:
                                        record_history)
         imu_fresh = (lambda: True) if self._replay else self.supervisor.imu_fresh
         self.flight = FlightEstimator(config, self.recorder, self.event, imu_fresh, lambda: self.ingest.origin,
-                                      record_history)
+                                      record_history, self._imu_bias_corrected)
         self.verifier: SignatureVerifier | None = None
         if config.link.signing_key_file:
             key = load_key(config.link.signing_key_file)
@@ -111,6 +111,10 @@ class WindService:
 
     def send(self, msg) -> None:
         self.outputs.send(msg)
+
+    def _imu_bias_corrected(self) -> bool:
+        """The profile says whether the autopilot takes its bias estimate out of the IMU message in use."""
+        return self.supervisor.profile.imu_bias_corrected.get(self.ingest.imu_message, True)
 
     def _select(self, stream: str, message: str) -> None:
         """The stream negotiation chose the message a stream is read from."""

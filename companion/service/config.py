@@ -50,7 +50,7 @@ gyro_noise_rps = 0.009
 gps_pos_noise_m = 0.3
 gps_alt_noise_m = 0.5
 estimate_force_disturbance = false
-estimate_accel_bias = false        # the accelerometer's offset (body): the bias an autopilot leaves in, and more
+estimate_accel_bias = false        # the accelerometer's offset: true, false, "auto" (the IMU not bias-corrected)
 estimate_thrust_scale = false      # the true thrust over the motor model's (battery sag, prop wear)
 # how far the thrust wanders from a held motor report of age a: min(q a + (r a)^2, max_std^2)
 thrust_hold_q_n2ps = 1.2           # N^2/s (bench/thrust_hold.py measures it on a flight)
@@ -125,7 +125,9 @@ class EstimatorConfig:
     gps_pos_noise_m: float = 0.3
     gps_alt_noise_m: float = 0.5
     estimate_force_disturbance: bool = False
-    estimate_accel_bias: bool = False
+    # "auto": where the autopilot's IMU is not bias-corrected (ArduPilot). Not the default: on the SITL's
+    # ArduPilot 4.5 flight it costs accuracy (docs/autopilots.md)
+    estimate_accel_bias: bool | str = False
     estimate_thrust_scale: bool = False
     thrust_hold_q_n2ps: float = 1.2
     thrust_hold_rate_nps: float = 2.5
@@ -133,7 +135,11 @@ class EstimatorConfig:
     # > 0: the autopilot's own velocity (LOCAL_POSITION_NED) is fused with this 1-sigma (the aided mode)
     autopilot_velocity_noise_mps: float = 0.0
 
-    def ukf_config(self) -> UkfConfig:
+    def ukf_config(self, imu_bias_corrected: bool = True) -> UkfConfig:
+        """The filter's configuration; ``imu_bias_corrected``: whether the IMU it will read has the
+        autopilot's bias estimate taken out (decides ``estimate_accel_bias = "auto"``)."""
+        accel_bias = self.estimate_accel_bias if isinstance(self.estimate_accel_bias, bool) else \
+            not imu_bias_corrected
         return UkfConfig(wind=WindProcess("constant_rate", q_wind=self.q_wind, q_rate=self.q_wind_rate),
                          noise=NavNoise(accel_noise_mps2=self.accel_noise_mps2,
                                         accel_noise_max_mps2=self.accel_noise_max_mps2,
@@ -144,7 +150,7 @@ class EstimatorConfig:
                                         thrust_hold_max_std_n=self.thrust_hold_max_std_n,
                                         autopilot_velocity_noise_mps=self.autopilot_velocity_noise_mps),
                          estimate_force_disturbance=self.estimate_force_disturbance,
-                         estimate_accel_bias=self.estimate_accel_bias,
+                         estimate_accel_bias=accel_bias,
                          estimate_thrust_scale=self.estimate_thrust_scale,
                          fusion_horizon_s=self.fusion_horizon_s)
 
@@ -238,8 +244,12 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "q_wind_rate": POS, "accel_noise_mps2": POS, "accel_noise_max_mps2": POS, "accel_noise_tau_s": POS,
             "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
             "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),
-            "estimate_accel_bias": ("bool",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
+            "estimate_accel_bias": ("custom",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
             "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG})
+        bias = ct.subtable(data, "estimator", "").get("estimate_accel_bias", False)
+        if bias not in (True, False, "auto"):
+            raise ct.ConfigError(f"estimator.estimate_accel_bias: true, false or \"auto\", got {bias!r}")
+        est = replace(est, estimate_accel_bias=bias)
         out = _section(data, "output", OutputConfig, {"wind_cov_rate_hz": POS, "gustiness_window_s": POS,
                                                        "wind_message": ("str", ("auto", "on", "off"))})
         if out.wind_cov_rate_hz > 200.0:

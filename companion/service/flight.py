@@ -47,15 +47,17 @@ STATUS_NAMES = {mavlink.MAV_STATE_STANDBY: "STANDBY", mavlink.MAV_STATE_ACTIVE: 
 class FlightEstimator:
     def __init__(self, config: ServiceConfig, recorder: FlightRecorder, event: Callable[[str, int], None],
                  imu_fresh: Callable[[], bool], origin: Callable[[], GeoReference | None],
-                 record_history: bool = False):
+                 record_history: bool = False, imu_bias_corrected: Callable[[], bool] = lambda: True):
         """``imu_fresh()``: the IMU is still arriving on the wall clock (always true in a replay);
         ``origin()``: the NED origin, once the link has one. ``record_history``: the estimators keep
-        what the smoother needs (replay --smooth)."""
+        what the smoother needs (replay --smooth). ``imu_bias_corrected()``: the IMU read now has the
+        autopilot's bias taken out (with ``estimate_accel_bias = "auto"``, the filter estimates it where not)."""
         self.cfg = config
         self.recorder = recorder
         self._event = event
         self._imu_fresh = imu_fresh
         self._origin = origin
+        self._imu_bias_corrected = imu_bias_corrected
         self.record_history = record_history
         self.estimator: WindUKF | None = None
         self.finished_estimators: list[WindUKF] = []  # replaced after a gap or a vehicle reboot
@@ -164,7 +166,8 @@ class FlightEstimator:
             vel[:2] = fix.vel_ned_mps[:2]
         init = RigidBodyState(np.asarray(fix.pos_ned_m, float), vel, rot, np.zeros(3))
         scale0 = self._thrust_scale_now() if self.cfg.estimator.estimate_thrust_scale else 1.0
-        self.estimator = WindUKF(self.cfg.airframe, init, self.cfg.estimator.ukf_config(),
+        ukf_config = self.cfg.estimator.ukf_config(self._imu_bias_corrected())
+        self.estimator = WindUKF(self.cfg.airframe, init, ukf_config,
                                  force_dist_ned_n=self.cfg.airframe.disturbance_force_ned_n, t0_s=t_s,
                                  record_history=self.record_history, thrust_scale0=scale0,
                                  accel_noise_var0=self._vibration_now())
@@ -172,7 +175,9 @@ class FlightEstimator:
         self._resets_said, self._reset_reasons = 0, {}
         self.status = mavlink.MAV_STATE_ACTIVE
         how = "autopilot attitude" if self._attitude is not None else "LEVEL attitude (no ATTITUDE_QUATERNION yet)"
-        self._event(f"estimator started at t={t_s:.2f} s from the GPS fix and {how}", mavlink.MAV_SEVERITY_INFO)
+        bias = "; the accelerometer offset estimated (the IMU is not bias-corrected)" \
+            if ukf_config.estimate_accel_bias and self.cfg.estimator.estimate_accel_bias == "auto" else ""
+        self._event(f"estimator started at t={t_s:.2f} s from the GPS fix and {how}{bias}", mavlink.MAV_SEVERITY_INFO)
 
     def _thrust_scale_now(self) -> float:
         """The thrust scale the last THRUST_SCALE_SAMPLES samples imply, ``k = m mean(-a_z) / mean(f)``

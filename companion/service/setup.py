@@ -195,9 +195,8 @@ def _px4_mavlink_instances(p: dict, s: Setup) -> None:
 def _ardupilot(p: dict, link: LinkConfig) -> Setup:
     s = Setup("ardupilot")
     s.link["autopilot"] = "ardupilot"
-    s.estimator["estimate_accel_bias"] = True  # ArduPilot's IMU messages are not bias-corrected
-    s.notes.append("RAW_IMU, SCALED_IMU and HIGHRES_IMU are not bias-corrected: the accelerometer offset is "
-                   "estimated")
+    s.notes.append("RAW_IMU, SCALED_IMU and HIGHRES_IMU are not bias-corrected: [estimator] estimate_accel_bias "
+                   "= \"auto\" estimates the offset (not the default: docs/autopilots.md); or calibrate it")
     frame_class, frame_type = int(p.get("FRAME_CLASS", 0)), int(p.get("FRAME_TYPE", 0))
     motors = {int(v) - ARDUPILOT_MOTOR_FUNCTION + 1: int(k[5:-9]) for k, v in p.items()
               if k.startswith("SERVO") and k.endswith("_FUNCTION") and k[5:-9].isdigit()
