@@ -24,7 +24,7 @@ from companion.model import so3  # noqa: E402
 from companion.model.state import RigidBodyState  # noqa: E402
 from sitl_stub.parameters import param_value_message, vehicle_parameters  # noqa: E402
 from sitl_stub.scenario import Fault, Scenario  # noqa: E402
-from sitl_stub.sensors import MotorSpec  # noqa: E402
+from sitl_stub.sensors import LowPass2, MotorSpec  # noqa: E402
 from sitl_stub.simulation import Simulation  # noqa: E402
 
 mavlink = mavutil.mavlink
@@ -62,13 +62,15 @@ class AutopilotProfile:
     # receiver is slower, stamped with the fix's boot time in whole ms; SERVO_OUTPUT_RAW of port 1 too
     gps_clocked: bool = False
     servo_port1: bool = False
+    imu_lowpass_hz: float = 0.0  # ArduPilot: its IMU messages low-passed (INS_ACCEL_FILTER, INS_GYRO_FILTER)
 
 
 SITL_PROFILES = {("px4", "1.14"): AutopilotProfile(), ("px4", "main"): AutopilotProfile(firmware="main", gps_utc=True,
                                                                                        motor_encoding="dshot"),
                  ("ardupilot", "4.5"): AutopilotProfile("ardupilot", "4.5", highres_imu=False, gps_clocked=True,
-                                                        servo_port1=True),
-                 ("ardupilot", "4.6"): AutopilotProfile("ardupilot", "4.6", gps_clocked=True, servo_port1=True)}
+                                                        servo_port1=True, imu_lowpass_hz=20.0),
+                 ("ardupilot", "4.6"): AutopilotProfile("ardupilot", "4.6", gps_clocked=True, servo_port1=True,
+                                                        imu_lowpass_hz=20.0)}
 
 
 def open_link(url: str, sysid: int):
@@ -117,6 +119,8 @@ class SitlVehicle:
         integ_rate = params.get("IMU_INTEG_RATE", (1.0 / scenario.dt_s, 0))[0]
         self._imu_box = max(1, int(round(1.0 / (float(integ_rate) * scenario.dt_s))))
         self._imu_sum: list = [np.zeros(3), np.zeros(3), 0]
+        self._imu_filter = LowPass2(profile.imu_lowpass_hz, 1.0 / scenario.dt_s, 6) if profile.imu_lowpass_hz \
+            else None
         self.sim = Simulation(scenario, seed, record=False)
         self.controller = self.sim.make_controller()
         self.link = link
@@ -245,6 +249,9 @@ class SitlVehicle:
         box[1] = box[1] + samples.gyro_body_rps
         box[2] += 1
         imu_ready = box[2] == self._imu_box
+        if self._imu_filter is not None:  # ArduPilot filters every sample, whatever it sends
+            filtered = self._imu_filter.step(np.concatenate([samples.accel_body_mps2, samples.gyro_body_rps]))
+            box[0], box[1] = filtered[:3], filtered[3:]
         if imu_ready:
             self._last_imu = (boot, box[0] / box[2], box[1] / box[2])
             self._imu_sum = [np.zeros(3), np.zeros(3), 0]

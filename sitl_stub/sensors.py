@@ -140,3 +140,25 @@ class GpsReceiver:
         if ready:
             self.pending = [p for p in self.pending if p[1] > t_s + tol_s]
         return ready
+
+
+class LowPass2:
+    """A second-order Butterworth low-pass, sample by sample on a vector (transposed direct form II), as
+    ArduPilot filters its IMU (LowPassFilter2p at INS_ACCEL_FILTER / INS_GYRO_FILTER, default 20 Hz).
+    Started at the first sample's value (no start-up transient)."""
+
+    def __init__(self, cutoff_hz: float, rate_hz: float, channels: int):
+        from scipy.signal import butter
+
+        b, a = butter(2, cutoff_hz / (0.5 * rate_hz))
+        self.b, self.a = b, a
+        self._z: np.ndarray | None = None
+        self._channels = channels
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        b, a = self.b, self.a
+        if self._z is None:  # steady state at x: z1 = (b1 - a1 b0 ... ) x, from the transposed form
+            self._z = np.stack([(b[1] + b[2] - a[1] - a[2]) * x, (b[2] - a[2]) * x])
+        y = b[0] * x + self._z[0]
+        self._z = np.stack([b[1] * x - a[1] * y + self._z[1], b[2] * x - a[2] * y])
+        return y

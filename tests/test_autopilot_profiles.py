@@ -225,3 +225,13 @@ def test_the_wind_message_is_filled_as_the_ardupilot_definition_says():
     assert north.direction % 360.0 == pytest.approx(0.0)  # blowing south: from the north
     assert outputs.wind_message(mavlink.MAVLink_wind_cov_message(0, nan, nan, nan, nan, nan, 0, 0, 0)) is None
     assert math.isnan(outputs.wind_message(mavlink.MAVLink_wind_cov_message(0, 1.0, 1.0, nan, 0, 0, 0, 0, 0)).speed_z)
+
+
+def test_the_imu_low_pass_delay_is_taken_out_of_the_sample_time():
+    """[link] imu_filter_hz = 20: a second-order Butterworth's low-frequency delay, sqrt(2) / (2 pi 20 Hz)."""
+    ingest = Ingest(MotorModel(), imu_filter_hz=20.0)
+    ingest.imu_message = "RAW_IMU"
+    out = [x for x in _frames(ingest, [mavlink.MAVLink_raw_imu_message(5_000_000, 0, 0, -1000, 0, 0, 0, 0, 0, 0)])
+           if isinstance(x, ImuMeasurement)]
+    assert out[0].t_s == pytest.approx(5.0 - math.sqrt(2.0) / (2.0 * math.pi * 20.0), abs=1e-12)
+    assert Ingest(MotorModel()).imu_lag_s == 0.0

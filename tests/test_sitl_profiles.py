@@ -175,3 +175,15 @@ def test_auto_estimates_the_accelerometer_offset_only_where_the_imu_is_not_bias_
         assert any("accelerometer offset estimated" in e for e in svc.events) == (autopilot == "ardupilot")
     print(f"\nwith estimate_accel_bias = auto: RMSE PX4 1.14 {np.round(rmse['px4'], 3)}, ArduPilot 4.5 "
           f"{np.round(rmse['ardupilot'], 3)} (case 3, {sc.name}, seed 3)")
+
+
+def test_ardupilot_filters_its_imu_and_the_delay_can_be_taken_out(tmp_path):
+    """The SITL's ArduPilot low-passes its IMU at 20 Hz (INS_ACCEL_FILTER); with [link] imu_filter_hz = 20
+    the service takes the filter's delay out of the sample times. Both within the target; printed."""
+    _, _, _, ideal_rmse, _ = ideal(tmp_path, 4)
+    rmse = {}
+    for f in (0.0, 20.0):
+        _, _, _, rmse[f], _ = fly(tmp_path / f"lp{f:g}", "ardupilot", "4.5", imu_filter_hz=f)
+        assert np.all(rmse[f] <= 1.3 * ideal_rmse + 1e-3), (f, rmse[f], ideal_rmse)
+    print(f"\nArduPilot 4.5, IMU low-passed at 20 Hz: RMSE {np.round(rmse[0.0], 3)} as stamped, "
+          f"{np.round(rmse[20.0], 3)} with its delay taken out; PX4 1.14 {np.round(ideal_rmse, 3)}")

@@ -87,14 +87,18 @@ class FrameParser:
 class Ingest:
     def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
                  motor_outputs: tuple[int, ...] = (), reorder_window_s: float = 0.0,
-                 motor_encoding: str = "pwm", motor_range: tuple[float, float] = (1000.0, 2000.0)):
+                 motor_encoding: str = "pwm", motor_range: tuple[float, float] = (1000.0, 2000.0),
+                 imu_filter_hz: float = 0.0):
         """``motor_port``, ``motor_outputs``: the SERVO_OUTPUT_RAW port that carries the motors and the
         1-based output channel of motor 1, 2, ... (default 1..n for the motor model's n rotors; frames of
         other ports are not motors: not ours).
         ``reorder_window_s``: how much older than its stream's newest a sample may be and still be passed
         on (the service's reorder window puts it back in place). ``motor_encoding``: "pwm" (us, within the
         motor model's PWM range), "dshot", "dronecan", or "range" (``motor_range`` = zero and full
-        throttle): read into the motor model's PWM range."""
+        throttle): read into the motor model's PWM range. ``imu_filter_hz``: the cut-off of the autopilot's
+        second-order Butterworth low-pass on its IMU messages (ArduPilot's INS_ACCEL_FILTER); its delay at
+        low frequency, ``sqrt(2) / (2 pi f_c)`` (11.3 ms at 20 Hz), is taken out of each sample's time, so
+        that the specific force lines up with the motors and the fixes."""
         self.motors = motors
         self.motor_port = motor_port
         motor_outputs = tuple(motor_outputs) or tuple(range(1, motors.rotor_count + 1))
@@ -110,6 +114,7 @@ class Ingest:
         self.imu_message = "HIGHRES_IMU"
         self.motor_message = "SERVO_OUTPUT_RAW"
         self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
+        self.imu_lag_s = math.sqrt(2.0) / (2.0 * math.pi * imu_filter_hz) if imu_filter_hz > 0 else 0.0
         self.sysid = vehicle_sysid
         self.compid = vehicle_compid
         self.rejections: Counter[str] = Counter()
@@ -264,7 +269,7 @@ class Ingest:
             return self.reject("imu_out_of_range")
         if m.fields_updated & 0x3F != 0x3F:
             return self.reject("imu_fields_missing")
-        t = m.time_usec * 1e-6
+        t = m.time_usec * 1e-6 - self.imu_lag_s
         ok, events = self._check_time("imu", t)
         if not ok:
             return []
@@ -278,7 +283,7 @@ class Ingest:
         gyro = [m.xgyro * 1e-3, m.ygyro * 1e-3, m.zgyro * 1e-3]
         if max(map(abs, acc)) > ACCEL_LIMIT_MPS2 or max(map(abs, gyro)) > GYRO_LIMIT_RPS:
             return self.reject("imu_out_of_range")
-        t = m.time_usec * 1e-6 if m.get_type() == "RAW_IMU" else m.time_boot_ms * 1e-3
+        t = (m.time_usec * 1e-6 if m.get_type() == "RAW_IMU" else m.time_boot_ms * 1e-3) - self.imu_lag_s
         ok, events = self._check_time("imu", t)
         if not ok:
             return []

@@ -35,6 +35,7 @@ motor_outputs = [1, 2, 3, 4]       # the output channel of motor 1..n (PX4: PWM_
 motor_encoding = "pwm"             # pwm (us), dshot (PX4: 0 stop, 1..1999), dronecan (0..8191), range (motor_range)
 motor_range = [1000.0, 2000.0]     # for motor_encoding = "range": the output at zero and at full throttle
 autopilot = "auto"                 # auto (from the HEARTBEAT), px4, ardupilot, generic: what to ask for, and how
+imu_filter_hz = 0.0                # the autopilot's IMU low-pass (ArduPilot: INS_ACCEL_FILTER, 20); 0: none
 
 [estimator]
 name = "ukf"
@@ -109,6 +110,9 @@ class LinkConfig:
     motor_encoding: str = "pwm"
     motor_range: tuple[float, float] = (1000.0, 2000.0)
     autopilot: str = "auto"
+    # the cut-off of the second-order low-pass the autopilot puts on its IMU messages (ArduPilot's
+    # INS_ACCEL_FILTER); its delay is taken out of the IMU's time (link.ingest); 0: not filtered
+    imu_filter_hz: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -227,7 +231,8 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "imu_rate_hz": POS, "gps_rate_hz": POS, "motor_rate_hz": POS, "attitude_rate_hz": POS,
             "stream_timeout_s": POS, "signing_key_file": ("str",), "motor_port": ("int", 0, 255),
             "motor_outputs": ("custom",), "motor_encoding": ("str", ("pwm", "dshot", "dronecan", "range")),
-            "motor_range": ("custom",), "autopilot": ("str", ("auto", "px4", "ardupilot", "generic"))})
+            "motor_range": ("custom",), "autopilot": ("str", ("auto", "px4", "ardupilot", "generic")),
+            "imu_filter_hz": NONNEG})
         link_table = ct.subtable(data, "link", "")
         motor_range = ct.vector(link_table, "motor_range", "link", LinkConfig().motor_range, length=2)
         if not motor_range[1] > motor_range[0]:
