@@ -161,7 +161,7 @@ class SitlVehicle:
                                MSG_GPS_RAW_INT: gps_period, MSG_SERVO_OUTPUT_RAW: motor_period}
         if profile.gps_clocked:  # sent at whatever rate is asked, the last fix again if no new one
             del self._native_period[MSG_GPS_RAW_INT]
-            self.streams[MSG_GPS_RAW_INT] = Stream(0.2)
+            self.streams[MSG_GPS_RAW_INT] = Stream(gps_period)  # until asked otherwise, at the receiver's rate
         self.truth = JsonMcapWriter(truth_path, profile="sitl-truth") if truth_path else None
         if self.truth:
             self._open_truth()
@@ -497,9 +497,13 @@ class SitlVehicle:
                     native = self._native_period.get(mid, 0.0)
                     st.enabled = True
                     # a sensor cannot stream faster than it samples; at its own rate it sends every sample
-                    st.interval_s = None if interval_us * 1e-6 <= native + 1e-9 and mid in self._native_period \
+                    interval = None if interval_us * 1e-6 <= native + 1e-9 and mid in self._native_period \
                         else max(interval_us * 1e-6, native)
-                    st.next_due_s = self.sim.t_s
+                    effective = st.interval_s if st.interval_s is not None else st.default_interval_s
+                    wanted = interval if interval is not None else st.default_interval_s
+                    if wanted is None or effective is None or abs(wanted - effective) > 1e-9:
+                        st.next_due_s = self.sim.t_s  # a new rate starts now; the same rate keeps its schedule
+                    st.interval_s = interval
                 result = mavlink.MAV_RESULT_ACCEPTED
         elif m.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             result = mavlink.MAV_RESULT_ACCEPTED if self._send_now(int(m.param1)) else mavlink.MAV_RESULT_DENIED

@@ -9,7 +9,7 @@ import os
 import signal
 import subprocess
 import sys
-from pathlib import Path
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -17,7 +17,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _peer import free_port, wait_udp_bound  # noqa: E402
 
-from companion.analysis.scoring import score  # noqa: E402
+from companion.analysis.review import FlightLog, truth_figures, truth_series  # noqa: E402
 from companion.logs.reader import read_messages, stamp_s  # noqa: E402
 from companion.model.motors import symmetric_frame  # noqa: E402
 
@@ -39,13 +39,13 @@ def fly(tmp_path, autopilot, firmware, link="", rotors=4, outputs=None):
     cfg = tmp_path / "service.toml"
     cfg.write_text(f"[link]\n{link}\n[estimator]\ngps_pos_noise_m = 0.1\ngps_alt_noise_m = 0.1\n"
                    "fusion_horizon_s = 0.02\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + layout)
-    scenario = "case3"
-    if layout:
-        from importlib import resources
-
-        scenario = str(tmp_path / "scenario.toml")
-        Path(scenario).write_text((resources.files("sitl_stub") / "scenarios" / "case3.toml").read_text()
-                                  + "\n" + layout)
+    # case 3 at the rates the service asks for (GPS 10 Hz, motors 50 Hz): a request then changes no rate,
+    # and the flight does not depend on when it lands (the load)
+    sc_text = (resources.files("sitl_stub") / "scenarios" / "case3.toml").read_text()
+    sc_text = sc_text.replace("rate_hz = 200.0\npos_noise_m", "rate_hz = 10.0\npos_noise_m")
+    sc_text = sc_text.replace('[sensors.motors]\nrate_hz = 200.0', '[sensors.motors]\nrate_hz = 50.0')
+    scenario = tmp_path / "scenario.toml"
+    scenario.write_text(sc_text + "\n" + layout)
     port = free_port()
     service = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
                                 f"udpin:127.0.0.1:{port}", "--log-dir", str(tmp_path / "logs")], env=ENV,
@@ -53,7 +53,7 @@ def fly(tmp_path, autopilot, firmware, link="", rotors=4, outputs=None):
     wait_udp_bound(port, service)
     truth = tmp_path / "truth.mcap"
     sitl = subprocess.run([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}",
-                           "--scenario", scenario, "--duration", "20", "--speed", str(SPEED), "--seed", "3",
+                           "--scenario", str(scenario), "--duration", "20", "--speed", str(SPEED), "--seed", "3",
                            "--truth", str(truth), "--autopilot", autopilot, "--firmware", firmware]
                           + (["--outputs", outputs] if outputs else []),
                           env=ENV, capture_output=True, text=True, timeout=120)
@@ -64,7 +64,10 @@ def fly(tmp_path, autopilot, firmware, link="", rotors=4, outputs=None):
     logs = sorted((tmp_path / "logs").glob("*.mcap"))
     events = [(stamp_s(p), p["text"]) for path in logs for _, _, p in read_messages(str(path), ("/events",))]
     health = [p for path in logs for _, _, p in read_messages(str(path), ("/health",))]
-    return np.array(score(logs, truth)["rmse"]), events, health, err
+    # every estimator step the service logged, against the truth at its vehicle time (the streamed
+    # WIND_COV samples it at wall-clock instants, which move with the load)
+    figures = truth_figures(FlightLog.read([str(p) for p in logs]), truth_series(str(truth)))
+    return np.array(figures["rmse"]), events, health, err
 
 
 IDEAL: dict = {}
@@ -74,9 +77,10 @@ IDEAL: dict = {}
     ("px4", "1.14", 4, None, ""),
     ("px4", "main", 4, None, 'motor_encoding = "dshot"'),
     ("px4", "1.14", 6, "dronecan", 'motor_encoding = "dronecan"'),
-    ("ardupilot", "4.5", 4, None, ""),
-    ("ardupilot", "4.6", 4, None, ""),
-    ("ardupilot", "4.6", 8, None, ""),
+    # ArduPilot low-passes its IMU at INS_ACCEL_FILTER = 20 Hz: companion setup writes imu_filter_hz from it
+    ("ardupilot", "4.5", 4, None, "imu_filter_hz = 20.0"),
+    ("ardupilot", "4.6", 4, None, "imu_filter_hz = 20.0"),
+    ("ardupilot", "4.6", 8, None, "imu_filter_hz = 20.0"),
 ])
 def test_the_service_against_a_profile_over_udp(tmp_path_factory, autopilot, firmware, rotors, outputs, link):
     if rotors not in IDEAL:  # PX4 1.14 with PWM, the contract, on the same airframe, flight and seed

@@ -112,8 +112,8 @@ def ideal(tmp_path, rotors):
 @pytest.mark.parametrize("autopilot, firmware, rotors, outputs, link", [
     ("px4", "main", 4, None, {"motor_encoding": "dshot"}),
     ("px4", "1.14", 6, "dronecan", {"motor_encoding": "dronecan"}),
-    ("ardupilot", "4.5", 4, None, {}),
-    ("ardupilot", "4.6", 8, None, {}),
+    ("ardupilot", "4.5", 4, None, {"imu_filter_hz": 20.0}),  # as companion setup writes it (INS_ACCEL_FILTER)
+    ("ardupilot", "4.6", 8, None, {"imu_filter_hz": 20.0}),
 ])
 def test_the_service_against_an_autopilot_profile(tmp_path, autopilot, firmware, rotors, outputs, link):
     svc, first_fix_s, start_s, rmse, n = fly(tmp_path, autopilot, firmware, rotors, outputs, **link)
@@ -179,7 +179,8 @@ def test_auto_estimates_the_accelerometer_offset_only_where_the_imu_is_not_bias_
 
 def test_ardupilot_filters_its_imu_and_the_delay_can_be_taken_out(tmp_path):
     """The SITL's ArduPilot low-passes its IMU at 20 Hz (INS_ACCEL_FILTER); with [link] imu_filter_hz = 20
-    the service takes the filter's delay out of the sample times. Both within the target; printed."""
+    the service takes the filter's delay out of the sample times. Both within the target here; printed
+    (over UDP only the second is: tests/test_profiles_udp.py)."""
     _, _, _, ideal_rmse, _ = ideal(tmp_path, 4)
     rmse = {}
     for f in (0.0, 20.0):

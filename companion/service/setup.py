@@ -224,9 +224,10 @@ def _ardupilot(p: dict, link: LinkConfig) -> Setup:
                    "curve spans the spin range")
     if "MOT_THST_EXPO" in p:
         s.motors["thrust_curve_fac"] = round(float(p["MOT_THST_EXPO"]), 6)
-    if "INS_ACCEL_FILTER" in p:  # told, not set: taking its delay out is not better on every axis (docs)
-        s.notes.append(f"INS_ACCEL_FILTER = {p['INS_ACCEL_FILTER']:g} Hz: the IMU is low-passed; [link] "
-                       f"imu_filter_hz = {p['INS_ACCEL_FILTER']:g} takes its delay out (docs/autopilots.md)")
+    if "INS_ACCEL_FILTER" in p:
+        s.link["imu_filter_hz"] = float(p["INS_ACCEL_FILTER"])
+        s.notes.append(f"INS_ACCEL_FILTER = {p['INS_ACCEL_FILTER']:g} Hz: the IMU is low-passed; its delay is taken "
+                       "out of the IMU's time")
     loop = float(p.get("SCHED_LOOP_RATE", 400))
     if 0.8 * loop < link.imu_rate_hz:
         s.warnings.append(f"SCHED_LOOP_RATE = {loop:g}: ArduPilot refuses intervals faster than 0.8 x it "
