@@ -235,3 +235,21 @@ def test_the_imu_low_pass_delay_is_taken_out_of_the_sample_time():
            if isinstance(x, ImuMeasurement)]
     assert out[0].t_s == pytest.approx(5.0 - math.sqrt(2.0) / (2.0 * math.pi * 20.0), abs=1e-12)
     assert Ingest(MotorModel()).imu_lag_s == 0.0
+
+
+def test_a_stream_whose_message_never_comes_is_read_from_another_candidate_that_does():
+    """No answer to the HIGHRES_IMU request (lost, or a replayed log), but RAW_IMU streams: taken after 50."""
+    selected, events = {}, []
+    sup, sent, clock, _ = supervisor(ARDUPILOT, events, selected)
+    sup.request_streams(1)
+    for _ in range(49):
+        sup.frame("RAW_IMU")
+    assert selected["imu"] == "HIGHRES_IMU"
+    sup.frame("RAW_IMU")
+    assert selected["imu"] == "RAW_IMU" and any("HIGHRES_IMU never came, RAW_IMU does" in e for e in events)
+    sup2, _, _, _ = supervisor(ARDUPILOT, [], {})
+    sup2.request_streams(1)
+    sup2.frame("HIGHRES_IMU")  # the selected one came: another candidate is never taken
+    for _ in range(100):
+        sup2.frame("RAW_IMU")
+    assert sup2.selected("imu") == "HIGHRES_IMU"

@@ -50,6 +50,9 @@ ACK_TIMEOUT_S = 1.0  # a request unanswered this long is sent again
 MAX_BACKOFF_S = 8.0
 RATE_WINDOW_S = 2.0  # the achieved rate is measured over this much wall time
 RATE_SETTLE_S = 3.0  # a stream is judged on its rate only this long after it was first heard
+# A stream whose message never came is read from another of its candidates once that one has come this
+# often (an answer lost, a replayed log whose vehicle streamed the other: ArduPilot's RAW_IMU by default)
+ALTERNATE_FRAMES = 50
 _RESULT_NAMES = {mavlink.MAV_RESULT_ACCEPTED: "accepted",
                  mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected", mavlink.MAV_RESULT_DENIED: "denied",
                  mavlink.MAV_RESULT_UNSUPPORTED: "unsupported",
@@ -116,6 +119,7 @@ class StreamSupervisor:
         if self.velocity_rate_hz > 0.0:
             self.streams["velocity"] = StreamState(("LOCAL_POSITION_NED",), self.velocity_rate_hz)
         self._by_message = {s.message: name for name, s in self.streams.items()}
+        self._alternate_frames: dict[str, int] = {}  # frames of a stream's other candidates, by message
         self._queue: deque[str] = deque()  # streams waiting for their request to be sent
         self._in_flight: tuple[str, float] | None = None  # (stream, wall time sent)
         for name, s in self.streams.items():
@@ -133,6 +137,7 @@ class StreamSupervisor:
         """A frame from the vehicle (any content, before its checks): counted for its stream's rate."""
         name = self._by_message.get(kind)
         if name is None:
+            self._alternate(kind)
             return
         s = self.streams[name]
         now = self._clock()
@@ -140,6 +145,24 @@ class StreamSupervisor:
         s.last_heard_wall = now
         if s.first_heard_wall is None:
             s.first_heard_wall = now
+
+    def _alternate(self, kind: str) -> None:
+        """Another candidate of a stream whose own message never came: taken once it is clearly streaming."""
+        for name, s in self.streams.items():
+            if kind in s.candidates and s.frames == 0:
+                n = self._alternate_frames.get(kind, 0) + 1
+                self._alternate_frames[kind] = n
+                if n >= ALTERNATE_FRAMES:
+                    never = s.message
+                    s.choice = s.candidates.index(kind)
+                    s.request, s.attempts = "not sent", 0
+                    self._by_message = {st.message: k for k, st in self.streams.items()}
+                    self._on_select(name, kind)
+                    self._event(f"{never} never came, {kind} does: {name} from {kind}", mavlink.MAV_SEVERITY_WARNING)
+                    if name not in self._queue:
+                        self._queue.append(name)  # at the rate the service wants
+                    self._send_next()
+                return
 
     def imu_fresh(self) -> bool:
         return self._clock() - self.last_data_wall.get("imu", -math.inf) <= IMU_STALE_WALL_S
