@@ -45,6 +45,9 @@ NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW
          MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",
          MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE", MSG_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
          MSG_RAW_IMU: "RAW_IMU", MSG_SYSTEM_TIME: "SYSTEM_TIME"}
+# the streams PX4 thins when a link's budget is exceeded (commands' answers and parameters are not)
+THINNED = (MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW, MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED,
+           MSG_EXTENDED_SYS_STATE, MSG_SYSTEM_TIME)
 UTC_AT_BOOT_US = 1_797_000_000_000_000  # the time a "px4 main" vehicle has from its receiver (December 2026)
 
 
@@ -99,6 +102,7 @@ class LinkStats:
     received: int = 0
     commands: int = 0
     late_steps: int = 0
+    thinned: int = 0  # stream messages left out to keep within the link budget (PX4's MAV_n_RATE)
     max_lag_s: float = 0.0
 
 
@@ -119,6 +123,10 @@ class SitlVehicle:
         integ_rate = params.get("IMU_INTEG_RATE", (1.0 / scenario.dt_s, 0))[0]
         self._imu_box = max(1, int(round(1.0 / (float(integ_rate) * scenario.dt_s))))
         self._imu_sum: list = [np.zeros(3), np.zeros(3), 0]
+        # PX4: a MAVLink instance's whole budget (MAV_0_RATE, B/s; 0: none here); the streams are thinned
+        # to fit it (a bucket of 0.1 s), the rest answered as ever
+        self._budget_bps = float(params.get("MAV_0_RATE", (0, 0))[0]) if profile.autopilot == "px4" else 0.0
+        self._budget_bytes = 0.1 * self._budget_bps
         self._imu_filter = LowPass2(profile.imu_lowpass_hz, 1.0 / scenario.dt_s, 6) if profile.imu_lowpass_hz \
             else None
         self.sim = Simulation(scenario, seed, record=False)
@@ -244,6 +252,8 @@ class SitlVehicle:
             if f.kind == "reboot" and f.start_s <= t < f.start_s + sim.dt - 1e-9:
                 self.boot_origin_s = t  # the boot clock restarts at 0
         boot = self.boot_us(t)
+        if self._budget_bps:
+            self._budget_bytes = min(self._budget_bytes + self._budget_bps * self.sim.dt, 0.1 * self._budget_bps)
         box = self._imu_sum
         box[0] = box[0] + samples.accel_body_mps2
         box[1] = box[1] + samples.gyro_body_rps
@@ -421,6 +431,11 @@ class SitlVehicle:
             if f.kind == "drop_stream" and f.active(t) and f.message in ("ALL", name):
                 return
         buf = bytearray(msg.pack(self.mav))
+        if self._budget_bps and mid in THINNED:
+            if len(buf) > self._budget_bytes:
+                self.stats.thinned += 1
+                return
+            self._budget_bytes -= len(buf)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.stats.sent[name] = self.stats.sent.get(name, 0) + 1
         for f in self.faults:

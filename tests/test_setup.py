@@ -36,12 +36,12 @@ def test_parameter_values_decode_bytewise_and_cast():
     assert encode_value(101, mavlink.MAV_PARAM_TYPE_INT32, True) == struct.unpack("<f", struct.pack("<i", 101))[0]
 
 
-def _setup_live(tmp_path, autopilot, firmware, params):
+def _setup_live(tmp_path, autopilot, firmware, params, extra=()):
     port = free_port()
     out = tmp_path / f"{autopilot}.toml"
     sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}",
-                             "--scenario", "case3", "--duration", "60", "--autopilot", autopilot,
-                             "--firmware", firmware] + [a for p in params for a in ("--param", p)],
+                             "--duration", "60", "--autopilot", autopilot, "--firmware", firmware,
+                             *(extra or ("--scenario", "case3"))] + [a for p in params for a in ("--param", p)],
                             env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         res = subprocess.run([sys.executable, "-m", "companion", "setup", "--connect", f"udpin:127.0.0.1:{port}",
@@ -55,8 +55,10 @@ def _setup_live(tmp_path, autopilot, firmware, params):
 
 
 @pytest.mark.parametrize("autopilot, firmware, params, starving, link", [
+    ("px4", "1.14", [], [], {"motor_encoding": "pwm", "motor_port": 0, "motor_outputs": (1, 2, 3, 4)}),
     ("px4", "main", ["IMU_INTEG_RATE=100", "MAV_0_RATE=5000"], ["IMU_INTEG_RATE", "MAV_0_RATE"],
      {"motor_encoding": "dshot", "motor_port": 0, "motor_outputs": (1, 2, 3, 4), "autopilot": "px4"}),
+    ("ardupilot", "4.6", [], [], {"motor_encoding": "pwm", "motor_outputs": (1, 2, 3, 4)}),
     ("ardupilot", "4.5", ["SCHED_LOOP_RATE=200"], ["SCHED_LOOP_RATE"],
      {"motor_encoding": "pwm", "motor_port": 0, "motor_outputs": (1, 2, 3, 4), "autopilot": "ardupilot",
       "imu_filter_hz": 20.0}),
@@ -120,3 +122,27 @@ def test_an_ardupilot_frame_other_than_the_quad_x_is_said_and_not_written():
     params["FRAME_CLASS"] = 2  # a hexa
     s = setup_from_parameters(params, "ardupilot")
     assert "motor_outputs" not in s.link and any("FRAME_CLASS = 2" in w for w in s.warnings)
+
+
+def test_setup_against_a_px4_dronecan_hexacopter_gives_its_layout(tmp_path):
+    from dataclasses import replace
+
+    from companion.model.motors import symmetric_frame
+
+    quad = load_scenario("case3").airframe.motors
+    frame = symmetric_frame(6, 0.25, quad.yaw_moment_coeff_m, 30.0)
+    layout = "[airframe.motors]\n" + "".join(f"{k} = {list(v)}\n" for k, v in frame.items())
+    from importlib import resources
+
+    scenario = tmp_path / "hexa.toml"
+    scenario.write_text((resources.files("sitl_stub") / "scenarios" / "case3.toml").read_text() + "\n" + layout)
+    out, printed = _setup_live(tmp_path, "px4", "1.14", [], ("--scenario", str(scenario), "--outputs", "dronecan"))
+    cfg = config_from_table(parse_toml(out.read_text()), str(out))
+    truth = replace(quad, **frame)
+    got = cfg.airframe.motors
+    assert got.rotor_count == 6 and cfg.link.motor_encoding == "dronecan"
+    assert cfg.link.motor_outputs == (1, 2, 3, 4, 5, 6)
+    assert np.allclose(got.rotor_positions_body_m, truth.rotor_positions_body_m, rtol=0, atol=1e-7)
+    assert np.allclose(got.rotor_km_signed_m, truth.rotor_km_signed_m, rtol=0, atol=1e-9)
+    assert got.thrust_max_n == truth.thrust_max_n and got.thrust_curve_fac == truth.thrust_curve_fac
+    assert "change on the vehicle: motors on DroneCAN ESCs" in printed  # the port is the user's to check

@@ -188,3 +188,13 @@ def test_ardupilot_filters_its_imu_and_the_delay_can_be_taken_out(tmp_path):
         assert np.all(rmse[f] <= 1.3 * ideal_rmse + 1e-3), (f, rmse[f], ideal_rmse)
     print(f"\nArduPilot 4.5, IMU low-passed at 20 Hz: RMSE {np.round(rmse[0.0], 3)} as stamped, "
           f"{np.round(rmse[20.0], 3)} with its delay taken out; PX4 1.14 {np.round(ideal_rmse, 3)}")
+
+
+def test_px4_thins_its_streams_to_the_link_budget_and_the_service_names_it(tmp_path):
+    """MAV_0_RATE = 8000 B/s, under the 21 kB/s the service asks for: PX4 keeps to it by leaving stream
+    messages out; the service measures the rates and names MAV_n_RATE."""
+    svc, _, _, _, _ = fly(tmp_path, "px4", "1.14", params={"MAV_0_RATE": 8000})
+    h = svc.supervisor.health()
+    print(f"\nMAV_0_RATE 8000: {h}")
+    assert h["imu"]["state"] == "low" and h["imu"]["rate_hz"] < 100
+    assert any(e.startswith("stream imu at") and "MAV_n_RATE" in e for e in svc.events)
