@@ -120,13 +120,15 @@ class SitlVehicle:
                                     profile.motor_encoding, parameter_overrides)
         self.parameters = list(params.items())
         # PX4: HIGHRES_IMU is the box-car mean over 1/IMU_INTEG_RATE, and cannot come faster
-        integ_rate = params.get("IMU_INTEG_RATE", (1.0 / scenario.dt_s, 0))[0]
-        self._imu_box = max(1, int(round(1.0 / (float(integ_rate) * scenario.dt_s))))
+        integ_rate = params.get("IMU_INTEG_RATE", (1.0 / scenario.dt_s, 0))[0] if profile.autopilot == "px4" \
+            else 1.0 / scenario.dt_s
+        self._imu_box = max(1, int(round(1.0 / (max(float(integ_rate), 1.0) * scenario.dt_s))))
         self._imu_sum: list = [np.zeros(3), np.zeros(3), 0]
         # PX4: a MAVLink instance's whole budget (MAV_0_RATE, B/s; 0: none here); the streams are thinned
         # to fit it (a bucket of 0.1 s), the rest answered as ever
         self._budget_bps = float(params.get("MAV_0_RATE", (0, 0))[0]) if profile.autopilot == "px4" else 0.0
         self._budget_bytes = 0.1 * self._budget_bps
+        self._dshot_min = float(params.get("DSHOT_MIN", (0.055, 0))[0])
         self._imu_filter = LowPass2(profile.imu_lowpass_hz, 1.0 / scenario.dt_s, 6) if profile.imu_lowpass_hz \
             else None
         self.sim = Simulation(scenario, seed, record=False)
@@ -390,8 +392,10 @@ class SitlVehicle:
         # the outputs at the instant of the stamp, as an autopilot reports them (not the last sample's)
         p = [int(v) for v in getattr(self.sim, "pwm_us", self._last_pwm)]
         if self.profile.motor_encoding == "dshot":  # PX4's DShot driver units: 0 stop, 1..1999 over the range
+            # PX4's DShot driver: 0 stopped, DSHOT_MIN x 1999 at zero throttle, 1999 at full
             lo, hi = self.scenario.airframe.motors.pwm_min_us, self.scenario.airframe.motors.pwm_max_us
-            p = [0 if v <= lo else int(round(1 + (min(v, hi) - lo) / (hi - lo) * 1998)) for v in p]
+            low = self._dshot_min * 1999.0
+            p = [0 if v <= lo else int(round(low + (min(v, hi) - lo) / (hi - lo) * (1999.0 - low))) for v in p]
         elif self.profile.motor_encoding == "dronecan":
             lo, hi = self.scenario.airframe.motors.pwm_min_us, self.scenario.airframe.motors.pwm_max_us
             p = [int(round(min(max((v - lo) / (hi - lo), 0.0), 1.0) * 8191)) for v in p]

@@ -36,6 +36,7 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
         if motor_encoding == "dronecan":
             p["UAVCAN_ENABLE"] = (3, INT32)  # sensors and ESCs
         p["PWM_MAIN_TIM0"] = (-3 if motor_encoding == "dshot" else 400, INT32)  # DShot600, or 400 Hz PWM
+        p["DSHOT_MIN"] = (0.055, REAL32)
         p["THR_MDL_FAC"] = (float(motors.thrust_curve_fac), REAL32)
         p["IMU_INTEG_RATE"] = (200, INT32)
         p["EKF2_GPS_DELAY"] = (gps_latency_s * 1e3, REAL32)
@@ -47,8 +48,8 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
         # FRAME_CLASS 1 quad, 2 hexa, 3 octa (AP_Motors_Class.h); X
         p["FRAME_CLASS"] = ({4: 1, 6: 2, 8: 3}.get(motors.rotor_count, 0), INT32)
         p["FRAME_TYPE"] = (1, INT32)
-        for i in range(motors.rotor_count):
-            p[f"SERVO{i + 1}_FUNCTION"] = (33 + i, INT32)
+        for i in range(motors.rotor_count):  # motors 1-8 are functions 33-40, 9-12 are 82-85
+            p[f"SERVO{i + 1}_FUNCTION"] = (33 + i if i < 8 else 82 + i - 8, INT32)
         p["MOT_PWM_MIN"] = (int(motors.pwm_min_us), INT32)
         p["MOT_PWM_MAX"] = (int(motors.pwm_max_us), INT32)
         p["MOT_SPIN_MIN"] = (0.0, REAL32)  # the thrust curve over the whole PWM range, as the SITL's motors

@@ -82,15 +82,19 @@ def test_an_ack_to_someone_else_is_not_ours():
 def test_an_unanswered_request_is_sent_again_with_back_off():
     sup, sent, clock, _ = supervisor(PX4)
     sup.request_streams(1)
-    times = [clock.t]
-    for _ in range(80):  # 40 s, never an answer
+    times, all_sent = [clock.t], [clock.t]
+    for _ in range(160):  # 80 s, never an answer
         clock.t += 0.5
         n = len(sent)
         sup.check(1)
-        if len(sent) > n and asked(sent[-1]) == "HIGHRES_IMU":
-            times.append(clock.t)
+        if len(sent) > n:
+            all_sent.append(clock.t)
+            if asked(sent[-1]) == "HIGHRES_IMU":
+                times.append(clock.t)
     gaps = np.diff(times)
-    assert len(times) >= 4 and all(b >= a for a, b in zip(gaps, gaps[1:], strict=False))  # growing
+    assert len(times) >= 4 and all(b >= a for a, b in zip(gaps, gaps[1:], strict=False))  # never faster
+    # one command at a time, each given its timeout and a grace for a late answer: at most one per 2 s
+    assert np.min(np.diff(all_sent)) >= 2.0
     confirmations = [m.confirmation for m in sent if asked(m) == "HIGHRES_IMU"]
     assert confirmations[:3] == [0, 1, 2]  # a retransmission counts up, as the command protocol asks
 
@@ -173,7 +177,8 @@ def test_raw_imu_and_scaled_imu_are_read_in_si_units_and_only_the_selected_one()
     assert len(out) == 1 and out[0].t_s == pytest.approx(5.01)  # ms since boot
 
 
-@pytest.mark.parametrize("encoding, half, stop", [("dshot", 1000, 0), ("dronecan", 4096, 0), ("range", 575, 150)])
+@pytest.mark.parametrize("encoding, half, stop", [("dshot", 1054, 0),  # 1999 x DSHOT_MIN (0.055) is zero throttle
+                                                  ("dronecan", 4096, 0), ("range", 575, 150)])
 def test_motor_encodings_are_read_into_the_motor_model(encoding, half, stop):
     mm = MotorModel()
     ingest = Ingest(mm, motor_encoding=encoding, motor_range=(150.0, 1000.0))
@@ -253,3 +258,75 @@ def test_a_stream_whose_message_never_comes_is_read_from_another_candidate_that_
     for _ in range(100):
         sup2.frame("RAW_IMU")
     assert sup2.selected("imu") == "HIGHRES_IMU"
+
+
+def test_a_late_answer_is_not_taken_for_the_next_request_and_in_progress_waits_for_the_final_one():
+    events = []
+    sup, sent, clock, _ = supervisor(PX4, events)
+    sup.request_streams(1)
+    clock.t += 1.5
+    sup.check(1)  # the HIGHRES_IMU request timed out
+    sup.on_ack(ack(mavlink.MAV_RESULT_DENIED))  # its late answer: nothing in flight, ignored
+    assert sup.health()["gps"]["request"] == "not sent" and len(sent) == 1
+    clock.t += 1.5
+    sup.check(1)  # the grace is over: the next request goes
+    assert len(sent) == 2
+    sup.on_ack(ack(mavlink.MAV_RESULT_IN_PROGRESS))
+    sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))  # the final answer, for the same request
+    stream = {"HIGHRES_IMU": "imu", "GPS_RAW_INT": "gps"}[asked(sent[1])]
+    assert sup.health()[stream]["request"] == "accepted"
+    assert not any("denied" in e for e in events)  # the late DENIED was nobody's
+
+
+def test_the_motor_rate_counts_the_motor_port_and_the_gps_rate_distinct_fixes(tmp_path):
+    from companion.service.app import WindService
+
+    svc = WindService(ServiceConfig(), str(tmp_path))
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0, 3)
+    frames = [hb]
+    for k in range(100):
+        t = 1_000_000 + 20_000 * k
+        frames += [mavlink.MAVLink_servo_output_raw_message(t, 0, 1500, 1500, 1500, 1500, 0, 0, 0, 0),
+                   mavlink.MAVLink_servo_output_raw_message(t, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0),
+                   mavlink.MAVLink_gps_raw_int_message(1_000_000 + 200_000 * (k // 2), 3, 473_977_420, 85_455_940,
+                                                       500_000, 100, 100, 0, 0, 10)]
+    for f in frames:
+        svc.on_bytes(bytes(f.pack(mav)))
+    svc.log.close()
+    assert svc.supervisor.streams["motors"].frames == 100  # port 1's servos left out
+    assert svc.supervisor.streams["gps"].frames == 50  # each fix sent twice, counted once
+
+
+def test_actuator_output_status_holds_no_motors_of_another_port():
+    ingest = Ingest(MotorModel(), motor_port=1)
+    ingest.motor_message = "ACTUATOR_OUTPUT_STATUS"
+    out = _frames(ingest, [mavlink.MAVLink_actuator_output_status_message(7_000_000, 0xFF, [1500.0] * 32)])
+    assert not [x for x in out if isinstance(x, MotorMeasurement)]
+    assert ingest.rejections["motor_port_not_in_actuator_output_status"] == 1
+
+
+def test_estimate_accel_bias_takes_true_false_or_auto_and_nothing_else():
+    from companion.config_tables import ConfigError
+    from companion.service.config import config_from_table
+
+    for value in (True, False, "auto"):
+        assert config_from_table({"estimator": {"estimate_accel_bias": value}}).estimator.estimate_accel_bias == value
+    for value in (1, 0, "yes"):
+        with pytest.raises(ConfigError, match="estimate_accel_bias"):
+            config_from_table({"estimator": {"estimate_accel_bias": value}})
+
+
+def test_a_stream_back_after_a_dropout_is_said_back_and_its_rate_measured_afresh():
+    events = []
+    sup, sent, clock, _ = supervisor(PX4, events)
+    sup.request_streams(1)
+    for _ in range(8):
+        sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    kinds = ("HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_QUATERNION")
+    _stream_for(sup, clock, 5.0, kinds)
+    clock.t += 3.0  # every stream quiet for 3 s
+    sup.check(1)
+    _stream_for(sup, clock, 5.0, kinds)
+    assert "stream imu lost" in events and "stream imu back" in events
+    assert not any(e.startswith("stream imu at") for e in events), events  # no low rate from the gap

@@ -43,10 +43,12 @@ from companion.model.measurements import (  # noqa: E402
 )
 from companion.model.motors import MotorModel  # noqa: E402
 
-# How each motor output encoding reads: (stop, low, high), the output at zero and full throttle; a value
-# outside [stop, high] is refused. PX4's driver units (vehicle-interface.md, "Real autopilots differ"):
-# DShot 0 stop, 1..1999; DroneCAN ESC raw command 0..8191; "range" is [link] motor_range (Gazebo 150..1000).
-MOTOR_ENCODINGS = {"dshot": (0.0, 1.0, 1999.0), "dronecan": (0.0, 0.0, 8191.0)}
+# How each motor output encoding reads: (stop, low, high), the output at stop, zero and full throttle; a
+# value outside [stop, high] is refused. PX4's driver units (vehicle-interface.md, "Real autopilots
+# differ"): DShot 0 stop, DSHOT_MIN x 1999 at zero throttle (the driver's minimum), 1999 full; DroneCAN ESC
+# raw command 0..8191; "range" is [link] motor_range (Gazebo 150..1000).
+DSHOT_MAX = 1999.0
+MOTOR_ENCODINGS = {"dronecan": (0.0, 0.0, 8191.0)}
 IMU_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 MOTOR_MESSAGES = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS")
 G_MPS2 = 9.80665  # ArduPilot's GRAVITY_MSS: its mG are of this g
@@ -57,10 +59,14 @@ REBOOT_BACKSTEP_S = 1.0
 # A forward step longer than this needs the next sample to confirm it (per stream: a few of its intervals
 # at the lowest rate the service asks for, so an ordinary dropout is not one).
 JUMP_CONFIRM_S = {"imu": 0.5, "gps": 2.0, "motors": 1.0, "velocity": 1.0}
+RECENT_TIMES = 256  # per stream, the accepted timestamps kept to tell a duplicate (over a second at 200 Hz)
 VELOCITY_LIMIT_MPS = 100.0
 _U32 = 1 << 32
 # A GPS_RAW_INT time_usec above this is UTC (2001-09-09), below it boot time (31 years of uptime).
 UTC_THRESHOLD_US = 1_000_000_000_000_000
+# By arrival, the offset is the largest (UTC - newest IMU time) of this many recent fixes: short of the
+# truth by the fix's least latency; a fix that came while the IMU stalled ages out
+UTC_ARRIVAL_FIXES = 20
 
 
 @dataclass(frozen=True)
@@ -88,7 +94,7 @@ class Ingest:
     def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
                  motor_outputs: tuple[int, ...] = (), reorder_window_s: float = 0.0,
                  motor_encoding: str = "pwm", motor_range: tuple[float, float] = (1000.0, 2000.0),
-                 imu_filter_hz: float = 0.0):
+                 imu_filter_hz: float = 0.0, dshot_min: float = 0.055):
         """``motor_port``, ``motor_outputs``: the SERVO_OUTPUT_RAW port that carries the motors and the
         1-based output channel of motor 1, 2, ... (default 1..n for the motor model's n rotors; frames of
         other ports are not motors: not ours).
@@ -107,8 +113,12 @@ class Ingest:
         self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
         self._motor_index = tuple(c - 1 for c in motor_outputs)
         self.motor_encoding = motor_encoding
-        self._motor_code = None if motor_encoding == "pwm" else \
-            MOTOR_ENCODINGS.get(motor_encoding, (motor_range[0], motor_range[0], motor_range[1]))
+        if motor_encoding == "pwm":
+            self._motor_code = None
+        elif motor_encoding == "dshot":
+            self._motor_code = (0.0, dshot_min * DSHOT_MAX, DSHOT_MAX)
+        else:
+            self._motor_code = MOTOR_ENCODINGS.get(motor_encoding, (motor_range[0], motor_range[0], motor_range[1]))
         # the messages that carry the IMU and the motors (the stream negotiation may fall back to others);
         # frames of the others are not ours
         self.imu_message = "HIGHRES_IMU"
@@ -129,6 +139,8 @@ class Ingest:
         self.gps_time_base = "boot"  # of the newest fix: "boot" or "utc"
         self.utc_offset_source = ""  # "SYSTEM_TIME" or "arrival": how a UTC fix is put on the vehicle clock
         self._utc_offset_us: float | None = None  # UTC minus vehicle boot time, us
+        self._utc_by_arrival: deque = deque(maxlen=UTC_ARRIVAL_FIXES)  # (UTC - newest IMU) at recent fixes
+        self._utc_by_system_time: deque = deque(maxlen=10)  # time_unix_usec - time_boot_ms of recent SYSTEM_TIMEs
 
     def reject(self, reason: str) -> list:
         self.rejections[reason] += 1
@@ -168,7 +180,9 @@ class Ingest:
             self.accepted[kind] += 1
             unix_us = int(msg.time_unix_usec)  # 0 until the vehicle knows the time
             if unix_us > UTC_THRESHOLD_US:
-                self._utc_offset_us = float(unix_us - int(msg.time_boot_ms) * 1000)
+                # time_boot_ms truncates: each offset is too large by up to 1 ms, the least of a few is the best
+                self._utc_by_system_time.append(float(unix_us - int(msg.time_boot_ms) * 1000))
+                self._utc_offset_us = min(self._utc_by_system_time)
                 if self.utc_offset_source != "SYSTEM_TIME":
                     self.utc_offset_source = "SYSTEM_TIME"
                     if self.gps_time_base == "utc":
@@ -206,7 +220,7 @@ class Ingest:
         last = self._last_t.get(stream)
         if last is None:
             self._last_t[stream] = t_s
-            self._recent_t[stream] = deque([t_s], maxlen=16)
+            self._recent_t[stream] = deque([t_s], maxlen=RECENT_TIMES)
             return True, []
         jump = JUMP_CONFIRM_S[stream]
         step_back = last - t_s
@@ -223,8 +237,10 @@ class Ingest:
                 self._last_t.clear()
                 self._recent_t.clear()
                 self._utc_offset_us, self.utc_offset_source = None, ""  # boot time restarted
+                self._utc_by_arrival.clear()
+                self._utc_by_system_time.clear()
                 self._last_t[stream] = t_s
-                self._recent_t[stream] = deque([t_s], maxlen=16)
+                self._recent_t[stream] = deque([t_s], maxlen=RECENT_TIMES)
                 return True, [VehicleEvent("reboot", f"vehicle clock went back {step_back:.1f} s: reboot")]
             self._accept_time(stream, t_s)
             return True, [VehicleEvent("time_jump", f"{stream} clock jumped {t_s - last:+.1f} s")]
@@ -247,13 +263,14 @@ class Ingest:
 
     def _accept_time(self, stream: str, t_s: float) -> None:
         self._last_t[stream] = t_s
-        self._recent_t.setdefault(stream, deque(maxlen=16)).append(t_s)
+        self._recent_t.setdefault(stream, deque(maxlen=RECENT_TIMES)).append(t_s)
 
     def _unwrap_u32_us(self, t32_us: int) -> float:
         """A uint32 microsecond time (wraps every 71.6 min) as seconds on the vehicle clock: the wrap count
         that puts it nearest the motor clock already accepted (or the IMU's, or none before either). Nothing
         is stored here: only an accepted sample moves the clock."""
-        ref_s = self._last_t.get("motors", self._last_t.get("imu"))
+        clocks = [self._last_t[k] for k in ("motors", "imu") if k in self._last_t]
+        ref_s = max(clocks) if clocks else None  # the newer: a motor clock quiet for half an hour is stale
         if ref_s is None:
             return t32_us * 1e-6
         wraps = round((ref_s * 1e6 - t32_us) / _U32)
@@ -338,9 +355,8 @@ class Ingest:
             imu_t = self._last_t.get("imu")
             if imu_t is None:
                 return None, events
-            by_arrival = time_us - imu_t * 1e6  # short of the true offset by the fix's latency
-            if self._utc_offset_us is None or by_arrival > self._utc_offset_us:
-                self._utc_offset_us = by_arrival
+            self._utc_by_arrival.append(time_us - imu_t * 1e6)  # short of the true offset by the fix's latency
+            self._utc_offset_us = max(self._utc_by_arrival)
             self.utc_offset_source = "arrival"
         return (time_us - self._utc_offset_us) * 1e-6, events
 
@@ -353,7 +369,10 @@ class Ingest:
         return self._motors_at(self._unwrap_u32_us(int(m.time_usec)), pwm, "SERVO_OUTPUT_RAW")
 
     def _actuator_output_status(self, m) -> list:
-        """ACTUATOR_OUTPUT_STATUS (375): PX4's outputs 1..32 in the driver's units, with a uint64 time."""
+        """ACTUATOR_OUTPUT_STATUS (375): PX4's outputs 1..32 in the driver's units, with a uint64 time, of
+        output instance 0 only (PX4's stream): motors on another port are not in it."""
+        if self.motor_port != 0:
+            return self.reject("motor_port_not_in_actuator_output_status")
         values = [m.actuator[i] for i in self._motor_index]
         if not math.isfinite(sum(values)):
             return self.reject("motor_out_of_range")

@@ -35,7 +35,14 @@ def decode_value(msg, bytewise: bool) -> float | int:
         return float(msg.param_value)
     if not bytewise:
         return int(round(msg.param_value))
-    raw = struct.pack("<f", msg.param_value)
+    # the wire's own bytes (param_value is the payload's first field): a float round trip would quieten a
+    # signalling-NaN pattern and change the integer
+    buf = bytes(msg.get_msgbuf() or b"")
+    start = {0xFD: 10, 0xFE: 6}.get(buf[0]) if buf else None  # MAVLink 2 or 1 header length
+    if start is None:
+        raw = struct.pack("<f", msg.param_value)
+    else:
+        raw = buf[start:start + buf[1]][:4].ljust(4, b"\0")  # MAVLink 2 drops trailing zero bytes
     return struct.unpack(fmt, raw[:struct.calcsize(fmt)])[0]
 
 

@@ -54,7 +54,8 @@ class WindService:
         self.parser = FrameParser()
         self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid,
                              config.link.motor_port, config.link.motor_outputs, config.estimator.reorder_window_s,
-                             config.link.motor_encoding, config.link.motor_range, config.link.imu_filter_hz)
+                             config.link.motor_encoding, config.link.motor_range, config.link.imu_filter_hz,
+                             config.link.dshot_min)
         self.reorder = ReorderWindow(config.estimator.reorder_window_s, self.ingest.reject)
         self.frames_in = 0
         self.events: list[str] = []
@@ -152,6 +153,11 @@ class WindService:
                 kind = msg.get_type()
                 if kind == "COMMAND_ACK":
                     self.supervisor.on_ack(msg)
+                elif kind == "SERVO_OUTPUT_RAW":
+                    if msg.port == self.ingest.motor_port:  # another port's servos are not the motors' rate
+                        self.supervisor.frame(kind)
+                elif kind == "GPS_RAW_INT":
+                    self.supervisor.frame(kind, msg.time_usec)  # a repeated fix is not the receiver's rate
                 else:
                     self.supervisor.frame(kind)
             for item in self.ingest.handle(msg):

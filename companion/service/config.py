@@ -34,6 +34,7 @@ motor_port = 0                     # the SERVO_OUTPUT_RAW port of the motors (PX
 motor_outputs = [1, 2, 3, 4]       # the output channel of motor 1..n (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn = 101..)
 motor_encoding = "pwm"             # pwm (us), dshot (PX4: 0 stop, 1..1999), dronecan (0..8191), range (motor_range)
 motor_range = [1000.0, 2000.0]     # for motor_encoding = "range": the output at zero and at full throttle
+dshot_min = 0.055                  # for motor_encoding = "dshot": PX4's DSHOT_MIN (zero throttle at 1999 x it)
 autopilot = "auto"                 # auto (from the HEARTBEAT), px4, ardupilot, generic: what to ask for, and how
 imu_filter_hz = 0.0                # the autopilot's IMU low-pass (ArduPilot: INS_ACCEL_FILTER, 20); 0: none
 
@@ -109,6 +110,7 @@ class LinkConfig:
     motor_outputs: tuple[int, ...] = ()  # empty: outputs 1..n for the airframe's n rotors
     motor_encoding: str = "pwm"
     motor_range: tuple[float, float] = (1000.0, 2000.0)
+    dshot_min: float = 0.055  # PX4's DSHOT_MIN: its DShot driver's output at zero throttle is 1999 x it
     autopilot: str = "auto"
     # the cut-off of the second-order low-pass the autopilot puts on its IMU messages (ArduPilot's
     # INS_ACCEL_FILTER); its delay is taken out of the IMU's time (link.ingest); 0: not filtered
@@ -232,7 +234,9 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "stream_timeout_s": POS, "signing_key_file": ("str",), "motor_port": ("int", 0, 255),
             "motor_outputs": ("custom",), "motor_encoding": ("str", ("pwm", "dshot", "dronecan", "range")),
             "motor_range": ("custom",), "autopilot": ("str", ("auto", "px4", "ardupilot", "generic")),
-            "imu_filter_hz": NONNEG})
+            "imu_filter_hz": NONNEG, "dshot_min": ("num", 0.0, False)})
+        if link.dshot_min >= 1.0:
+            raise ct.ConfigError(f"link.dshot_min: a share of the DShot range, under 1, got {link.dshot_min}")
         link_table = ct.subtable(data, "link", "")
         motor_range = ct.vector(link_table, "motor_range", "link", LinkConfig().motor_range, length=2)
         if not motor_range[1] > motor_range[0]:
@@ -252,7 +256,7 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "estimate_accel_bias": ("custom",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
             "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG})
         bias = ct.subtable(data, "estimator", "").get("estimate_accel_bias", False)
-        if bias not in (True, False, "auto"):
+        if not (isinstance(bias, bool) or bias == "auto"):
             raise ct.ConfigError(f"estimator.estimate_accel_bias: true, false or \"auto\", got {bias!r}")
         est = replace(est, estimate_accel_bias=bias)
         out = _section(data, "output", OutputConfig, {"wind_cov_rate_hz": POS, "gustiness_window_s": POS,

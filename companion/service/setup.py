@@ -150,11 +150,17 @@ def _px4_outputs(p: dict, s: Setup) -> None:
             continue
         s.link["motor_port"] = port
         s.link["motor_outputs"] = [motors[m] for m in sorted(motors)]
+        rotors = int(p.get("CA_ROTOR_COUNT", len(motors)))
+        if len(motors) != rotors:
+            s.warnings.append(f"{group}_FUNCn hold {len(motors)} of the {rotors} motors: the service reads one "
+                              "SERVO_OUTPUT_RAW port; put every motor on one bank")
         s.notes.append(f"motors on {group} outputs {s.link['motor_outputs']} ({group}_FUNCn = 101..)")
         protocols = {int(v) for k, v in p.items() if k.startswith(timers) and k[len(timers):].isdigit()}
         dshot = {v for v in protocols if -5 <= v <= -2}
         if dshot:
             s.link["motor_encoding"] = "dshot"
+            if "DSHOT_MIN" in p:
+                s.link["dshot_min"] = round(float(p["DSHOT_MIN"]), 6)
             if protocols - dshot:
                 s.warnings.append(f"{timers}n mix DShot and other protocols: check that the motors' timer "
                                   "groups are the DShot ones")
@@ -192,15 +198,23 @@ def _px4_mavlink_instances(p: dict, s: Setup) -> None:
                            "(companion run --out); set 1 to forward it through the autopilot")
 
 
+def _ardupilot_motor(function: int) -> int:
+    """The motor number of an ArduPilot SERVOn_FUNCTION (33-40: motors 1-8, 82-85: motors 9-12), else 0."""
+    if ARDUPILOT_MOTOR_FUNCTION <= function < ARDUPILOT_MOTOR_FUNCTION + 8:
+        return function - ARDUPILOT_MOTOR_FUNCTION + 1
+    if 82 <= function <= 85:
+        return function - 82 + 9
+    return 0
+
+
 def _ardupilot(p: dict, link: LinkConfig) -> Setup:
     s = Setup("ardupilot")
     s.link["autopilot"] = "ardupilot"
     s.notes.append("RAW_IMU, SCALED_IMU and HIGHRES_IMU are not bias-corrected: [estimator] estimate_accel_bias "
                    "= \"auto\" estimates the offset (not the default: docs/autopilots.md); or calibrate it")
     frame_class, frame_type = int(p.get("FRAME_CLASS", 0)), int(p.get("FRAME_TYPE", 0))
-    motors = {int(v) - ARDUPILOT_MOTOR_FUNCTION + 1: int(k[5:-9]) for k, v in p.items()
-              if k.startswith("SERVO") and k.endswith("_FUNCTION") and k[5:-9].isdigit()
-              and ARDUPILOT_MOTOR_FUNCTION <= int(v) < ARDUPILOT_MOTOR_FUNCTION + 8}
+    motors = {_ardupilot_motor(int(v)): int(k[5:-9]) for k, v in p.items()
+              if k.startswith("SERVO") and k.endswith("_FUNCTION") and k[5:-9].isdigit() and _ardupilot_motor(int(v))}
     if frame_class != 1 or frame_type != 1:
         s.warnings.append(f"FRAME_CLASS = {frame_class}, FRAME_TYPE = {frame_type}: setup knows ArduPilot's quad X "
                           "(1, 1) only; give [airframe.motors] rotor_px_m, rotor_py_m, rotor_km_m and "

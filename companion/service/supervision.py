@@ -47,6 +47,8 @@ _STREAM_OF = {ImuMeasurement: "imu", GpsMeasurement: "gps", MotorMeasurement: "m
 # The estimate is not vouched for when the IMU is this old on the wall clock (live only).
 IMU_STALE_WALL_S = 0.25
 ACK_TIMEOUT_S = 1.0  # a request unanswered this long is sent again
+# after a timeout nothing is sent for this long, so that a late answer cannot be taken for the next request's
+ACK_GRACE_S = 1.0
 MAX_BACKOFF_S = 8.0
 RATE_WINDOW_S = 2.0  # the achieved rate is measured over this much wall time
 RATE_SETTLE_S = 3.0  # a stream is judged on its rate only this long after it was first heard
@@ -78,6 +80,7 @@ class StreamState:
     achieved_hz: float = 0.0
     state: str = "missing"  # ok, low, lost, missing
     said: str = ""  # what was last said of it, so each change is said once
+    last_key: object = None  # of the last frame counted (frame(key=...))
 
     @property
     def message(self) -> str | None:
@@ -121,7 +124,8 @@ class StreamSupervisor:
         self._by_message = {s.message: name for name, s in self.streams.items()}
         self._alternate_frames: dict[str, int] = {}  # frames of a stream's other candidates, by message
         self._queue: deque[str] = deque()  # streams waiting for their request to be sent
-        self._in_flight: tuple[str, float] | None = None  # (stream, wall time sent)
+        self._in_flight: tuple[str, str, float] | None = None  # (stream, message asked for, wall time sent)
+        self._hold_until = -math.inf  # no request before this (ACK_GRACE_S after a timeout)
         for name, s in self.streams.items():
             self._on_select(name, s.message)
 
@@ -133,14 +137,22 @@ class StreamSupervisor:
         """A measurement of one of the streams came in (wall clock)."""
         self.last_data_wall[_STREAM_OF[type(item)]] = self._clock()
 
-    def frame(self, kind: str) -> None:
-        """A frame from the vehicle (any content, before its checks): counted for its stream's rate."""
+    def frame(self, kind: str, key=None) -> None:
+        """A frame from the vehicle (any content, before its checks): counted for its stream's rate. With a
+        ``key`` (a GPS fix's time), a frame with the same key as the last is a repeat, not counted."""
         name = self._by_message.get(kind)
         if name is None:
             self._alternate(kind)
             return
         s = self.streams[name]
+        if key is not None:
+            if key == s.last_key:
+                return
+            s.last_key = key
         now = self._clock()
+        if now - s.last_heard_wall > self.cfg.stream_timeout_s and s.first_heard_wall is not None:
+            s.first_heard_wall = now  # back after a quiet spell: its rate is measured afresh
+            s.counts.clear()
         s.frames += 1
         s.last_heard_wall = now
         if s.first_heard_wall is None:
@@ -174,12 +186,18 @@ class StreamSupervisor:
         if msg.target_system not in (0, self._encoder.srcSystem) or \
                 msg.target_component not in (0, self._encoder.srcComponent):
             return  # the answer to someone else's request (a ground station on the same link)
-        name, _ = self._in_flight
-        self._in_flight = None
+        name, asked, _ = self._in_flight
         s = self.streams[name]
         result = int(msg.result)
-        s.request = _RESULT_NAMES.get(result, f"result {result}")
         now = self._clock()
+        if result == mavlink.MAV_RESULT_IN_PROGRESS:
+            self._in_flight = (name, asked, now)  # the final answer is still to come
+            return
+        self._in_flight = None
+        if s.message != asked:  # the stream moved to another message meanwhile: this answer is for the old one
+            self._send_next()
+            return
+        s.request = _RESULT_NAMES.get(result, f"result {result}")
         if result == mavlink.MAV_RESULT_ACCEPTED:
             s.attempts = 0
         elif result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED) and name in REQUIRED:
@@ -200,7 +218,7 @@ class StreamSupervisor:
                             mavlink.MAV_SEVERITY_ERROR)
         elif result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED):
             s.next_request_wall = math.inf  # an optional stream the vehicle does not have: not asked again
-        else:  # temporarily rejected, failed, in progress: again, after a while
+        else:  # temporarily rejected, failed: again, after a while
             s.attempts += 1
             s.next_request_wall = now + min(0.5 * 2 ** s.attempts, MAX_BACKOFF_S)
             self._queue.append(name)
@@ -221,9 +239,9 @@ class StreamSupervisor:
         self._send_next()
 
     def _send_next(self) -> None:
-        if self._in_flight is not None or not self._queue or self.sysid == 0:
-            return
         now = self._clock()
+        if self._in_flight is not None or not self._queue or self.sysid == 0 or now < self._hold_until:
+            return
         for _ in range(len(self._queue)):
             name = self._queue.popleft()
             s = self.streams[name]
@@ -235,7 +253,7 @@ class StreamSupervisor:
         self._send(self._encoder.command_long_encode(
             self.sysid, self.cfg.vehicle_compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, min(s.attempts, 255),
             message_id(s.message), 1e6 / s.rate_hz, 0, 0, 0, 0, 0))
-        self._in_flight = (name, now)
+        self._in_flight = (name, s.message, now)
 
     def check(self, sysid: int) -> None:
         """Every half second: time out an unanswered request, measure the rates, say what changed, and
@@ -244,10 +262,11 @@ class StreamSupervisor:
         if sysid == 0:
             return
         now = self._clock()
-        if self._in_flight is not None and now - self._in_flight[1] > ACK_TIMEOUT_S:
+        if self._in_flight is not None and now - self._in_flight[2] > ACK_TIMEOUT_S:
             name = self._in_flight[0]
             s = self.streams[name]
             self._in_flight = None
+            self._hold_until = now + ACK_GRACE_S
             s.attempts += 1
             s.request = "no answer"
             s.next_request_wall = now + min(0.5 * 2 ** s.attempts, MAX_BACKOFF_S)

@@ -196,3 +196,30 @@ def test_the_wind_cov_timer_does_not_burst_after_a_stall(tmp_path, monkeypatch):
     svc.log.close()
     gaps = [b - a for a, b in zip(sent, sent[1:], strict=False)]
     assert min(gaps) > 0.05, gaps  # never two sends at once
+
+
+def test_a_motor_clock_quiet_for_half_an_hour_unwraps_against_the_imu():
+    """Motors quiet from 3000 s to 5400 s while the IMU runs on: the wrap count follows the newer clock."""
+    msgs = [imu(3_000_000_000), servo(3_000_000_000)]
+    msgs += [imu(t) for t in range(3_000_005_000, 5_400_000_000, 50_000_000)]  # the IMU, sparse here
+    msgs += [imu(5_400_000_000 + 5_000 * k) for k in range(1, 10)] + [servo(5_400_020_000), servo(5_400_040_000)]
+    out, ingest, _ = through(msgs)
+    assert not ingest.rejections.get("motors_time_not_increasing"), ingest.rejections
+    assert ingest._last_t["motors"] == pytest.approx(5400.04)  # the jump confirmed by the next report
+
+
+def test_a_utc_fix_that_came_while_the_imu_stalled_ages_out_of_the_arrival_offset():
+    from companion.link import ingest as ingest_module
+
+    utc0 = 1_797_000_000_000_000
+    msgs = []
+    for k in range(200):  # 10 Hz fixes, 0.1 s latency; the IMU stalls for 0.5 s at k = 50
+        t_us = 1_000_000 + 100_000 * k
+        if not 50 <= k < 55:
+            msgs += [imu(t_us + 5_000 * j) for j in range(1, 21)]  # up to the fix's arrival, 0.1 s after it
+        msgs.append(gps(utc0 + t_us))
+    out, ingest, _ = through(msgs, window_s=0.02)
+    assert ingest.utc_offset_source == "arrival"
+    error_s = (utc0 - ingest._utc_offset_us) * 1e-6  # short of the truth by the least latency seen lately
+    assert 0.09 <= error_s <= 0.11, error_s
+    assert ingest_module.UTC_ARRIVAL_FIXES < 145  # the stalled fixes are long out of the window
