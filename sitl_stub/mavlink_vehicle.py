@@ -391,14 +391,14 @@ class SitlVehicle:
     def _send_servo(self) -> None:
         # the outputs at the instant of the stamp, as an autopilot reports them (not the last sample's)
         p = [int(v) for v in getattr(self.sim, "pwm_us", self._last_pwm)]
-        if self.profile.motor_encoding == "dshot":  # PX4's DShot driver units: 0 stop, 1..1999 over the range
-            # PX4's DShot driver: 0 stopped, DSHOT_MIN x 1999 at zero throttle, 1999 at full
+        if self.profile.motor_encoding != "pwm":  # the same throttle in the driver's units
             lo, hi = self.scenario.airframe.motors.pwm_min_us, self.scenario.airframe.motors.pwm_max_us
-            low = self._dshot_min * 1999.0
-            p = [0 if v <= lo else int(round(low + (min(v, hi) - lo) / (hi - lo) * (1999.0 - low))) for v in p]
-        elif self.profile.motor_encoding == "dronecan":
-            lo, hi = self.scenario.airframe.motors.pwm_min_us, self.scenario.airframe.motors.pwm_max_us
-            p = [int(round(min(max((v - lo) / (hi - lo), 0.0), 1.0) * 8191)) for v in p]
+            throttle = [min(max((v - lo) / (hi - lo), 0.0), 1.0) for v in p]
+            if self.profile.motor_encoding == "dshot":  # PX4: 0 stopped, DSHOT_MIN x 1999 at zero, 1999 full
+                low = self._dshot_min * 1999.0
+                p = [0 if v <= lo else int(round(low + u * (1999.0 - low))) for v, u in zip(p, throttle, strict=True)]
+            else:  # DroneCAN ESC command 0..8191
+                p = [int(round(u * 8191)) for u in throttle]
         p = (p + [0] * 16)[:16]
         t_us = self.boot_us(self.sim.t_s) & 0xFFFFFFFF
         self._send(self.mav.servo_output_raw_encode(t_us, 0, *p[:8], *p[8:16]), MSG_SERVO_OUTPUT_RAW)

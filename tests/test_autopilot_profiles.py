@@ -41,6 +41,15 @@ def supervisor(profile, events=None, selected=None):
     return sup, sent, clock, events
 
 
+def accepting_px4(events):
+    """A PX4 supervisor whose every stream request was ACCEPTED: (supervisor, what it sent, its clock)."""
+    sup, sent, clock, _ = supervisor(PX4, events)
+    sup.request_streams(1)
+    for _ in range(8):
+        sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    return sup, sent, clock
+
+
 def ack(result, target=(250, 191)):
     return mavlink.MAVLink_command_ack_message(SET_INTERVAL, result, 0, 0, *target)
 
@@ -101,10 +110,7 @@ def test_an_unanswered_request_is_sent_again_with_back_off():
 
 def test_rates_are_measured_and_a_slow_stream_is_named_with_its_parameter():
     events = []
-    sup, sent, clock, _ = supervisor(PX4, events)
-    sup.request_streams(1)
-    for _ in range(8):
-        sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))  # PX4 accepts whatever rate it can reach
+    sup, sent, clock = accepting_px4(events)  # PX4 accepts whatever rate it can reach
     for step in range(1000):  # 10 s: the IMU at 50 Hz (IMU_INTEG_RATE too low), the rest as asked
         clock.t += 0.01
         if step % 2 == 0:
@@ -137,10 +143,7 @@ def _stream_for(sup, clock, seconds, kinds):
 
 def test_a_stream_never_heard_is_missing_and_one_gone_quiet_is_lost_and_asked_for_alone():
     events = []
-    sup, sent, clock, _ = supervisor(PX4, events)
-    sup.request_streams(1)
-    for _ in range(8):
-        sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    sup, sent, clock = accepting_px4(events)
     _stream_for(sup, clock, 5.0, ("HIGHRES_IMU", "GPS_RAW_INT", "ATTITUDE_QUATERNION"))  # all but the motors
     assert sup.health()["motors"]["state"] == "missing"
     assert any(e.startswith("stream motors missing") for e in events) and not any("lost" in e for e in events)
@@ -319,10 +322,7 @@ def test_estimate_accel_bias_takes_true_false_or_auto_and_nothing_else():
 
 def test_a_stream_back_after_a_dropout_is_said_back_and_its_rate_measured_afresh():
     events = []
-    sup, sent, clock, _ = supervisor(PX4, events)
-    sup.request_streams(1)
-    for _ in range(8):
-        sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    sup, sent, clock = accepting_px4(events)
     kinds = ("HIGHRES_IMU", "GPS_RAW_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_QUATERNION")
     _stream_for(sup, clock, 5.0, kinds)
     clock.t += 3.0  # every stream quiet for 3 s

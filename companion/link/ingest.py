@@ -10,13 +10,14 @@ its reason (``Ingest.rejections``):
   newest (within the reorder window: the link reordered it) is let through for the window to put in
   place; a repeat of a recent timestamp is a duplicate (GPS: a stream faster than its receiver repeats
   its last fix; counted in ``repeated``, not an error). SERVO_OUTPUT_RAW's uint32 is unwrapped against
-  the motor (or IMU) clock already accepted, so a late frame at the wrap cannot move it; the vehicle
+  the newer of the motor and IMU clocks already accepted, so a late frame at the wrap cannot move it; the vehicle
   clock going back by more than a second is a reboot, reported as an event;
 - GPS: fix_type >= 3 for a position. Its time base is told by magnitude, as the MAVLink definition
   says: boot time, or UTC (current PX4 main stamps fixes in UTC once it knows the time). A UTC fix is
-  mapped onto the vehicle clock with SYSTEM_TIME's offset (time_unix_usec - time_boot_ms) where it is
-  streamed, else with the largest (UTC - newest IMU time) seen at a fix's arrival, which is short of the
-  true offset by the fix's latency; each fix is told apart on its own, so a switch mid-flight is seamless.
+  mapped onto the vehicle clock with SYSTEM_TIME's offset (time_unix_usec - time_boot_ms, the least of the
+  last ten) where it is streamed, else with the largest (UTC - newest IMU time) of the last 20 fixes at
+  their arrival, which is short of the true offset by the fixes' least latency; each fix is told apart on
+  its own, so a switch mid-flight is seamless.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ from companion.model.motors import MotorModel  # noqa: E402
 # differ"): DShot 0 stop, DSHOT_MIN x 1999 at zero throttle (the driver's minimum), 1999 full; DroneCAN ESC
 # raw command 0..8191; "range" is [link] motor_range (Gazebo 150..1000).
 DSHOT_MAX = 1999.0
-MOTOR_ENCODINGS = {"dronecan": (0.0, 0.0, 8191.0)}
+DRONECAN_MAX = 8191.0
 IMU_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 MOTOR_MESSAGES = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS")
 G_MPS2 = 9.80665  # ArduPilot's GRAVITY_MSS: its mG are of this g
@@ -117,8 +118,10 @@ class Ingest:
             self._motor_code = None
         elif motor_encoding == "dshot":
             self._motor_code = (0.0, dshot_min * DSHOT_MAX, DSHOT_MAX)
-        else:
-            self._motor_code = MOTOR_ENCODINGS.get(motor_encoding, (motor_range[0], motor_range[0], motor_range[1]))
+        elif motor_encoding == "dronecan":
+            self._motor_code = (0.0, 0.0, DRONECAN_MAX)
+        else:  # "range"
+            self._motor_code = (motor_range[0], motor_range[0], motor_range[1])
         # the messages that carry the IMU and the motors (the stream negotiation may fall back to others);
         # frames of the others are not ours
         self.imu_message = "HIGHRES_IMU"
@@ -219,8 +222,7 @@ class Ingest:
         instead of moving the clock (which would lock out every genuine sample after it)."""
         last = self._last_t.get(stream)
         if last is None:
-            self._last_t[stream] = t_s
-            self._recent_t[stream] = deque([t_s], maxlen=RECENT_TIMES)
+            self._accept_time(stream, t_s)
             return True, []
         jump = JUMP_CONFIRM_S[stream]
         step_back = last - t_s
@@ -239,8 +241,7 @@ class Ingest:
                 self._utc_offset_us, self.utc_offset_source = None, ""  # boot time restarted
                 self._utc_by_arrival.clear()
                 self._utc_by_system_time.clear()
-                self._last_t[stream] = t_s
-                self._recent_t[stream] = deque([t_s], maxlen=RECENT_TIMES)
+                self._accept_time(stream, t_s)
                 return True, [VehicleEvent("reboot", f"vehicle clock went back {step_back:.1f} s: reboot")]
             self._accept_time(stream, t_s)
             return True, [VehicleEvent("time_jump", f"{stream} clock jumped {t_s - last:+.1f} s")]
@@ -267,8 +268,8 @@ class Ingest:
 
     def _unwrap_u32_us(self, t32_us: int) -> float:
         """A uint32 microsecond time (wraps every 71.6 min) as seconds on the vehicle clock: the wrap count
-        that puts it nearest the motor clock already accepted (or the IMU's, or none before either). Nothing
-        is stored here: only an accepted sample moves the clock."""
+        that puts it nearest the newer of the motor and IMU clocks already accepted (none before either).
+        Nothing is stored here: only an accepted sample moves the clock."""
         clocks = [self._last_t[k] for k in ("motors", "imu") if k in self._last_t]
         ref_s = max(clocks) if clocks else None  # the newer: a motor clock quiet for half an hour is stale
         if ref_s is None:
@@ -286,12 +287,7 @@ class Ingest:
             return self.reject("imu_out_of_range")
         if m.fields_updated & 0x3F != 0x3F:
             return self.reject("imu_fields_missing")
-        t = m.time_usec * 1e-6 - self.imu_lag_s
-        ok, events = self._check_time("imu", t)
-        if not ok:
-            return []
-        self.accepted["HIGHRES_IMU"] += 1
-        return events + [ImuMeasurement(t, np.array(acc), np.array(gyro))]
+        return self._imu_at(m.time_usec * 1e-6, acc, gyro, "HIGHRES_IMU")
 
     def _scaled_imu(self, m) -> list:
         """RAW_IMU and SCALED_IMU/2/3 as ArduPilot fills them (GCS_Common.cpp send_raw_imu, send_scaled_imu):
@@ -300,11 +296,16 @@ class Ingest:
         gyro = [m.xgyro * 1e-3, m.ygyro * 1e-3, m.zgyro * 1e-3]
         if max(map(abs, acc)) > ACCEL_LIMIT_MPS2 or max(map(abs, gyro)) > GYRO_LIMIT_RPS:
             return self.reject("imu_out_of_range")
-        t = (m.time_usec * 1e-6 if m.get_type() == "RAW_IMU" else m.time_boot_ms * 1e-3) - self.imu_lag_s
+        kind = m.get_type()
+        return self._imu_at(m.time_usec * 1e-6 if kind == "RAW_IMU" else m.time_boot_ms * 1e-3, acc, gyro, kind)
+
+    def _imu_at(self, stamp_s: float, acc: list, gyro: list, kind: str) -> list:
+        """An IMU sample stamped ``stamp_s``, its time less the autopilot's low-pass delay."""
+        t = stamp_s - self.imu_lag_s
         ok, events = self._check_time("imu", t)
         if not ok:
             return []
-        self.accepted[m.get_type()] += 1
+        self.accepted[kind] += 1
         return events + [ImuMeasurement(t, np.array(acc), np.array(gyro))]
 
     def _gps_raw_int(self, m) -> list:

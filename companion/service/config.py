@@ -32,7 +32,7 @@ stream_timeout_s = 2.0             # a stream quiet this long is requested again
 signing_key_file = ""              # MAVLink 2 signing: a 32-byte key, mode 0600; unsigned frames are then refused
 motor_port = 0                     # the SERVO_OUTPUT_RAW port of the motors (PX4: 1 for AUX on a board with IO)
 motor_outputs = [1, 2, 3, 4]       # the output channel of motor 1..n (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn = 101..)
-motor_encoding = "pwm"             # pwm (us), dshot (PX4: 0 stop, 1..1999), dronecan (0..8191), range (motor_range)
+motor_encoding = "pwm"             # pwm (us), dshot (PX4: 0 stop, dshot_min x 1999..1999), dronecan (0..8191), range
 motor_range = [1000.0, 2000.0]     # for motor_encoding = "range": the output at zero and at full throttle
 dshot_min = 0.055                  # for motor_encoding = "dshot": PX4's DSHOT_MIN (zero throttle at 1999 x it)
 autopilot = "auto"                 # auto (from the HEARTBEAT), px4, ardupilot, generic: what to ask for, and how

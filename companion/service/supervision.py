@@ -83,8 +83,8 @@ class StreamState:
     last_key: object = None  # of the last frame counted (frame(key=...))
 
     @property
-    def message(self) -> str | None:
-        return self.candidates[self.choice] if self.choice < len(self.candidates) else None
+    def message(self) -> str:
+        return self.candidates[self.choice]
 
 
 class StreamSupervisor:
@@ -129,7 +129,7 @@ class StreamSupervisor:
         for name, s in self.streams.items():
             self._on_select(name, s.message)
 
-    def selected(self, stream: str) -> str | None:
+    def selected(self, stream: str) -> str:
         return self.streams[stream].message
 
     # ------------------------------------------------------------------ what arrives
@@ -166,10 +166,8 @@ class StreamSupervisor:
                 self._alternate_frames[kind] = n
                 if n >= ALTERNATE_FRAMES:
                     never = s.message
-                    s.choice = s.candidates.index(kind)
+                    self._use(name, s.candidates.index(kind))
                     s.request, s.attempts = "not sent", 0
-                    self._by_message = {st.message: k for k, st in self.streams.items()}
-                    self._on_select(name, kind)
                     self._event(f"{never} never came, {kind} does: {name} from {kind}", mavlink.MAV_SEVERITY_WARNING)
                     if name not in self._queue:
                         self._queue.append(name)  # at the rate the service wants
@@ -202,27 +200,35 @@ class StreamSupervisor:
             s.attempts = 0
         elif result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED) and name in REQUIRED:
             refused = s.message
-            s.choice += 1
             s.attempts = 0
-            if s.message is not None:
+            if s.choice + 1 < len(s.candidates):
+                self._use(name, s.choice + 1)
                 self._event(f"{refused} {s.request}: {name} from {s.message} instead", mavlink.MAV_SEVERITY_WARNING)
-                self._by_message = {st.message: k for k, st in self.streams.items()}
-                self._on_select(name, s.message)
                 self._queue.appendleft(name)
             else:
-                s.choice = 0  # none left: start again from the best, later
+                self._use(name, 0)  # none left: start again from the best, later
                 s.next_request_wall = s.rerequest_wall = now + 30.0
-                self._by_message = {st.message: k for k, st in self.streams.items()}
-                self._on_select(name, s.message)
                 self._event(f"stream {name} missing: {refused} {s.request} and no other message carries it",
                             mavlink.MAV_SEVERITY_ERROR)
         elif result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED):
             s.next_request_wall = math.inf  # an optional stream the vehicle does not have: not asked again
         else:  # temporarily rejected, failed: again, after a while
-            s.attempts += 1
-            s.next_request_wall = now + min(0.5 * 2 ** s.attempts, MAX_BACKOFF_S)
+            self._back_off(s, now)
             self._queue.append(name)
         self._send_next()
+
+    def _use(self, name: str, choice: int) -> None:
+        """Read stream ``name`` from its candidate ``choice`` from now on, and tell the link."""
+        s = self.streams[name]
+        s.choice = choice
+        self._by_message = {st.message: k for k, st in self.streams.items()}
+        self._on_select(name, s.message)
+
+    @staticmethod
+    def _back_off(s: StreamState, now: float) -> None:
+        """One more unanswered or refused attempt: the next waits twice as long, up to MAX_BACKOFF_S."""
+        s.attempts += 1
+        s.next_request_wall = now + min(0.5 * 2 ** s.attempts, MAX_BACKOFF_S)
 
     # ------------------------------------------------------------------ requests
     def request_streams(self, sysid: int) -> None:
@@ -267,9 +273,8 @@ class StreamSupervisor:
             s = self.streams[name]
             self._in_flight = None
             self._hold_until = now + ACK_GRACE_S
-            s.attempts += 1
             s.request = "no answer"
-            s.next_request_wall = now + min(0.5 * 2 ** s.attempts, MAX_BACKOFF_S)
+            self._back_off(s, now)
             if s.attempts < 4 or s.frames == 0:
                 self._queue.append(name)
         for name, s in self.streams.items():
