@@ -48,8 +48,10 @@ CHANNELS: dict[str, tuple[str, dict | None]] = {
         "companion.GpsInnovation", innovation_ned_m=_ARR, nis={"type": "number"}, fused={"type": "boolean"})),
     "/wind/smoothed": ("companion.Wind", _schema("companion.Wind", **_WIND)),
     "/health": ("companion.Health", _schema(
-        "companion.Health", status={"type": "string"}, phase={"type": "string"}, rejections={"type": "object"},
-        estimator={"type": "object"}, link={"type": "object"}, log_dropped={"type": "integer"})),
+        "companion.Health", status={"type": "string"}, phase={"type": "string"}, profile={"type": "string"},
+        streams={"type": "object"}, gps_time_base={"type": "string"}, repeated={"type": "object"},
+        rejections={"type": "object"}, estimator={"type": "object"}, link={"type": "object"},
+        log_dropped={"type": "integer"})),
     # the autopilot's own wind estimate (an imported log's PX4 wind topic or ArduPilot NKF2/XKF2), to compare with
     "/autopilot/wind": ("companion.AutopilotWind", _schema(
         "companion.AutopilotWind", wind_ned_mps=_ARR, sigma_ned_mps=_ARR, source={"type": "string"})),
