@@ -178,13 +178,15 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     cfg, _ = _load_service_config(args)
     try:
         result, airframe, data = cal.calibrate(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise,
-                                               attitude=args.attitude, method=args.method, knot_s=args.wind_knot_s)
+                                               attitude=args.attitude, method=args.method, knot_s=args.wind_knot_s,
+                                               link=cfg.link)
     except (ValueError, OSError, LogError, LinAlgError) as exc:
         print(f"companion calibrate: {exc}", file=sys.stderr)
         return 2
     source = ", ".join(Path(p).name for p in args.logs)
     if args.method == "wind":
-        lines, text = cal.wind_report_lines(result, data), cal.wind_airframe_toml(airframe, result, source)
+        lines = cal.wind_report_lines(result, data)
+        text = cal.wind_airframe_toml(airframe, result, source, rpm=data.rpm_k0_n_s2 > 0)
     else:
         lines, text = cal.report_lines(result, data), cal.airframe_toml(airframe, result, source)
     for line in lines:

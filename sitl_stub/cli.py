@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="speak as this autopilot does (default px4)")
     parser.add_argument("--outputs", choices=("pwm", "dshot", "dronecan"),
                         help="the motor outputs' encoding, whatever the release's default (px4 main: dshot)")
+    parser.add_argument("--esc-telemetry", choices=("on", "off"), default=None,
+                        help="the ESCs report their speed (PX4 ESC_STATUS, ArduPilot ESC_TELEMETRY_1_TO_4); "
+                             "default: on for px4 main and ardupilot 4.6")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="a parameter of the vehicle's set changed or added (repeatable)")
     parser.add_argument("--firmware", default=None,
@@ -109,10 +112,12 @@ def _run_link(args, scenario, faults, duration) -> int:
         print(f"sitl-stub: --autopilot {args.autopilot} --firmware {firmware}: not a profile ({known})",
               file=sys.stderr)
         return 2
-    if args.outputs:
-        from dataclasses import replace
+    from dataclasses import replace
 
+    if args.outputs:
         profile = replace(profile, motor_encoding=args.outputs)
+    if args.esc_telemetry:
+        profile = replace(profile, esc_telemetry=args.esc_telemetry == "on")
     try:
         overrides = {k: float(v) for k, _, v in (p.partition("=") for p in args.param)}
     except ValueError:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import time
 from dataclasses import dataclass, field
 
@@ -18,6 +19,7 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing, before pymavlink picks its dialect
 from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega  # noqa: E402
 
 from companion.logs.writer import JsonMcapWriter, vector_schema  # noqa: E402
 from companion.model import so3  # noqa: E402
@@ -37,6 +39,8 @@ MSG_EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 MSG_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 MSG_RAW_IMU = mavlink.MAVLINK_MSG_ID_RAW_IMU
 MSG_SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
+MSG_ESC_STATUS = 291  # common.xml's; not in the common.xml pymavlink 2.4.50 ships
+MSG_ESC_TELEMETRY = ardupilotmega.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4
 STREAMS = (MSG_HEARTBEAT, MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW, MSG_ATTITUDE_QUATERNION)
 # The most the loop catches up in one go after falling behind its schedule (a loaded machine); beyond it
 # the schedule moves on, see run().
@@ -44,11 +48,27 @@ MAX_CATCH_UP_S = 0.02
 NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW_INT: "GPS_RAW_INT",
          MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",
          MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE", MSG_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
-         MSG_RAW_IMU: "RAW_IMU", MSG_SYSTEM_TIME: "SYSTEM_TIME"}
+         MSG_RAW_IMU: "RAW_IMU", MSG_SYSTEM_TIME: "SYSTEM_TIME", MSG_ESC_STATUS: "ESC_STATUS",
+         MSG_ESC_TELEMETRY: "ESC_TELEMETRY_1_TO_4"}
 # the streams PX4 thins when a link's budget is exceeded (commands' answers and parameters are not)
 THINNED = (MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW, MSG_ATTITUDE_QUATERNION, MSG_LOCAL_POSITION_NED,
-           MSG_EXTENDED_SYS_STATE, MSG_SYSTEM_TIME)
+           MSG_EXTENDED_SYS_STATE, MSG_SYSTEM_TIME, MSG_ESC_STATUS, MSG_ESC_TELEMETRY)
 UTC_AT_BOOT_US = 1_797_000_000_000_000  # the time a "px4 main" vehicle has from its receiver (December 2026)
+# the SITL's rotors, where the airframe gives no thrust_coeff_n_s2: T_max at this speed
+ROTOR_RPM_AT_THRUST_MAX = 12000.0
+
+
+class EscStatusMessage(mavlink.MAVLink_message):
+    """ESC_STATUS (291) as MAVLink's common.xml defines it, packed for the link: uint64 time_usec, int32
+    rpm[4], float voltage[4], float current[4], uint8 index, in that (wire) order; CRC_EXTRA 10."""
+
+    def __init__(self, index: int, time_usec: int, rpm: list[int], voltage_v: float):
+        super().__init__(MSG_ESC_STATUS, "ESC_STATUS")
+        self.index, self.time_usec, self.rpm, self.voltage_v = index, time_usec, rpm, voltage_v
+
+    def pack(self, mav, force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, 10, struct.pack("<Q4i4f4fB", self.time_usec, *self.rpm, *[self.voltage_v] * 4,
+                                               *[0.0] * 4, self.index), force_mavlink1=force_mavlink1)
 
 
 @dataclass(frozen=True)
@@ -66,14 +86,19 @@ class AutopilotProfile:
     gps_clocked: bool = False
     servo_port1: bool = False
     imu_lowpass_hz: float = 0.0  # ArduPilot: its IMU messages low-passed (INS_ACCEL_FILTER, INS_GYRO_FILTER)
+    # ESC telemetry, sent when asked for (PX4: ESC_STATUS from bidirectional DShot or DroneCAN ESCs; ArduPilot:
+    # ESC_TELEMETRY_1_TO_4 ...): each rotor's speed as it turns (battery sag included); else the request is
+    # DENIED, as from a vehicle on PWM ESCs
+    esc_telemetry: bool = False
 
 
 SITL_PROFILES = {("px4", "1.14"): AutopilotProfile(), ("px4", "main"): AutopilotProfile(firmware="main", gps_utc=True,
-                                                                                       motor_encoding="dshot"),
+                                                                                       motor_encoding="dshot",
+                                                                                       esc_telemetry=True),
                  ("ardupilot", "4.5"): AutopilotProfile("ardupilot", "4.5", highres_imu=False, gps_clocked=True,
                                                         servo_port1=True, imu_lowpass_hz=20.0),
                  ("ardupilot", "4.6"): AutopilotProfile("ardupilot", "4.6", gps_clocked=True, servo_port1=True,
-                                                        imu_lowpass_hz=20.0)}
+                                                        imu_lowpass_hz=20.0, esc_telemetry=True)}
 
 
 def open_link(url: str, sysid: int):
@@ -163,12 +188,19 @@ class SitlVehicle:
             self.streams[MSG_RAW_IMU] = Stream(None, enabled=False)
         if profile.gps_utc:
             self.streams[MSG_SYSTEM_TIME] = Stream(1.0)
+        mm = scenario.airframe.motors
+        self._esc_k = mm.thrust_coeff_n_s2 or mm.thrust_max_n / (ROTOR_RPM_AT_THRUST_MAX * math.pi / 30.0) ** 2
+        self._esc_message = MSG_ESC_TELEMETRY if profile.autopilot == "ardupilot" else MSG_ESC_STATUS
+        if profile.esc_telemetry:  # PX4's onboard mode streams ESC_STATUS at 10 Hz; ArduPilot's SRn_EXTRA3 is 0
+            self.streams[self._esc_message] = Stream(None, interval_s=0.1) if profile.autopilot == "px4" else \
+                Stream(None, enabled=False)
         if scenario.ground is not None:
             # a vehicle with a ground phase has a land detector (PX4's vehicle_land_detected); one that
             # starts in the air has none to stream, and refuses the request, as before
             self.streams[MSG_EXTENDED_SYS_STATE] = Stream(1.0)
         self._native_period = {MSG_HIGHRES_IMU: scenario.dt_s * self._imu_box, MSG_RAW_IMU: scenario.dt_s,
-                               MSG_GPS_RAW_INT: gps_period, MSG_SERVO_OUTPUT_RAW: motor_period}
+                               MSG_GPS_RAW_INT: gps_period, MSG_SERVO_OUTPUT_RAW: motor_period,
+                               MSG_ESC_STATUS: motor_period, MSG_ESC_TELEMETRY: motor_period}
         if profile.gps_clocked:  # sent at whatever rate is asked, the last fix again if no new one
             del self._native_period[MSG_GPS_RAW_INT]
             self.streams[MSG_GPS_RAW_INT] = Stream(gps_period)  # until asked otherwise, at the receiver's rate
@@ -314,6 +346,7 @@ class SitlVehicle:
             self._send_sampled(MSG_RAW_IMU, t)
         if samples.pwm_us is not None:
             self._send_sampled(MSG_SERVO_OUTPUT_RAW, t)
+            self._send_sampled(self._esc_message, t)
         clocked = (MSG_HEARTBEAT, MSG_ATTITUDE_QUATERNION, MSG_EXTENDED_SYS_STATE, MSG_LOCAL_POSITION_NED,
                    MSG_SYSTEM_TIME) + ((MSG_GPS_RAW_INT,) if self.profile.gps_clocked else ())
         for mid in clocked:  # on the vehicle's clock
@@ -362,6 +395,8 @@ class SitlVehicle:
             self._send_gps()
         elif mid == MSG_SERVO_OUTPUT_RAW:
             self._send_servo()
+        elif mid in (MSG_ESC_STATUS, MSG_ESC_TELEMETRY):
+            self._send_esc()
         elif mid == MSG_ATTITUDE_QUATERNION:
             x = self.sim.truth()
             q = so3.to_quaternion_wxyz(x.rot_body_to_ned)
@@ -404,6 +439,26 @@ class SitlVehicle:
         self._send(self.mav.servo_output_raw_encode(t_us, 0, *p[:8], *p[8:16]), MSG_SERVO_OUTPUT_RAW)
         if self.profile.servo_port1:  # a large ArduPilot board's outputs 17-32: servos, not motors
             self._send(self.mav.servo_output_raw_encode(t_us, 1, *([1500] * 16)), MSG_SERVO_OUTPUT_RAW)
+
+    def rotor_rpm(self) -> np.ndarray:
+        """Each rotor's speed now, from the thrust it makes: rpm = 30 / pi sqrt(T / k)."""
+        return np.sqrt(np.maximum(np.asarray(self.sim.rotor_thrust_n, float), 0.0) / self._esc_k) * (30.0 / math.pi)
+
+    def _send_esc(self) -> None:
+        """The ESCs' telemetry, four a message, ESC n on output n: PX4's ESC_STATUS (the ESC report's boot time),
+        ArduPilot's ESC_TELEMETRY_1_TO_4, _5_TO_8 (no time; rpm in uint16)."""
+        rpm = [int(round(v)) for v in self.rotor_rpm()]
+        boot = self.boot_us(self.sim.t_s)
+        for g in range(0, len(rpm), 4):
+            four = (rpm[g:g + 4] + [0] * 4)[:4]
+            if self.profile.autopilot == "ardupilot":
+                cls = (ardupilotmega.MAVLink_esc_telemetry_1_to_4_message,
+                       ardupilotmega.MAVLink_esc_telemetry_5_to_8_message,
+                       ardupilotmega.MAVLink_esc_telemetry_9_to_12_message)[g // 4]
+                msg = cls([35] * 4, [1580] * 4, [900] * 4, [0] * 4, [min(v, 65535) for v in four], [0] * 4)
+            else:
+                msg = EscStatusMessage(g, boot, four, 15.8)
+            self._send(msg, self._esc_message)
 
     def _send_gps(self) -> None:
         if self._last_fix is None:

@@ -51,29 +51,37 @@ class ServiceEnd:
         self.vehicle_end.inbox.extend(self.parser.parse_buffer(bytes(data)) or [])
 
 
-def scenario(rotors=4):
-    sc = load_scenario("case3")
-    if rotors == 4:
-        return sc
-    frame = symmetric_frame(rotors, 0.25, sc.airframe.motors.yaw_moment_coeff_m, 180.0 / rotors)
-    return sc.copy(airframe=sc.airframe.with_changes(motors=replace(sc.airframe.motors, **frame)))
+def scenario(rotors=4, thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0):
+    sc = load_scenario("case3").copy(thrust_loss_per_s=thrust_loss_per_s)
+    motors = replace(sc.airframe.motors, thrust_coeff_n_s2=thrust_coeff_n_s2)
+    if rotors != 4:
+        motors = replace(motors, **symmetric_frame(rotors, 0.25, motors.yaw_moment_coeff_m, 180.0 / rotors))
+    return sc.copy(airframe=sc.airframe.with_changes(motors=motors))
 
 
 def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_rate_hz=None, auto_bias=False,
-        **link):
-    sc = scenario(rotors)
+        thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0, estimator=None, log_file=None, **link):
+    """``thrust_loss_per_s``: the SITL's battery sag; ``thrust_coeff_n_s2``: the rotors' T = k w^2 (the SITL's and
+    the service's airframe); ``estimator``: [estimator] settings changed; ``log_file``: the service's log,
+    written whole."""
+    sc = scenario(rotors, thrust_loss_per_s, thrust_coeff_n_s2)
     if gps_rate_hz:
         sc = sc.copy(gps=replace(sc.gps, rate_hz=gps_rate_hz))
     cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
     cfg = replace(cfg, link=replace(cfg.link, **link))
     if auto_bias:
         cfg = replace(cfg, estimator=replace(cfg.estimator, estimate_accel_bias="auto"))
+    if estimator:
+        cfg = replace(cfg, estimator=replace(cfg.estimator, **estimator))
     end = VehicleEnd()
     profile = SITL_PROFILES[(autopilot, firmware)]
     if outputs:
         profile = replace(profile, motor_encoding=outputs)
     vehicle = SitlVehicle(sc, 3, end, profile=profile, parameter_overrides=params)
-    svc = WindService(cfg, str(tmp_path / f"{autopilot}-{firmware}-{rotors}"))
+    # the log written synchronously (as replay writes it): the loop runs faster than real time, and the logbook's
+    # queue would drop records a calibration reads
+    svc = WindService(cfg, str(tmp_path / f"{autopilot}-{firmware}-{rotors}"), log_file=log_file,
+                      clock_ns=(lambda: int(vehicle.sim.t_s * 1e9)) if log_file else None)
     svc.outputs.links = [ServiceEnd(end)]
     svc.supervisor._clock = lambda: vehicle.sim.t_s  # its wall clock is the vehicle's here
     first_fix_s = start_s = None
@@ -198,3 +206,53 @@ def test_px4_thins_its_streams_to_the_link_budget_and_the_service_names_it(tmp_p
     print(f"\nMAV_0_RATE 8000: {h}")
     assert h["imu"]["state"] == "low" and h["imu"]["rate_hz"] < 100
     assert any(e.startswith("stream imu at") and "MAV_n_RATE" in e for e in svc.events)
+
+
+SITL_ROTOR_K = 12.0 / (12000.0 * np.pi / 30.0) ** 2  # T_max at 12000 rpm (sitl_stub ROTOR_RPM_AT_THRUST_MAX)
+SAG = {"motor_encoding": "dshot", "thrust_loss_per_s": 0.003, "thrust_coeff_n_s2": SITL_ROTOR_K}
+
+
+def test_esc_telemetry_is_the_thrust_whatever_the_battery_does(tmp_path):
+    """A battery that loses 0.3% of its thrust a second (9% over the flight), the motor model never told.
+    From the outputs the wind is metres per second off, and the filter's thrust scale state takes back only
+    part of it; from PX4's ESC_STATUS (rpm, T = k w^2) it is as good as from the outputs without sag."""
+    runs = {"outputs": {}, "outputs, thrust scale estimated": {"estimator": {"estimate_thrust_scale": True}},
+            "esc_rpm": {"thrust_source": "esc_rpm"}}
+    rmse, svc = {}, {}
+    for i, (name, kw) in enumerate(runs.items()):
+        svc[name], _, _, rmse[name], _ = fly(tmp_path / str(i), "px4", "main", **SAG, **kw)
+    _, _, _, no_sag, _ = fly(tmp_path / "nosag", "px4", "main", motor_encoding="dshot")
+    print("\nbattery sag 0.3%/s, RMSE N E D: " + "; ".join(f"{n} {np.round(r, 3)}" for n, r in rmse.items())
+          + f"; outputs without sag {np.round(no_sag, 3)}")
+    esc = svc["esc_rpm"]
+    assert esc.supervisor.health()["motors"]["message"] == "ESC_STATUS" and esc.ingest.accepted["ESC_STATUS"] > 1400
+    assert np.all(rmse["esc_rpm"] <= 1.1 * no_sag + 1e-3)
+    assert np.all(rmse["esc_rpm"] < rmse["outputs"])
+    assert rmse["esc_rpm"][2] < rmse["outputs, thrust scale estimated"][2]
+
+
+def test_esc_telemetry_from_an_ardupilot_octocopter_by_output_channel(tmp_path):
+    """ArduPilot 4.6, eight rotors: ESC_TELEMETRY_1_TO_4 asked for, 1_TO_4 and 5_TO_8 sent together, each
+    rotor's speed from its output channel's ESC."""
+    svc, first_fix_s, start_s, rmse, n = fly(tmp_path, "ardupilot", "4.6", 8, thrust_source="esc_rpm",
+                                             imu_filter_hz=20.0, **SAG)
+    _, _, _, ideal_rmse, _ = ideal(tmp_path, 8)
+    health = svc.supervisor.health()["motors"]
+    print(f"\nArduPilot 4.6 octocopter from ESC telemetry, sag 0.3%/s: RMSE {np.round(rmse, 3)} against "
+          f"{np.round(ideal_rmse, 3)} (PX4 1.14 outputs, no sag); motors {health}")
+    assert health["message"] == "ESC_TELEMETRY_1_TO_4" and health["request"] == "accepted"
+    assert svc.ingest.accepted["ESC_TELEMETRY_5_TO_8"] > 0.95 * 50 * FLIGHT_S
+    assert start_s - first_fix_s <= 3.0
+    assert np.all(rmse <= 1.3 * ideal_rmse + 1e-3)
+
+
+def test_a_vehicle_without_esc_telemetry_falls_back_to_its_outputs(tmp_path):
+    """PX4 1.14 on PWM ESCs: ESC_STATUS denied, the motors read from SERVO_OUTPUT_RAW, and said so (the outputs
+    before the answer are not read: the wind within the profiles' target of PX4 1.14 asked for its outputs)."""
+    svc, _, _, rmse, _ = fly(tmp_path, "px4", "1.14", thrust_source="esc_rpm", thrust_coeff_n_s2=SITL_ROTOR_K)
+    _, _, _, ideal_rmse, _ = ideal(tmp_path, 4)
+    health = svc.supervisor.health()["motors"]
+    assert health["message"] == "SERVO_OUTPUT_RAW" and health["state"] == "ok"
+    assert any("ESC_STATUS denied" in e for e in svc.events), svc.events
+    print(f"\nPX4 1.14 PWM asked for ESC_STATUS: RMSE {np.round(rmse, 3)} against {np.round(ideal_rmse, 3)}")
+    assert np.all(rmse <= 1.3 * ideal_rmse + 1e-3)

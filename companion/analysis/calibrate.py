@@ -17,10 +17,12 @@ service config on its own.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from companion.analysis.frames import logged_frames
 from companion.estimation.identification import (
     FlightData,
     IdentificationResult,
@@ -29,15 +31,47 @@ from companion.estimation.identification import (
 )
 from companion.estimation.identification_wind import WindFitData, WindFitResult, fit_airframe_with_wind, runs
 from companion.estimation.nav_models import NavNoise
+from companion.link.dialect import ESC_TELEMETRY_MESSAGES
+from companion.link.ingest import IMU_MESSAGES, Ingest
 from companion.logs.reader import read_messages, stamp_s
 from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.geo import GeoReference
+from companion.model.measurements import MotorMeasurement
+from companion.model.motors import MotorModel
 from companion.model.state import RigidBodyState
+from companion.service.config import LinkConfig
 
 
-def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData, RigidBodyState]:
-    """The flight on the IMU grid, and the state to start the INS from (first estimator record)."""
+def esc_rotor_rpm(paths: list[str], motors: MotorModel, link: LinkConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """(vehicle time s, (K, rotors) rpm) of the ESC telemetry the log holds raw (PX4's ESC_STATUS, ArduPilot's
+    ESC_TELEMETRY_*), read as the service reads it (link.ingest: the same motor order and times); None when
+    the log has none. Logged whether or not the service used it for the thrust."""
+    ingest = Ingest(replace(motors, thrust_coeff_n_s2=1.0), link.vehicle_sysid, link.vehicle_compid, link.motor_port,
+                    link.motor_outputs, 0.0, link.motor_encoding, link.motor_range, link.imu_filter_hz, link.dshot_min)
+    ingest.imu_message = ingest.motor_message = ""
+    t, rpm = [], []
+    for _, m in logged_frames(paths):
+        kind = m.get_type()
+        if not ingest.imu_message and kind in IMU_MESSAGES:
+            ingest.imu_message = kind  # the IMU message the vehicle streamed
+        if not ingest.motor_message and kind in ("ESC_STATUS",) + ESC_TELEMETRY_MESSAGES:
+            ingest.motor_message = "ESC_STATUS" if kind == "ESC_STATUS" else ESC_TELEMETRY_MESSAGES[0]
+        for item in ingest.handle(m):
+            if isinstance(item, MotorMeasurement):
+                t.append(item.t_s)
+                rpm.append(item.rotor_rpm)
+    return (np.array(t), np.array(rpm)) if len(t) >= 10 else None
+
+
+def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | None = None
+                         ) -> tuple[FlightData, RigidBodyState]:
+    """The flight on the IMU grid, and the state to start the INS from (first estimator record).
+
+    With ESC telemetry in the log (and ``link``, the service's link settings, to read it with), the thrust
+    behind each sample is the rotors' T = k0 w^2 instead of the outputs' thrust curve: k0 the airframe's
+    ``thrust_coeff_n_s2``, or where it has none the median of (outputs' thrust / sum w^2) in the air; the fit's
+    thrust scale then gives k (``data.rpm_k0_n_s2``)."""
     imu_t, accel, gyro, mot_t, pwm, gps_t, geo = [], [], [], [], [], [], []
     first_state = None
     est_t = []
@@ -48,8 +82,9 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
                 accel.append(p["accel_body_mps2"])
                 gyro.append(p["gyro_body_rps"])
             elif topic == "/motors":
-                mot_t.append(stamp_s(p))
-                pwm.append(p["pwm_us"])
+                if p["pwm_us"]:  # from ESC telemetry (rotor_rpm) there are no outputs: read raw below
+                    mot_t.append(stamp_s(p))
+                    pwm.append(p["pwm_us"])
             elif topic == "/gps":
                 gps_t.append(stamp_s(p))
                 geo.append((p["latitude"], p["longitude"], p["altitude"]))
@@ -75,7 +110,26 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
     # same timestamp; between reports (50 Hz against 200 Hz) the thrust is interpolated. Offline this is
     # better than holding the last report, which lags by about half a report interval, and a lag in
     # thrust fits as a spurious vertical linear drag.
-    wrenches = [prior.motors.pwm_to_wrench(np.asarray(u, float)) for u in pwm]
+    mot = prior.motors
+    esc = esc_rotor_rpm(paths, mot, link) if link is not None else None
+    k0 = 0.0
+    if esc is not None:
+        esc_t, rpm = esc
+        w2 = replace(mot, thrust_coeff_n_s2=1.0).rpm_to_rotor_thrust(rpm)  # w |w|, rad^2/s^2
+        k0 = mot.thrust_coeff_n_s2
+        if k0 <= 0.0:
+            f_out = np.interp(esc_t, mot_t, [float(mot.pwm_to_wrench(np.asarray(u, float))[0]) for u in pwm])
+            lifting = (f_out > 0.5 * prior.mass_kg * prior.gravity_mps2) & (w2.sum(axis=1) > 0)
+            if lifting.sum() < 10:
+                raise ValueError("ESC telemetry in the log, but too little of it in the air to start its thrust "
+                                 "coefficient from (or set [airframe.motors] thrust_coeff_n_s2)")
+            k0 = float(np.median(f_out[lifting] / w2[lifting].sum(axis=1)))
+        rotor = k0 * w2
+        mot_t, u_all = esc_t, np.sqrt(np.maximum(rotor, 0.0) / mot.thrust_max_n)  # T = T_max u^2 exactly
+        wrenches = [mot.rotor_thrust_to_wrench(r) for r in rotor]
+    else:
+        wrenches = [mot.pwm_to_wrench(np.asarray(u, float)) for u in pwm]
+        u_all = np.clip((np.array(pwm, float) - mot.pwm_min_us) / (mot.pwm_max_us - mot.pwm_min_us), 0.0, 1.0)
     f_all = np.array([float(w[0]) for w in wrenches])
     m_all = np.array([w[1] for w in wrenches])
     start = int(np.searchsorted(imu_t, max(mot_t[0], gps_t[0], stamp_s(first_state))))
@@ -85,8 +139,7 @@ def flight_data_from_log(paths: list[str], prior: Airframe) -> tuple[FlightData,
     moment = np.column_stack([np.interp(imu_t[sl], mot_t, m_all[:, i]) for i in range(3)])
     data = FlightData(imu_t[sl], np.array(accel)[sl], np.array(gyro)[sl], thrust, moment, gps_t, gps_ned)
     data.warnings = warnings
-    mot = prior.motors
-    u_all = np.clip((np.array(pwm, float) - mot.pwm_min_us) / (mot.pwm_max_us - mot.pwm_min_us), 0.0, 1.0)
+    data.rpm_k0_n_s2 = k0
     data.rotor_u = np.column_stack([np.interp(imu_t[sl], mot_t, u_all[:, i]) for i in range(u_all.shape[1])])
     # in the air: where the estimator ran (the service runs it from take-off to landing), 50 Hz records
     est_t = np.sort(np.array(est_t))
@@ -104,8 +157,6 @@ def autopilot_attitude(paths: list[str], t_s: np.ndarray) -> np.ndarray | None:
     """The autopilot's attitude (ATTITUDE_QUATERNION from the raw frames) at each time, by spherical
     interpolation; None when the log does not cover the flight with it (at least 5 Hz throughout)."""
     from scipy.spatial.transform import Rotation, Slerp
-
-    from companion.analysis.frames import logged_frames
 
     times, quats = [], []
     for _, m in logged_frames(paths):
@@ -130,17 +181,19 @@ TRIM_BEFORE_LANDING_S = 2.0  # the flare and the touchdown
 
 
 def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, attitude: str = "autopilot",
-              method: str = "wind", knot_s: float = 30.0):
+              method: str = "wind", knot_s: float = 30.0, link: LinkConfig | None = None):
     """``noise``: the IMU's and GPS receiver's noise (the service config's [estimator] values); the INS
     that gives the fit its velocity (and attitude, with ``attitude="ins"``) weighs the GPS by it.
 
     ``method``: "wind" (an ordinary flight: the drag, the thrust curve and scale, the accelerometer
     offset and the thrust tilt, jointly with a slow wind whose knots are ``knot_s`` apart;
     identification_wind), or "still-air" (a windless flight: Delta1, Delta2, the drag and the thrust
-    scale; identification). Returns (result, airframe, data)."""
+    scale; identification). ``link``: the service's link settings, to read ESC telemetry with; where the
+    log has it, the thrust is the rotors' T = k w^2 and the thrust scale gives ``thrust_coeff_n_s2`` (the
+    outputs' thrust curve and T_max are then the prior's). Returns (result, airframe, data)."""
     if method not in METHODS:
         raise ValueError(f"method: one of {', '.join(METHODS)}, got {method!r}")
-    data, initial = flight_data_from_log(paths, prior)
+    data, initial = flight_data_from_log(paths, prior, link)
     vel, rot = states_for_identification(data, prior, initial, noise)
     data.attitude_source = "the INS"
     if attitude == "autopilot":
@@ -151,14 +204,22 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
         else:
             data.warnings.append("the log does not cover the flight with ATTITUDE_QUATERNION at 5 Hz or more: "
                                  "the INS's attitude was used, which can bias Delta1 by a few percent")
+    k0 = data.rpm_k0_n_s2
     if method == "still-air":
         result = identify_airframe(data, vel, rot, prior)
-        return result, result.airframe(prior), data
-    use = _trimmed(data.t_s, data.airborne)
-    data.fit_samples, data.fit_mask = int(use.sum()), use
-    result = fit_airframe_with_wind(WindFitData(data.t_s, data.accel_body_mps2, data.rotor_u, vel, rot, use), prior,
-                                    knot_s=knot_s)
-    return result, result.airframe(prior), data
+    else:
+        use = _trimmed(data.t_s, data.airborne)
+        data.fit_samples, data.fit_mask = int(use.sum()), use
+        result = fit_airframe_with_wind(WindFitData(data.t_s, data.accel_body_mps2, data.rotor_u, vel, rot, use,
+                                                    thrust_curve_fixed=1.0 if k0 > 0 else None),
+                                        prior, knot_s=knot_s)
+    airframe = result.airframe(prior)
+    if k0 > 0:  # the thrust was the ESCs': the scale is k's; the outputs' curve and T_max were not in the fit
+        scale = float(result.values["thrust_scale"]) if result.identified["thrust_scale"] else 1.0
+        airframe = airframe.with_changes(motors=replace(airframe.motors, thrust_max_n=prior.motors.thrust_max_n,
+                                                        thrust_curve_fac=prior.motors.thrust_curve_fac,
+                                                        thrust_coeff_n_s2=k0 * scale))
+    return result, airframe, data
 
 
 def _trimmed(t_s: np.ndarray, airborne: np.ndarray) -> np.ndarray:
@@ -217,7 +278,9 @@ def _airframe_tables(af: Airframe, drag_notes: tuple[str, str], curve_note: str 
         f"pwm_min_us = {m.pwm_min_us:.6g}",
         f"pwm_max_us = {m.pwm_max_us:.6g}",
         f"thrust_curve_fac = {m.thrust_curve_fac:.6g}{c(curve_note)}",
-    ] + ([f"{k} = [{', '.join(repr(float(x)) for x in getattr(m, k))}]"
+    ] + ([f"thrust_coeff_n_s2 = {m.thrust_coeff_n_s2:.6g}  # T = k w^2 from ESC telemetry "
+          "([link] thrust_source = \"esc_rpm\")"] if m.thrust_coeff_n_s2 > 0 else []) + (
+        [f"{k} = [{', '.join(repr(float(x)) for x in getattr(m, k))}]"
           for k in ("rotor_px_m", "rotor_py_m", "rotor_km_m")] if m.rotor_px_m else []) + [
         "",
         "[airframe.disturbance]",
@@ -246,9 +309,9 @@ def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> st
     return "\n".join(lines)
 
 
-def wind_airframe_toml(af: Airframe, result: WindFitResult, source: str) -> str:
+def wind_airframe_toml(af: Airframe, result: WindFitResult, source: str, rpm: bool = False) -> str:
     """An [airframe] table from the fit in wind, the 1-sigma of each parameter, what was not identified and
-    the fitted wind as comments."""
+    the fitted wind as comments; ``rpm``: the thrust was from ESC telemetry."""
     v, sd, ok = result.values, result.std, result.identified
     note = _noter(result)
     wind = "; ".join(f"t={t:.0f} s [{n:+.2f}, {e:+.2f}]" for t, (n, e) in zip(result.knots_s, result.wind_knots_ne,
@@ -260,13 +323,15 @@ def wind_airframe_toml(af: Airframe, result: WindFitResult, source: str) -> str:
         f"{_vec(result.accel_noise_mps2)} m/s^2",
         f"# the fitted wind (N, E m/s; the vertical taken as zero): {wind}",
         "# thrust scale "
-        + (f"{float(v['thrust_scale']):.4f} +- {float(sd['thrust_scale']):.4f} at the start, applied to thrust_max_n; "
+        + (f"{float(v['thrust_scale']):.4f} +- {float(sd['thrust_scale']):.4f} at the start, applied to "
+           f"{'thrust_coeff_n_s2 (the thrust from ESC telemetry)' if rpm else 'thrust_max_n'}; "
            f"drift {float(v['thrust_scale_rate_ps']) * 60.0:+.4f} per minute (the filter's thrust scale follows it)"
            if ok["thrust_scale"] else "NOT identified (prior kept)"),
         "# thrust axis tilt from body z " + (f"{_vec(v['thrust_tilt_rad'])} rad ({note('thrust_tilt_rad')}), "
                                             "folded into accel_offset_body_mps2 at hover"),
     ]
     curve = (f"identified, 1-sigma {float(sd['thrust_curve_fac']):.4f}" if ok["thrust_curve_fac"]
+             else "the prior's: the thrust was from ESC telemetry" if rpm
              else "NOT identified (prior kept): fly climbs and sinks")
     lines += _airframe_tables(af, (note("drag_quadratic_m2"), note("drag_linear_kgps")), curve,
                               imu_note=f"{note('accel_offset_body_mps2')} (x, y)")
@@ -289,6 +354,10 @@ def wind_report_lines(result: WindFitResult, data: FlightData) -> list[str]:
                  zip(vals, sds, flags, strict=True)]
         out.append(f"  {label:18s} {'   '.join(cells)} {unit}")
     out.append(f"  accelerometer noise at the IMU rate {_vec(result.accel_noise_mps2)} m/s^2")
+    k0 = getattr(data, "rpm_k0_n_s2", 0.0)
+    if k0 > 0:
+        scale = float(v["thrust_scale"]) if ok["thrust_scale"] else 1.0
+        out.append(f"  thrust from ESC telemetry, T = k w^2: k = {k0 * scale:.5g} N s^2 ({k0:.5g} x the thrust scale)")
     knots = zip(result.knots_s, result.wind_knots_ne, strict=True)
     out.append("  wind N E (m/s) at " + "; ".join(f"{t:.0f} s {n:+.2f} {e:+.2f}" for t, (n, e) in knots))
     out += [f"  {m}" for m in result.messages]

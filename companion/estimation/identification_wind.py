@@ -51,6 +51,8 @@ class WindFitData:
     vel_ned_mps: np.ndarray  # (K, 3)
     rot_body_to_ned: np.ndarray  # (K, 3, 3)
     use: np.ndarray  # (K,) bool
+    # the thrust curve factor held at this value, not fitted (1 for rotor_u from ESC telemetry, T = T_max u^2)
+    thrust_curve_fixed: float | None = None
 
 
 @dataclass
@@ -96,12 +98,13 @@ class WindFitResult:
 
 
 # name, size, scale (for "identified"), prior value from the airframe
-def _layout(prior: Airframe):
+def _layout(prior: Airframe, curve: float | None = None):
     half_rho = 0.5 * prior.air_density_kgm3
     return [
         ("thrust_scale", 1, np.array([1.0]), np.array([1.0])),
         ("thrust_scale_rate_ps", 1, np.array([1e-3]), np.array([0.0])),
-        ("thrust_curve_fac", 1, np.array([0.25]), np.array([prior.motors.thrust_curve_fac])),
+        ("thrust_curve_fac", 1, np.array([0.25]), np.array([prior.motors.thrust_curve_fac if curve is None
+                                                            else curve])),
         ("drag_quadratic_m2", 3, np.maximum(prior.drag_quadratic_m2, 5e-3),
          np.array(prior.drag_quadratic_m2, float)),
         ("drag_linear_kgps", 3, np.maximum(prior.drag_linear_kgps, 0.05), np.array(prior.drag_linear_kgps, float)),
@@ -143,7 +146,7 @@ def fit_airframe_with_wind(data: WindFitData, prior: Airframe, knot_s: float = 3
     if B is None or len(B["t"]) < 100:
         raise ValueError(f"too little airborne flight to calibrate from ({int(np.sum(data.use))} samples); "
                          "fly at least 20 s")
-    layout, half_rho = _layout(prior)
+    layout, half_rho = _layout(prior, data.thrust_curve_fixed)
     sizes = [size for _, size, _, _ in layout]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     n_par = int(offsets[-1])
@@ -191,6 +194,8 @@ def fit_airframe_with_wind(data: WindFitData, prior: Airframe, knot_s: float = 3
     scales = np.concatenate([np.concatenate([sc for _, _, sc, _ in layout]), np.full(2 * J, 1.0)])
     names = [(name, i) for name, size, _, _ in layout for i in range(size)]
     free = np.ones(len(x), bool)
+    if data.thrust_curve_fixed is not None:
+        free[offsets[[name for name, *_r in layout].index("thrust_curve_fac")]] = False
     messages: list[str] = []
     std = np.zeros(len(x))
     for attempt in range(n_par + 1):

@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from companion import config_tables as ct  # noqa: E402
 from companion.service.app import WindService  # noqa: E402
 from companion.service.config import ServiceConfig, config_from_table  # noqa: E402
-from sitl_stub.mavlink_vehicle import SitlVehicle  # noqa: E402
+from sitl_stub.mavlink_vehicle import AutopilotProfile, SitlVehicle  # noqa: E402
 from sitl_stub.scenario import Scenario, load_scenario  # noqa: E402
 
 SCENARIO = "real-vehicle"
@@ -90,13 +90,14 @@ class RealVehicleRun:
 
 def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: ServiceConfig | None = None,
                      duration_s: float | None = None, quiet_events: bool = True,
-                     log_path: str | None = None) -> RealVehicleRun:
+                     log_path: str | None = None, profile: AutopilotProfile | None = None) -> RealVehicleRun:
     """One flight of ``scenario`` (default real-vehicle) with ``seed``, the service configured by
-    ``config`` (default px4_config()); its log is kept at ``log_path`` when given."""
+    ``config`` (default px4_config()); its log is kept at ``log_path`` when given. ``profile``: the SITL's
+    autopilot profile (default PX4 1.14); its streams stay at their defaults (nothing is asked for)."""
     sc = scenario or load_scenario(SCENARIO)
     cfg = config or px4_config()
     link = _Loopback(cfg.link.vehicle_sysid)
-    vehicle = SitlVehicle(sc, seed, link, sysid=cfg.link.vehicle_sysid)
+    vehicle = SitlVehicle(sc, seed, link, sysid=cfg.link.vehicle_sysid, profile=profile or AutopilotProfile())
     sim = vehicle.sim
     dt = sim.dt
     n_steps = int(round((duration_s or sc.duration_s) / dt))

@@ -33,6 +33,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion.config_tables import ConfigError  # noqa: E402
+from companion.link.dialect import ESC_TELEMETRY_MESSAGES  # noqa: E402  (registers the ESC messages)
 from companion.model.geo import GeoReference  # noqa: E402
 from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
@@ -51,7 +52,9 @@ from companion.model.motors import MotorModel  # noqa: E402
 DSHOT_MAX = 1999.0
 DRONECAN_MAX = 8191.0
 IMU_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
-MOTOR_MESSAGES = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS")
+MOTOR_MESSAGES = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS", "ESC_STATUS") + ESC_TELEMETRY_MESSAGES
+ESC_GROUP = 4  # ESCs a telemetry message carries
+RPM_LIMIT = 100_000.0  # a rotor's speed beyond this is not a reading
 G_MPS2 = 9.80665  # ArduPilot's GRAVITY_MSS: its mG are of this g
 ACCEL_LIMIT_MPS2 = 160.0  # 16 g
 GYRO_LIMIT_RPS = 35.0  # 2000 deg/s
@@ -113,6 +116,11 @@ class Ingest:
             raise ConfigError(f"link.motor_outputs: {len(motor_outputs)} outputs for {motors.rotor_count} rotors")
         self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
         self._motor_index = tuple(c - 1 for c in motor_outputs)
+        # ESC telemetry: each rotor's ESC (PX4's ESC_STATUS in motor order, DShot.cpp's esc_status; ArduPilot's
+        # ESC_TELEMETRY by output channel, AP_ESC_Telem), the newest speed of each ESC, and the group (of four)
+        # whose arrival completes a set of the motors' speeds
+        self._esc_of_rotor = {"ESC_STATUS": tuple(range(motors.rotor_count)), "ESC_TELEMETRY": self._motor_index}
+        self._esc_rpm = np.full(max(motors.rotor_count, max(self._motor_index) + 1), np.nan)
         self.motor_encoding = motor_encoding
         if motor_encoding == "pwm":
             self._motor_code = None
@@ -197,9 +205,11 @@ class Ingest:
                 return out  # another IMU message than the one the IMU stream is read from
             handler = self._highres_imu if kind == "HIGHRES_IMU" else self._scaled_imu
         elif kind in MOTOR_MESSAGES:
-            if kind != self.motor_message:
+            if kind != self.motor_message and not (kind in ESC_TELEMETRY_MESSAGES
+                                                   and self.motor_message in ESC_TELEMETRY_MESSAGES):
                 return out
-            handler = self._servo_output_raw if kind == "SERVO_OUTPUT_RAW" else self._actuator_output_status
+            handler = {"SERVO_OUTPUT_RAW": self._servo_output_raw, "ACTUATOR_OUTPUT_STATUS":
+                       self._actuator_output_status, "ESC_STATUS": self._esc_status}.get(kind, self._esc_telemetry)
         elif kind in ("GPS_RAW_INT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
             handler = getattr(self, "_" + kind.lower())
         else:
@@ -381,6 +391,51 @@ class Ingest:
         if pwm is None:
             return self.reject("motor_out_of_range")
         return self._motors_at(m.time_usec * 1e-6, pwm, "ACTUATOR_OUTPUT_STATUS")
+
+    def _esc_status(self, m) -> list:
+        """ESC_STATUS (291, PX4): the speeds of four ESCs from ``index``, rpm (negative in reverse), with the
+        time of the ESC report (boot time, or UTC by magnitude as GPS_RAW_INT's)."""
+        time_us = int(m.time_usec)
+        if time_us > UTC_THRESHOLD_US:
+            if self._utc_offset_us is None:
+                return self.reject("esc_utc_unmapped")
+            time_us -= int(self._utc_offset_us)
+        return self._esc_group(int(m.index) // ESC_GROUP, m.rpm, time_us * 1e-6, "ESC_STATUS", "ESC_STATUS")
+
+    def _esc_telemetry(self, m) -> list:
+        """ArduPilot's ESC_TELEMETRY_1_TO_4, _5_TO_8, ... (AP_ESC_Telem): the motors' mechanical rpm (SERVO_BLH_POLES
+        applied), uint16, of ESCs indexed by output channel. The message has no time: it is put at the newest
+        IMU sample's (it left the autopilot after it), late by up to a link latency."""
+        imu_t = self._last_t.get("imu")
+        if imu_t is None:
+            return self.reject("esc_before_imu")
+        kind = m.get_type()
+        return self._esc_group(ESC_TELEMETRY_MESSAGES.index(kind), m.rpm, imu_t, kind, "ESC_TELEMETRY")
+
+    def _esc_group(self, group: int, rpm, t: float, kind: str, order: str) -> list:
+        """One message's four ESC speeds; a MotorMeasurement once the group holding the last motor's ESC
+        arrives with every motor's speed known."""
+        values = np.asarray(rpm, dtype=float)
+        if len(values) != ESC_GROUP or not np.all(np.isfinite(values)) or np.max(np.abs(values)) > RPM_LIMIT:
+            return self.reject("esc_rpm_out_of_range")
+        lo = group * ESC_GROUP
+        n = len(self._esc_rpm)
+        if lo >= n:
+            return []  # ESCs no motor is on
+        self._esc_rpm[lo:lo + ESC_GROUP] = values[:n - lo]
+        escs = self._esc_of_rotor[order]
+        if group != max(escs) // ESC_GROUP:
+            return []
+        rotor_rpm = self._esc_rpm[list(escs)]
+        if np.isnan(rotor_rpm).any():
+            return []  # a group not heard yet
+        ok, events = self._check_time("motors", t)
+        if not ok:
+            return []
+        self._esc_rpm[:] = np.nan  # each set from messages of one report
+        f, M = self.motors.rotor_thrust_to_wrench(self.motors.rpm_to_rotor_thrust(rotor_rpm))
+        self.accepted[kind] += 1
+        return events + [MotorMeasurement(t, np.empty(0), float(f), np.asarray(M), rotor_rpm)]
 
     def _motor_pwm(self, raw: list) -> np.ndarray | None:
         """The outputs as PWM in the motor model's range (None when one is out of its encoding's range)."""

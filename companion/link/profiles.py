@@ -16,6 +16,8 @@ from dataclasses import dataclass
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.link import dialect  # noqa: E402
+
 # The least rate each stream must reach for the wind to be worth anything (issue 15).
 RATE_FLOOR_HZ = {"imu": 100.0, "motors": 20.0, "gps": 4.0}
 
@@ -28,6 +30,8 @@ class AutopilotProfile:
     imu_bias_corrected: dict[str, bool]  # per IMU message: the autopilot took its bias estimate out
     rate_parameter: dict[str, str]  # per stream: what to change when it is too slow
     wind_message: bool = False  # also send ArduPilot's WIND (168): Mission Planner shows only that
+    # the message of the ESCs' telemetry ([link] thrust_source = "esc_rpm"; the outputs are its fallback)
+    esc_message: str = "ESC_STATUS"
 
 
 GENERIC = AutopilotProfile(
@@ -64,6 +68,7 @@ ARDUPILOT = AutopilotProfile(
     rate_parameter={"imu": "SCHED_LOOP_RATE and the port's SERIALn_BAUD", "motors": "the port's SERIALn_BAUD",
                     "gps": "GPS_RATE_MS (GPS1_RATE_MS from 4.6)"},
     wind_message=True,
+    esc_message="ESC_TELEMETRY_1_TO_4",  # asked for, ArduPilot sends every group with ESCs (AP_ESC_Telem)
 )
 
 PROFILES = {p.name: p for p in (GENERIC, PX4, ARDUPILOT)}
@@ -71,7 +76,14 @@ _BY_AUTOPILOT = {mavlink.MAV_AUTOPILOT_PX4: PX4, mavlink.MAV_AUTOPILOT_ARDUPILOT
 
 
 def message_id(name: str) -> int:
-    return getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+    return dialect.message_id(name)
+
+
+def motor_candidates(profile: AutopilotProfile, thrust_source: str) -> tuple[str, ...]:
+    """The messages the motors are read from, best first: with ESC telemetry as the thrust source its
+    message, the outputs after it (a vehicle without it still flies the wind, from its outputs)."""
+    outputs = profile.candidates["motors"]
+    return ((profile.esc_message,) + outputs) if thrust_source == "esc_rpm" else outputs
 
 
 def profile_for(setting: str, heartbeat_autopilot: int | None) -> AutopilotProfile:

@@ -38,7 +38,7 @@ CHANNELS: dict[str, tuple[str, dict | None]] = {
         longitude={"type": "number"}, altitude={"type": "number"}, position_covariance=_ARR,
         position_covariance_type={"type": "integer"})),
     "/motors": ("companion.Motors", _schema("companion.Motors", pwm_us=_ARR, thrust_n={"type": "number"},
-                                            moment_body_nm=_ARR)),
+                                            moment_body_nm=_ARR, rotor_rpm=_ARR)),
     "/wind": ("companion.Wind", _schema("companion.Wind", **_WIND)),
     "/estimator": ("companion.EstimatorState", _schema(
         "companion.EstimatorState", pos_ned_m=_ARR, vel_ned_mps=_ARR, quat_wxyz=_ARR, wind_rate_ned_mps2=_ARR,

@@ -125,7 +125,7 @@ def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") ->
     d = MotorModel()
     ct.reject_unknown(
         table, ("arm_length_m", "thrust_max_n", "yaw_moment_coeff_m", "pwm_min_us", "pwm_max_us",
-                "thrust_curve_fac", "rotor_px_m", "rotor_py_m", "rotor_km_m"),
+                "thrust_curve_fac", "rotor_px_m", "rotor_py_m", "rotor_km_m", "thrust_coeff_n_s2"),
         section,
     )
     pos = {"minimum": 0.0, "exclusive_minimum": True}
@@ -139,9 +139,10 @@ def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") ->
     fac = ct.number(table, "thrust_curve_fac", section, d.thrust_curve_fac, minimum=0.0)
     if fac > 1.0:
         raise ct.ConfigError(f"{section}.thrust_curve_fac: in [0, 1] (PX4's THR_MDL_FAC), got {fac}")
+    k_rpm = ct.number(table, "thrust_coeff_n_s2", section, d.thrust_coeff_n_s2, minimum=0.0)
     layout = [k for k in ("rotor_px_m", "rotor_py_m", "rotor_km_m") if k in table]
     if not layout:
-        return MotorModel(arm, t_max, c_tau, pwm_min, pwm_max, fac)
+        return MotorModel(arm, t_max, c_tau, pwm_min, pwm_max, fac, thrust_coeff_n_s2=k_rpm)
     if len(layout) != 3:
         raise ct.ConfigError(f"{section}: rotor_px_m, rotor_py_m and rotor_km_m go together (one rotor each), "
                              f"got only {', '.join(layout)}")
@@ -149,7 +150,7 @@ def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") ->
     if not 4 <= n <= 12:
         raise ct.ConfigError(f"{section}.rotor_px_m: 4 to 12 rotors, got {table['rotor_px_m']!r}")
     px, py, km = (tuple(ct.vector(table, k, section, length=n).tolist()) for k in layout)
-    model = MotorModel(arm, t_max, c_tau, pwm_min, pwm_max, fac, px, py, km)
+    model = MotorModel(arm, t_max, c_tau, pwm_min, pwm_max, fac, px, py, km, k_rpm)
     if np.linalg.matrix_rank(model.allocation) < 4:
         raise ct.ConfigError(f"{section}: this rotor layout cannot make every thrust and torque (its "
                              "allocation matrix has rank under 4)")

@@ -40,13 +40,15 @@ class VelocityMeasurement:
 
 @dataclass(frozen=True)
 class MotorMeasurement:
-    """The motor outputs at vehicle time t_s (PWM, us) and the collective thrust (N) and body FRD moment
-    (N m) they command (companion.model.motors)."""
+    """The motors at vehicle time t_s and the collective thrust (N) and body FRD moment (N m) they make
+    (companion.model.motors): from the outputs (``pwm_us``, in the motor model's PWM range) or, from ESC
+    telemetry, from the rotor speeds (``rotor_rpm``; ``pwm_us`` then empty)."""
 
     t_s: float
     pwm_us: np.ndarray
     thrust_n: float
     moment_body_nm: np.ndarray
+    rotor_rpm: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

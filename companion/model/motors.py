@@ -9,6 +9,9 @@ position in body FRD, and the yaw moment per thrust, positive for a CCW rotor.
 - rotor thrust ``T = T_max (a u^2 + (1 - a) u)``, ``a`` the thrust curve factor: 1 (the default) is
   the contract's ``T_max u^2``; PX4's THR_MDL_FAC has this form (0: thrust linear in the command, as
   its ESC calibration and THR_MDL_FAC = 0 assume)
+- or, from ESC telemetry (issue 15, part 5), ``T = k w |w|`` with ``w`` the rotor's speed (rad/s, negative
+  in reverse) and ``k`` (N s^2) from ``companion calibrate``: the thrust the rotor makes, whatever the
+  battery's voltage or the ESC's response did to the command
 - total thrust ``f = sum T_i``; torque ``M = sum r_i x (-T_i e3) + sum s_i c_tau T_i e3`` with
   s_i = +1 for CCW rotors and -1 for CW (the reaction torque of a CCW rotor yaws the body CW seen
   from above, which is +z in FRD).
@@ -26,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 ROTOR_COUNT = 4
+RPM_TO_RADPS = 2.0 * np.pi / 60.0
 # Rotor azimuths from the body x axis, towards +y (right), in PX4 quad-X order.
 _ROTOR_AZIMUTH_RAD = np.deg2rad([45.0, 225.0, 315.0, 135.0])
 # +1: rotor spins CCW seen from above; -1: CW.
@@ -46,6 +50,8 @@ class MotorModel:
     rotor_px_m: tuple[float, ...] = ()
     rotor_py_m: tuple[float, ...] = ()
     rotor_km_m: tuple[float, ...] = ()
+    # T = k w^2 from the rotor speed (ESC telemetry), N s^2 per rad^2; 0: not known
+    thrust_coeff_n_s2: float = 0.0
     allocation: np.ndarray = field(init=False, repr=False, compare=False)
     allocation_inv: np.ndarray = field(init=False, repr=False, compare=False)
 
@@ -134,6 +140,12 @@ class MotorModel:
         if a == 1.0:
             return self.thrust_max_n * u * u
         return self.thrust_max_n * (a * u * u + (1.0 - a) * u)
+
+    def rpm_to_rotor_thrust(self, rpm) -> np.ndarray:
+        """T = k w |w|, w = 2 pi rpm / 60 (rad/s; ESC telemetry's rpm, negative in reverse): a rotor's thrust
+        from its speed, quadratic as momentum theory gives it at a fixed inflow (issue 15, part 5)."""
+        w = np.asarray(rpm, dtype=float) * RPM_TO_RADPS
+        return self.thrust_coeff_n_s2 * w * np.abs(w)
 
     def command_of(self, thrust_fraction) -> np.ndarray:
         """The normalised command u of a thrust fraction t = T / T_max: the root in [0, 1] of

@@ -69,7 +69,8 @@ class WindService:
         self.outputs = Outputs(config.output, config.link.vehicle_sysid, self.put, self._clock_ns)
         self.supervisor = StreamSupervisor(config.link, self.outputs.send, self.outputs.mav, self.event,
                                            AIDING_VELOCITY_RATE_HZ if config.estimator.autopilot_velocity_noise_mps > 0
-                                           else 0.0, profile_for(config.link.autopilot, None), self._select)
+                                           else 0.0, profile_for(config.link.autopilot, None), self._select,
+                                           esc_thrust_known=config.airframe.motors.thrust_coeff_n_s2 > 0.0)
         self._said_motor_range = False
         self.recorder = FlightRecorder(self.put, config.estimator.gps_pos_noise_m, config.estimator.gps_alt_noise_m,
                                        record_history)
@@ -81,6 +82,10 @@ class WindService:
             key = load_key(config.link.signing_key_file)
             self.verifier = SignatureVerifier(key, clock_s=lambda: self._clock_ns() * 1e-9)
             enable_outgoing(self.outputs.mav, key, unix_s=self._clock_ns() * 1e-9)
+        if config.link.thrust_source == "esc_rpm" and not self.supervisor.esc_thrust_known:
+            self.event("thrust from the motor outputs: ESC telemetry is logged, but [airframe.motors] "
+                       "thrust_coeff_n_s2 is not set; run companion calibrate on this flight",
+                       mavlink.MAV_SEVERITY_WARNING)
 
     # ------------------------------------------------------------------ what the parts share
     def put(self, topic: str, t_ns: int, payload) -> None:
@@ -158,6 +163,9 @@ class WindService:
                         self.supervisor.frame(kind)
                 elif kind == "GPS_RAW_INT":
                     self.supervisor.frame(kind, msg.time_usec)  # a repeated fix is not the receiver's rate
+                elif kind == "ESC_STATUS":
+                    if msg.index == 0:  # a report of more than four ESCs comes in several messages
+                        self.supervisor.frame(kind)
                 else:
                     self.supervisor.frame(kind)
             for item in self.ingest.handle(msg):

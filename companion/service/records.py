@@ -46,8 +46,11 @@ class FlightRecorder:
         self._estimates = 0
 
     def motors(self, t_ns: int, item: MotorMeasurement) -> None:
-        self._put("/motors", t_ns, {"timestamp": timestamp(item.t_s), "pwm_us": item.pwm_us.tolist(),
-                                    "thrust_n": item.thrust_n, "moment_body_nm": item.moment_body_nm.tolist()})
+        record = {"timestamp": timestamp(item.t_s), "pwm_us": item.pwm_us.tolist(), "thrust_n": item.thrust_n,
+                  "moment_body_nm": item.moment_body_nm.tolist()}
+        if item.rotor_rpm is not None:
+            record["rotor_rpm"] = item.rotor_rpm.tolist()
+        self._put("/motors", t_ns, record)
 
     def gps(self, t_ns: int, item: GpsMeasurement, origin: GeoReference) -> None:
         lat, lon, alt = origin.to_geodetic(*item.pos_ned_m)

@@ -30,7 +30,13 @@ from dataclasses import dataclass, field
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.link.profiles import GENERIC, RATE_FLOOR_HZ, AutopilotProfile, message_id  # noqa: E402
+from companion.link.profiles import (  # noqa: E402
+    GENERIC,
+    RATE_FLOOR_HZ,
+    AutopilotProfile,
+    message_id,
+    motor_candidates,
+)
 from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
     FlightStateReport,
@@ -91,10 +97,13 @@ class StreamSupervisor:
     def __init__(self, link: LinkConfig, send: Callable, encoder, event: Callable[[str, int], None],
                  velocity_rate_hz: float = 0.0, profile: AutopilotProfile = GENERIC,
                  on_select: Callable[[str, str], None] = lambda stream, message: None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, esc_thrust_known: bool = True):
         """``send(msg)`` puts a message on the link; ``encoder`` is the MAVLink encoder it packs with;
         ``velocity_rate_hz``: LOCAL_POSITION_NED is requested at this rate too (0: not at all);
-        ``on_select(stream, message)``: told which message now carries a stream (a fallback taken)."""
+        ``on_select(stream, message)``: told which message now carries a stream (a fallback taken).
+        ``esc_thrust_known``: with ``thrust_source = "esc_rpm"``, whether the airframe has the rotors' thrust
+        coefficient; without it the ESC telemetry is asked for as a stream of its own, only to be logged."""
+        self.esc_thrust_known = esc_thrust_known
         self.cfg = link
         self.velocity_rate_hz = velocity_rate_hz
         self._send = send
@@ -114,11 +123,15 @@ class StreamSupervisor:
         lc = self.cfg
         rates = {"imu": lc.imu_rate_hz, "gps": lc.gps_rate_hz, "motors": lc.motor_rate_hz,
                  "attitude": lc.attitude_rate_hz}
-        self.streams: dict[str, StreamState] = {k: StreamState(profile.candidates[k], rates[k]) for k in REQUIRED}
+        esc_thrust = lc.thrust_source == "esc_rpm" and self.esc_thrust_known
+        candidates = dict(profile.candidates, motors=motor_candidates(profile, "esc_rpm" if esc_thrust else "outputs"))
+        self.streams: dict[str, StreamState] = {k: StreamState(candidates[k], rates[k]) for k in REQUIRED}
         # optional: the land detector (service.phase) and the vehicle's UTC (link.ingest), at 1 Hz; the
         # autopilot's velocity where the estimator is aided by it
         self.streams["state"] = StreamState(("EXTENDED_SYS_STATE",), 1.0)
         self.streams["time"] = StreamState(("SYSTEM_TIME",), 1.0)
+        if lc.thrust_source == "esc_rpm" and not esc_thrust:
+            self.streams["esc"] = StreamState((profile.esc_message,), lc.motor_rate_hz)  # for companion calibrate
         if self.velocity_rate_hz > 0.0:
             self.streams["velocity"] = StreamState(("LOCAL_POSITION_NED",), self.velocity_rate_hz)
         self._by_message = {s.message: name for name, s in self.streams.items()}
