@@ -11,6 +11,8 @@ import struct
 
 from pymavlink import mavutil
 
+from companion.model.motors import ardupilot_motor_order
+
 mavlink = mavutil.mavlink
 INT32, REAL32 = mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
 
@@ -45,11 +47,15 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
         p["MAV_0_RATE"] = (0, INT32)
         p["MAV_0_FORWARD"] = (0, INT32)
     else:
-        # FRAME_CLASS 1 quad, 2 hexa, 3 octa (AP_Motors_Class.h); X
-        p["FRAME_CLASS"] = ({4: 1, 6: 2, 8: 3}.get(motors.rotor_count, 0), INT32)
-        p["FRAME_TYPE"] = (1, INT32)
-        for i in range(motors.rotor_count):  # motors 1-8 are functions 33-40, 9-12 are 82-85
-            p[f"SERVO{i + 1}_FUNCTION"] = (33 + i if i < 8 else 82 + i - 8, INT32)
+        # the ArduPilot frame the layout is (AP_MotorsMatrix), each output carrying the motor number at its
+        # rotor's place and spin; a layout ArduPilot has no frame for keeps the SITL's order as motors 1..n
+        frame = ardupilot_motor_order(motors)
+        (frame_class, frame_type), order = frame or (({4: 1, 6: 2, 8: 3}.get(motors.rotor_count, 0), 1),
+                                                     tuple(range(1, motors.rotor_count + 1)))
+        p["FRAME_CLASS"] = (frame_class, INT32)
+        p["FRAME_TYPE"] = (frame_type, INT32)
+        for i, m in enumerate(order):  # motors 1-8 are functions 33-40, 9-12 are 82-85
+            p[f"SERVO{i + 1}_FUNCTION"] = (32 + m if m <= 8 else 82 + m - 9, INT32)
         p["MOT_PWM_MIN"] = (int(motors.pwm_min_us), INT32)
         p["MOT_PWM_MAX"] = (int(motors.pwm_max_us), INT32)
         p["MOT_SPIN_MIN"] = (0.0, REAL32)  # the thrust curve over the whole PWM range, as the SITL's motors

@@ -116,12 +116,60 @@ def test_a_hexa_and_an_octo_are_written_rotor_by_rotor(rotors, first_deg):
     assert np.allclose(got.allocation, motors.allocation, atol=1e-6)
 
 
-def test_an_ardupilot_frame_other_than_the_quad_x_is_said_and_not_written():
+def _same_rotors_through_outputs(cfg, vehicle_motors):
+    """The config's rotor i is on output motor_outputs[i], which carries the vehicle's rotor motor_outputs[i] - 1:
+    the same place and spin (ArduPilot numbers its motors its own way)."""
+    got, on = cfg.airframe.motors, [c - 1 for c in cfg.link.motor_outputs]
+    assert sorted(on) == list(range(vehicle_motors.rotor_count))
+    assert np.allclose(got.rotor_positions_body_m, vehicle_motors.rotor_positions_body_m[on], rtol=0, atol=1e-9)
+    assert np.allclose(got.rotor_km_signed_m, vehicle_motors.rotor_km_signed_m[on], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("rotors, first_deg, frame", [(6, 30.0, (2, 1)), (8, 22.5, (3, 13))])
+def test_an_ardupilot_hexa_and_octo_are_written_from_frame_class_and_type(rotors, first_deg, frame):
+    """FRAME_CLASS/FRAME_TYPE give the rotors' directions and spins in ArduPilot's motor order
+    (AP_MotorsMatrix), SERVOn_FUNCTION each motor's output; the distance is not a parameter, said so."""
+    from dataclasses import replace
+
+    from companion.model.motors import MotorModel, symmetric_frame
+
+    base = MotorModel()  # setup writes the motor model's arm and yaw moment: the SITL's frame at those
+    motors = replace(base, **symmetric_frame(rotors, base.arm_length_m, base.yaw_moment_coeff_m, first_deg))
+    params = {k: v for k, (v, _) in vehicle_parameters("ardupilot", motors, 0.1).items()}
+    assert (params["FRAME_CLASS"], params["FRAME_TYPE"]) == frame
+    s = setup_from_parameters(params, "ardupilot")
+    _same_rotors_through_outputs(config_from_table(parse_toml(s.toml("test"))), motors)
+    assert any("are not parameters" in w for w in s.warnings)
+
+
+def test_an_ardupilot_frame_setup_does_not_know_is_said_and_not_written():
     motors = load_scenario("case3").airframe.motors
     params = {k: v for k, (v, _) in vehicle_parameters("ardupilot", motors, 0.1).items()}
-    params["FRAME_CLASS"] = 2  # a hexa
+    params["FRAME_CLASS"] = 7  # a tricopter
     s = setup_from_parameters(params, "ardupilot")
-    assert "motor_outputs" not in s.link and any("FRAME_CLASS = 2" in w for w in s.warnings)
+    assert "motor_outputs" not in s.link and "rotor_px_m" not in s.motors
+    assert any("FRAME_CLASS = 7" in w for w in s.warnings)
+    params["FRAME_CLASS"] = 2  # a hexa, with the quad's four SERVOn_FUNCTIONs
+    s = setup_from_parameters(params, "ardupilot")
+    assert "motor_outputs" not in s.link and any("assigns motors [1, 2, 3, 4]" in w for w in s.warnings)
+
+
+def test_setup_against_an_ardupilot_octocopter_gives_its_layout(tmp_path):
+    """Live over UDP: the SITL's ArduPilot 4.6 octocopter (a clockwise-numbered X, FRAME_TYPE 13)."""
+    from dataclasses import replace
+    from importlib import resources
+
+    from companion.model.motors import MotorModel, symmetric_frame
+
+    base = MotorModel()
+    frame = symmetric_frame(8, base.arm_length_m, base.yaw_moment_coeff_m, 22.5)
+    scenario = tmp_path / "octo.toml"
+    scenario.write_text((resources.files("sitl_stub") / "scenarios" / "case3.toml").read_text()
+                        + "\n[airframe.motors]\n" + "".join(f"{k} = {list(v)}\n" for k, v in frame.items()))
+    out, printed = _setup_live(tmp_path, "ardupilot", "4.6", [], ("--scenario", str(scenario)))
+    cfg = config_from_table(parse_toml(out.read_text()), str(out))
+    _same_rotors_through_outputs(cfg, replace(load_scenario(str(scenario)).airframe.motors))
+    assert cfg.link.motor_outputs == (1, 8, 7, 6, 5, 4, 3, 2)
 
 
 def test_setup_against_a_px4_dronecan_hexacopter_gives_its_layout(tmp_path):

@@ -206,3 +206,65 @@ def symmetric_frame(rotors: int, arm_length_m: float, yaw_moment_coeff_m: float,
     return {"rotor_px_m": tuple((arm_length_m * np.cos(az)).tolist()),
             "rotor_py_m": tuple((arm_length_m * np.sin(az)).tolist()),
             "rotor_km_m": tuple((spin * yaw_moment_coeff_m).tolist())}
+
+
+# ArduPilot's frames (AP_MotorsMatrix.cpp, setup_*_matrix): per (FRAME_CLASS, FRAME_TYPE), each motor in motor-
+# number order as (angle from the nose towards the right, degrees; +1 CCW / -1 CW). Classes: 1 quad, 2 hexa,
+# 3 octa, 4 octaquad (coaxial); types: 0 plus, 1 X, 13 DJI X, 14 clockwise X (AP_Motors_Class.h).
+_CW, _CCW = -1.0, 1.0
+ARDUPILOT_FRAMES: dict[tuple[int, int], tuple[tuple[float, float], ...]] = {
+    (1, 0): ((90, _CCW), (-90, _CCW), (0, _CW), (180, _CW)),
+    (1, 1): ((45, _CCW), (-135, _CCW), (-45, _CW), (135, _CW)),
+    (2, 0): ((0, _CW), (180, _CCW), (-120, _CW), (60, _CCW), (-60, _CCW), (120, _CW)),
+    (2, 1): ((90, _CW), (-90, _CCW), (-30, _CW), (150, _CCW), (30, _CCW), (-150, _CW)),
+    (2, 13): ((30, _CCW), (-30, _CW), (-90, _CCW), (-150, _CW), (150, _CCW), (90, _CW)),
+    (2, 14): ((30, _CCW), (90, _CW), (150, _CCW), (-150, _CW), (-90, _CCW), (-30, _CW)),
+    (3, 0): ((0, _CW), (180, _CW), (45, _CCW), (135, _CCW), (-45, _CCW), (-135, _CCW), (-90, _CW), (90, _CW)),
+    (3, 1): ((22.5, _CW), (-157.5, _CW), (67.5, _CCW), (157.5, _CCW), (-22.5, _CCW), (-112.5, _CCW), (-67.5, _CW),
+             (112.5, _CW)),
+    (3, 13): ((22.5, _CCW), (-22.5, _CW), (-67.5, _CCW), (-112.5, _CW), (-157.5, _CCW), (157.5, _CW), (112.5, _CCW),
+              (67.5, _CW)),
+    (3, 14): ((22.5, _CCW), (67.5, _CW), (112.5, _CCW), (157.5, _CW), (-157.5, _CCW), (-112.5, _CW), (-67.5, _CCW),
+              (-22.5, _CW)),
+    (4, 0): ((0, _CCW), (-90, _CW), (180, _CCW), (90, _CW), (-90, _CCW), (0, _CW), (90, _CCW), (180, _CW)),
+    (4, 1): ((45, _CCW), (-45, _CW), (-135, _CCW), (135, _CW), (-45, _CCW), (45, _CW), (135, _CCW), (-135, _CW)),
+    (4, 14): ((45, _CCW), (45, _CW), (135, _CW), (135, _CCW), (-135, _CCW), (-135, _CW), (-45, _CW), (-45, _CCW)),
+}
+
+
+def ardupilot_frame(frame_class: int, frame_type: int, arm_length_m: float, yaw_moment_coeff_m: float
+                    ) -> dict[str, tuple[float, ...]] | None:
+    """The ``rotor_px_m``, ``rotor_py_m`` and ``rotor_km_m`` of an ArduPilot frame in its motor order, rotor i
+    at ``arm_length_m`` (d [cos a_i, sin a_i] in body FRD: AP_MotorsMatrix's roll factor cos(a + 90) and
+    pitch factor cos(a) are -y and x of the unit arm) spinning s_i (km = s_i c_tau); None for a frame not in
+    ARDUPILOT_FRAMES."""
+    motors = ARDUPILOT_FRAMES.get((frame_class, frame_type))
+    if motors is None:
+        return None
+    az = np.deg2rad([a for a, _ in motors])
+    return {"rotor_px_m": tuple((arm_length_m * np.cos(az)).tolist()),
+            "rotor_py_m": tuple((arm_length_m * np.sin(az)).tolist()),
+            "rotor_km_m": tuple(s * yaw_moment_coeff_m for _, s in motors)}
+
+
+def ardupilot_motor_order(model: MotorModel) -> tuple[tuple[int, int], tuple[int, ...]] | None:
+    """An ArduPilot (FRAME_CLASS, FRAME_TYPE) this layout is, and for each of its rotors the ArduPilot motor
+    number (1-based) at its place and spin; None when it is none of ARDUPILOT_FRAMES."""
+    pos = model.rotor_positions_body_m[:, :2]
+    arm = float(np.mean(np.hypot(pos[:, 0], pos[:, 1])))
+    spin = np.sign(model.rotor_km_signed_m)
+    for key, motors in ARDUPILOT_FRAMES.items():
+        if len(motors) != model.rotor_count:
+            continue
+        ref = ardupilot_frame(*key, arm, 1.0)
+        ref_pos = np.column_stack([ref["rotor_px_m"], ref["rotor_py_m"]])
+        order = []
+        for p, s in zip(pos, spin, strict=True):
+            match = [m for m in range(len(motors)) if np.allclose(ref_pos[m], p, atol=1e-3 * arm)
+                     and ref["rotor_km_m"][m] == s and m + 1 not in order]
+            if not match:
+                break
+            order.append(match[0] + 1)
+        else:
+            return key, tuple(order)
+    return None

@@ -26,7 +26,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.model.motors import ROTOR_COUNT, ROTOR_SPIN, rotor_positions
+from companion.model.motors import (
+    ARDUPILOT_FRAMES,
+    ROTOR_COUNT,
+    ROTOR_SPIN,
+    MotorModel,
+    ardupilot_frame,
+    rotor_positions,
+)
 from companion.service.config import LinkConfig
 
 # What the service asks for, in bytes per second of MAVLink 2 (payload + 12 bytes of framing):
@@ -35,6 +42,8 @@ from companion.service.config import LinkConfig
 SERVICE_LINK_BPS = 74 * 200 + 49 * 50 + 64 * 10 + 60 * 50 + 14 + 24
 PX4_MOTOR_FUNCTION = 101  # PWM_*_FUNCn: Motor 1
 ARDUPILOT_MOTOR_FUNCTION = 33  # SERVOn_FUNCTION: Motor 1
+# ArduPilot has no parameter for the rotors' distance and yaw moment: the motor model's defaults
+ARDUPILOT_ARM_M, ARDUPILOT_KM_M = MotorModel().arm_length_m, MotorModel().yaw_moment_coeff_m
 GEOMETRY_TOLERANCE = 1e-3  # relative: a rotor position or coefficient that differs by more is not the quad X
 
 
@@ -215,11 +224,22 @@ def _ardupilot(p: dict, link: LinkConfig) -> Setup:
     frame_class, frame_type = int(p.get("FRAME_CLASS", 0)), int(p.get("FRAME_TYPE", 0))
     motors = {_ardupilot_motor(int(v)): int(k[5:-9]) for k, v in p.items()
               if k.startswith("SERVO") and k.endswith("_FUNCTION") and k[5:-9].isdigit() and _ardupilot_motor(int(v))}
-    if frame_class != 1 or frame_type != 1:
-        s.warnings.append(f"FRAME_CLASS = {frame_class}, FRAME_TYPE = {frame_type}: setup knows ArduPilot's quad X "
-                          "(1, 1) only; give [airframe.motors] rotor_px_m, rotor_py_m, rotor_km_m and "
-                          "[link] motor_outputs by hand")
-    elif motors:
+    layout = ardupilot_frame(frame_class, frame_type, ARDUPILOT_ARM_M, ARDUPILOT_KM_M)
+    if layout is None:
+        known = ", ".join(f"{c}/{t}" for c, t in ARDUPILOT_FRAMES)
+        s.warnings.append(f"FRAME_CLASS = {frame_class}, FRAME_TYPE = {frame_type}: not a frame setup knows "
+                          f"(FRAME_CLASS/FRAME_TYPE {known}); give [airframe.motors] rotor_px_m, rotor_py_m, "
+                          "rotor_km_m and [link] motor_outputs by hand")
+    elif sorted(motors) != list(range(1, len(layout["rotor_px_m"]) + 1)):
+        s.warnings.append(f"FRAME_CLASS = {frame_class}, FRAME_TYPE = {frame_type} has {len(layout['rotor_px_m'])} "
+                          f"motors, SERVOn_FUNCTION assigns motors {sorted(motors)}: [link] motor_outputs not written")
+    else:
+        if (frame_class, frame_type) != (1, 1):  # the quad X is the motor model's default layout
+            s.motors.update({k: list(v) for k, v in layout.items()})
+            s.warnings.append(f"FRAME_CLASS = {frame_class}, FRAME_TYPE = {frame_type}: the rotors' directions and "
+                              f"spins are ArduPilot's, their distance {ARDUPILOT_ARM_M} m and yaw moment "
+                              f"{ARDUPILOT_KM_M} m are not parameters: scale rotor_px_m, rotor_py_m to the arm "
+                              "you measure and rotor_km_m to the props'")
         outputs = [motors[m] for m in sorted(motors)]
         ports = {(c - 1) // 16 for c in outputs}
         if len(ports) != 1:
