@@ -86,19 +86,31 @@ class AutopilotProfile:
     gps_clocked: bool = False
     servo_port1: bool = False
     imu_lowpass_hz: float = 0.0  # ArduPilot: its IMU messages low-passed (INS_ACCEL_FILTER, INS_GYRO_FILTER)
+    # ArduPilot: its IMU messages carry what its calibration left of the sensors' offsets (its EKF's bias
+    # estimate is not taken out: GCS_Common.cpp send_raw_imu); PX4's HIGHRES_IMU has EKF2's biases taken out
+    imu_accel_bias_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_gyro_bias_rps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # ESC telemetry, sent when asked for (PX4: ESC_STATUS from bidirectional DShot or DroneCAN ESCs; ArduPilot:
     # ESC_TELEMETRY_1_TO_4 ...): each rotor's speed as it turns (battery sag included); else the request is
     # DENIED, as from a vehicle on PWM ESCs
     esc_telemetry: bool = False
 
 
+# what an accelerometer calibration (INS_ACCOFFS) leaves, and the gyros a while after their calibration at boot
+# (INS_GYR_CAL) with the vehicle still
+ARDUPILOT_ACCEL_BIAS_MPS2 = (0.10, -0.08, 0.12)
+ARDUPILOT_GYRO_BIAS_RPS = (0.0005, -0.0004, 0.0003)
 SITL_PROFILES = {("px4", "1.14"): AutopilotProfile(), ("px4", "main"): AutopilotProfile(firmware="main", gps_utc=True,
                                                                                        motor_encoding="dshot",
                                                                                        esc_telemetry=True),
                  ("ardupilot", "4.5"): AutopilotProfile("ardupilot", "4.5", highres_imu=False, gps_clocked=True,
-                                                        servo_port1=True, imu_lowpass_hz=20.0),
+                                                        servo_port1=True, imu_lowpass_hz=20.0,
+                                                        imu_accel_bias_mps2=ARDUPILOT_ACCEL_BIAS_MPS2,
+                                                        imu_gyro_bias_rps=ARDUPILOT_GYRO_BIAS_RPS),
                  ("ardupilot", "4.6"): AutopilotProfile("ardupilot", "4.6", gps_clocked=True, servo_port1=True,
-                                                        imu_lowpass_hz=20.0, esc_telemetry=True)}
+                                                        imu_lowpass_hz=20.0, esc_telemetry=True,
+                                                        imu_accel_bias_mps2=ARDUPILOT_ACCEL_BIAS_MPS2,
+                                                        imu_gyro_bias_rps=ARDUPILOT_GYRO_BIAS_RPS)}
 
 
 def open_link(url: str, sysid: int):
@@ -154,6 +166,8 @@ class SitlVehicle:
         self._budget_bps = float(params.get("MAV_0_RATE", (0, 0))[0]) if profile.autopilot == "px4" else 0.0
         self._budget_bytes = 0.1 * self._budget_bps
         self._dshot_min = float(params.get("DSHOT_MIN", (0.055, 0))[0])
+        self._accel_bias = np.array(profile.imu_accel_bias_mps2)
+        self._gyro_bias = np.array(profile.imu_gyro_bias_rps)
         self._imu_filter = LowPass2(profile.imu_lowpass_hz, 1.0 / scenario.dt_s, 6) if profile.imu_lowpass_hz \
             else None
         self.sim = Simulation(scenario, seed, record=False)
@@ -289,12 +303,13 @@ class SitlVehicle:
         if self._budget_bps:
             self._budget_bytes = min(self._budget_bytes + self._budget_bps * self.sim.dt, 0.1 * self._budget_bps)
         box = self._imu_sum
-        box[0] = box[0] + samples.accel_body_mps2
-        box[1] = box[1] + samples.gyro_body_rps
+        box[0] = box[0] + samples.accel_body_mps2 + self._accel_bias
+        box[1] = box[1] + samples.gyro_body_rps + self._gyro_bias
         box[2] += 1
         imu_ready = box[2] == self._imu_box
         if self._imu_filter is not None:  # ArduPilot filters every sample, whatever it sends
-            filtered = self._imu_filter.step(np.concatenate([samples.accel_body_mps2, samples.gyro_body_rps]))
+            filtered = self._imu_filter.step(np.concatenate([samples.accel_body_mps2 + self._accel_bias,
+                                                             samples.gyro_body_rps + self._gyro_bias]))
             box[0], box[1] = filtered[:3], filtered[3:]
         if imu_ready:
             self._last_imu = (boot, box[0] / box[2], box[1] / box[2])

@@ -1,7 +1,8 @@
 """The service against sitl-stub's autopilot profiles over UDP, as two processes (issue 15's acceptance):
 PX4 1.14 with PWM, PX4 main (GPS in UTC, DShot), a PX4 hexacopter on DroneCAN ESCs, ArduPilot 4.5
 (HIGHRES_IMU refused: RAW_IMU), ArduPilot 4.6 (HIGHRES_IMU, repeated fixes, port 1) and an ArduPilot
-octocopter, each against PX4 1.14 with PWM (the contract) on the same airframe, flight and seed. The
+octocopter, each against PX4 1.14 with PWM (the contract) on the same airframe, flight and seed; ArduPilot
+with its IMU's residual offset calibrated (uncalibrated: tests/test_sitl_profiles.py). The
 estimator runs on the vehicle's clock, so the accuracy does not depend on the machine's load; the rates
 are measured on the wall clock, at 2x."""
 
@@ -20,6 +21,7 @@ from _peer import free_port, wait_udp_bound  # noqa: E402
 from companion.analysis.review import FlightLog, truth_figures, truth_series  # noqa: E402
 from companion.logs.reader import read_messages, stamp_s  # noqa: E402
 from companion.model.motors import symmetric_frame  # noqa: E402
+from sitl_stub.mavlink_vehicle import ARDUPILOT_ACCEL_BIAS_MPS2  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
@@ -37,8 +39,13 @@ def layout_toml(rotors: int) -> str:
 def fly(tmp_path, autopilot, firmware, link="", rotors=4, outputs=None):
     layout = layout_toml(rotors)
     cfg = tmp_path / "service.toml"
+    # ArduPilot's IMU keeps what its calibration left of the accelerometer's offset (the SITL's
+    # ARDUPILOT_ACCEL_BIAS_MPS2): the vehicle's offset as companion calibrate gives it, exactly here
+    offset = f"[airframe.imu]\naccel_offset_body_mps2 = {list(ARDUPILOT_ACCEL_BIAS_MPS2)}\n" \
+        if autopilot == "ardupilot" else ""
     cfg.write_text(f"[link]\n{link}\n[estimator]\ngps_pos_noise_m = 0.1\ngps_alt_noise_m = 0.1\n"
-                   "fusion_horizon_s = 0.02\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + layout)
+                   "fusion_horizon_s = 0.02\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + layout
+                   + offset)
     # case 3 at the rates the service asks for (GPS 10 Hz, motors 50 Hz): a request then changes no rate,
     # and the flight does not depend on when it lands (the load)
     sc_text = (resources.files("sitl_stub") / "scenarios" / "case3.toml").read_text()

@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from companion.model.motors import symmetric_frame  # noqa: E402
 from companion.service.app import WindService  # noqa: E402
 from companion.service.config import ServiceConfig  # noqa: E402
-from sitl_stub.mavlink_vehicle import SITL_PROFILES, SitlVehicle  # noqa: E402
+from sitl_stub.mavlink_vehicle import ARDUPILOT_ACCEL_BIAS_MPS2, SITL_PROFILES, SitlVehicle  # noqa: E402
 from sitl_stub.scenario import load_scenario  # noqa: E402
 
 FLIGHT_S = 30.0
@@ -60,14 +60,18 @@ def scenario(rotors=4, thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0):
 
 
 def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_rate_hz=None, auto_bias=False,
-        thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0, estimator=None, log_file=None, **link):
+        thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0, estimator=None, log_file=None, calibrated=True, **link):
     """``thrust_loss_per_s``: the SITL's battery sag; ``thrust_coeff_n_s2``: the rotors' T = k w^2 (the SITL's and
     the service's airframe); ``estimator``: [estimator] settings changed; ``log_file``: the service's log,
-    written whole."""
+    written whole; ``calibrated``: an ArduPilot vehicle's accelerometer offset (what its calibration left,
+    the SITL's ARDUPILOT_ACCEL_BIAS_MPS2) given to the service, as companion calibrate would."""
     sc = scenario(rotors, thrust_loss_per_s, thrust_coeff_n_s2)
     if gps_rate_hz:
         sc = sc.copy(gps=replace(sc.gps, rate_hz=gps_rate_hz))
     cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
+    if autopilot == "ardupilot" and calibrated:
+        offset = np.array(ARDUPILOT_ACCEL_BIAS_MPS2)
+        cfg = replace(cfg, airframe=cfg.airframe.with_changes(accel_offset_body_mps2=offset))
     cfg = replace(cfg, link=replace(cfg.link, **link))
     if auto_bias:
         cfg = replace(cfg, estimator=replace(cfg.estimator, estimate_accel_bias="auto"))
@@ -173,16 +177,23 @@ def test_ardupilot_repeats_fixes_faster_than_its_receiver_and_sends_port_1(tmp_p
 
 
 def test_auto_estimates_the_accelerometer_offset_only_where_the_imu_is_not_bias_corrected(tmp_path):
-    """``estimate_accel_bias = "auto"``: on for ArduPilot's RAW_IMU, off for PX4's HIGHRES_IMU; its cost on
-    this flight is printed (it is not the default for that reason: docs/autopilots.md)."""
-    sc = load_scenario("case3")
+    """``estimate_accel_bias = "auto"``: on for ArduPilot's RAW_IMU, off for PX4's HIGHRES_IMU. On ArduPilot's
+    IMU with its offset not calibrated, it takes back part of what the offset costs, not all: on this flight
+    the heading does not change, and a constant offset in x and y is then the same as a constant wind (and
+    in z, as a thrust scale); only a calibration (companion calibrate, flights that turn) tells them apart."""
     rmse = {}
-    for autopilot, firmware in (("px4", "1.14"), ("ardupilot", "4.5")):
-        svc, _, _, rmse[autopilot], _ = fly(tmp_path / autopilot, autopilot, firmware, auto_bias=True)
-        assert svc.estimator.mean.layout.accel_bias == (autopilot == "ardupilot")
-        assert any("accelerometer offset estimated" in e for e in svc.events) == (autopilot == "ardupilot")
-    print(f"\nwith estimate_accel_bias = auto: RMSE PX4 1.14 {np.round(rmse['px4'], 3)}, ArduPilot 4.5 "
-          f"{np.round(rmse['ardupilot'], 3)} (case 3, {sc.name}, seed 3)")
+    for autopilot, firmware, auto in (("px4", "1.14", True), ("ardupilot", "4.5", True), ("ardupilot", "4.5", False)):
+        svc, _, _, rmse[autopilot, auto], _ = fly(tmp_path / f"{autopilot}{auto}", autopilot, firmware, auto_bias=auto,
+                                                  calibrated=False, imu_filter_hz=20.0 if autopilot != "px4" else 0.0)
+        assert svc.estimator.mean.layout.accel_bias == (auto and autopilot == "ardupilot")
+        assert any("accelerometer offset estimated" in e for e in svc.events) == (auto and autopilot == "ardupilot")
+    _, _, _, calibrated, _ = fly(tmp_path / "calibrated", "ardupilot", "4.5", imu_filter_hz=20.0)
+    print(f"\nArduPilot 4.5, its offset {ARDUPILOT_ACCEL_BIAS_MPS2} m/s^2 not calibrated: RMSE "
+          f"{np.round(rmse['ardupilot', False], 3)}, with estimate_accel_bias = auto "
+          f"{np.round(rmse['ardupilot', True], 3)}; "
+          f"calibrated {np.round(calibrated, 3)}; PX4 1.14 with auto {np.round(rmse['px4', True], 3)} (case 3, seed 3)")
+    assert np.all(rmse["ardupilot", True] < rmse["ardupilot", False])
+    assert np.all(calibrated < rmse["ardupilot", True])
 
 
 def test_ardupilot_filters_its_imu_and_the_delay_can_be_taken_out(tmp_path):
