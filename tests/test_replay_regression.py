@@ -2,10 +2,10 @@
 
 The flight (``tests/data/replay-case3.mcap``: the raw frames of a 12 s `companion demo` of case 3, made
 by ``tests/data/make_replay_fixture.py``) is replayed with the default config, and a SHA-256 of every
-record of the new log (topic, log time, bytes, in file order; the measured step time of ``/estimator``
-records, a wall-clock figure, set aside) is compared with the one recorded in
-``tests/data/replay-case3.json``. A refactoring must leave it unchanged; a change that is meant to move
-the estimates records it anew, and says why in its commit:
+record of the new log (topic, log time, bytes, in file order; a JSON record's values re-encoded
+canonically; the measured step time of ``/estimator`` records, a wall-clock figure, set aside) is
+compared with the one recorded in ``tests/data/replay-case3.json``. A refactoring must leave it
+unchanged; a change that is meant to move the estimates records it anew, and says why in its commit:
 
     python tests/test_replay_regression.py --record
 
@@ -73,10 +73,13 @@ def replayed(tmp_dir: Path) -> tuple[str, dict, np.ndarray]:
     with out.open("rb") as fh:
         for _, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
             data = msg.data
-            if channel.topic == "/estimator":
+            if channel.message_encoding == "json":
+                # the values, not their spelling: re-encoded canonically (a float's repr is exact), so that
+                # the JSON encoder the log is written with can change and the check still sees every bit
                 record = json.loads(data)
-                assert record.pop("step_us") > 0.0
-                data = json.dumps(record).encode()
+                if channel.topic == "/estimator":
+                    assert record.pop("step_us") > 0.0
+                data = json.dumps(record, sort_keys=True, separators=(",", ":")).encode()
             digest.update(channel.topic.encode() + b"\0" + msg.log_time.to_bytes(8, "little")
                           + len(data).to_bytes(4, "little") + data)
             counts[channel.topic] += 1

@@ -36,8 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf
-from scipy.stats import chi2
 
+from companion.estimation.chi2 import chi2_quantile
 from companion.estimation.interface import Estimate, WindEstimator
 from companion.estimation.nav_models import AccelerometerModel, AccelNoiseAdapter, NavNoise, NavProcessModel
 from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
@@ -123,8 +123,8 @@ class WindUKF(WindEstimator):
         self.space = space = NavStateSpace(self.layout)
         self.R_gps = np.diag([c.noise.gps_pos_noise_m**2] * 2 + [c.noise.gps_alt_noise_m**2])
         self.weights = UnscentedWeights.scaled(self.layout.dof, c.alpha, c.beta, c.kappa)
-        self.gate_accel = float(chi2.ppf(c.gate_accel_probability, 3))
-        self.gate_gps = float(chi2.ppf(c.gate_gps_probability, 3))
+        self.gate_accel = chi2_quantile(c.gate_accel_probability, 3)
+        self.gate_gps = chi2_quantile(c.gate_gps_probability, 3)
         self.calibrated_force_dist = np.zeros(3) if force_dist_ned_n is None else \
             np.asarray(force_dist_ned_n, float)
         self.process.set_force_disturbance(self.calibrated_force_dist)

@@ -1,6 +1,9 @@
 """The service's flight log: MCAP files written by a thread behind a bounded queue.
 
-Writing never blocks the estimator. If the disk cannot keep up, the queue fills. Every record that
+Writing never blocks the estimator. The queue is a deque the event loop appends to and the writer thread
+drains every WRITER_PERIOD_S: no lock and no wake-up per record (a ``queue.Queue`` costs a lock and a
+condition's notify on each put, a tenth of the service's busy time at 850 records a second, issue 16).
+If the disk cannot keep up, the queue fills. Every record that
 then cannot be queued is counted (``dropped``) and reported loudly on stderr, at most once a
 second, never silently. Chunks are flushed to the disk at least once a second, so a crash loses at
 most the last second. Files are rotated by size and time and named by their start time
@@ -10,15 +13,15 @@ software version as metadata.
 
 from __future__ import annotations
 
-import queue
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 from companion.logs.writer import JsonMcapWriter
 
-_STOP = object()
+WRITER_PERIOD_S = 0.02  # the writer thread drains the queue this often: a record waits at most about this
 
 
 class Logbook:
@@ -39,7 +42,9 @@ class Logbook:
         self.metadata = metadata
         self.rotate_bytes, self.rotate_s = rotate_bytes, rotate_s
         self.flush_interval_s = flush_interval_s
-        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.queue: deque = deque()  # appended by the event loop, popped by the writer thread (both atomic)
+        self.queue_size = queue_size
+        self._stop = threading.Event()
         self.dropped = 0
         self.written = 0
         self.queue_peak = 0  # the most records ever waiting: how close the disk came to dropping them
@@ -70,18 +75,21 @@ class Logbook:
                 self.dropped += 1
                 print(f"companion: LOG WRITE FAILED ({self.error}); logging stopped", file=sys.stderr, flush=True)
             return
-        try:
-            if block:
-                self.queue.put((topic, log_time_ns, payload))
-                return
-            self.queue.put_nowait((topic, log_time_ns, payload))
-        except queue.Full:
-            self.dropped += 1
-            now = time.monotonic()
-            if now - self._last_warning > 1.0:
-                self._last_warning = now
-                print(f"companion: LOG QUEUE FULL: the disk is not keeping up; {self.dropped} records not logged",
-                      file=sys.stderr, flush=True)
+        q = self.queue
+        if len(q) < self.queue_size:
+            q.append((topic, log_time_ns, payload))
+            return
+        if block:
+            while len(q) >= self.queue_size and self._thread.is_alive():
+                time.sleep(0.001)
+            q.append((topic, log_time_ns, payload))
+            return
+        self.dropped += 1
+        now = time.monotonic()
+        if now - self._last_warning > 1.0:
+            self._last_warning = now
+            print(f"companion: LOG QUEUE FULL: the disk is not keeping up; {self.dropped} records not logged",
+                  file=sys.stderr, flush=True)
 
     def close(self, timeout_s: float = 10.0) -> None:
         if self.synchronous:
@@ -94,7 +102,7 @@ class Logbook:
                           flush=True)
                 self._writer = None
             return
-        self.queue.put(_STOP)
+        self._stop.set()
         self._thread.join(timeout_s)
 
     def _write(self, topic: str, t_ns: int, payload) -> None:
@@ -126,21 +134,19 @@ class Logbook:
 
     def _run(self) -> None:
         last_flush = time.monotonic()
+        q = self.queue
         try:
             self._open()
             while True:
-                try:
-                    item = self.queue.get(timeout=0.2)
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    break
+                stopping = self._stop.wait(WRITER_PERIOD_S)
+                waiting = len(q)
+                if waiting > self.queue_peak:
+                    self.queue_peak = waiting
+                for _ in range(len(q) if not stopping else 0):  # what is there now: the flush below still comes
+                    self._write(*q.popleft())
+                while stopping and q:
+                    self._write(*q.popleft())
                 w = self._writer
-                if item is not None:
-                    self._write(*item)
-                    waiting = self.queue.qsize()
-                    if waiting > self.queue_peak:
-                        self.queue_peak = waiting
                 now = time.monotonic()
                 if now - last_flush >= self.flush_interval_s:
                     w.flush()
@@ -148,11 +154,17 @@ class Logbook:
                     if w.bytes_written >= self.rotate_bytes or now - self._opened_at >= self.rotate_s:
                         w.close()
                         self._open()
+                if stopping:
+                    break
         except OSError as exc:  # disk full, removed directory: say so, keep the service alive
             self.error = f"{type(exc).__name__}: {exc}"
             print(f"companion: LOG WRITE FAILED ({self.error}); logging stopped", file=sys.stderr, flush=True)
-            while self.queue.get() is not _STOP:
-                self.dropped += 1
+            while not self._stop.is_set() or q:
+                if q:
+                    q.popleft()
+                    self.dropped += 1
+                else:
+                    self._stop.wait(WRITER_PERIOD_S)
         finally:
             if self._writer is not None:
                 try:

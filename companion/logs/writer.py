@@ -7,6 +7,9 @@ dict of one offset per channel: about 1.4 kB each on the Python heap, and severa
 resident memory once those small, long-lived objects are scattered among the chunks' short-lived
 buffers. ``PackedChunkIndexes`` keeps each entry as the bytes the summary will hold instead (about
 230 bytes, in one buffer), and the file written is byte for byte the same.
+
+Records are encoded by orjson (a tenth of the stdlib encoder's time, issue 16), compact, with NaN and the
+infinities as null.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import orjson
 from mcap.data_stream import RecordBuilder
 from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
@@ -60,10 +64,10 @@ class JsonMcapWriter:
         """``obj`` as JSON. NaN and infinities are written as null: JSON has no NaN, and a reader such as
         Foxglove's (JSON.parse) refuses a message that has one."""
         try:
-            text = _ENCODER.encode(obj)
-        except ValueError:
-            text = _ENCODER.encode(_finite_or_null(obj))
-        self.write_bytes(topic, log_time_ns, text.encode(), publish_time_ns)
+            data = orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)  # NaN and infinities as null
+        except orjson.JSONEncodeError:  # what orjson does not take (an integer beyond 64 bits): the stdlib's
+            data = _ENCODER.encode(_finite_or_null(obj)).encode()
+        self.write_bytes(topic, log_time_ns, data, publish_time_ns)
 
     def write_bytes(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
         seq = self._seq[topic]
