@@ -22,7 +22,7 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_SENT = re.compile(r"(?:HIGHRES_IMU|GPS_RAW_INT|SERVO_OUTPUT_RAW|ATTITUDE_QUATERNION|HEARTBEAT|\b77) (\d+)")
+_SENT = re.compile(r"sent ([^;]*);")  # sitl-stub's stop line: "sent NAME count, NAME count, ...;"
 
 
 def free_udp_port() -> int:
@@ -34,7 +34,8 @@ def free_udp_port() -> int:
 def frame_counts(sitl_stderr: str, service_stderr: str) -> tuple[int, int, str]:
     """(frames the SITL sent, command acks included; frames the service received; its stop line)."""
     summary = [line for line in service_stderr.splitlines() if "stopped" in line]
-    sent = sum(int(n) for n in _SENT.findall(sitl_stderr))
+    sent = sum(int(pair.rsplit(" ", 1)[1]) for line in _SENT.findall(sitl_stderr) for pair in line.split(", ")
+               if pair.strip())
     received = int(re.search(r"(\d+) frames in", summary[-1]).group(1)) if summary else -1
     return sent, received, summary[-1] if summary else ""
 

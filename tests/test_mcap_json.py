@@ -44,6 +44,41 @@ def test_packed_chunk_indexes_write_the_same_file_as_the_mcap_writer(tmp_path, m
     assert n == summary.statistics.message_count > 0
 
 
+def test_the_fast_message_path_writes_the_same_file_as_the_mcap_writer(tmp_path, monkeypatch):
+    """Messages out of time order too (a log time before the first, one after a later), small chunks
+    (one closes mid-second), every channel: the same bytes as through the library's add_message."""
+    def flight(path):
+        w = JsonMcapWriter(path, profile="companion-wind", chunk_size=4096)
+        for topic in ("/a", "/b"):
+            w.add_channel(topic, "Vec", vector_schema("Vec", {"x": "number"}))
+        w.add_raw_channel("/raw", "mavlink2", "mavlink.v2")
+        for k in range(3000):
+            t = 1_000_000_000 + k * 1_000_000 + (-500_000_000 if k % 97 == 5 else 0)
+            w.write("/a" if k % 3 else "/b", t, {"x": k * 0.25})
+            w.write_bytes("/raw", t + 7, bytes(range(k % 50)), publish_time_ns=t - 3)
+            if k % 700 == 0:
+                w._writer.flush()
+        w.close()
+        return w
+
+    fast = flight(tmp_path / "fast.mcap")
+    assert fast._add_message.__name__ == "add"  # the fast path was taken
+    monkeypatch.setattr(mcap_json, "_fast_add_message", lambda writer: lambda c, t, d, p, s: writer.add_message(
+        channel_id=c, log_time=t, data=d, publish_time=p, sequence=s))
+    flight(tmp_path / "stock.mcap")
+    assert (tmp_path / "fast.mcap").read_bytes() == (tmp_path / "stock.mcap").read_bytes()
+
+
+def test_a_writer_not_as_expected_gets_the_librarys_add_message():
+    class Other:
+        def add_message(self, **kw):
+            self.kw = kw
+    other = Other()
+    add = mcap_json._fast_add_message(other)
+    add(3, 10, b"x", 9, 1)
+    assert other.kw == {"channel_id": 3, "log_time": 10, "data": b"x", "publish_time": 9, "sequence": 1}
+
+
 def test_packed_chunk_indexes_keep_a_few_hundred_bytes_per_chunk(tmp_path):
     w = _write_flight(tmp_path / "f.mcap", chunks=100)
     # each entry: the record header, 7 fixed fields, the compression name and 10 bytes per channel

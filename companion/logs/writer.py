@@ -17,13 +17,15 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 import sys
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import orjson
 from mcap.data_stream import RecordBuilder
-from mcap.records import ChunkIndex
+from mcap.opcode import Opcode
+from mcap.records import ChunkIndex, MessageIndex
 from mcap.writer import CompressionType, Writer
 
 
@@ -35,6 +37,7 @@ class JsonMcapWriter:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=comp)
         self.chunk_indexes = PackedChunkIndexes.install(self._writer)  # None: the library's own list
+        self._add_message = _fast_add_message(self._writer)
         self._writer.start(profile=profile, library="companion-wind")
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -72,9 +75,8 @@ class JsonMcapWriter:
     def write_bytes(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
-        self._writer.add_message(channel_id=self._channels[topic], log_time=int(log_time_ns), data=data,
-                                 publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
-                                 sequence=seq & 0xFFFFFFFF)
+        self._add_message(self._channels[topic], int(log_time_ns), data,
+                          int(log_time_ns if publish_time_ns is None else publish_time_ns), seq & 0xFFFFFFFF)
 
     def flush(self) -> None:
         """Close the open chunk and push it to the disk: a crash after this loses nothing before it."""
@@ -100,6 +102,59 @@ class JsonMcapWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+_MESSAGE_FIXED = 2 + 4 + 8 + 8
+
+
+def _fast_add_message(writer: Writer):
+    """``add_message(channel_id, log_time, data, publish_time, sequence)`` for ``writer``: what the mcap
+    writer's own does (the file's statistics, the chunk's time range and message index, then the Message
+    record), with the record's head packed once instead of field by field through the library's record
+    builder (a tenth of its 24 us a message here, at 850 messages a second; issue 16). It reaches the writer's
+    private state by name, as PackedChunkIndexes does; where that state is not as expected (another mcap
+    release, or a writer without chunks), it is the library's own add_message. tests/test_mcap_json.py
+    checks that both write the same bytes."""
+    stats = getattr(writer, "_Writer__statistics", None)
+    chunk = getattr(writer, "_Writer__chunk_builder", None)
+    finalize = getattr(writer, "_Writer__maybe_finalize_chunk", None)
+    buffer = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+    if stats is None or chunk is None or finalize is None or buffer is None or \
+            not hasattr(chunk, "message_indices") or not hasattr(stats, "channel_message_counts"):
+        def library(channel_id, log_time, data, publish_time, sequence):
+            writer.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
+                               sequence=sequence)
+        return library
+    pack = _MESSAGE_HEAD.pack
+    opcode = int(Opcode.MESSAGE)
+
+    def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        if stats.message_count == 0:
+            stats.message_start_time = log_time
+        elif log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        if chunk.num_messages == 0:
+            chunk.message_start_time = log_time
+        elif log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        buf = chunk.record_writer._buffer  # the builder replaces its buffer at each chunk's end
+        index = chunk.message_indices.get(channel_id)
+        if not index:
+            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, buf.tell()))
+        chunk.num_messages += 1
+        buf.write(pack(opcode, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        finalize()
+
+    return add
 
 
 _warned_unpacked = False
