@@ -130,6 +130,7 @@ def _fast_add_message(writer: Writer):
     opcode = int(Opcode.MESSAGE)
 
     def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        # the file's time range, then the chunk's: written out twice, as a call per message would cost more
         if stats.message_count == 0:
             stats.message_start_time = log_time
         elif log_time < stats.message_start_time:
