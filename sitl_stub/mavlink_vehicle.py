@@ -154,7 +154,7 @@ class SitlVehicle:
         self.scenario = scenario
         self.profile = profile
         params = vehicle_parameters(profile.autopilot, scenario.airframe.motors, scenario.gps.latency_s,
-                                    profile.motor_encoding, parameter_overrides)
+                                    profile.motor_encoding, parameter_overrides, profile.esc_telemetry)
         self.parameters = list(params.items())
         # PX4: HIGHRES_IMU is the box-car mean over 1/IMU_INTEG_RATE, and cannot come faster
         integ_rate = params.get("IMU_INTEG_RATE", (1.0 / scenario.dt_s, 0))[0] if profile.autopilot == "px4" \

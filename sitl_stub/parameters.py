@@ -18,8 +18,10 @@ INT32, REAL32 = mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
 
 
 def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encoding: str = "pwm",
-                       overrides: dict | None = None) -> dict[str, tuple[float, int]]:
-    """{name: (value, MAV_PARAM_TYPE)} for this airframe's ``motors`` (companion.model.motors.MotorModel)."""
+                       overrides: dict | None = None, esc_telemetry: bool = False) -> dict[str, tuple[float, int]]:
+    """{name: (value, MAV_PARAM_TYPE)} for this airframe's ``motors`` (companion.model.motors.MotorModel);
+    ``esc_telemetry``: the ESCs report their speed (PX4: bidirectional DShot, DSHOT_BIDIR_EN; ArduPilot:
+    SERVO_BLH_BDMASK over the motors' outputs)."""
     p: dict[str, tuple[float, int]] = {}
     if autopilot == "px4":
         pos, km = motors.rotor_positions_body_m, motors.rotor_km_signed_m
@@ -39,6 +41,8 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
             p["UAVCAN_ENABLE"] = (3, INT32)  # sensors and ESCs
         p["PWM_MAIN_TIM0"] = (-3 if motor_encoding == "dshot" else 400, INT32)  # DShot600, or 400 Hz PWM
         p["DSHOT_MIN"] = (0.055, REAL32)
+        p["DSHOT_BIDIR_EN"] = (int(esc_telemetry and motor_encoding == "dshot"), INT32)
+        p["DSHOT_TEL_CFG"] = (0, INT32)
         p["THR_MDL_FAC"] = (float(motors.thrust_curve_fac), REAL32)
         p["IMU_INTEG_RATE"] = (200, INT32)
         p["EKF2_GPS_DELAY"] = (gps_latency_s * 1e3, REAL32)
@@ -56,6 +60,7 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
         p["FRAME_TYPE"] = (frame_type, INT32)
         for i, m in enumerate(order):  # motors 1-8 are functions 33-40, 9-12 are 82-85
             p[f"SERVO{i + 1}_FUNCTION"] = (32 + m if m <= 8 else 82 + m - 9, INT32)
+        p["SERVO_BLH_BDMASK"] = ((1 << motors.rotor_count) - 1 if esc_telemetry else 0, INT32)
         p["MOT_PWM_MIN"] = (int(motors.pwm_min_us), INT32)
         p["MOT_PWM_MAX"] = (int(motors.pwm_max_us), INT32)
         p["MOT_SPIN_MIN"] = (0.0, REAL32)  # the thrust curve over the whole PWM range, as the SITL's motors

@@ -55,13 +55,16 @@ def _setup_live(tmp_path, autopilot, firmware, params, extra=()):
 
 
 @pytest.mark.parametrize("autopilot, firmware, params, starving, link", [
-    ("px4", "1.14", [], [], {"motor_encoding": "pwm", "motor_port": 0, "motor_outputs": (1, 2, 3, 4)}),
+    ("px4", "1.14", [], [], {"motor_encoding": "pwm", "motor_port": 0, "motor_outputs": (1, 2, 3, 4),
+                             "thrust_source": "outputs"}),
     ("px4", "main", ["IMU_INTEG_RATE=100", "MAV_0_RATE=5000"], ["IMU_INTEG_RATE", "MAV_0_RATE"],
-     {"motor_encoding": "dshot", "motor_port": 0, "motor_outputs": (1, 2, 3, 4), "autopilot": "px4"}),
-    ("ardupilot", "4.6", [], [], {"motor_encoding": "pwm", "motor_outputs": (1, 2, 3, 4)}),
+     {"motor_encoding": "dshot", "motor_port": 0, "motor_outputs": (1, 2, 3, 4), "autopilot": "px4",
+      "thrust_source": "esc_rpm"}),  # the SITL's PX4 main: bidirectional DShot (DSHOT_BIDIR_EN)
+    ("ardupilot", "4.6", [], [], {"motor_encoding": "pwm", "motor_outputs": (1, 2, 3, 4),
+                                  "thrust_source": "esc_rpm"}),  # SERVO_BLH_BDMASK
     ("ardupilot", "4.5", ["SCHED_LOOP_RATE=200"], ["SCHED_LOOP_RATE"],
      {"motor_encoding": "pwm", "motor_port": 0, "motor_outputs": (1, 2, 3, 4), "autopilot": "ardupilot",
-      "imu_filter_hz": 20.0}),
+      "imu_filter_hz": 20.0, "thrust_source": "outputs"}),
 ])
 def test_setup_against_the_sitl_gives_its_airframe_and_names_the_starving_settings(
         tmp_path, autopilot, firmware, params, starving, link):

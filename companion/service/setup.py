@@ -7,16 +7,20 @@ What each parameter holds, from the autopilots' sources and docs (docs/autopilot
   CCW rotor), _CT (thrust at full command, N) for rotor n = 0..; PWM_MAIN_FUNCn / PWM_AUX_FUNCn (101 is
   motor 1); PWM_MAIN_TIMn / PWM_AUX_TIMn (-5..-2: DShot150..1200); PWM_MAIN_MINn/MAXn; UAVCAN_EC_FUNCn
   (DroneCAN ESCs); THR_MDL_FAC; IMU_INTEG_RATE (Hz; HIGHRES_IMU cannot be faster); EKF2_GPS_DELAY (ms);
-  MAV_n_CONFIG, MAV_n_MODE (2: onboard), MAV_n_RATE (B/s, 0: half the link's), MAV_n_FORWARD.
-- ArduPilot: FRAME_CLASS (1 quad), FRAME_TYPE (1 X: the same motor order as PX4's quad X); SERVOn_FUNCTION
-  (33 is motor 1); MOT_PWM_MIN/MAX (0: RC3_MIN/MAX); MOT_SPIN_MIN/MAX (the share of the PWM range where
-  the thrust curve starts and ends); MOT_THST_EXPO (the curve, PX4's THR_MDL_FAC form);
-  SCHED_LOOP_RATE (Hz; intervals faster than 0.8 x it are refused); GPS_DELAY_MS / GPS1_DELAY_MS (ms).
+  MAV_n_CONFIG, MAV_n_MODE (2: onboard), MAV_n_RATE (B/s, 0: half the link's), MAV_n_FORWARD;
+  DSHOT_BIDIR_EN, DSHOT_TEL_CFG (the ESCs' speed over DShot: ESC_STATUS).
+- ArduPilot: FRAME_CLASS (1 quad, 2 hexa, 3 octa, 4 octaquad), FRAME_TYPE (0 plus, 1 X, 13 DJI X, 14
+  clockwise X); SERVOn_FUNCTION (33 is motor 1); MOT_PWM_MIN/MAX (0: RC3_MIN/MAX); MOT_SPIN_MIN/MAX (the
+  share of the PWM range where the thrust curve starts and ends); MOT_THST_EXPO (the curve, PX4's
+  THR_MDL_FAC form); SCHED_LOOP_RATE (Hz; intervals faster than 0.8 x it are refused); GPS_DELAY_MS /
+  GPS1_DELAY_MS (ms); SERVO_BLH_BDMASK, SERIALn_PROTOCOL = 16 (ESC telemetry: ESC_TELEMETRY_1_TO_4).
 
 PX4 gives any layout rotor by rotor (CA_ROTORn_*), written as the motor model's rotor_px_m, rotor_py_m and
 rotor_km_m (the quad X in PX4 order as arm_length_m and yaw_moment_coeff_m). ArduPilot names its layout
-(FRAME_CLASS, FRAME_TYPE) without positions: the quad X is written; another is said and left out rather
-than written wrong.
+(FRAME_CLASS, FRAME_TYPE) without positions: its rotors' directions and spins are AP_MotorsMatrix's
+(companion.model.motors.ARDUPILOT_FRAMES), at the motor model's arm length, said; a frame not in that
+table is said and left out rather than written wrong. Where the ESCs report their speed,
+``thrust_source = "esc_rpm"`` is written.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from companion.service.config import LinkConfig
 SERVICE_LINK_BPS = 74 * 200 + 49 * 50 + 64 * 10 + 60 * 50 + 14 + 24
 PX4_MOTOR_FUNCTION = 101  # PWM_*_FUNCn: Motor 1
 ARDUPILOT_MOTOR_FUNCTION = 33  # SERVOn_FUNCTION: Motor 1
+ARDUPILOT_ESC_TELEMETRY_PROTOCOL = 16  # SERIALn_PROTOCOL: ESC telemetry (BLHeli's serial telemetry)
 # ArduPilot has no parameter for the rotors' distance and yaw moment: the motor model's defaults
 ARDUPILOT_ARM_M, ARDUPILOT_KM_M = MotorModel().arm_length_m, MotorModel().yaw_moment_coeff_m
 GEOMETRY_TOLERANCE = 1e-3  # relative: a rotor position or coefficient that differs by more is not the quad X
@@ -137,6 +142,11 @@ def _px4(p: dict, link: LinkConfig) -> Setup:
     if "THR_MDL_FAC" in p:
         s.motors["thrust_curve_fac"] = round(float(p["THR_MDL_FAC"]), 6)
     _px4_outputs(p, s)
+    encoding = s.link.get("motor_encoding")
+    if encoding == "dshot" and (int(p.get("DSHOT_BIDIR_EN", 0)) or int(p.get("DSHOT_TEL_CFG", 0))):
+        _esc_telemetry(s, "DShot telemetry (DSHOT_BIDIR_EN / DSHOT_TEL_CFG): ESC_STATUS")
+    elif encoding == "dronecan":
+        _esc_telemetry(s, "DroneCAN ESCs report their speed: ESC_STATUS")
     rate = float(p.get("IMU_INTEG_RATE", 200))
     if rate < link.imu_rate_hz:
         s.warnings.append(f"IMU_INTEG_RATE = {rate:g}: HIGHRES_IMU cannot be faster; set IMU_INTEG_RATE = "
@@ -207,6 +217,13 @@ def _px4_mavlink_instances(p: dict, s: Setup) -> None:
                            "(companion run --out); set 1 to forward it through the autopilot")
 
 
+def _esc_telemetry(s: Setup, source: str) -> None:
+    """The ESCs report their rotors' speed: the thrust from it (docs/autopilots.md, "ESC telemetry")."""
+    s.link["thrust_source"] = "esc_rpm"
+    s.notes.append(f"{source}: thrust_source = \"esc_rpm\"; until [airframe.motors] thrust_coeff_n_s2 is known "
+                   "the thrust is the outputs' and the telemetry is logged: run companion calibrate on a flight")
+
+
 def _ardupilot_motor(function: int) -> int:
     """The motor number of an ArduPilot SERVOn_FUNCTION (33-40: motors 1-8, 82-85: motors 9-12), else 0."""
     if ARDUPILOT_MOTOR_FUNCTION <= function < ARDUPILOT_MOTOR_FUNCTION + 8:
@@ -249,6 +266,11 @@ def _ardupilot(p: dict, link: LinkConfig) -> Setup:
         s.link["motor_outputs"] = [(c - 1) % 16 + 1 for c in outputs]
         s.link["motor_encoding"] = "pwm"  # ArduPilot reports PWM us even with DShot ESCs
         s.notes.append(f"motors on outputs {outputs} (SERVOn_FUNCTION = 33..)")
+    telemetry_ports = [k for k, v in p.items() if k.startswith("SERIAL") and k.endswith("_PROTOCOL")
+                       and int(v) == ARDUPILOT_ESC_TELEMETRY_PROTOCOL]
+    if int(p.get("SERVO_BLH_BDMASK", 0)) or telemetry_ports:
+        _esc_telemetry(s, "ESC telemetry (SERVO_BLH_BDMASK bidirectional DShot, or SERIALn_PROTOCOL = 16): "
+                          "ESC_TELEMETRY_1_TO_4")
     lo = float(p.get("MOT_PWM_MIN", 0)) or float(p.get("RC3_MIN", 1000))
     hi = float(p.get("MOT_PWM_MAX", 0)) or float(p.get("RC3_MAX", 2000))
     spin_min, spin_max = float(p.get("MOT_SPIN_MIN", 0.15)), float(p.get("MOT_SPIN_MAX", 0.95))
