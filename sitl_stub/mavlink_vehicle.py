@@ -302,14 +302,15 @@ class SitlVehicle:
         boot = self.boot_us(t)
         if self._budget_bps:
             self._budget_bytes = min(self._budget_bytes + self._budget_bps * self.sim.dt, 0.1 * self._budget_bps)
+        accel = samples.accel_body_mps2 + self._accel_bias
+        gyro = samples.gyro_body_rps + self._gyro_bias
         box = self._imu_sum
-        box[0] = box[0] + samples.accel_body_mps2 + self._accel_bias
-        box[1] = box[1] + samples.gyro_body_rps + self._gyro_bias
+        box[0] = box[0] + accel
+        box[1] = box[1] + gyro
         box[2] += 1
         imu_ready = box[2] == self._imu_box
         if self._imu_filter is not None:  # ArduPilot filters every sample, whatever it sends
-            filtered = self._imu_filter.step(np.concatenate([samples.accel_body_mps2 + self._accel_bias,
-                                                             samples.gyro_body_rps + self._gyro_bias]))
+            filtered = self._imu_filter.step(np.concatenate([accel, gyro]))
             box[0], box[1] = filtered[:3], filtered[3:]
         if imu_ready:
             self._last_imu = (boot, box[0] / box[2], box[1] / box[2])

@@ -38,7 +38,7 @@ from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.geo import GeoReference
 from companion.model.measurements import MotorMeasurement
-from companion.model.motors import MotorModel
+from companion.model.motors import MotorModel, signed_speed_squared
 from companion.model.state import RigidBodyState
 from companion.service.config import LinkConfig
 
@@ -47,7 +47,7 @@ def esc_rotor_rpm(paths: list[str], motors: MotorModel, link: LinkConfig) -> tup
     """(vehicle time s, (K, rotors) rpm) of the ESC telemetry the log holds raw (PX4's ESC_STATUS, ArduPilot's
     ESC_TELEMETRY_*), read as the service reads it (link.ingest: the same motor order and times); None when
     the log has none. Logged whether or not the service used it for the thrust."""
-    ingest = Ingest(replace(motors, thrust_coeff_n_s2=1.0), link.vehicle_sysid, link.vehicle_compid, link.motor_port,
+    ingest = Ingest(motors, link.vehicle_sysid, link.vehicle_compid, link.motor_port,
                     link.motor_outputs, 0.0, link.motor_encoding, link.motor_range, link.imu_filter_hz, link.dshot_min)
     ingest.imu_message = ingest.motor_message = ""
     t, rpm = [], []
@@ -115,7 +115,7 @@ def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | N
     k0 = 0.0
     if esc is not None:
         esc_t, rpm = esc
-        w2 = replace(mot, thrust_coeff_n_s2=1.0).rpm_to_rotor_thrust(rpm)  # w |w|, rad^2/s^2
+        w2 = signed_speed_squared(rpm)
         k0 = mot.thrust_coeff_n_s2
         if k0 <= 0.0:
             f_out = np.interp(esc_t, mot_t, [float(mot.pwm_to_wrench(np.asarray(u, float))[0]) for u in pwm])

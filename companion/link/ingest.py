@@ -134,6 +134,8 @@ class Ingest:
         # frames of the others are not ours
         self.imu_message = "HIGHRES_IMU"
         self.motor_message = "SERVO_OUTPUT_RAW"
+        self._motor_handlers = {"SERVO_OUTPUT_RAW": self._servo_output_raw,
+                                "ACTUATOR_OUTPUT_STATUS": self._actuator_output_status, "ESC_STATUS": self._esc_status}
         self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
         self.imu_lag_s = math.sqrt(2.0) / (2.0 * math.pi * imu_filter_hz) if imu_filter_hz > 0 else 0.0
         self.sysid = vehicle_sysid
@@ -208,8 +210,7 @@ class Ingest:
             if kind != self.motor_message and not (kind in ESC_TELEMETRY_MESSAGES
                                                    and self.motor_message in ESC_TELEMETRY_MESSAGES):
                 return out
-            handler = {"SERVO_OUTPUT_RAW": self._servo_output_raw, "ACTUATOR_OUTPUT_STATUS":
-                       self._actuator_output_status, "ESC_STATUS": self._esc_status}.get(kind, self._esc_telemetry)
+            handler = self._motor_handlers.get(kind, self._esc_telemetry)
         elif kind in ("GPS_RAW_INT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
             handler = getattr(self, "_" + kind.lower())
         else:
@@ -377,7 +378,8 @@ class Ingest:
         pwm = self._motor_pwm([getattr(m, f) for f in self._motor_fields])
         if pwm is None:
             return self.reject("motor_out_of_range")
-        return self._motors_at(self._unwrap_u32_us(int(m.time_usec)), pwm, "SERVO_OUTPUT_RAW")
+        return self._motors_at(self._unwrap_u32_us(int(m.time_usec)), self.motors.pwm_to_rotor_thrust(pwm),
+                               "SERVO_OUTPUT_RAW", pwm)
 
     def _actuator_output_status(self, m) -> list:
         """ACTUATOR_OUTPUT_STATUS (375): PX4's outputs 1..32 in the driver's units, with a uint64 time, of
@@ -390,7 +392,7 @@ class Ingest:
         pwm = self._motor_pwm(values)
         if pwm is None:
             return self.reject("motor_out_of_range")
-        return self._motors_at(m.time_usec * 1e-6, pwm, "ACTUATOR_OUTPUT_STATUS")
+        return self._motors_at(m.time_usec * 1e-6, self.motors.pwm_to_rotor_thrust(pwm), "ACTUATOR_OUTPUT_STATUS", pwm)
 
     def _esc_status(self, m) -> list:
         """ESC_STATUS (291, PX4): the speeds of four ESCs from ``index``, rpm (negative in reverse), with the
@@ -429,13 +431,10 @@ class Ingest:
         rotor_rpm = self._esc_rpm[list(escs)]
         if np.isnan(rotor_rpm).any():
             return []  # a group not heard yet
-        ok, events = self._check_time("motors", t)
-        if not ok:
-            return []
-        self._esc_rpm[:] = np.nan  # each set from messages of one report
-        f, M = self.motors.rotor_thrust_to_wrench(self.motors.rpm_to_rotor_thrust(rotor_rpm))
-        self.accepted[kind] += 1
-        return events + [MotorMeasurement(t, np.empty(0), float(f), np.asarray(M), rotor_rpm)]
+        out = self._motors_at(t, self.motors.rpm_to_rotor_thrust(rotor_rpm), kind, rotor_rpm=rotor_rpm)
+        if out:
+            self._esc_rpm[:] = np.nan  # each set from messages of one report
+        return out
 
     def _motor_pwm(self, raw: list) -> np.ndarray | None:
         """The outputs as PWM in the motor model's range (None when one is out of its encoding's range)."""
@@ -451,13 +450,17 @@ class Ingest:
         mm = self.motors
         return mm.pwm_min_us + (mm.pwm_max_us - mm.pwm_min_us) * throttle
 
-    def _motors_at(self, t: float, pwm: np.ndarray, kind: str) -> list:
+    def _motors_at(self, t: float, rotor_thrust_n: np.ndarray, kind: str, pwm: np.ndarray | None = None,
+                   rotor_rpm: np.ndarray | None = None) -> list:
+        """The motors at ``t`` (time-checked as a stream) from their rotor thrusts: the outputs' ``pwm``, or
+        ESC telemetry's ``rotor_rpm``."""
         ok, events = self._check_time("motors", t)
         if not ok:
             return []
-        f, M = self.motors.pwm_to_wrench(pwm)
+        f, M = self.motors.rotor_thrust_to_wrench(rotor_thrust_n)
         self.accepted[kind] += 1
-        return events + [MotorMeasurement(t, pwm, float(f), np.asarray(M))]
+        return events + [MotorMeasurement(t, np.empty(0) if pwm is None else pwm, float(f), np.asarray(M),
+                                          rotor_rpm)]
 
     def _local_position_ned(self, m) -> list:
         """The autopilot's velocity; its position is in the autopilot's own local frame, not ours: unused."""

@@ -144,8 +144,7 @@ class MotorModel:
     def rpm_to_rotor_thrust(self, rpm) -> np.ndarray:
         """T = k w |w|, w = 2 pi rpm / 60 (rad/s; ESC telemetry's rpm, negative in reverse): a rotor's thrust
         from its speed, quadratic as momentum theory gives it at a fixed inflow (issue 15, part 5)."""
-        w = np.asarray(rpm, dtype=float) * RPM_TO_RADPS
-        return self.thrust_coeff_n_s2 * w * np.abs(w)
+        return self.thrust_coeff_n_s2 * signed_speed_squared(rpm)
 
     def command_of(self, thrust_fraction) -> np.ndarray:
         """The normalised command u of a thrust fraction t = T / T_max: the root in [0, 1] of
@@ -177,6 +176,12 @@ class MotorModel:
         h = 0.5 / (self.pwm_max_us - self.pwm_min_us)
         a = self.thrust_curve_fac
         return self.thrust_max_n * (a * ((u + h) ** 2 - u * u) + (1.0 - a) * h)
+
+
+def signed_speed_squared(rpm) -> np.ndarray:
+    """w |w| (rad^2/s^2) of a rotor turning at ``rpm`` (negative in reverse), w = 2 pi rpm / 60."""
+    w = np.asarray(rpm, dtype=float) * RPM_TO_RADPS
+    return w * np.abs(w)
 
 
 def rotor_positions(arm_length_m: float) -> np.ndarray:
