@@ -1,7 +1,9 @@
 """`companion replay` of a recorded flight gives the same output, bit for bit, as when it was recorded.
 
 The flight (``tests/data/replay-case3.mcap``: the raw frames of a 12 s `companion demo` of case 3, made
-by ``tests/data/make_replay_fixture.py``) is replayed with the default config, and a SHA-256 of every
+by ``tests/data/make_replay_fixture.py``) is replayed with the default config and the filter's numpy
+steps (``[estimator] kernel = "numpy"``, the reference the compiled kernel is held to by
+``tests/test_ukf_kernel.py``), and a SHA-256 of every
 record of the new log (topic, log time, bytes, in file order; a JSON record's values re-encoded
 canonically; the measured step time of ``/estimator`` records, a wall-clock figure, set aside) is
 compared with the one recorded in ``tests/data/replay-case3.json``. A refactoring must leave it
@@ -58,15 +60,18 @@ def _blas() -> str:
         return "unknown"
 
 
-def replayed(tmp_dir: Path) -> tuple[str, dict, np.ndarray]:
+def replayed(tmp_dir: Path, kernel: str = "numpy") -> tuple[str, dict, np.ndarray]:
     """Replay the recorded flight; the digest of the new log, its record counts by topic, and its wind."""
+    from dataclasses import replace
+
     from mcap.reader import make_reader
 
     from companion.analysis.replay import replay
     from companion.service.config import ServiceConfig
 
     out = tmp_dir / "replayed.mcap"
-    replay(str(LOG), str(out), ServiceConfig(), progress=False)
+    cfg = ServiceConfig()
+    replay(str(LOG), str(out), replace(cfg, estimator=replace(cfg.estimator, kernel=kernel)), progress=False)
     digest = hashlib.sha256()
     counts: Counter[str] = Counter()
     wind = []

@@ -34,5 +34,8 @@ def test_unit_is_sandboxed(tmp_path):
     assert m, out.stdout[-2000:] + out.stderr[-2000:]
     assert float(m.group(1)) <= 2.5, m.group(0)  # measured: 1.5
     for key in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "LogsDirectory=", "SupplementaryGroups=dialout",
-                "/etc/companion-wind/companion.toml"):
+                "/etc/companion-wind/companion.toml", "CacheDirectory=companion-wind",
+                "NUMBA_CACHE_DIR=%C/companion-wind/"):
         assert key in UNIT.read_text()
+    # the compiled filter kernel cannot load where W^X is enforced (tests/test_ukf_kernel.py)
+    assert "MemoryDenyWriteExecute=yes" not in UNIT.read_text()

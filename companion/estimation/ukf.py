@@ -31,6 +31,8 @@ Delta2 does not enter: the gyro is an input, so no torque model is needed.
 from __future__ import annotations
 
 import math
+import threading
+import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
@@ -47,6 +49,59 @@ from companion.model.airframe import Airframe
 from companion.model.measurements import GpsMeasurement, ImuMeasurement, VelocityMeasurement
 from companion.model.state import RigidBodyState
 
+
+class _KernelLoader:
+    """The compiled IMU interval (ukf_kernel), imported and compiled or loaded from numba's cache once per
+    process: on first use, or in a background thread (the service, so that start-up and the link do not
+    wait for it; a filter runs the numpy steps until it is ready, which agree with it to 1e-9)."""
+
+    def __init__(self):
+        self.module = None
+        self.error: str | None = None  # why the numpy steps run instead, where numba did not load
+        self.seconds: float | None = None
+        self.from_cache: bool | None = None
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def pending(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def load(self):
+        """The kernel's module, or None where numba does not import or compile (the reason in ``error``)."""
+        with self._lock:
+            if self.module is None and self.error is None:
+                t0 = time.perf_counter()
+                try:
+                    from companion.estimation import ukf_kernel
+
+                    ukf_kernel.load(15)
+                except Exception as exc:  # noqa: BLE001 - any failure of the JIT leaves the numpy steps
+                    self.error = f"{type(exc).__name__}: {exc}"
+                else:
+                    self.from_cache = ukf_kernel.loaded_from_cache()
+                    self.module = ukf_kernel
+                self.seconds = time.perf_counter() - t0
+            return self.module
+
+    def load_in_background(self, done=None) -> None:
+        """Start loading in a thread (once); ``done()`` is called from that thread when it has finished."""
+        with self._lock:
+            if self._thread is not None or self.module is not None or self.error is not None:
+                return
+
+            def work():
+                self.load()
+                if done is not None:
+                    done()
+
+            self._thread = threading.Thread(target=work, name="ukf-kernel", daemon=True)
+            self._thread.start()
+
+
+KERNEL = _KernelLoader()
+
+
 RESET_VEL_STD_MPS = 2.0  # the velocity's 1-sigma after a reset from the GPS
 RESET_SLOPE_S = 1.0  # a reset's vertical velocity: the slope of the fixes this far back
 RESET_SLOPE_FIXES = 50
@@ -60,6 +115,9 @@ class UkfConfig:
     estimate_accel_bias: bool = False  # the accelerometer's offset, body FRD (nav_state)
     estimate_thrust_scale: bool = False  # the true thrust over the motor model's
     kinematic: bool = False  # accelerometer as input, no drag model (identification only)
+    # the IMU interval compiled (ukf_kernel, numba) where numba imports; the numpy steps below are the
+    # reference, and run where it does not, for the smoother's records, and for the kinematic model
+    compiled: bool = True
     alpha: float = 1.0
     beta: float = 2.0
     kappa: float = 0.0
@@ -154,6 +212,11 @@ class WindUKF(WindEstimator):
         if self.accel_noise is not None and accel_noise_var0 is not None:
             self.accel_noise.start_from(accel_noise_var0)
         self.counters: Counter[str] = Counter()
+        # the compiled interval where it may run (not for the smoother's records or the kinematic model)
+        self._wants_kernel = c.compiled and not c.kinematic and not record_history
+        self._kernel = None
+        if self._wants_kernel:
+            self._adopt_kernel(KERNEL.module if KERNEL.pending else KERNEL.load())
         self.last_nis: dict[str, float] = {}
         self.last_accel_innovation = np.zeros(3)  # measured minus predicted specific force, m/s^2
         # every GPS fix the filter has looked at: (t_s, innovation NED m, NIS, fused); a reader drains it
@@ -450,7 +513,97 @@ class WindUKF(WindEstimator):
             else:
                 self._gps_update(fix)
 
+    @property
+    def kernel(self) -> str:
+        """Which runs the IMU interval: "compiled" (ukf_kernel) or "numpy" (the reference steps)."""
+        return "compiled" if self._kernel is not None else "numpy"
+
+    def _adopt_kernel(self, module) -> None:
+        if module is not None:
+            self._kernel_args = self._kernel_constants(module)
+            self._kernel = module
+
+    def _kernel_constants(self, k):
+        """The compiled interval's fixed inputs (ukf_kernel.imu_interval): the airframe's constants, where
+        the layout's blocks sit, the weights."""
+        model = np.zeros(k.MODEL_SIZE)
+        body = self.accel_model.body
+        model[k.M_INV_MASS], model[k.M_G] = self.accel_model.inv_mass, self.process.g
+        model[k.M_NEG_HALF_RHO_CD : k.M_NEG_HALF_RHO_CD + 3] = -body.half_rho_cd
+        model[k.M_K_LIN : k.M_K_LIN + 3] = body.k_lin
+        model[k.M_OFFSET : k.M_OFFSET + 3] = self.airframe.accel_offset_body_mps2
+        model[k.M_FORCE_DIST : k.M_FORCE_DIST + 3] = self.calibrated_force_dist
+        L = self.layout
+        start = {name: L.vector_slice(name).start for name, _ in L.blocks() if name != "att"}
+        layout = np.full(k.LAYOUT_SIZE, -1, dtype=np.int64)
+        for name, i in (("pos", k.L_POS), ("vel", k.L_VEL), ("wind", k.L_WIND), ("force_dist", k.L_DIST),
+                        ("accel_bias", k.L_BIAS), ("thrust_scale", k.L_SCALE)):
+            layout[i] = start.get(name, -1)
+        return model, layout, np.ascontiguousarray(self.weights.mean), np.ascontiguousarray(self.weights.cov)
+
     def _imu_step(self, ev: _Event, dt: float) -> None:
+        if self._kernel is not None:
+            self._imu_step_compiled(ev, dt)
+            return
+        if self._wants_kernel and KERNEL.module is not None:  # loaded in the background since
+            self._adopt_kernel(KERNEL.module)
+            self._imu_step_compiled(ev, dt)
+            return
+        self._imu_step_numpy(ev, dt)
+
+    def _imu_step_compiled(self, ev: _Event, dt: float) -> None:
+        """``_imu_step_numpy`` in one compiled call (ukf_kernel.imu_interval), with the same outcomes:
+        what the kernel returns is counted, reset and kept here as the numpy steps do."""
+        k = self._kernel
+        accel_measured = self._last_accel_measured
+        accel_k, thrust_k, thrust_age_k, gyro_mid = self._interval_inputs(ev)
+        P = self._P
+        have_factor = P is self._factor_of
+        phi_t, g_t, _ = self.process._transition(dt)
+        q_filter = self._process_noise(dt)
+        sd = math.sqrt(self.config.noise.thrust_hold_var(thrust_age_k, dt)) if thrust_age_k > 0.0 else 0.0
+        adapter = self.accel_noise
+        if adapter is None:
+            noise_var, adapt_b, floor2, ceiling2 = np.full(3, self._accel_var), 0.0, 0.0, 0.0
+        else:
+            noise_var, adapt_b = np.array(adapter.var), min(1.0, dt / adapter.tau_s)
+            floor2, ceiling2 = adapter.floor2, adapter.ceiling2
+        model, layout, w_mean, w_cov = self._kernel_args
+        gyro = np.array(gyro_mid)
+        status, nis, vec, rot, P_new, factor, nu = k.imu_interval(
+            self._vec, self._rot, P, self._factor if have_factor else P, have_factor, accel_measured,
+            self.weights.scale, w_mean, w_cov, accel_k, gyro, thrust_k, ev.thrust_n, sd, dt, phi_t, g_t,
+            q_filter, model, layout, self.gate_accel, noise_var, adapt_b, floor2, ceiling2)
+        if status == k.NEEDS_REPAIR:
+            self.counters["covariance_repair"] += 1
+            status, nis, vec, rot, P_new, factor, nu = k.imu_interval(
+                self._vec, self._rot, P, robust_cholesky(P), True, accel_measured,
+                self.weights.scale, w_mean, w_cov, accel_k, gyro, thrust_k, ev.thrust_n, sd, dt, phi_t, g_t,
+                q_filter, model, layout, self.gate_accel, noise_var, adapt_b, floor2, ceiling2)
+        self.t_s = ev.t_s
+        if status == k.SINGULAR:
+            self.counters["covariance_repair"] += 1
+            self.reset("covariance")
+            return
+        if status != k.PROPAGATED:
+            if adapter is not None:
+                adapter.var = noise_var.tolist()
+            self.last_nis["accel"] = nis
+            self.last_accel_innovation = nu
+        if status == k.NONFINITE:
+            self.counters["nonfinite_state"] += 1
+            self.reset("nonfinite")
+            return
+        if status == k.GATED:
+            self.counters["accel_gate"] += 1
+        elif status == k.NOT_PD:
+            self.counters["accel_update_not_pd"] += 1
+        elif status == k.FUSED:
+            self._factor_of, self._factor = P_new, factor
+        self._set_mean_flat(vec, rot)
+        self._P = P_new
+
+    def _imu_step_numpy(self, ev: _Event, dt: float) -> None:
         """One IMU interval t_k -> t_k+1, fusing the accelerometer sample of t_k.
 
         One set of sigma points of x_k gives both the accelerometer prediction ``y_k = h(x_k)`` (the

@@ -23,6 +23,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion import __version__  # noqa: E402
+from companion.estimation.ukf import KERNEL  # noqa: E402
 from companion.link.ingest import FrameParser, Ingest, VehicleEvent  # noqa: E402
 from companion.link.profiles import profile_for  # noqa: E402
 from companion.link.signing import SignatureVerifier, enable_outgoing, load_key  # noqa: E402
@@ -129,6 +130,19 @@ class WindService:
         elif stream == "motors":
             self.ingest.motor_message = message
 
+    def _kernel_loaded(self) -> None:
+        """The compiled filter kernel's outcome, said once (estimators started before it ran the numpy steps
+        until now: the two agree to 1e-9)."""
+        if KERNEL.module is None:
+            self.event(f"filter kernel: the numpy steps, at several times the CPU (the compiled one did not load: "
+                       f"{KERNEL.error})", mavlink.MAV_SEVERITY_WARNING)
+        elif KERNEL.from_cache:
+            self.event(f"filter kernel loaded from numba's cache in {KERNEL.seconds:.2f} s",
+                       mavlink.MAV_SEVERITY_INFO)
+        else:
+            self.event(f"filter kernel compiled in {KERNEL.seconds:.1f} s (first start; cached in "
+                       f"{KERNEL.module.cache_dir()})", mavlink.MAV_SEVERITY_INFO)
+
     def send_wind_message(self) -> bool:
         """ArduPilot's WIND beside WIND_COV: ``[output] wind_message``, on for ArduPilot vehicles by default."""
         setting = self.cfg.output.wind_message
@@ -202,6 +216,9 @@ class WindService:
             await link.start()
         self.event(f"companion {__version__} started on {self.cfg.link.connect}", mavlink.MAV_SEVERITY_INFO)
         sd_notify("READY=1")
+        if self.cfg.estimator.kernel == "compiled":  # the JIT in a thread: neither the link nor start-up waits
+            loop = asyncio.get_running_loop()
+            KERNEL.load_in_background(lambda: loop.call_soon_threadsafe(self._kernel_loaded))
         tasks = [asyncio.create_task(c) for c in (self._heartbeat_loop(), self._wind_cov_loop(),
                                                   self._watchdog_loop(), self._health_loop())]
         try:

@@ -43,6 +43,7 @@ thrust_source = "outputs"          # outputs (the motor commands), esc_rpm (ESC 
 
 [estimator]
 name = "ukf"
+kernel = "compiled"                # the IMU interval compiled with numba (cached: NUMBA_CACHE_DIR), or "numpy"
 fusion_horizon_s = 0.12            # at least the GPS latency of the receiver (PX4 EKF2_GPS_DELAY)
 reorder_window_s = 0.02
 q_wind = 0.1                       # m/s/sqrt(s)
@@ -126,6 +127,7 @@ class LinkConfig:
 @dataclass(frozen=True)
 class EstimatorConfig:
     name: str = "ukf"
+    kernel: str = "compiled"  # "compiled": ukf_kernel (numba); "numpy": the reference steps
     fusion_horizon_s: float = 0.12
     reorder_window_s: float = 0.02
     q_wind: float = 0.1
@@ -164,7 +166,7 @@ class EstimatorConfig:
                          estimate_force_disturbance=self.estimate_force_disturbance,
                          estimate_accel_bias=accel_bias,
                          estimate_thrust_scale=self.estimate_thrust_scale,
-                         fusion_horizon_s=self.fusion_horizon_s)
+                         fusion_horizon_s=self.fusion_horizon_s, compiled=self.kernel == "compiled")
 
 
 @dataclass(frozen=True)
@@ -256,7 +258,8 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
 
             load_key(link.signing_key_file)  # refused now, with its reason, rather than at start
         est = _section(data, "estimator", EstimatorConfig, {
-            "name": ("str", ("ukf",)), "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
+            "name": ("str", ("ukf",)), "kernel": ("str", ("compiled", "numpy")),
+            "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
             "q_wind_rate": POS, "accel_noise_mps2": POS, "accel_noise_max_mps2": POS, "accel_noise_tau_s": POS,
             "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
             "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),

@@ -1,0 +1,366 @@
+"""The production filter's IMU interval as one compiled function (numba): the same equations as
+``WindUKF``'s numpy steps, which stay the reference (``tests/test_ukf_kernel.py`` holds the two to
+1e-9 on a recorded flight, state and covariance, every step).
+
+Why: the numpy form costs 100-300 us an interval, nearly all of it the overhead of some sixty small
+numpy calls on 31-45 sigma points (docs/performance.md "Pi-grade efficiency"); compiled, the
+arithmetic itself (about 40k floating-point operations) is what is left.
+
+What one call computes, for the mean (vec, rot), the covariance P in filter order and the inputs of
+the interval t_k -> t_k+1 (WindUKF._imu_step, nav_models, nav_state):
+
+- the scaled lower Cholesky factor ``S = sqrt(n + lambda) chol(P)`` (or the one the last update kept)
+  and the sigma points ``x (+) +-S_i`` (paper-notes items 3, 5);
+- per point the accelerometer's specific force ``y = (-k f e3 + D(R^T (v - v_w)) + R^T Delta1) / m + b
+  + b_0`` (paper-notes item 1; D paper eq. 6 with the linear term) and the propagation
+  ``a = R (y - b - b_0 + k (f_s e3 - f E_half e3) / m) + g e3``, ``X+ = X Phi^T + a G^T`` (paper eqs. 1,
+  3, 5), every rotation right-multiplied by ``E = exp(hat(omega dt))``;
+- the weighted mean and the joint covariance of (x_k+1, y_k), the held thrust's error ``+ var c c^T``
+  and Q added (NavNoise.thrust_hold_var; WindUKF._add_thrust_error);
+- the chi-square gate on ``nu = y_meas - y_mean`` with ``Pyy + R`` (R adapted from the innovations
+  where the filter adapts it, AccelNoiseAdapter), then the update in the factor form (paper-notes
+  item 4, WindUKF._condition): the Cholesky factor of ``[[Pyy + R, Pxy^T], [Pxy, P-]]`` gives the gain
+  and ``P+ = L22 L22^T``, and the correction is retracted onto the mean.
+
+The caller (WindUKF) keeps everything that is not arithmetic: counters, resets, the queues, the smoother's
+records. Compiled once per machine into numba's cache (``NUMBA_CACHE_DIR``; the systemd unit points it at
+its CacheDirectory); ``load()`` compiles or loads it, and says which.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from numba import njit
+
+# what the interval came to (WindUKF._imu_step_compiled maps each to the reference's handling)
+FUSED = 0  # the sample fused
+PROPAGATED = 1  # not a measurement (a split point): propagated only
+GATED = 2  # the sample outside its chi-square gate
+NOT_PD = 3  # the joint covariance not positive definite: the sample refused
+SINGULAR = 4  # Pyy + R not positive definite: the filter resets
+NONFINITE = 5  # a non-finite correction or posterior: the filter resets
+NEEDS_REPAIR = 6  # P not positive definite: the caller repairs its factor and calls again
+
+# model[...]: the airframe's constants, fixed for a filter
+M_INV_MASS, M_G, M_NEG_HALF_RHO_CD, M_K_LIN, M_OFFSET, M_FORCE_DIST = 0, 1, 2, 5, 8, 11
+MODEL_SIZE = 14
+# layout[...]: where the Euclidean blocks start in the flat mean (-1: not carried)
+L_POS, L_VEL, L_WIND, L_DIST, L_BIAS, L_SCALE = 0, 1, 2, 3, 4, 5
+LAYOUT_SIZE = 6
+_SMALL_ANGLE2 = 1e-8  # so3._SMALL_ANGLE_RAD ** 2: below it, the series forms of Rodrigues' coefficients
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _rodrigues(wx, wy, wz, out):
+    """``exp(hat(w))`` into out (3, 3): so3._rodrigues, the same formula and series."""
+    t2 = wx * wx + wy * wy + wz * wz
+    if t2 < _SMALL_ANGLE2:
+        a = 1.0 - t2 / 6.0
+        b = 0.5 - t2 / 24.0
+    else:
+        t = math.sqrt(t2)
+        a = math.sin(t) / t
+        b = (1.0 - math.cos(t)) / t2
+    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
+    out[0, 0] = 1.0 - b * (wy * wy + wz * wz)
+    out[0, 1] = bxy - a * wz
+    out[0, 2] = bxz + a * wy
+    out[1, 0] = bxy + a * wz
+    out[1, 1] = 1.0 - b * (wx * wx + wz * wz)
+    out[1, 2] = byz - a * wx
+    out[2, 0] = bxz - a * wy
+    out[2, 1] = byz + a * wx
+    out[2, 2] = 1.0 - b * (wx * wx + wy * wy)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _matmul33(A, B, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True, error_model="numpy")
+def cholesky_lower(A, out):
+    """The lower Cholesky factor of the symmetric A (its lower triangle read) into out, the upper
+    triangle zeroed; False, out unfinished, where a pivot is not positive (or not finite): LAPACK
+    dpotrf's test."""
+    n = A.shape[0]
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= out[j, k] * out[j, k]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        out[j, j] = d
+        inv = 1.0 / d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= out[i, k] * out[j, k]
+            out[i, j] = s * inv
+        for i in range(j):
+            out[i, j] = 0.0
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def imu_interval(vec, rot, P, factor, have_factor, measured, scale, w_mean, w_cov, accel_k, gyro_mid,
+                 thrust_k, thrust_next, thrust_sd, dt, phi_t, g_t, q_filter, model, layout, gate,
+                 noise_var, adapt_b, noise_floor2, noise_ceiling2):
+    """One IMU interval (the module docstring). ``factor``: the unscaled lower factor of P when
+    ``have_factor``; ``thrust_sd``: the held thrust's 1-sigma (0: a report of now); ``noise_var``: the
+    accelerometer's noise variance per axis, updated in place by the innovation where ``adapt_b`` (dt /
+    tau) > 0 (AccelNoiseAdapter.update). Returns (status, NIS, vec+, rot+, P+, the factor of P+ (empty
+    unless fused), nu)."""
+    n = P.shape[0]
+    m = n - 3
+    npts = 2 * n + 1
+    nz = n + 3
+    empty2 = np.empty((0, 0))
+    nu = np.zeros(3)
+
+    # -- the scaled factor and the sigma points [dtheta | the Euclidean parts]
+    S = np.empty((n, n))
+    if have_factor:
+        for i in range(n):
+            for j in range(n):
+                S[i, j] = factor[i, j]
+    elif not cholesky_lower(P, S):
+        return NEEDS_REPAIR, math.nan, vec, rot, P, empty2, nu
+    for i in range(n):
+        for j in range(i + 1):
+            S[i, j] *= scale
+    X = np.empty((npts, n))
+    for j in range(3):
+        X[0, j] = 0.0
+    for j in range(m):
+        X[0, 3 + j] = vec[j]
+    for i in range(n):
+        for j in range(n):
+            X[1 + i, j] = X[0, j] + S[j, i]
+            X[1 + n + i, j] = X[0, j] - S[j, i]
+    # only the first three columns of S carry attitude: the other points keep the mean's rotation
+    R = np.empty((npts, 3, 3))
+    for p in range(npts):
+        for a in range(3):
+            for b in range(3):
+                R[p, a, b] = rot[a, b]
+    E_p = np.empty((3, 3))
+    for i in range(1, 4):
+        _rodrigues(X[i, 0], X[i, 1], X[i, 2], E_p)
+        _matmul33(rot, E_p, R[i])
+        _matmul33(rot, E_p.T, R[n + i])  # exp(-hat(w)) = exp(hat(w))^T
+
+    # -- every point's specific force (y) and propagation, into Z = [dtheta+ | X+ | y]
+    inv_mass, g = model[M_INV_MASS], model[M_G]
+    i_vel, i_wind, i_dist = layout[L_VEL], layout[L_WIND], layout[L_DIST]
+    i_bias, i_scale, i_pos = layout[L_BIAS], layout[L_SCALE], layout[L_POS]
+    E_half = np.empty((3, 3))
+    h = 0.5 * dt
+    _rodrigues(h * gyro_mid[0], h * gyro_mid[1], h * gyro_mid[2], E_half)
+    f = thrust_next * inv_mass
+    off = np.empty(3)  # (f_s e3 - f E_half e3) / m
+    off[0] = -f * E_half[0, 2]
+    off[1] = -f * E_half[1, 2]
+    off[2] = thrust_k * inv_mass - f * E_half[2, 2]
+    Z = np.empty((npts, nz))
+    world = np.empty(3)
+    dist = np.empty(3)
+    body = np.empty(3)
+    bdist = np.empty(3)
+    acc = np.empty(3)
+    for p in range(npts):
+        x = X[p, 3:]
+        Rp = R[p]
+        for k in range(3):
+            world[k] = x[i_vel + k] - x[i_wind + k]
+            dist[k] = x[i_dist + k] if i_dist >= 0 else model[M_FORCE_DIST + k]
+        for k in range(3):  # R^T (v - v_w), R^T Delta1
+            body[k] = world[0] * Rp[0, k] + world[1] * Rp[1, k] + world[2] * Rp[2, k]
+            bdist[k] = dist[0] * Rp[0, k] + dist[1] * Rp[1, k] + dist[2] * Rp[2, k]
+        speed = math.sqrt(body[0] * body[0] + body[1] * body[1] + body[2] * body[2])
+        k_thrust = x[i_scale] if i_scale >= 0 else 1.0
+        for k in range(3):
+            y = (model[M_NEG_HALF_RHO_CD + k] * speed - model[M_K_LIN + k]) * body[k] + bdist[k]
+            if k == 2:
+                y -= thrust_k * k_thrust
+            y *= inv_mass
+            if i_bias >= 0:
+                y += x[i_bias + k]
+            y += model[M_OFFSET + k]
+            Z[p, n + k] = y
+            s = y + k_thrust * off[k]  # the body specific force the propagation integrates
+            if i_bias >= 0:
+                s -= x[i_bias + k]
+            s -= model[M_OFFSET + k]
+            body[k] = s
+        for k in range(3):
+            acc[k] = Rp[k, 0] * body[0] + Rp[k, 1] * body[1] + Rp[k, 2] * body[2]
+        acc[2] += g
+        for j in range(m):
+            v = 0.0
+            for k in range(m):
+                c = phi_t[k, j]
+                if c != 0.0:
+                    v += x[k] * c
+            for k in range(3):
+                c = g_t[k, j]
+                if c != 0.0:
+                    v += acc[k] * c
+            Z[p, 3 + j] = v
+    E = np.empty((3, 3))
+    _matmul33(E_half, E_half, E)
+
+    # -- the weighted means and the deviations; the attitude's are exactly E^T dtheta
+    means = np.zeros(m + 3)
+    for p in range(npts):
+        w = w_mean[p]
+        for j in range(m + 3):
+            means[j] += w * Z[p, 3 + j]
+    for p in range(npts):
+        for j in range(m + 3):
+            Z[p, 3 + j] -= means[j]
+        for k in range(3):
+            Z[p, k] = X[p, 0] * E[0, k] + X[p, 1] * E[1, k] + X[p, 2] * E[2, k]
+
+    # -- the joint covariance of (x_k+1, y_k), exactly symmetric
+    C = np.zeros((nz, nz))
+    for p in range(npts):
+        w = w_cov[p]
+        zp = Z[p]
+        for a in range(nz):
+            wa = w * zp[a]
+            for b in range(a + 1):
+                C[a, b] += wa * zp[b]
+    if thrust_sd > 0.0:
+        col = np.zeros(nz)
+        s = -inv_mass * thrust_sd
+        hh = 0.5 * dt * dt
+        for k in range(3):
+            r = rot[k, 2] * s
+            col[3 + i_pos + k] = hh * r
+            col[3 + i_vel + k] = dt * r
+        col[n + 2] = s
+        for a in range(nz):
+            for b in range(a + 1):
+                C[a, b] += col[a] * col[b]
+    for a in range(nz):
+        for b in range(a):
+            C[b, a] = C[a, b]
+    P_pred = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            P_pred[a, b] = C[a, b] + q_filter[a, b]
+    vec_mean = means[:m].copy()
+    rot_mean = np.empty((3, 3))
+    _matmul33(rot, E, rot_mean)
+    if not measured:
+        return PROPAGATED, math.nan, vec_mean, rot_mean, P_pred, empty2, nu
+
+    # -- the accelerometer's gate: NIS = |L^-1 nu|^2 with L L^T = Pyy + R (unscented.cholesky_inverse3)
+    r0, r1, r2 = noise_var[0], noise_var[1], noise_var[2]
+    pa, pb, pc = C[n, n] + r0, C[n + 1, n], C[n + 2, n]
+    pd, pe, pf = C[n + 1, n + 1] + r1, C[n + 2, n + 1], C[n + 2, n + 2] + r2
+    if not pa > 0.0:
+        return SINGULAR, math.nan, vec_mean, rot_mean, P_pred, empty2, nu
+    l11 = math.sqrt(pa)
+    l21, l31 = pb / l11, pc / l11
+    q22 = pd - l21 * l21
+    if not q22 > 0.0:
+        return SINGULAR, math.nan, vec_mean, rot_mean, P_pred, empty2, nu
+    l22 = math.sqrt(q22)
+    l32 = (pe - l31 * l21) / l22
+    q33 = pf - l31 * l31 - l32 * l32
+    if not q33 > 0.0:
+        return SINGULAR, math.nan, vec_mean, rot_mean, P_pred, empty2, nu
+    i11, i22, i33 = 1.0 / l11, 1.0 / l22, 1.0 / math.sqrt(q33)
+    i21 = -l21 * i11 * i22
+    i32 = -l32 * i22 * i33
+    i31 = -(l31 * i11 + l32 * i21) * i33
+    for k in range(3):
+        nu[k] = accel_k[k] - means[m + k]
+    if adapt_b > 0.0:  # AccelNoiseAdapter.update: covariance matching, an outlier counted at 4 sigma
+        for k in range(3):
+            pyy = C[n + k, n + k]
+            sample = min(nu[k] * nu[k], 16.0 * (noise_var[k] + pyy)) - pyy
+            v = (1.0 - adapt_b) * noise_var[k] + adapt_b * sample
+            noise_var[k] = noise_floor2 if v < noise_floor2 else noise_ceiling2 if v > noise_ceiling2 else v
+    z0 = i11 * nu[0]
+    z1 = i21 * nu[0] + i22 * nu[1]
+    z2 = i31 * nu[0] + i32 * nu[1] + i33 * nu[2]
+    nis = z0 * z0 + z1 * z1 + z2 * z2
+    if not nis <= gate:
+        return GATED, nis, vec_mean, rot_mean, P_pred, empty2, nu
+
+    # -- the update in the factor form: chol([[Pyy + R, Pxy^T], [Pxy, P-]]) = [[L11, 0], [Kh, L22]]
+    J = np.empty((nz, nz))
+    for a in range(3):
+        for b in range(a + 1):
+            J[a, b] = C[n + a, n + b]
+    J[0, 0] += r0
+    J[1, 1] += r1
+    J[2, 2] += r2
+    for a in range(n):
+        for b in range(3):
+            J[3 + a, b] = C[a, n + b]
+        for b in range(a + 1):
+            J[3 + a, 3 + b] = P_pred[a, b]
+    L = np.empty((nz, nz))
+    if not cholesky_lower(J, L):
+        return NOT_PD, nis, vec_mean, rot_mean, P_pred, empty2, nu
+    L22 = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            L22[a, b] = L[3 + a, 3 + b]
+    P_post = np.empty((n, n))
+    for a in range(n):
+        for b in range(a + 1):
+            v = 0.0
+            for k in range(b + 1):
+                v += L22[a, k] * L22[b, k]
+            P_post[a, b] = v
+            P_post[b, a] = v
+    corr = np.empty(n)
+    cc = 0.0
+    for a in range(n):
+        corr[a] = L[3 + a, 0] * z0 + L[3 + a, 1] * z1 + L[3 + a, 2] * z2
+        cc += corr[a] * corr[a]
+    if not math.isfinite(cc + P_post[0, 0] + P_post[n - 1, n - 1]):
+        return NONFINITE, nis, vec_mean, rot_mean, P_post, empty2, nu
+    for j in range(m):
+        vec_mean[j] += corr[3 + j]
+    _rodrigues(corr[0], corr[1], corr[2], E_p)
+    rot_new = np.empty((3, 3))
+    _matmul33(rot_mean, E_p, rot_new)
+    return FUSED, nis, vec_mean, rot_new, P_post, L22, nu
+
+
+def loaded_from_cache() -> bool:
+    """Whether ``imu_interval`` came from numba's cache rather than being compiled in this process."""
+    return sum(imu_interval.stats.cache_misses.values()) == 0 and sum(imu_interval.stats.cache_hits.values()) > 0
+
+
+def cache_dir() -> str:
+    """Where numba keeps the compiled kernel (``NUMBA_CACHE_DIR``, else beside this file or per user)."""
+    return str(imu_interval.stats.cache_path)
+
+
+def load(dof: int) -> float:
+    """Compile ``imu_interval`` for float64 arrays (or load it from numba's cache) by running it once on
+    a filter of ``dof`` states; returns the seconds it took (the service logs it at start)."""
+    t0 = time.perf_counter()
+    n, m = dof, dof - 3
+    npts = 2 * n + 1
+    layout = np.array([0, 3, 6, -1, -1, -1], dtype=np.int64)
+    model = np.zeros(MODEL_SIZE)
+    model[M_INV_MASS], model[M_G] = 1.0, 9.81
+    w = np.full(npts, 1.0 / npts)
+    imu_interval(np.zeros(m), np.eye(3), np.eye(n), np.eye(n), False, True, 1.0, w, w, np.zeros(3),
+                 np.zeros(3), 9.81, 9.81, 0.0, 0.005, np.eye(m), np.zeros((3, m)), np.zeros((n, n)), model,
+                 layout, 10.0, np.ones(3), 0.0, 1.0, 1.0)
+    return time.perf_counter() - t0

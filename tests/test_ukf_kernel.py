@@ -1,0 +1,193 @@
+"""The compiled IMU interval (companion/estimation/ukf_kernel.py) against the numpy steps it replaces.
+
+Two filters, one compiled and one on the numpy reference (``UkfConfig(compiled=False)``), are fed the
+same recorded flight; after every IMU sample their means and covariances agree to 1e-9, and at the end
+they have counted the same events. The flight is varied so that every outcome of the interval happens:
+held thrust reports of every age (the thrust-hold error), lost samples that a GPS fix splits (an interval
+propagated only), an accelerometer spike (gated), a covariance that is not positive definite (repaired),
+the adapted noise, and each optional state. The service's output on the recorded replay fixture agrees
+to 1e-9 too (``tests/data/replay-case3.mcap``, every value of every record).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.estimation.nav_models import NavNoise
+from companion.estimation.ukf import UkfConfig, WindUKF
+from companion.model.measurements import GpsMeasurement, ImuMeasurement
+from companion.model.state import RigidBodyState
+
+TOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def flight():
+    from sitl_stub.scenario import load_scenario
+    from sitl_stub.simulation import fly
+
+    sc = load_scenario("case3").copy(duration_s=6.0)
+    return sc, fly(sc, 3)
+
+
+def _pair(sc, rec, **config):
+    x0 = RigidBodyState.from_array(rec.state[0])
+    filters = []
+    for compiled in (True, False):
+        cfg = UkfConfig(compiled=compiled, **config)
+        filters.append(WindUKF(sc.airframe, x0, cfg, force_dist_ned_n=sc.force_dist_ned_n,
+                               accel_noise_var0=[0.3, 0.3, 0.5]))
+    assert filters[0].kernel == "compiled" and filters[1].kernel == "numpy"
+    return filters
+
+
+def _agree(a: WindUKF, b: WindUKF, where: str) -> None:
+    assert a.t_s == b.t_s, where
+    d_vec = np.abs(a._vec - b._vec).max()
+    d_rot = np.abs(a._rot - b._rot).max()
+    d_cov = (np.abs(a._P - b._P) / np.maximum(1.0, np.abs(b._P))).max()
+    assert max(d_vec, d_rot, d_cov) <= TOL, f"{where}: mean {d_vec:.2e}, rotation {d_rot:.2e}, covariance {d_cov:.2e}"
+
+
+def _fly_both(filters, rec, *, drop=(), spike_at=None, break_cov_at=None):
+    """Feed the flight to both filters (10 Hz GPS fixes, motor reports at 50 Hz held in between),
+    checking them against each other after every IMU sample."""
+    gps_every = 20
+    fixes = {int(round(t / rec.dt_s)): i for i, t in enumerate(rec.gps_t_arrival_s) if i % gps_every == 0}
+    worst = 0.0
+    for k in range(len(rec.imu_accel)):
+        report = k - k % 4  # the newest motor report: every fourth sample
+        age = (k - report) * rec.dt_s
+        accel = rec.imu_accel[k].copy()
+        if k == spike_at:
+            accel[0] += 500.0
+        for f in filters:
+            if k == break_cov_at:
+                f._P = f._P.copy()
+                f._P[3, 3] = -1e-3  # not positive definite: the next interval repairs its factor
+                f._factor_of = None
+            f.hold_thrust(rec.thrust_n[report], age)
+            if k not in drop:
+                f.update(ImuMeasurement(rec.t_s[k + 1], accel, rec.imu_gyro[k]))
+        if k + 1 in fixes:
+            i = fixes[k + 1]
+            for f in filters:
+                f.update(GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i], rec.gps_vel_ned[i]))
+        _agree(*filters, f"sample {k}")
+        a, b = filters
+        worst = max(worst, np.abs(a._vec - b._vec).max())
+    for f in filters:
+        f.flush()
+    _agree(*filters, "end")
+    assert filters[0].counters == filters[1].counters
+    assert filters[0].last_nis == pytest.approx(filters[1].last_nis, rel=1e-9)
+    assert filters[0].accel_noise_sigma() == pytest.approx(filters[1].accel_noise_sigma(), rel=1e-9)
+    return filters[0].counters, worst
+
+
+def test_every_interval_agrees_with_the_numpy_steps(flight):
+    sc, rec = flight
+    noise = NavNoise(accel_noise_max_mps2=6.0)
+    counters, worst = _fly_both(_pair(sc, rec, noise=noise), rec, drop=range(300, 330), spike_at=500,
+                                break_cov_at=700)
+    print(f"default layout: largest mean difference {worst:.1e}; counters {dict(counters)}")
+    assert counters["imu_interval_split"] >= 1  # a fix inside the long interval: a point propagated only
+    assert counters["accel_gate"] >= 1
+    assert counters["covariance_repair"] >= 1
+
+
+@pytest.mark.parametrize("blocks", [
+    dict(estimate_force_disturbance=True),
+    dict(estimate_accel_bias=True, estimate_thrust_scale=True, fusion_horizon_s=0.1),
+])
+def test_the_optional_states_agree_with_the_numpy_steps(flight, blocks):
+    sc, rec = flight
+    counters, worst = _fly_both(_pair(sc, rec, **blocks), rec)
+    print(f"{blocks}: largest mean difference {worst:.1e}")
+    assert counters["accel_gate"] == 0 and counters["reset"] == 0
+
+
+def test_a_fixed_noise_and_no_thrust_error_agree(flight):
+    sc, rec = flight
+    noise = NavNoise(thrust_hold_q_n2ps=0.0, thrust_hold_rate_nps=0.0)  # the paper's setting
+    _fly_both(_pair(sc, rec, noise=noise), rec)
+
+
+def _replay_records(tmp_path, kernel: str, **estimator):
+    from mcap.reader import make_reader
+
+    from companion.analysis.replay import replay
+    from companion.service.config import ServiceConfig
+
+    out = tmp_path / f"{kernel}.mcap"
+    cfg = ServiceConfig()
+    cfg = replace(cfg, estimator=replace(cfg.estimator, kernel=kernel, **estimator))
+    replay("tests/data/replay-case3.mcap", str(out), cfg, progress=False)
+    records = []
+    with out.open("rb") as fh:
+        for _, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
+            if channel.message_encoding == "json":
+                records.append((channel.topic, msg.log_time, json.loads(msg.data)))
+            else:
+                records.append((channel.topic, msg.log_time, msg.data))
+    return records
+
+
+def _values_agree(a, b, path=""):
+    """Every number within 1e-9 (relative above 1), everything else equal; returns the largest difference."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        return max([_values_agree(a[k], b[k], f"{path}.{k}") for k in a if k != "step_us"], default=0.0)
+    if isinstance(a, list):
+        assert len(a) == len(b), path
+        pairs = enumerate(zip(a, b, strict=True))
+        return max([_values_agree(x, y, f"{path}[{i}]") for i, (x, y) in pairs], default=0.0)
+    if isinstance(a, float) and not isinstance(b, bool):
+        if np.isnan(a):
+            assert np.isnan(b), path
+            return 0.0
+        d = abs(a - b) / max(1.0, abs(a))
+        assert d <= TOL, f"{path}: {a!r} against {b!r}"
+        return d
+    assert a == b, f"{path}: {a!r} against {b!r}"
+    return 0.0
+
+
+@pytest.mark.parametrize("estimator", [{}, dict(estimate_accel_bias=True, estimate_thrust_scale=True)])
+def test_the_replayed_flight_agrees_with_the_numpy_steps(tmp_path, estimator):
+    compiled = _replay_records(tmp_path, "compiled", **estimator)
+    reference = _replay_records(tmp_path, "numpy", **estimator)
+    assert [(t, lt) for t, lt, _ in compiled] == [(t, lt) for t, lt, _ in reference]
+    worst = max(_values_agree(a, b, f"{t}@{lt}") for (t, lt, a), (_, _, b) in zip(compiled, reference, strict=True))
+    print(f"{len(compiled)} records, {estimator or 'default'}: largest difference {worst:.1e}")
+    assert sum(t == "/wind" for t, _, _ in compiled) > 2000
+
+
+def test_without_the_jit_the_filter_runs_the_numpy_steps_and_says_why():
+    """Where the kernel cannot load (here: W^X enforced on the process, as systemd's
+    MemoryDenyWriteExecute does), the filter runs the numpy steps and the reason is kept, not a crash."""
+    import subprocess
+    import sys
+
+    code = """
+import ctypes, sys
+libc = ctypes.CDLL(None, use_errno=True)
+if libc.prctl(65, 1, 0, 0, 0) != 0:  # PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN (Linux 6.3)
+    print("no PR_SET_MDWE"); sys.exit(3)
+import numpy as np
+from companion.estimation.ukf import KERNEL, WindUKF
+from companion.model.airframe import Airframe
+from companion.model.state import RigidBodyState
+f = WindUKF(Airframe(), RigidBodyState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3)))
+print(f.kernel, KERNEL.error)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    if out.returncode == 3:
+        pytest.skip("this kernel cannot deny W^X to a process (PR_SET_MDWE)")
+    assert out.returncode == 0, out.stderr
+    kernel, reason = out.stdout.strip().split(" ", 1)
+    assert kernel == "numpy" and "executable memory" in reason, out.stdout
