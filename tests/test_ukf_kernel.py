@@ -19,6 +19,7 @@ import pytest
 
 from companion.estimation.nav_models import NavNoise
 from companion.estimation.ukf import UkfConfig, WindUKF
+from companion.model import so3
 from companion.model.measurements import GpsMeasurement, ImuMeasurement
 from companion.model.state import RigidBodyState
 
@@ -53,7 +54,7 @@ def _agree(a: WindUKF, b: WindUKF, where: str) -> None:
     assert max(d_vec, d_rot, d_cov) <= TOL, f"{where}: mean {d_vec:.2e}, rotation {d_rot:.2e}, covariance {d_cov:.2e}"
 
 
-def _fly_both(filters, rec, *, drop=(), spike_at=None, break_cov_at=None):
+def _fly_both(filters, rec, *, drop=(), spike_at=None, break_cov_at=None, fortran_rot_at=None):
     """Feed the flight to both filters (10 Hz GPS fixes, motor reports at 50 Hz held in between),
     checking them against each other after every IMU sample."""
     gps_every = 20
@@ -70,6 +71,8 @@ def _fly_both(filters, rec, *, drop=(), spike_at=None, break_cov_at=None):
                 f._P = f._P.copy()
                 f._P[3, 3] = -1e-3  # not positive definite: the next interval repairs its factor
                 f._factor_of = None
+            if k == fortran_rot_at:  # a small attitude error, not symmetric: read transposed, it would show
+                f._rot = np.asfortranarray(f._rot @ so3.exp(np.array([0.02, -0.01, 0.03])))
             f.hold_thrust(rec.thrust_n[report], age)
             if k not in drop:
                 f.update(ImuMeasurement(rec.t_s[k + 1], accel, rec.imu_gyro[k]))
@@ -167,27 +170,62 @@ def test_the_replayed_flight_agrees_with_the_numpy_steps(tmp_path, estimator):
     assert sum(t == "/wind" for t, _, _ in compiled) > 2000
 
 
-def test_without_the_jit_the_filter_runs_the_numpy_steps_and_says_why():
-    """Where the kernel cannot load (here: W^X enforced on the process, as systemd's
-    MemoryDenyWriteExecute does), the filter runs the numpy steps and the reason is kept, not a crash."""
-    import subprocess
-    import sys
-
-    code = """
+_UNDER_WX = """
 import ctypes, sys
 libc = ctypes.CDLL(None, use_errno=True)
 if libc.prctl(65, 1, 0, 0, 0) != 0:  # PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN (Linux 6.3)
     print("no PR_SET_MDWE"); sys.exit(3)
 import numpy as np
-from companion.estimation.ukf import KERNEL, WindUKF
+from companion.estimation.ukf import WindUKF
+from companion.estimation.ukf_kernel_api import KERNEL
 from companion.model.airframe import Airframe
 from companion.model.state import RigidBodyState
 f = WindUKF(Airframe(), RigidBodyState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3)))
-print(f.kernel, KERNEL.error)
+print(f.kernel, KERNEL.how, KERNEL.error)
 """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("cache", ["warm", "empty"])
+def test_where_wx_is_denied_the_cached_kernel_loads_and_a_build_falls_back(tmp_path, cache):
+    """With W^X enforced on the process (systemd's MemoryDenyWriteExecute), the ahead-of-time module in the
+    cache still loads (it is an ordinary shared library), while building it, or numba's JIT, cannot: the
+    filter then runs the numpy steps and keeps the reason, without a crash."""
+    import os
+    import subprocess
+    import sys
+
+    from companion.estimation.ukf_kernel_api import KERNEL
+
+    env = dict(os.environ)
+    if cache == "warm":
+        assert KERNEL.load() is not None and KERNEL.how in ("loaded", "built"), KERNEL.describe()
+    else:
+        env["XDG_CACHE_HOME"] = str(tmp_path)
+        env.pop("CACHE_DIRECTORY", None)
+    out = subprocess.run([sys.executable, "-c", _UNDER_WX], capture_output=True, text=True, timeout=600, env=env)
     if out.returncode == 3:
         pytest.skip("this kernel cannot deny W^X to a process (PR_SET_MDWE)")
     assert out.returncode == 0, out.stderr
-    kernel, reason = out.stdout.strip().split(" ", 1)
-    assert kernel == "numpy" and "executable memory" in reason, out.stdout
+    kernel, how, reason = out.stdout.strip().split(" ", 2)
+    if cache == "warm":
+        assert (kernel, how) == ("compiled", "loaded"), out.stdout
+    else:
+        assert kernel == "numpy" and "executable memory" in reason, out.stdout
+
+
+def test_the_jit_fallback_agrees_too(flight, monkeypatch):
+    """Where the ahead-of-time module cannot be built, numba's JIT in the process runs the same kernel."""
+    import companion.estimation.ukf as ukf
+    from companion.estimation.ukf_kernel_api import KernelLoader
+
+    jit = KernelLoader(aot=False)
+    monkeypatch.setattr(ukf, "KERNEL", jit)
+    sc, rec = flight
+    _fly_both(_pair(sc, rec, noise=NavNoise(accel_noise_max_mps2=6.0)), rec, spike_at=100)
+    assert jit.how == "jit", jit.describe()
+
+
+def test_a_rotation_that_is_not_c_ordered_is_read_right(flight):
+    """The ahead-of-time module reads arrays as C-ordered without checking; the filter hands it such."""
+    sc, rec = flight
+    _fly_both(_pair(sc, rec), rec, fortran_rot_at=50)

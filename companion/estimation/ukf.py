@@ -31,76 +31,23 @@ Delta2 does not enter: the gyro is an input, so no torque model is needed.
 from __future__ import annotations
 
 import math
-import threading
-import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf
 
+from companion.estimation import ukf_kernel_api as kapi
 from companion.estimation.chi2 import chi2_quantile
 from companion.estimation.interface import Estimate, WindEstimator
 from companion.estimation.nav_models import AccelerometerModel, AccelNoiseAdapter, NavNoise, NavProcessModel
 from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
+from companion.estimation.ukf_kernel_api import KERNEL
 from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
 from companion.estimation.wind_process import WindProcess
 from companion.model.airframe import Airframe
 from companion.model.measurements import GpsMeasurement, ImuMeasurement, VelocityMeasurement
 from companion.model.state import RigidBodyState
-
-
-class _KernelLoader:
-    """The compiled IMU interval (ukf_kernel), imported and compiled or loaded from numba's cache once per
-    process: on first use, or in a background thread (the service, so that start-up and the link do not
-    wait for it; a filter runs the numpy steps until it is ready, which agree with it to 1e-9)."""
-
-    def __init__(self):
-        self.module = None
-        self.error: str | None = None  # why the numpy steps run instead, where numba did not load
-        self.seconds: float | None = None
-        self.from_cache: bool | None = None
-        self._lock = threading.Lock()
-        self._thread: threading.Thread | None = None
-
-    @property
-    def pending(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    def load(self):
-        """The kernel's module, or None where numba does not import or compile (the reason in ``error``)."""
-        with self._lock:
-            if self.module is None and self.error is None:
-                t0 = time.perf_counter()
-                try:
-                    from companion.estimation import ukf_kernel
-
-                    ukf_kernel.load(15)
-                except Exception as exc:  # noqa: BLE001 - any failure of the JIT leaves the numpy steps
-                    self.error = f"{type(exc).__name__}: {exc}"
-                else:
-                    self.from_cache = ukf_kernel.loaded_from_cache()
-                    self.module = ukf_kernel
-                self.seconds = time.perf_counter() - t0
-            return self.module
-
-    def load_in_background(self, done=None) -> None:
-        """Start loading in a thread (once); ``done()`` is called from that thread when it has finished."""
-        with self._lock:
-            if self._thread is not None or self.module is not None or self.error is not None:
-                return
-
-            def work():
-                self.load()
-                if done is not None:
-                    done()
-
-            self._thread = threading.Thread(target=work, name="ukf-kernel", daemon=True)
-            self._thread.start()
-
-
-KERNEL = _KernelLoader()
-
 
 RESET_VEL_STD_MPS = 2.0  # the velocity's 1-sigma after a reset from the GPS
 RESET_SLOPE_S = 1.0  # a reset's vertical velocity: the slope of the fixes this far back
@@ -216,7 +163,7 @@ class WindUKF(WindEstimator):
         self._wants_kernel = c.compiled and not c.kinematic and not record_history
         self._kernel = None
         if self._wants_kernel:
-            self._adopt_kernel(KERNEL.module if KERNEL.pending else KERNEL.load())
+            self._adopt_kernel(KERNEL.function if KERNEL.pending else KERNEL.load())
         self.last_nis: dict[str, float] = {}
         self.last_accel_innovation = np.zeros(3)  # measured minus predicted specific force, m/s^2
         # every GPS fix the filter has looked at: (t_s, innovation NED m, NIS, fused); a reader drains it
@@ -518,14 +465,15 @@ class WindUKF(WindEstimator):
         """Which runs the IMU interval: "compiled" (ukf_kernel) or "numpy" (the reference steps)."""
         return "compiled" if self._kernel is not None else "numpy"
 
-    def _adopt_kernel(self, module) -> None:
-        if module is not None:
-            self._kernel_args = self._kernel_constants(module)
-            self._kernel = module
+    def _adopt_kernel(self, function) -> None:
+        if function is not None:
+            self._kernel_args = self._kernel_constants()
+            self._kernel = function
 
-    def _kernel_constants(self, k):
+    def _kernel_constants(self):
         """The compiled interval's fixed inputs (ukf_kernel.imu_interval): the airframe's constants, where
         the layout's blocks sit, the weights."""
+        k = kapi
         model = np.zeros(k.MODEL_SIZE)
         body = self.accel_model.body
         model[k.M_INV_MASS], model[k.M_G] = self.accel_model.inv_mass, self.process.g
@@ -545,8 +493,8 @@ class WindUKF(WindEstimator):
         if self._kernel is not None:
             self._imu_step_compiled(ev, dt)
             return
-        if self._wants_kernel and KERNEL.module is not None:  # loaded in the background since
-            self._adopt_kernel(KERNEL.module)
+        if self._wants_kernel and KERNEL.function is not None:  # loaded in the background since
+            self._adopt_kernel(KERNEL.function)
             self._imu_step_compiled(ev, dt)
             return
         self._imu_step_numpy(ev, dt)
@@ -554,7 +502,7 @@ class WindUKF(WindEstimator):
     def _imu_step_compiled(self, ev: _Event, dt: float) -> None:
         """``_imu_step_numpy`` in one compiled call (ukf_kernel.imu_interval), with the same outcomes:
         what the kernel returns is counted, reset and kept here as the numpy steps do."""
-        k = self._kernel
+        k, kernel = kapi, self._kernel
         accel_measured = self._last_accel_measured
         accel_k, thrust_k, thrust_age_k, gyro_mid = self._interval_inputs(ev)
         P = self._P
@@ -570,14 +518,18 @@ class WindUKF(WindEstimator):
             floor2, ceiling2 = adapter.floor2, adapter.ceiling2
         model, layout, w_mean, w_cov = self._kernel_args
         gyro = np.array(gyro_mid)
-        status, nis, vec, rot, P_new, factor, nu = k.imu_interval(
-            self._vec, self._rot, P, self._factor if have_factor else P, have_factor, accel_measured,
+        # the ahead-of-time module reads every array as C-ordered without checking: the ones that come from
+        # outside the filter (a caller's rotation, a sample that is a view) are made so
+        c = np.ascontiguousarray
+        vec0, rot0, P, accel_k = c(self._vec), c(self._rot), c(P), c(accel_k)
+        status, nis, vec, rot, P_new, factor, nu = kernel(
+            vec0, rot0, P, c(self._factor) if have_factor else P, have_factor, accel_measured,
             self.weights.scale, w_mean, w_cov, accel_k, gyro, thrust_k, ev.thrust_n, sd, dt, phi_t, g_t,
             q_filter, model, layout, self.gate_accel, noise_var, adapt_b, floor2, ceiling2)
         if status == k.NEEDS_REPAIR:
             self.counters["covariance_repair"] += 1
-            status, nis, vec, rot, P_new, factor, nu = k.imu_interval(
-                self._vec, self._rot, P, robust_cholesky(P), True, accel_measured,
+            status, nis, vec, rot, P_new, factor, nu = kernel(
+                vec0, rot0, P, c(robust_cholesky(P)), True, accel_measured,
                 self.weights.scale, w_mean, w_cov, accel_k, gyro, thrust_k, ev.thrust_n, sd, dt, phi_t, g_t,
                 q_filter, model, layout, self.gate_accel, noise_var, adapt_b, floor2, ceiling2)
         self.t_s = ev.t_s

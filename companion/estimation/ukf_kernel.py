@@ -23,33 +23,43 @@ the interval t_k -> t_k+1 (WindUKF._imu_step, nav_models, nav_state):
   and ``P+ = L22 L22^T``, and the correction is retracted onto the mean.
 
 The caller (WindUKF) keeps everything that is not arithmetic: counters, resets, the queues, the smoother's
-records. Compiled once per machine into numba's cache (``NUMBA_CACHE_DIR``; the systemd unit points it at
-its CacheDirectory); ``load()`` compiles or loads it, and says which.
+records. The service runs this compiled ahead of time (``python -m companion.estimation.ukf_kernel --aot``,
+which ukf_kernel_api runs once per machine), so that its process never imports numba.
 """
 
 from __future__ import annotations
 
 import math
-import time
+import os
+import sys
 
 import numpy as np
 from numba import njit
 
-# what the interval came to (WindUKF._imu_step_compiled maps each to the reference's handling)
-FUSED = 0  # the sample fused
-PROPAGATED = 1  # not a measurement (a split point): propagated only
-GATED = 2  # the sample outside its chi-square gate
-NOT_PD = 3  # the joint covariance not positive definite: the sample refused
-SINGULAR = 4  # Pyy + R not positive definite: the filter resets
-NONFINITE = 5  # a non-finite correction or posterior: the filter resets
-NEEDS_REPAIR = 6  # P not positive definite: the caller repairs its factor and calls again
+from companion.estimation.ukf_kernel_api import (
+    FUSED,
+    GATED,
+    L_BIAS,
+    L_DIST,
+    L_POS,
+    L_SCALE,
+    L_VEL,
+    L_WIND,
+    M_FORCE_DIST,
+    M_G,
+    M_INV_MASS,
+    M_K_LIN,
+    M_NEG_HALF_RHO_CD,
+    M_OFFSET,
+    MODEL_SIZE,
+    NEEDS_REPAIR,
+    NONFINITE,
+    NOT_PD,
+    PROPAGATED,
+    SIGNATURE,
+    SINGULAR,
+)
 
-# model[...]: the airframe's constants, fixed for a filter
-M_INV_MASS, M_G, M_NEG_HALF_RHO_CD, M_K_LIN, M_OFFSET, M_FORCE_DIST = 0, 1, 2, 5, 8, 11
-MODEL_SIZE = 14
-# layout[...]: where the Euclidean blocks start in the flat mean (-1: not carried)
-L_POS, L_VEL, L_WIND, L_DIST, L_BIAS, L_SCALE = 0, 1, 2, 3, 4, 5
-LAYOUT_SIZE = 6
 _SMALL_ANGLE2 = 1e-8  # so3._SMALL_ANGLE_RAD ** 2: below it, the series forms of Rodrigues' coefficients
 
 
@@ -340,20 +350,8 @@ def imu_interval(vec, rot, P, factor, have_factor, measured, scale, w_mean, w_co
     return FUSED, nis, vec_mean, rot_new, P_post, L22, nu
 
 
-def loaded_from_cache() -> bool:
-    """Whether ``imu_interval`` came from numba's cache rather than being compiled in this process."""
-    return sum(imu_interval.stats.cache_misses.values()) == 0 and sum(imu_interval.stats.cache_hits.values()) > 0
-
-
-def cache_dir() -> str:
-    """Where numba keeps the compiled kernel (``NUMBA_CACHE_DIR``, else beside this file or per user)."""
-    return str(imu_interval.stats.cache_path)
-
-
-def load(dof: int) -> float:
-    """Compile ``imu_interval`` for float64 arrays (or load it from numba's cache) by running it once on
-    a filter of ``dof`` states; returns the seconds it took (the service logs it at start)."""
-    t0 = time.perf_counter()
+def warm_up(dof: int = 15) -> None:
+    """Compile ``imu_interval`` just in time (or load it from numba's cache) by running it once."""
     n, m = dof, dof - 3
     npts = 2 * n + 1
     layout = np.array([0, 3, 6, -1, -1, -1], dtype=np.int64)
@@ -363,4 +361,29 @@ def load(dof: int) -> float:
     imu_interval(np.zeros(m), np.eye(3), np.eye(n), np.eye(n), False, True, 1.0, w, w, np.zeros(3),
                  np.zeros(3), 9.81, 9.81, 0.0, 0.005, np.eye(m), np.zeros((3, m)), np.zeros((n, n)), model,
                  layout, 10.0, np.ones(3), 0.0, 1.0, 1.0)
-    return time.perf_counter() - t0
+
+
+def build_ahead_of_time(directory: str, name: str) -> None:
+    """The extension module ``name`` in ``directory`` (numba.pycc), built in a scratch directory and moved
+    into place whole."""
+    import tempfile
+    import warnings
+
+    from numba.pycc import CC
+
+    with tempfile.TemporaryDirectory(dir=directory) as scratch:
+        cc = CC(name)
+        cc.output_dir = scratch
+        cc.verbose = False
+        cc.export("imu_interval", SIGNATURE)(imu_interval.py_func)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numba's notice that pycc will be replaced
+            cc.compile()
+        (built,) = [f for f in os.listdir(scratch) if f.startswith(name + ".")]
+        os.replace(os.path.join(scratch, built), os.path.join(directory, built))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 4 or sys.argv[1] != "--aot":
+        sys.exit("usage: python -m companion.estimation.ukf_kernel --aot DIRECTORY MODULE_NAME")
+    build_ahead_of_time(sys.argv[2], sys.argv[3])

@@ -23,7 +23,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion import __version__  # noqa: E402
-from companion.estimation.ukf import KERNEL  # noqa: E402
+from companion.estimation.ukf_kernel_api import KERNEL  # noqa: E402
 from companion.link.ingest import FrameParser, Ingest, VehicleEvent  # noqa: E402
 from companion.link.profiles import profile_for  # noqa: E402
 from companion.link.signing import SignatureVerifier, enable_outgoing, load_key  # noqa: E402
@@ -131,17 +131,11 @@ class WindService:
             self.ingest.motor_message = message
 
     def _kernel_loaded(self) -> None:
-        """The compiled filter kernel's outcome, said once (estimators started before it ran the numpy steps
+        """The compiled filter kernel's outcome, said once (an estimator started before it ran the numpy steps
         until now: the two agree to 1e-9)."""
-        if KERNEL.module is None:
-            self.event(f"filter kernel: the numpy steps, at several times the CPU (the compiled one did not load: "
-                       f"{KERNEL.error})", mavlink.MAV_SEVERITY_WARNING)
-        elif KERNEL.from_cache:
-            self.event(f"filter kernel loaded from numba's cache in {KERNEL.seconds:.2f} s",
-                       mavlink.MAV_SEVERITY_INFO)
-        else:
-            self.event(f"filter kernel compiled in {KERNEL.seconds:.1f} s (first start; cached in "
-                       f"{KERNEL.module.cache_dir()})", mavlink.MAV_SEVERITY_INFO)
+        ok = KERNEL.function is not None and KERNEL.how != "jit"
+        self.event(f"filter kernel: {KERNEL.describe()}",
+                   mavlink.MAV_SEVERITY_INFO if ok else mavlink.MAV_SEVERITY_WARNING)
 
     def send_wind_message(self) -> bool:
         """ArduPilot's WIND beside WIND_COV: ``[output] wind_message``, on for ArduPilot vehicles by default."""

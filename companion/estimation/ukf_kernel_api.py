@@ -1,0 +1,185 @@
+"""How the filter finds its compiled IMU interval (ukf_kernel), without importing numba.
+
+The kernel is compiled ahead of time by numba (``numba.pycc``) into an ordinary extension module in the
+service's cache directory, once per machine and kernel version: the service process then imports a
+0.7 MB library in a millisecond and never loads numba or LLVM (which would add about 100 MB of resident
+memory and 0.45 s of start-up). The compilation runs in a child process (about 6 s here; it needs a C
+compiler and Python's headers), in the background for the service: its filter runs the numpy steps
+until the module is there, and they agree with it to 1e-9.
+
+Where that cannot be built, numba's just-in-time compilation in the process is the fallback (its own
+cache: NUMBA_CACHE_DIR), and where numba does not run at all, the numpy steps. ``KernelLoader`` says which
+and why.
+
+Cache directory: ``$CACHE_DIRECTORY`` (systemd's CacheDirectory=), else ``$XDG_CACHE_HOME/companion-wind``,
+else ``~/.cache/companion-wind``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.machinery
+import importlib.metadata
+import importlib.util
+import os
+import subprocess
+import sys
+import sysconfig
+import threading
+import time
+from pathlib import Path
+
+# what an interval came to (WindUKF._imu_step_compiled maps each to the numpy steps' handling)
+FUSED = 0  # the sample fused
+PROPAGATED = 1  # not a measurement (a split point): propagated only
+GATED = 2  # the sample outside its chi-square gate
+NOT_PD = 3  # the joint covariance not positive definite: the sample refused
+SINGULAR = 4  # Pyy + R not positive definite: the filter resets
+NONFINITE = 5  # a non-finite correction or posterior: the filter resets
+NEEDS_REPAIR = 6  # P not positive definite: the caller repairs its factor and calls again
+
+# model[...]: the airframe's constants, fixed for a filter
+M_INV_MASS, M_G, M_NEG_HALF_RHO_CD, M_K_LIN, M_OFFSET, M_FORCE_DIST = 0, 1, 2, 5, 8, 11
+MODEL_SIZE = 14
+# layout[...]: where the Euclidean blocks start in the flat mean (-1: not carried)
+L_POS, L_VEL, L_WIND, L_DIST, L_BIAS, L_SCALE = 0, 1, 2, 3, 4, 5
+LAYOUT_SIZE = 6
+
+# imu_interval's types, for the ahead-of-time module (numba's signature syntax)
+SIGNATURE = (
+    "Tuple((int64, float64, float64[::1], float64[:,::1], float64[:,::1], float64[:,::1], float64[::1]))("
+    "float64[::1], float64[:,::1], float64[:,::1], float64[:,::1], boolean, boolean, float64, float64[::1], "
+    "float64[::1], float64[::1], float64[::1], float64, float64, float64, float64, float64[:,::1], "
+    "float64[:,::1], float64[:,::1], float64[::1], int64[::1], float64, float64[::1], float64, float64, float64)")
+
+SOURCE = Path(__file__).with_name("ukf_kernel.py")
+BUILD_TIMEOUT_S = 900.0
+
+
+def cache_dir() -> Path:
+    if os.environ.get("CACHE_DIRECTORY"):  # systemd: the first of the unit's CacheDirectory= entries
+        return Path(os.environ["CACHE_DIRECTORY"].split(":")[0])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "companion-wind"
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "none"
+
+
+def module_name() -> str:
+    """The compiled module's name: a digest of the kernel's source and of what it is built with, so that
+    a changed kernel, numpy or numba is compiled anew instead of loading a stale library."""
+    key = hashlib.sha256(SOURCE.read_bytes() + SIGNATURE.encode())
+    key.update(f"{_version('numpy')} {_version('numba')} {sys.implementation.cache_tag}".encode())
+    return f"ukf_kernel_aot_{key.hexdigest()[:16]}"
+
+
+def module_path(directory: Path, name: str) -> Path:
+    return directory / (name + (sysconfig.get_config_var("EXT_SUFFIX") or ".so"))
+
+
+def _import(path: Path, name: str):
+    loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+    spec = importlib.util.spec_from_file_location(name, str(path), loader=loader)
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module
+
+
+def build(directory: Path, name: str) -> Path:
+    """Compile the module into ``directory`` in a child process (``python -m companion.estimation.ukf_kernel
+    --aot``); the library appears there whole or not at all. RuntimeError, with the child's last words,
+    where it fails."""
+    directory.mkdir(parents=True, exist_ok=True)
+    out = subprocess.run([sys.executable, "-m", "companion.estimation.ukf_kernel", "--aot", str(directory), name],
+                         capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
+    path = module_path(directory, name)
+    if out.returncode != 0 or not path.exists():
+        tail = (out.stderr or out.stdout).strip().splitlines()[-1:] or [f"exit code {out.returncode}"]
+        raise RuntimeError(f"the ahead-of-time build failed: {tail[0]}")
+    return path
+
+
+class KernelLoader:
+    """The compiled IMU interval, found or built once per process: on first use, or in a background
+    thread (the service: neither start-up nor the link waits for it). ``function`` is the kernel, or None
+    (the numpy steps run); ``how``: "loaded" (the cached module), "built" (compiled now, ahead of time),
+    "jit" (numba in the process), or None; ``error``: why not ahead of time, or why not at all."""
+
+    def __init__(self, aot: bool = True, directory: Path | None = None):
+        self.aot = aot
+        self.directory = directory
+        self.function = None
+        self.how: str | None = None
+        self.path: Path | None = None
+        self.error: str | None = None
+        self.seconds: float | None = None
+        self.done = False
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def pending(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def load(self):
+        with self._lock:
+            if not self.done:
+                t0 = time.perf_counter()
+                try:
+                    self._find()
+                finally:
+                    self.seconds = time.perf_counter() - t0
+                    self.done = True
+            return self.function
+
+    def _find(self) -> None:
+        if self.aot:
+            try:
+                directory = self.directory or cache_dir()
+                name = module_name()
+                path = module_path(directory, name)
+                how = "loaded"
+                if not path.exists():
+                    path, how = build(directory, name), "built"
+                self.function, self.how, self.path = _import(path, name).imu_interval, how, path
+                return
+            except Exception as exc:  # noqa: BLE001 - any failure leaves the fallbacks
+                self.error = f"{type(exc).__name__}: {exc}"
+        try:
+            from companion.estimation import ukf_kernel
+
+            ukf_kernel.warm_up()
+            self.function, self.how = ukf_kernel.imu_interval, "jit"
+        except Exception as exc:  # noqa: BLE001 - numba not installed, or its JIT refused (W^X)
+            self.error = "; ".join(filter(None, [self.error, f"{type(exc).__name__}: {exc}"]))
+
+    def load_in_background(self, done=None) -> None:
+        """Start loading in a thread (once); ``done()`` is called from that thread when it has finished."""
+        with self._lock:
+            if self._thread is not None or self.done:
+                return
+
+            def work():
+                self.load()
+                if done is not None:
+                    done()
+
+            self._thread = threading.Thread(target=work, name="ukf-kernel", daemon=True)
+            self._thread.start()
+
+    def describe(self) -> str:
+        if self.function is None:
+            return f"the numpy steps (no compiled kernel: {self.error})"
+        if self.how == "jit":
+            return (f"compiled by numba in the process in {self.seconds:.1f} s (about 100 MB more memory; "
+                    f"not ahead of time: {self.error})")
+        verb = "loaded" if self.how == "loaded" else "compiled ahead of time"
+        return f"{verb} in {self.seconds:.2f} s ({self.path})"
+
+
+KERNEL = KernelLoader()
