@@ -18,5 +18,14 @@ if ! command -v chromium >/dev/null 2>&1; then
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null
 fi
 
+# A C compiler, for the filter kernel's ahead-of-time build (companion/estimation/ukf_kernel_api.py); the
+# tests of the in-process JIT fallback and of the numpy steps need none.
+if ! command -v cc >/dev/null 2>&1; then
+    SUDO=""
+    [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq gcc >/dev/null
+fi
+
 # Foxglove's own MCAP reader (@mcap/core).
 npm ci --prefix tests/foxglove_reader --no-audit --no-fund --loglevel=error
