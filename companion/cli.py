@@ -49,6 +49,16 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_kernel(args: argparse.Namespace) -> int:
+    from companion.estimation.ukf_kernel_api import KERNEL, cache_dir
+
+    print(f"companion kernel: cache {cache_dir()}; building or loading the filter's compiled kernel ...",
+          file=sys.stderr, flush=True)
+    KERNEL.load()
+    print(f"filter kernel: {KERNEL.describe()}")
+    return 0 if KERNEL.function is not None and KERNEL.how != "jit" else 1
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from companion.experiments import bench
 
@@ -284,6 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
     ben.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     ben.add_argument("--duration", type=float, default=15.0, help="length of the recorded flight, s")
     ben.set_defaults(func=_cmd_bench)
+
+    ker = sub.add_parser("kernel", help="build (once per machine) or load the filter's compiled kernel, and say "
+                                        "which runs; exit code 1 where only the JIT or the numpy steps can")
+    ker.set_defaults(func=_cmd_kernel)
 
     run = sub.add_parser("run", help="run the wind service on a MAVLink link (the daemon)")
     run.add_argument("--config", metavar="FILE", help="service TOML (see `companion config --print-default`)")

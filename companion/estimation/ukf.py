@@ -383,24 +383,31 @@ class WindUKF(WindEstimator):
             return [math.sqrt(self._accel_var)] * 3
         return [math.sqrt(v) for v in self.accel_noise.var]
 
+    def wind_now(self) -> tuple[list[float], list[float], bool, bool]:
+        """The wind at the filter's time (NED, m/s), its covariance (row-major, (m/s)^2), and whether the
+        horizontal and the vertical are vouched for (``wind_valid``, ``vertical_wind_valid``), as floats in
+        one pass: what every 200 Hz log record needs."""
+        w = self._vec[self._v_wind].tolist()
+        cov = self._P[self._i_wind, self._i_wind].ravel().tolist()
+        c = self.config
+        horizontal = bool(self.t_s - self.t_reset_s >= c.settle_time_s
+                          and self.t_s - self._last_gps_fused_s <= c.gps_timeout_s
+                          and math.isfinite(w[0] + w[1] + w[2])
+                          and math.sqrt(max(cov[0] + cov[4], 0.0)) <= c.wind_valid_max_std_mps)
+        return w, cov, horizontal, horizontal and math.sqrt(max(cov[8], 0.0)) <= c.wind_valid_max_vert_std_mps
+
     @property
     def wind_valid(self) -> bool:
         """The horizontal wind is vouched for: settled since the last reset, a GPS fix fused within the
         timeout, finite, and its horizontal 1-sigma under the limit. The vertical has its own flag
         (``vertical_wind_valid``): where the thrust is not well known it is unobservable while the
         horizontal is."""
-        c = self.config
-        P = self._P[self._i_wind, self._i_wind]
-        return bool(self.t_s - self.t_reset_s >= c.settle_time_s
-                    and self.t_s - self._last_gps_fused_s <= c.gps_timeout_s
-                    and math.isfinite(sum(self._vec[self._v_wind].tolist()))
-                    and math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) <= c.wind_valid_max_std_mps)
+        return self.wind_now()[2]
 
     @property
     def vertical_wind_valid(self) -> bool:
         """The vertical wind is vouched for too: the horizontal is, and the vertical 1-sigma is under its limit."""
-        P = self._P[self._i_wind, self._i_wind]
-        return self.wind_valid and math.sqrt(max(P[2, 2], 0.0)) <= self.config.wind_valid_max_vert_std_mps
+        return self.wind_now()[3]
 
     # ------------------------------------------------------------------ the filter
     def _half_step(self) -> float:

@@ -119,6 +119,7 @@ def run_bench(duration_s: float = 15.0, seed: int = 0, with_filterpy: bool = Tru
     d1, d2 = sc.force_dist_ned_n, sc.torque_dist_body_nm
     out = {
         "ukf": _time_estimator(WindUKF(sc.airframe, x0, UkfConfig(), force_dist_ned_n=d1), rec),
+        "ukf-numpy": _time_estimator(WindUKF(sc.airframe, x0, UkfConfig(compiled=False), force_dist_ned_n=d1), rec),
         "paper-ukf": _time_estimator(PaperUKF(sc.airframe, x0, force_dist_ned_n=d1, torque_dist_body_nm=d2), rec),
         "paper-ekf": _time_estimator(PaperEKF(sc.airframe, x0, force_dist_ned_n=d1, torque_dist_body_nm=d2), rec),
     }
@@ -126,6 +127,9 @@ def run_bench(duration_s: float = 15.0, seed: int = 0, with_filterpy: bool = Tru
         fp = FilterpyWindUKF(sc.airframe, x0, UkfConfig(), d1)
         out["filterpy-ukf"] = _time_estimator(fp, rec)
         out["speedup_vs_filterpy"] = out["filterpy-ukf"]["step_us"]["median"] / out["ukf"]["step_us"]["median"]
+    from companion.estimation.ukf_kernel_api import KERNEL
+
+    out["ukf_kernel"] = KERNEL.describe()
     out["machine"] = {"arch": platform.machine(), "cores": os.cpu_count(), "python": platform.python_version(),
                       "numpy": np.__version__, "flight": f"case3, {duration_s:g} s, seed {seed}"}
     return out
@@ -135,8 +139,9 @@ def print_bench(res: dict) -> None:
     m = res["machine"]
     print(f"One 200 Hz step (predict + IMU update) and one GPS update, {m['flight']}; "
           f"{m['arch']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, one thread")
+    print(f"  ukf's compiled IMU step: {res['ukf_kernel']}; ukf-numpy: the numpy steps it is held to (1e-9)")
     print(f"  {'estimator':14s} {'step median':>12s} {'step p99':>10s} {'GPS median':>11s} {'GPS p99':>9s}")
-    for name in ("ukf", "paper-ukf", "paper-ekf", "filterpy-ukf"):
+    for name in ("ukf", "ukf-numpy", "paper-ukf", "paper-ekf", "filterpy-ukf"):
         if name in res:
             s, g = res[name]["step_us"], res[name]["gps_update_us"]
             print(f"  {name:14s} {s['median']:9.1f} us {s['p99']:7.1f} us {g['median']:8.1f} us {g['p99']:6.1f} us")

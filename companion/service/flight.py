@@ -139,13 +139,14 @@ class FlightEstimator:
         self.step_us.append(step_us)
         self.latency_us.append((t1 - arrival_ns) / 1e3)
         self._say_resets(est)
-        trusted = self.wind_trusted()
-        self.recorder.estimate(t_ns, est, trusted, step_us, trusted and est.vertical_wind_valid)
+        now = est.wind_now()
+        trusted = now[2] and self._inputs_fresh(est)
+        self.recorder.estimate(t_ns, est, trusted, step_us, trusted and now[3], now)
 
     def _say_resets(self, est: WindUKF) -> None:
         """A reset of the filter (divergence, a covariance that is not positive definite, a non-finite
         state) is an event, as the contract promises (STATUSTEXT): its wind starts again from nothing."""
-        n = est.counters["reset"]
+        n = est.counters.get("reset", 0)  # (a Counter's missing key is a Python call)
         if n == self._resets_said:
             return
         self._resets_said = n
@@ -233,9 +234,10 @@ class FlightEstimator:
         within MOTOR_STALE_S of vehicle time and, live, IMU samples within the supervisor's wall-clock
         limit (service.supervision.IMU_STALE_WALL_S)."""
         est = self.estimator
-        if est is None or not est.wind_valid or est.t_s - self._last_motor_t_s > MOTOR_STALE_S:
-            return False
-        return self._imu_fresh()
+        return est is not None and est.wind_valid and self._inputs_fresh(est)
+
+    def _inputs_fresh(self, est: WindUKF) -> bool:
+        return est.t_s - self._last_motor_t_s <= MOTOR_STALE_S and self._imu_fresh()
 
     def vertical_trusted(self) -> bool:
         """The vertical wind is vouched for too (WindUKF.vertical_wind_valid); else WIND_COV's wind_z is NaN."""

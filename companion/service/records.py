@@ -18,19 +18,21 @@ from companion.model.measurements import GpsMeasurement, ImuMeasurement, MotorMe
 ESTIMATOR_LOG_DECIMATION = 4  # /estimator at a quarter of the IMU rate
 
 
-def wind_payload(t_s: float, wind_ned: np.ndarray, cov: np.ndarray, valid: bool,
-                 valid_vertical: bool | None = None) -> dict:
+def wind_payload(t_s: float, wind_ned, cov, valid: bool, valid_vertical: bool | None = None) -> dict:
     """A /wind record: the estimate, its covariance and sigmas, and the horizontal speed and direction.
+    ``wind_ned`` (3) and ``cov`` (3 x 3, or its 9 entries row by row): arrays or lists of floats.
     ``valid``: the horizontal wind is vouched for; ``valid_vertical``: the vertical too (default: as valid)."""
-    sigma = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return {"timestamp": timestamp(t_s), "wind_ned_mps": wind_ned.tolist(), "covariance": cov.reshape(9).tolist(),
+    w = wind_ned.tolist() if isinstance(wind_ned, np.ndarray) else list(wind_ned)
+    c = cov.reshape(9).tolist() if isinstance(cov, np.ndarray) else list(cov)
+    sigma = [math.sqrt(max(c[0], 0.0)), math.sqrt(max(c[4], 0.0)), math.sqrt(max(c[8], 0.0))]
+    return {"timestamp": timestamp(t_s), "wind_ned_mps": w, "covariance": c,
             "valid": bool(valid), "valid_vertical": bool(valid if valid_vertical is None else valid_vertical),
-            "sigma_ned_mps": sigma.tolist(),
-            "speed_horizontal_mps": float(math.hypot(wind_ned[0], wind_ned[1])),
-            "direction_from_deg": wind_from_direction_deg(wind_ned),
+            "sigma_ned_mps": sigma,
+            "speed_horizontal_mps": math.hypot(w[0], w[1]),
+            "direction_from_deg": wind_from_direction_deg(w),
             # the 2-sigma band as two series, for plot panels that cannot do arithmetic (Foxglove)
-            "lower_2sigma_ned_mps": (wind_ned - 2.0 * sigma).tolist(),
-            "upper_2sigma_ned_mps": (wind_ned + 2.0 * sigma).tolist()}
+            "lower_2sigma_ned_mps": [w[0] - 2.0 * sigma[0], w[1] - 2.0 * sigma[1], w[2] - 2.0 * sigma[2]],
+            "upper_2sigma_ned_mps": [w[0] + 2.0 * sigma[0], w[1] + 2.0 * sigma[1], w[2] + 2.0 * sigma[2]]}
 
 
 class FlightRecorder:
@@ -62,19 +64,22 @@ class FlightRecorder:
         self._put("/imu", t_ns, {"timestamp": timestamp(item.t_s), "accel_body_mps2": item.accel_body_mps2.tolist(),
                                  "gyro_body_rps": item.gyro_body_rps.tolist()})
 
-    def estimate(self, t_ns: int, est, valid: bool, step_us: float, valid_vertical: bool | None = None) -> None:
-        """One estimator step: the GPS innovations since the last, the wind, and every fourth the state."""
+    def estimate(self, t_ns: int, est, valid: bool, step_us: float, valid_vertical: bool | None = None,
+                 wind_now=None) -> None:
+        """One estimator step: the GPS innovations since the last, the wind, and every fourth the state.
+        ``wind_now``: the estimator's ``wind_now()`` where the caller has it already."""
         while est.gps_innovations:
             t_fix, nu, nis, fused = est.gps_innovations.popleft()
             self._put("/innovation/gps", t_ns, {"timestamp": timestamp(t_fix), "innovation_ned_m": nu.tolist(),
                                                 "nis": nis, "fused": bool(fused)})
-        m = est.mean
         if self.record_history:
             self.wind_log_times.append((est.t_s, t_ns))
-        self._put("/wind", t_ns, wind_payload(est.t_s, m.wind_ned, est.wind_cov, valid, valid_vertical))
+        wind, cov = (wind_now or est.wind_now())[:2]
+        self._put("/wind", t_ns, wind_payload(est.t_s, wind, cov, valid, valid_vertical))
         self._estimates += 1
         if self._estimates % ESTIMATOR_LOG_DECIMATION:
             return  # the full state at 50 Hz; the wind (above) and every raw frame at full rate
+        m = est.mean
         q = so3.to_quaternion_wxyz(m.rot_body_to_ned)
         self._put("/estimator", t_ns, {
             "timestamp": timestamp(est.t_s), "pos_ned_m": m.pos_ned.tolist(), "vel_ned_mps": m.vel_ned.tolist(),
