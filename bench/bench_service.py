@@ -61,12 +61,16 @@ def main(argv=None) -> int:
     wall = time.monotonic() - t0
     err = svc.stderr.read()
     sent, received, summary = frame_counts(sitl.stderr, err)
-    lat = re.search(r"p99 (\d+) us", summary)
+    lat = re.search(r"to estimate median \d+ us p99 (\d+) us", summary)
+    step = re.search(r"estimator step median (\d+) us(?: p99 (\d+) us)?", summary)
     cpu = usage.ru_utime + usage.ru_stime
     print(f"command: python bench/bench_service.py --minutes {args.minutes:g}")
     print(f"service CPU {cpu:.1f} s over {wall:.1f} s wall = {100 * cpu / wall:.1f}% of one core "
           "(IMU 200 Hz, motors 50 Hz, GPS 10 Hz, attitude 50 Hz, logging on)")
-    print(f"IMU arrival to estimate p99: {lat.group(1) if lat else '?'} us")
+    print(f"IMU arrival to estimate p99: {lat.group(1) if lat else '?'} us (target 1000)")
+    if step:
+        print(f"the filter's step in the service: median {step.group(1)} us (target 40), "
+              f"p99 {step.group(2) or '?'} us (target 150)")
     print(f"frames: SITL sent {sent} (including command acks), service received {received}; lost {sent - received}")
     print(summary or err[-2000:])
     return 0

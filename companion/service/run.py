@@ -43,7 +43,8 @@ def summary_line(service: WindService) -> str:
     line = f"companion: stopped; {service.frames_in} frames in, {service.outputs.frames_out} out"
     if flight.step_us:
         s, lat = np.array(flight.step_us), np.array(flight.latency_us)
-        line += (f"; estimator step median {np.median(s):.0f} us ({KERNEL.how or 'numpy'} kernel); "
+        line += (f"; estimator step median {np.median(s):.0f} us p99 {np.percentile(s, 99):.0f} us "
+                 f"({KERNEL.how or 'numpy'} kernel); "
                  f"IMU arrival to estimate median "
                  f"{np.median(lat):.0f} us p99 {np.percentile(lat, 99):.0f} us")
     return (line + f"; process CPU {time.process_time():.2f} s; log records {log.written} written, "
