@@ -55,7 +55,8 @@ def main(argv=None) -> int:
     print(f"replay of {log}: {res['frames']} frames, {span:.2f} s of vehicle time"
           + (", with smoothing" if args.smooth else ""))
     print(f"  wall time per replay: median {np.median(walls):.2f} s, best {min(walls):.2f} s")
-    print(f"  speed: median {np.median(speeds):.1f} x realtime, best {max(speeds):.1f} x (targets: issue 7 at least 20 x, issue 16 at least 100 x)")
+    print(f"  speed: median {np.median(speeds):.1f} x realtime, best {max(speeds):.1f} x "
+          "(targets: issue 7 at least 20 x, issue 16 at least 100 x)")
     print(f"  {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     print(f"Command: {cmd.strip()}")
     return 0

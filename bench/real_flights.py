@@ -34,14 +34,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this checkout's companion, not whichever one is installed
 
-from companion import config_tables as ct  # noqa: E402
 from companion.analysis.calibrate import calibrate, wind_airframe_toml, wind_report_lines  # noqa: E402
 from companion.analysis.frames import logged_frames  # noqa: E402
 from companion.analysis.replay import replay  # noqa: E402
+from companion.fleet.flight import flight_config as batch_flight_config  # noqa: E402
 from companion.importers import import_log  # noqa: E402
-from companion.logs.reader import read_messages, read_metadata, stamp_s  # noqa: E402
+from companion.logs.reader import read_messages, stamp_s  # noqa: E402
 from companion.model.airframe import load_airframe  # noqa: E402
-from companion.service.config import config_from_table  # noqa: E402
 
 FLIGHTS = ROOT.parent / "shared" / "data" / "real-flights"
 # the drag-fit reference winds (N, E, m/s) of the folder's README, for the table
@@ -143,17 +142,7 @@ def score(imported: Path, replayed: Path) -> dict:
 
 def flight_config(imported: Path, base_config: Path):
     text = base_config.read_text()
-    data = ct.parse_toml(text, str(base_config))
-    meta = read_metadata(str(imported)).get("import", {})
-    link = dict(data.get("link", {}))
-    link["vehicle_sysid"] = 0  # learned from the vehicle's HEARTBEAT
-    link.pop("connect", None)
-    if meta.get("motor_outputs"):
-        link["motor_port"] = int(meta["motor_port"])
-        link["motor_outputs"] = [int(c) for c in meta["motor_outputs"].strip("[]").split(",")]
-    data["link"] = link
-    data.pop("logging", None)
-    return config_from_table(data, f"{base_config} + {imported.name}'s outputs"), text
+    return batch_flight_config(text, imported), text
 
 
 def calibrate_from(flights: Path, name: str, base_config: Path, work: Path):

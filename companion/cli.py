@@ -49,6 +49,54 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    try:
+        from companion.fleet.engine import print_progress, run_batch
+    except ImportError as exc:
+        print(f"companion batch: {exc.name} is not installed (pip install \".[fleet]\")", file=sys.stderr)
+        return 2
+    from companion.fleet.flight import BatchSettings
+    from companion.fleet.table import write_report
+
+    text = Path(args.config).read_text() if args.config else ""
+    if args.config:
+        try:
+            _load_service_config(args)
+        except ConfigError as exc:
+            print(f"companion batch: {exc}", file=sys.stderr)
+            return 2
+    own = []
+    for spec in args.vehicle_config:
+        vehicle, sep, path = spec.partition("=")
+        if not sep or not vehicle:
+            print(f"companion batch: --vehicle-config {spec!r}: VEHICLE=FILE", file=sys.stderr)
+            return 2
+        try:
+            own.append((vehicle, Path(path).read_text()))
+            _load_service_config(argparse.Namespace(config=path, connect=None, airframe=None, estimator=None))
+        except (OSError, ConfigError) as exc:
+            print(f"companion batch: --vehicle-config {spec}: {exc}", file=sys.stderr)
+            return 2
+    settings = BatchSettings(config_text=text, review=not args.no_review, vehicle_configs=tuple(own))
+    where = args.scheduler or f"a local cluster of {args.workers} worker process(es)"
+    print(f"companion batch: {', '.join(args.logs)} -> {args.out}, on {where}", file=sys.stderr, flush=True)
+    try:
+        res = run_batch(args.logs, args.out, settings, workers=args.workers, scheduler=args.scheduler,
+                        progress=print_progress)
+    except (FileNotFoundError, OSError) as exc:
+        print(f"companion batch: {exc}", file=sys.stderr)
+        return 2
+    paths = write_report(res.rows, res.failed, args.out)
+    if res.dashboard:
+        print(f"companion batch: the Dask dashboard was at {res.dashboard}", file=sys.stderr)
+    for f, err in res.failed:
+        print(f"companion batch: FAILED {f}: {err}", file=sys.stderr)
+    print(f"{len(res.rows)} flights in the table, {len(res.failed)} failed; {res.skipped} done or failed before "
+          f"(not run again); "
+          f"{res.seconds:.1f} s; {', '.join(str(p) for p in paths.values())}")
+    return 1 if res.failed else 0
+
+
 def _cmd_kernel(args: argparse.Namespace) -> int:
     from companion.estimation.ukf_kernel_api import KERNEL, cache_dir
 
@@ -294,6 +342,21 @@ def build_parser() -> argparse.ArgumentParser:
     ben.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     ben.add_argument("--duration", type=float, default=15.0, help="length of the recorded flight, s")
     ben.set_defaults(func=_cmd_bench)
+
+    bat = sub.add_parser("batch", help="import, replay, review and summarise many flights at once on Dask, "
+                                       "into a fleet table and page")
+    bat.add_argument("logs", nargs="+", metavar="LOG_OR_DIR",
+                     help="service MCAP logs, PX4 ULogs, ArduPilot .bin or .tlog files, or folders of them")
+    bat.add_argument("--out", required=True, metavar="DIR", help="where the flights and the fleet report go")
+    bat.add_argument("--config", metavar="FILE", help="the service config every flight is replayed with")
+    bat.add_argument("--vehicle-config", action="append", default=[], metavar="VEHICLE=FILE",
+                     help="the config of one vehicle's flights (a flight's vehicle: the folder its log is in); "
+                          "repeatable")
+    bat.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    bat.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, tcp://HOST:8786; "
+                                                            "its workers must see the logs and DIR at the same paths")
+    bat.add_argument("--no-review", action="store_true", help="no review report per flight (faster)")
+    bat.set_defaults(func=_cmd_batch, connect=None, airframe=None, estimator=None)
 
     ker = sub.add_parser("kernel", help="build (once per machine) or load the filter's compiled kernel, and say "
                                         "which runs; exit code 1 where only the JIT or the numpy steps can")

@@ -13,7 +13,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 # companion's parts, and the modules that belong to none (base: read by every part)
-PARTS = ("model", "control", "estimation", "link", "logs", "importers", "service", "analysis", "experiments")
+PARTS = ("model", "control", "estimation", "link", "logs", "importers", "service", "analysis", "experiments",
+         "fleet")
 BASE = {"companion", "companion.config_tables", "companion.__main__"}
 ANY_PART = set(PARTS) | {"base", "cli", "sitl_stub"}
 
@@ -31,12 +32,14 @@ MAY_IMPORT = {
     # the offline tools parse logged frames with the link's parser, and replay drives the service's code
     "analysis": {"analysis", "logs", "estimation", "service", "link", "model", "base"},
     "experiments": ANY_PART | {"pymavlink", "mcap", "pyulog"},
+    # many flights: the offline tools per flight, on Dask
+    "fleet": {"fleet", "analysis", "importers", "service", "logs", "base", "distributed", "dask"},
     "cli": ANY_PART - {"sitl_stub"},
     # the SITL is the vehicle: it builds on the physics, the controller and the log writer, never on the
     # service's side (estimation, link, service, analysis)
     "sitl_stub": {"sitl_stub", "model", "control", "logs", "base", "pymavlink"},
 }
-LAYER_LIBRARIES = {"pymavlink", "mcap", "pyulog"}  # who may import these is in MAY_IMPORT too
+LAYER_LIBRARIES = {"pymavlink", "mcap", "pyulog", "distributed", "dask"}  # who may import these is in MAY_IMPORT too
 
 
 def module_name(path: Path) -> str:

@@ -57,6 +57,7 @@ class FlightLog:
     autopilot_wind_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     autopilot_wind: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # the autopilot's own, NED
     autopilot_wind_source: str = ""
+    start_log_ns: int | None = None  # the log time of the first /wind record (UTC ns for a live log)
 
     @classmethod
     def read(cls, paths: list[str]) -> FlightLog:
@@ -64,9 +65,11 @@ class FlightLog:
         sensors: dict[str, list] = defaultdict(list)
         log = cls([str(p) for p in paths])
         for path in paths:
-            for topic, _, p in read_messages(str(path), ("/wind", "/estimator", "/innovation/gps", "/health",
-                                                         "/events", "/autopilot/wind", *SENSORS)):
+            for topic, log_ns, p in read_messages(str(path), ("/wind", "/estimator", "/innovation/gps", "/health",
+                                                              "/events", "/autopilot/wind", *SENSORS)):
                 if topic == "/wind":
+                    if log.start_log_ns is None:
+                        log.start_log_ns = int(log_ns)
                     cols["wind_t"].append(stamp_s(p))
                     cols["wind"].append(p["wind_ned_mps"])
                     cols["wind_cov"].append(p["covariance"])
@@ -140,6 +143,7 @@ def summarise(log: FlightLog, truth_path: str | None = None) -> dict:
     valid = log.wind_valid
     horiz = np.hypot(w[:, 0], w[:, 1]) if len(w) else np.zeros(0)
     s: dict = {"software": f"companion-wind {__version__}", "logs": log.paths, "duration_s": t1 - t0,
+               "start_log_ns": log.start_log_ns,
                "wind": {}, "sensors": {k: interval_stats(log.sensor_t.get(k, np.zeros(0))) for k in SENSORS}}
     if len(w):
         wv = w[valid] if valid.any() else w
@@ -148,6 +152,8 @@ def summarise(log: FlightLog, truth_path: str | None = None) -> dict:
                      "mean_speed_horizontal_mps": float(np.hypot(mean[0], mean[1])),
                      "mean_direction_from_deg": wind_from_direction_deg(mean),
                      "max_speed_horizontal_mps": float(np.nanmax(horiz)),
+                     # the gustiness: the spread of the valid horizontal speed over the flight
+                     "gust_std_horizontal_mps": float(np.std(horiz[valid])) if valid.any() else math.nan,
                      "final_sigma_ned_mps": np.sqrt(np.diag(log.wind_cov[-1])).tolist()}
     nis_bound = float(chi2.ppf(NIS_PROBABILITY, 3))
     s["nis"] = {"bound_95": nis_bound}
