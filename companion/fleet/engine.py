@@ -118,7 +118,11 @@ def run_batch(inputs: list[str], out_dir: str, settings: BatchSettings, *, worke
         if scheduler:
             client = Client(scheduler, timeout="30s")
         else:
-            with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS}):
+            # the workers' statistical profiler samples the task's thread every 10 ms, for the dashboard: a
+            # replay is pure Python, so it costs the flight the GIL (measured: bench/bench_batch.py)
+            with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS,
+                                  "distributed.worker.profile.enabled": False,
+                                  "distributed.admin.tick.interval": "500ms"}):
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                        dashboard_address=":0", silence_logs=logging.CRITICAL)
             client = Client(cluster)
