@@ -33,7 +33,7 @@ MAY_IMPORT = {
     "analysis": {"analysis", "logs", "estimation", "service", "link", "model", "base"},
     "experiments": ANY_PART | {"pymavlink", "mcap", "pyulog"},
     # many flights: the offline tools per flight, on Dask
-    "fleet": {"fleet", "analysis", "importers", "service", "logs", "base", "distributed", "dask"},
+    "fleet": {"fleet", "analysis", "importers", "service", "logs", "model", "base", "distributed", "dask"},
     "cli": ANY_PART - {"sitl_stub"},
     # the SITL is the vehicle: it builds on the physics, the controller and the log writer, never on the
     # service's side (estimation, link, service, analysis)

@@ -97,6 +97,30 @@ def test_a_local_cluster_does_every_flight_once(fleet, tmp_path):
     assert [Path(f).name for f, _ in redo.failed] == ["broken.ulg"]
 
 
+def test_the_fleet_page_in_headless_chromium(fleet, tmp_path):
+    """index.html: every image decoded, no error, the table sorted by a column when asked (#sort=)."""
+    import re
+
+    from extras import INSTALL_COMMAND, have_chromium
+
+    if not have_chromium():
+        pytest.skip(f"Debian's chromium is not installed ({INSTALL_COMMAND})")
+    res = run_batch([str(fleet)], str(tmp_path), FAST, workers=2)
+    page = write_report(res.rows, res.failed, str(tmp_path))["html"]
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+    done = subprocess.run(["chromium", *flags, f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr",
+                           "--v=0", "--virtual-time-budget=10000", "--dump-dom", page.as_uri() + "#sort=airborne_s"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    attrs = dict(re.findall(r'data-([a-z-]+)="([^"]*)"', re.search(r"<body([^>]*)>", done.stdout).group(1)))
+    assert int(attrs["images-total"]) == 2 and attrs["images-loaded"] == "2" and attrs["errors"] == "0"  # map, profile
+    assert "broken.ulg" in done.stdout  # the failure is on the page
+    rows = [int(i) for i in re.findall(r'<tr><td data-v="(\d+)">', done.stdout)]  # row numbers as written
+    airborne = [float(r["airborne_s"]) for r in res.rows]
+    assert rows == [1 + airborne.index(a) for a in sorted(airborne)] != [1, 2, 3], (rows, airborne)
+
+
 def killing_flight(path: str, flight_dir: str, settings: BatchSettings) -> dict:
     """A flight under which the worker dies, every time (a segfault, the OOM killer)."""
     if "gusty" in path:

@@ -271,7 +271,7 @@ th{background:#f3f3f3}img{display:block;margin:.4em 0;max-width:100%}.note{color
 
 
 # A self-check a browser test (or a curious reader) can read off <body>: how many images there are, how
-# many decoded, and how many errors (script or resource) the page raised.
+# many decoded, and how many errors (script or resource) the page raised (the fleet page has it too).
 _SELF_CHECK_HEAD = "window.reportErrors=0;window.addEventListener('error',function(){window.reportErrors++},true);"
 _SELF_CHECK_END = ("window.addEventListener('load',function(){var im=Array.prototype.slice.call(document.images);"
                    "var b=document.body.dataset;b.imagesTotal=im.length;b.imagesLoaded=im.filter(function(i){"

@@ -228,3 +228,31 @@ def bar_chart(labels: Sequence[str], values: Sequence[float], title: str, ylabel
         f.parts.append(f'<text x="{x + 0.35 * bw:.1f}" y="{f.h - f.bottom + 13}" text-anchor="middle" {_FONT}>'
                        f'{html.escape(label[:24])}</text>')
     return f.svg()
+
+
+def arrow_map(points, title: str, *, width=760, height=420, mps_px=10.0) -> str:
+    """Arrows on a map: ``points`` are (label, east_m, north_m, wind_e_mps, wind_n_mps), each an arrow from
+    its place the way the wind blows, ``mps_px`` pixels per m/s; east right, north up, equal scales."""
+    pts = [p for p in points if all(math.isfinite(v) for v in p[1:])]
+    e = np.array([p[1] for p in pts]) if pts else np.zeros(0)
+    n = np.array([p[2] for p in pts]) if pts else np.zeros(0)
+    span = max(float(np.ptp(e)) if len(e) else 0.0, float(np.ptp(n)) if len(n) else 0.0, 100.0)
+    lim_e = (float(e.mean()) - 0.6 * span, float(e.mean()) + 0.6 * span) if len(e) else (-50.0, 50.0)
+    lim_n = (float(n.mean()) - 0.6 * span, float(n.mean()) + 0.6 * span) if len(n) else (-50.0, 50.0)
+    f = _Frame(width, height, lim_e, lim_n, title, "east, m", "north, m", equal=True)
+    for i, (label, pe, pn, we, wn) in enumerate(pts):
+        x, y = float(f.px(pe)), float(f.py(pn))
+        x2, y2 = x + mps_px * we, y - mps_px * wn
+        color = PALETTE[i % len(PALETTE)]
+        f.parts.append(f'<circle cx="{x:.1f}" cy="{y:.1f}" r="2.5" fill="{color}"/>')
+        f.parts.append(f'<line x1="{x:.1f}" y1="{y:.1f}" x2="{x2:.1f}" y2="{y2:.1f}" stroke="{color}" '
+                       f'stroke-width="2"/>')
+        ang = math.atan2(y2 - y, x2 - x)
+        for side in (-0.5, 0.5):  # the head
+            hx, hy = x2 - 7 * math.cos(ang + side), y2 - 7 * math.sin(ang + side)
+            f.parts.append(f'<line x1="{x2:.1f}" y1="{y2:.1f}" x2="{hx:.1f}" y2="{hy:.1f}" stroke="{color}" '
+                           f'stroke-width="2"/>')
+        f.parts.append(f'<text x="{x + 4:.1f}" y="{y + 12:.1f}" {_FONT}>{html.escape(str(label)[:18])}</text>')
+    f.parts.append(f'<text x="{f.left + 6}" y="{f.h - f.bottom - 6}" {_FONT}>arrow: {mps_px:g} px per m/s, '
+                   'the way the wind blows</text>')
+    return f.svg()

@@ -104,10 +104,35 @@ def run_flight(path: str, flight_dir: str, settings: BatchSettings, vehicle: str
         summary = summarise(log)
     row = _row(src, fmt, meta, summary, rep, vehicle or src.parent.name)
     row["key"] = out.name
+    row["profile"] = wind_profile(log)
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(row, indent=1, allow_nan=False, default=_nan_safe))
     os.replace(tmp, out / "summary.json")
     return row
+
+
+PROFILE_BIN_M = 5.0
+
+
+def wind_profile(log) -> list[list[float]]:
+    """The valid horizontal wind speed against the height above the flight's origin (its first fix), in
+    PROFILE_BIN_M bins: [[height of the bin's middle m, mean speed m/s, samples], ...], lowest first (for
+    the fleet page's profile, pooled over flights by their samples)."""
+    import numpy as np
+
+    if not len(log.wind_t) or not len(log.est_t):
+        return []
+    speed = np.hypot(log.wind[:, 0], log.wind[:, 1])
+    height = np.interp(log.wind_t, log.est_t, -log.pos_ned[:, 2])
+    ok = log.wind_valid & np.isfinite(speed) & np.isfinite(height)
+    if not ok.any():
+        return []
+    b = np.floor(height[ok] / PROFILE_BIN_M).astype(int)
+    out = []
+    for k in np.unique(b):
+        sel = speed[ok][b == k]
+        out.append([float((k + 0.5) * PROFILE_BIN_M), float(sel.mean()), int(sel.size)])
+    return out
 
 
 def flight_config(config_text: str, imported: Path | None):
@@ -152,7 +177,9 @@ def _row(src: Path, fmt: str, meta: dict, s: dict, rep: dict, vehicle: str) -> d
     return {
         "flight": src.stem, "vehicle": vehicle, "file": str(src), "format": fmt,
         "autopilot": meta.get("autopilot") or system[1] or "", "system_id": int(system[0]) if system[0] else None,
-        "start_utc": datetime.fromtimestamp(start / 1e9, timezone.utc).isoformat() if start else None,
+        # a log on the vehicle's boot clock (no GPS time in it) has no start time to give
+        "start_utc": datetime.fromtimestamp(start / 1e9, timezone.utc).isoformat() if start and start > 9.5e17
+        else None,
         "latitude_deg": float(origin[0]) if origin[0] else None,
         "longitude_deg": float(origin[1]) if origin[1] else None,
         "altitude_m": float(origin[2]) if origin[2] else None,

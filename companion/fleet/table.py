@@ -10,6 +10,8 @@ import json
 import os
 from pathlib import Path
 
+from companion.analysis.review import _SELF_CHECK_END, _SELF_CHECK_HEAD
+from companion.analysis.svgplot import data_uri
 from companion.fleet.flight import COLUMNS
 
 
@@ -54,6 +56,7 @@ def _schema(pa, rows):
     return pa.schema(fields)
 
 
+# a click on a column's header sorts by it (again: the other way); index.html#sort=COLUMN opens sorted
 _SORT_JS = """
 document.querySelectorAll('th').forEach((th, i) => th.addEventListener('click', () => {
   const body = th.closest('table').tBodies[0];
@@ -62,14 +65,69 @@ document.querySelectorAll('th').forEach((th, i) => th.addEventListener('click', 
   [...body.rows].sort((a, b) => { const x = key(a), y = key(b);
     return (x > y ? 1 : x < y ? -1 : 0) * (asc ? 1 : -1); }).forEach(r => body.appendChild(r));
 }));
+const wanted = decodeURIComponent(location.hash).match(/^#sort=(.+)$/);
+if (wanted) {
+  [...document.querySelectorAll('th')].filter(th => th.textContent === wanted[1]).forEach(th => th.click());
+}
 """
 
 
+SITE_RADIUS_M = 20_000.0  # flights whose take-off places are this close share a map
+
+
+def wind_map_svgs(rows: list[dict]) -> list[str]:
+    """Each flight's mean wind as an arrow at its take-off place (its origin), one local map per site (the
+    flights within SITE_RADIUS_M of the site's first); an arrow's label is the flight's row in the table."""
+    from companion.analysis.svgplot import arrow_map
+    from companion.model.geo import GeoReference
+
+    sites: list[tuple[GeoReference, list]] = []
+    for i, r in enumerate(rows, 1):
+        if r.get("latitude_deg") is None or r.get("wind_mean_n_mps") is None:
+            continue
+        for ref, members in sites:
+            n, e, _ = ref.to_ned(r["latitude_deg"], r["longitude_deg"], 0.0)
+            if (n * n + e * e) ** 0.5 <= SITE_RADIUS_M:
+                members.append((str(i), e, n, r["wind_mean_e_mps"], r["wind_mean_n_mps"]))
+                break
+        else:
+            sites.append((GeoReference(r["latitude_deg"], r["longitude_deg"], 0.0),
+                          [(str(i), 0.0, 0.0, r["wind_mean_e_mps"], r["wind_mean_n_mps"])]))
+    return [arrow_map(members, f"mean wind of {len(members)} flight(s) near {ref.lat_deg:.4f}, {ref.lon_deg:.4f} "
+                      "(labels: rows of the table)") for ref, members in sites]
+
+
+def wind_profile_svg(rows: list[dict]) -> str:
+    """The valid horizontal wind speed against height above the take-off point, pooled over the flights
+    (each bin's mean weighted by its samples), beside each vehicle's own."""
+    from companion.analysis.svgplot import line_chart
+
+    def pooled(selected):
+        acc: dict[float, list[float]] = {}
+        for r in selected:
+            for h, v, n in r.get("profile") or []:
+                a = acc.setdefault(h, [0.0, 0])
+                a[0] += v * n
+                a[1] += n
+        hs = sorted(acc)
+        return [acc[h][0] / acc[h][1] for h in hs], hs
+
+    if not any(r.get("profile") for r in rows):
+        return ""
+    series = [("all flights", *pooled(rows))]
+    for vehicle in sorted({r["vehicle"] for r in rows}):
+        speed, height = pooled([r for r in rows if r["vehicle"] == vehicle])
+        if height:
+            series.append((vehicle, speed, height))
+    return line_chart(series, "wind speed against height, pooled over flights", "horizontal wind, m/s",
+                      "height above take-off, m")
+
+
 def write_html(rows: list[dict], failed: list[tuple[str, str]], path: Path) -> None:
-    head = "".join(f"<th>{html.escape(k)}</th>" for k in COLUMNS)
+    head = "<th>#</th>" + "".join(f"<th>{html.escape(k)}</th>" for k in COLUMNS)
     body = []
-    for row in rows:
-        cells = []
+    for i, row in enumerate(rows, 1):
+        cells = [f'<td data-v="{i}">{i}</td>']
         for k in COLUMNS:
             v = row.get(k)
             text = "" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v)
@@ -80,13 +138,17 @@ def write_html(rows: list[dict], failed: list[tuple[str, str]], path: Path) -> N
             cells.append(f'<td data-v="{html.escape("" if v is None else str(v))}">{text}</td>')
         body.append("<tr>" + "".join(cells) + "</tr>")
     bad = "".join(f"<li>{html.escape(f)}: {html.escape(e)}</li>" for f, e in failed)
-    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>Fleet: {len(rows)} flights</title>"
+    page = (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>Fleet: {len(rows)} flights</title>"
+            f"<script>{_SELF_CHECK_HEAD}</script>"
             "<style>body{font-family:sans-serif}table{border-collapse:collapse}td,th{border:1px solid #ccc;"
             "padding:2px 6px;font-size:12px}th{cursor:pointer;background:#eee}</style></head><body>"
             f"<h1>Fleet: {len(rows)} flights</h1>"
             + (f"<h2>Failed: {len(failed)}</h2><ul id='failed'>{bad}</ul>" if failed else "")
             + f"<table id='fleet'><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
-            f"<script>{_SORT_JS}</script>"
+            + "".join(f"<p><img id='{name}' alt='{name}' src='{data_uri(svg)}'></p>"
+                      for name, svg in [*((f"map-{k}", m) for k, m in enumerate(wind_map_svgs(rows))),
+                                        ("profile", wind_profile_svg(rows))] if svg)
+            + f"<script>{_SORT_JS}</script><script>{_SELF_CHECK_END}</script>"
             f"<script type='application/json' id='rows'>{html.escape(json.dumps(rows))}</script></body></html>")
     path.write_text(page)
 
