@@ -36,9 +36,10 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     settings = paper.PaperSettings(seeds=seeds, cutoff_hz=args.cutoff, duration_s=duration,
                                    window_s=(1.0, duration), first_seed=args.first_seed)
     jobs = args.jobs if args.jobs is not None else paper.default_jobs()
+    where = f"the Dask cluster at {args.scheduler}" if args.scheduler else f"{jobs} process(es)"
     print(f"companion paper: {seeds} seeds x ({', '.join(settings.estimators)}); stage 1 identification "
-          f"then cases 1-3, closed loop; {jobs} process(es)", file=sys.stderr)
-    result = paper.run_monte_carlo(settings, jobs=jobs)
+          f"then cases 1-3, closed loop; {where}", file=sys.stderr)
+    result = paper.run_monte_carlo(settings, jobs=jobs, scheduler=args.scheduler)
     paper.print_tables(result)
     cmd = "companion paper " + " ".join(args.argv)
     print(f"Command: {cmd.strip()}")
@@ -332,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     pap.add_argument("--quick", action="store_true", help="3 seeds")
     pap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     pap.add_argument("--jobs", type=int, help="processes to spread seeds over (default: CPU count)")
+    pap.add_argument("--scheduler", metavar="ADDRESS", help="run the units on this Dask cluster (tcp://HOST:8786; "
+                                                            "pip install \".[fleet]\") instead")
     pap.add_argument("--cutoff", type=float, default=1.0,
                      help="Butterworth post-filter cut-off, Hz (default 1)")
     pap.add_argument("--first-seed", type=int, default=0, help=argparse.SUPPRESS)

@@ -31,7 +31,7 @@ MAY_IMPORT = {
     "service": {"service", "link", "estimation", "logs", "model", "base", "pymavlink"},
     # the offline tools parse logged frames with the link's parser, and replay drives the service's code
     "analysis": {"analysis", "logs", "estimation", "service", "link", "model", "base"},
-    "experiments": ANY_PART | {"pymavlink", "mcap", "pyulog"},
+    "experiments": ANY_PART | {"pymavlink", "mcap", "pyulog", "distributed"},
     # many flights: the offline tools per flight, on Dask
     "fleet": {"fleet", "analysis", "importers", "service", "logs", "model", "base", "distributed", "dask"},
     "cli": ANY_PART - {"sitl_stub"},

@@ -145,11 +145,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_a_scheduler_and_workers_started_as_processes(fleet, tmp_path):
+@pytest.fixture(scope="module")
+def dask_cluster():
+    """A scheduler and two workers started as separate processes (`dask scheduler`, `dask worker`)."""
     port = _free_port()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
-    sched = subprocess.Popen(dask + ["--host", "127.0.0.1", "--port", str(port), "--dashboard-address", ":0"],
+    sched = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                              "--port", str(port), "--dashboard-address", ":0"],
                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     address = f"tcp://127.0.0.1:{port}"
     workers = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
@@ -160,9 +162,7 @@ def test_a_scheduler_and_workers_started_as_processes(fleet, tmp_path):
 
         with Client(address, timeout="60s") as c:
             c.wait_for_workers(2, timeout=120)
-        res = run_batch([str(fleet / "quad-a"), str(fleet / "quad-b" / "calm.mcap")], str(tmp_path), FAST,
-                        scheduler=address)
-        assert [Path(r["file"]).name for r in res.rows] == ["demo.mcap", "calm.mcap"] and not res.failed
+        yield address
     finally:
         for p in workers + [sched]:
             p.terminate()
@@ -171,6 +171,26 @@ def test_a_scheduler_and_workers_started_as_processes(fleet, tmp_path):
                 p.wait(20)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_a_scheduler_and_workers_started_as_processes(fleet, tmp_path, dask_cluster):
+    res = run_batch([str(fleet / "quad-a"), str(fleet / "quad-b" / "calm.mcap")], str(tmp_path), FAST,
+                    scheduler=dask_cluster)
+    assert [Path(r["file"]).name for r in res.rows] == ["demo.mcap", "calm.mcap"] and not res.failed
+
+
+def test_companion_paper_on_the_same_cluster_gives_the_same_figures(dask_cluster):
+    """`companion paper --scheduler`: its units on the cluster, the figures those of the in-process run."""
+    from companion.experiments import paper
+
+    settings = paper.PaperSettings(seeds=2, duration_s=3.0, window_s=(1.0, 3.0), estimators=("ukf",))
+    here = paper.run_monte_carlo(settings, jobs=1, progress=None)
+    there = paper.run_monte_carlo(settings, progress=None, scheduler=dask_cluster)
+    for case in ("case1", "case2", "case3"):
+        for est in ("ukf", "ukf-smoothed"):
+            mine, theirs = here["cases"][case][est], there["cases"][case][est]
+            assert theirs["wind_rmse"] == pytest.approx(mine["wind_rmse"], rel=1e-12)
+            assert theirs["nees_wind"] == pytest.approx(mine["nees_wind"], rel=1e-12)
 
 
 def test_the_command_line(fleet, tmp_path):

@@ -230,7 +230,11 @@ def nees_band(seeds: int, dof: int = 3, probability: float = 0.95) -> tuple[floa
     return (float(chi2.ppf(lo, dof * seeds) / seeds), float(chi2.ppf(1.0 - lo, dof * seeds) / seeds))
 
 
-def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress="stderr") -> dict:
+def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress="stderr", scheduler: str | None = None) -> dict:
+    """Every (seed, estimator) unit: in this process (``jobs`` 1), on a pool of ``jobs`` processes, or on
+    the Dask cluster whose scheduler is at ``scheduler`` (tcp://HOST:8786: its workers need this package
+    installed; each unit is one task, retried once where it raises). The figures do not depend on where a
+    unit ran (each seeds its own generators)."""
     if progress == "stderr":
         progress = sys.stderr
     calibration: list[str] = []
@@ -258,7 +262,18 @@ def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress="stderr") -
             print(f"  [{done:3d}/{total}] seed {res['seed']:2d} {res['estimator']:10s} done, "
                   f"{elapsed:6.0f} s elapsed, about {eta:4.0f} s to go", file=progress, flush=True)
 
-    if jobs <= 1:
+    if scheduler:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+
+        with Client(scheduler, timeout="30s") as client:
+            if progress is not None:
+                print(f"  on the Dask cluster at {scheduler} ({len(client.nthreads())} worker(s)); dashboard "
+                      f"{client.dashboard_link}", file=progress, flush=True)
+            futures = [client.submit(run_unit, seed, est, settings, pure=False, retries=1) for seed, est in units]
+            for fut in dask_completed(futures):
+                report(fut.result())
+    elif jobs <= 1:
         for seed, est in units:
             report(run_unit(seed, est, settings))
     else:
