@@ -235,14 +235,28 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from companion.logs.reader import LogError
 
     cfg, _ = _load_service_config(args)
+    if args.fleet and args.method != "wind":
+        print("companion calibrate: --fleet calibrates in wind (--method wind)", file=sys.stderr)
+        return 2
     try:
-        result, airframe, data = cal.calibrate(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise,
-                                               attitude=args.attitude, method=args.method, knot_s=args.wind_knot_s,
-                                               link=cfg.link)
+        if args.fleet:
+            from companion.analysis.calibrate_fleet import calibrate_fleet, fleet_report_lines
+
+            fleet = calibrate_fleet(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise, args.attitude,
+                                    args.wind_knot_s, cfg.link)
+            for line in fleet_report_lines(fleet):
+                print(line)
+            result, airframe, data = fleet.result, fleet.airframe, fleet.data
+            kept = [f.path for f in fleet.kept]
+        else:
+            result, airframe, data = cal.calibrate(args.logs, cfg.airframe, cfg.estimator.ukf_config().noise,
+                                                   attitude=args.attitude, method=args.method,
+                                                   knot_s=args.wind_knot_s, link=cfg.link)
+            kept = args.logs
     except (ValueError, OSError, LogError, LinAlgError) as exc:
         print(f"companion calibrate: {exc}", file=sys.stderr)
         return 2
-    source = ", ".join(Path(p).name for p in args.logs)
+    source = ", ".join(Path(p).name for p in kept)
     if args.method == "wind":
         lines = cal.wind_report_lines(result, data)
         text = cal.wind_airframe_toml(airframe, result, source, rpm=data.rpm_k0_n_s2 > 0)
@@ -420,7 +434,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     cal = sub.add_parser("calibrate", help="identify the drag, the thrust curve and scale and the accelerometer offset "
                                            "from a flight in wind (or Delta1 and Delta2 from a windless one)")
-    cal.add_argument("logs", nargs="+", metavar="LOG.mcap", help="one flight's service log file(s), in order")
+    cal.add_argument("logs", nargs="+", metavar="LOG.mcap", help="one flight's service log file(s), in order; with "
+                                                                 "--fleet, many flights of one vehicle")
+    cal.add_argument("--fleet", action="store_true",
+                     help="one airframe from many flights of one vehicle: each flight fitted on its own first, "
+                          "its figures printed, the outliers left out of the joint fit")
     cal.add_argument("--out", default="airframe.toml", metavar="FILE", help="where the airframe TOML goes")
     cal.add_argument("--config", metavar="FILE", help="service config whose [airframe] is the prior")
     cal.add_argument("--airframe", metavar="FILE", help="airframe TOML to use as the prior (overrides --config)")

@@ -1,0 +1,62 @@
+"""`companion calibrate --fleet`: one airframe from several flights of one vehicle; a flight flown with a
+payload the airframe does not know (its thrust looks 30% short) is seen by its own fit's thrust scale and
+left out, and the fleet's airframe is the joint fit of the others. SITL flights of the real-vehicle quad
+(calibration trajectory, in wind), each through the live service."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from companion.experiments.real_vehicle import fly_real_vehicle, px4_config
+from companion.model.airframe import load_airframe
+from sitl_stub.scenario import load_scenario
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
+DURATION_S = 60.0
+PAYLOAD = 1.3  # the heavy flight's mass over the airframe's
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("calibrate-fleet")
+    sc = load_scenario("real-vehicle-calibration")
+    cfg = px4_config()
+    logs = []
+    for seed in (100, 101, 102):
+        logs.append(tmp / f"flight-{seed}.mcap")
+        fly_real_vehicle(seed, sc, cfg, duration_s=DURATION_S, log_path=str(logs[-1]))
+    heavy = sc.copy(airframe=sc.airframe.with_changes(mass_kg=sc.airframe.mass_kg * PAYLOAD))
+    logs.append(tmp / "flight-payload.mcap")
+    fly_real_vehicle(103, heavy, cfg, duration_s=DURATION_S, log_path=str(logs[-1]))
+    (tmp / "prior.toml").write_text(
+        f"[airframe]\nmass_kg = {sc.airframe.mass_kg}\ninertia_kgm2 = {sc.airframe.inertia_kgm2.diagonal().tolist()}\n"
+        f"[airframe.drag]\nquadratic_m2 = {sc.airframe.drag_quadratic_m2.tolist()}\n"
+        f"linear_kgps = {sc.airframe.drag_linear_kgps.tolist()}\n[airframe.motors]\n"
+        f"arm_length_m = {sc.airframe.motors.arm_length_m}\nthrust_max_n = {sc.airframe.motors.thrust_max_n}\n"
+        f"thrust_curve_fac = {sc.airframe.motors.thrust_curve_fac}\n")
+    out = tmp / "airframe.toml"
+    done = subprocess.run([sys.executable, "-m", "companion", "calibrate", "--fleet", *map(str, logs), "--airframe",
+                           str(tmp / "prior.toml"), "--out", str(out)], env=ENV, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return {"sc": sc, "out": out, "stdout": done.stdout}
+
+
+def test_the_flight_with_a_payload_is_left_out(fleet):
+    print(fleet["stdout"])
+    rows = {line.split()[0]: line for line in fleet["stdout"].splitlines() if line.strip().startswith("flight-")}
+    assert len(rows) == 4
+    assert "NO: its thrust scale" in rows["flight-payload.mcap"]
+    assert all(rows[f"flight-{s}.mcap"].rstrip().endswith("yes") for s in (100, 101, 102))
+    assert "3 kept" in fleet["stdout"]
+
+
+def test_the_fleets_airframe_is_the_vehicles(fleet):
+    """The joint fit of the three good flights: the thrust at full command within 5% of the true one
+    (measured 2%; the payload's flight, kept, would pull the joint thrust scale about 7% low)."""
+    af, true = load_airframe(fleet["out"]), fleet["sc"].airframe
+    assert af.motors.thrust_max_n == pytest.approx(true.motors.thrust_max_n, rel=0.05)
+    assert "flight-payload" not in fleet["out"].read_text()
