@@ -78,7 +78,8 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         except (OSError, ConfigError) as exc:
             print(f"companion batch: --vehicle-config {spec}: {exc}", file=sys.stderr)
             return 2
-    settings = BatchSettings(config_text=text, review=not args.no_review, vehicle_configs=tuple(own))
+    settings = BatchSettings(config_text=text, review=not args.no_review, vehicle_configs=tuple(own),
+                             calibrate=not args.no_calibrate)
     where = args.scheduler or f"a local cluster of {args.workers} worker process(es)"
     print(f"companion batch: {', '.join(args.logs)} -> {args.out}, on {where}", file=sys.stderr, flush=True)
     try:
@@ -373,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     bat.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, tcp://HOST:8786; "
                                                             "its workers must see the logs and DIR at the same paths")
     bat.add_argument("--no-review", action="store_true", help="no review report per flight (faster)")
+    bat.add_argument("--no-calibrate", action="store_true",
+                     help="no calibration of each flight on its own (its thrust scale, drag and residual; faster)")
     bat.set_defaults(func=_cmd_batch, connect=None, airframe=None, estimator=None)
 
     ker = sub.add_parser("kernel", help="build (once per machine) or load the filter's compiled kernel, and say "

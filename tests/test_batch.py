@@ -27,7 +27,7 @@ from companion.fleet.table import write_report  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "data" / "replay-case3.mcap"
 REAL = ROOT.parent / "shared" / "data" / "real-flights"
-FAST = BatchSettings(review=False)
+FAST = BatchSettings(review=False, calibrate=False)
 
 
 def _cut(src: Path, dst: Path, seconds: float) -> None:
@@ -114,7 +114,8 @@ def test_the_fleet_page_in_headless_chromium(fleet, tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     attrs = dict(re.findall(r'data-([a-z-]+)="([^"]*)"', re.search(r"<body([^>]*)>", done.stdout).group(1)))
-    assert int(attrs["images-total"]) == 2 and attrs["images-loaded"] == "2" and attrs["errors"] == "0"  # map, profile
+    # the map and the profile (no calibration chart: the SITL flights are too short to calibrate on)
+    assert int(attrs["images-total"]) == 2 and attrs["images-loaded"] == "2" and attrs["errors"] == "0"
     assert "broken.ulg" in done.stdout  # the failure is on the page
     rows = [int(i) for i in re.findall(r'<tr><td data-v="(\d+)">', done.stdout)]  # row numbers as written
     airborne = [float(r["airborne_s"]) for r in res.rows]
@@ -203,6 +204,7 @@ def test_the_command_line(fleet, tmp_path):
     assert (out / "flights").is_dir() and len(_rows(out)) == 1
     key = _rows(out)[0]["key"]
     assert (out / "flights" / key / "review" / "report.html").exists()
+    assert "fly at least 20 s" in _rows(out)[0]["calib_note"]  # a 12 s flight: too short to calibrate on
     assert f"flights/{key}/review/report.html" in (out / "index.html").read_text()
     print(f"companion batch of one flight with its review: {time.monotonic() - t0:.1f} s")
 
@@ -215,7 +217,7 @@ def test_the_real_flights(tmp_path):
     never leave the ground (the folder's README) without wind, the others with a valid wind most of their
     airborne time."""
     px4 = (ROOT / "companion" / "data" / "px4-quad.toml").read_text()
-    settings = BatchSettings(config_text=px4, review=False)
+    settings = BatchSettings(config_text=px4, review=False)  # each flight calibrated on its own too
     res = run_batch([str(REAL)], str(tmp_path), settings, workers=2)
     print(f"{len(res.rows)} real flights in {res.seconds:.0f} s; failed: {res.failed}")
     assert not res.failed and len(res.rows) == len(list(REAL.rglob("*.ulg"))) + len(list(REAL.rglob("*.bin")))
@@ -224,3 +226,7 @@ def test_the_real_flights(tmp_path):
     assert len(grounded) == 6 and all(r["wind_valid_share"] is None for r in grounded)
     assert len(flown) >= 9 and all(r["wind_valid_share"] >= 0.8 for r in flown), flown
     assert {r["autopilot"].split()[0] for r in res.rows} >= {"PX4", "ArduPilot"}
+    calibrated = [r for r in flown if r["calib_thrust_scale"] is not None]
+    assert len(calibrated) >= 6 and all(0.4 < r["calib_thrust_scale"] < 1.2 for r in calibrated), calibrated
+    page = write_report(res.rows, res.failed, str(tmp_path))["html"].read_text()
+    assert page.count("<img") == 4  # the site of the PX4 flights, the ArduPilot one's, the profile, the calibration

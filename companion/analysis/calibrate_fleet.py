@@ -58,26 +58,37 @@ def robust_z(values: np.ndarray) -> np.ndarray:
     return np.zeros_like(values) if mad <= 0 else (values - med) / mad
 
 
-def calibrate_fleet(paths: list[str], prior, noise=None, attitude: str = "autopilot", knot_s: float = 30.0,
-                    link=None) -> FleetCalibration:
+def fit_flight(path: str, prior, noise=None, attitude: str = "autopilot", knot_s: float = 30.0,
+               link=None) -> FlightFit:
+    """One flight calibrated on its own (calibrate.calibrate, in wind), reduced to its figures; a fit that
+    fails gives its reason in ``error``."""
     from numpy.linalg import LinAlgError
 
     from companion.analysis.calibrate import calibrate
     from companion.logs.reader import LogError
 
+    fit = FlightFit(path)
+    try:
+        result, airframe, data = calibrate([path], prior, noise, attitude, "wind", knot_s, link)
+    except (ValueError, OSError, LogError, LinAlgError) as exc:
+        fit.error = f"its own fit failed: {exc}"
+        return fit
+    fit.residual_mps2 = float(np.linalg.norm(result.residual_std_mps2))
+    fit.thrust_scale = float(np.ravel(result.values["thrust_scale"])[0]) \
+        if np.all(result.identified["thrust_scale"]) else 1.0
+    fit.drag_n = _drag_force(airframe, DRAG_SPEED_MPS)
+    fit.samples = int(data.fit_samples)
+    return fit
+
+
+def calibrate_fleet(paths: list[str], prior, noise=None, attitude: str = "autopilot", knot_s: float = 30.0,
+                    link=None) -> FleetCalibration:
+    from companion.analysis.calibrate import calibrate
+
     fleet = FleetCalibration()
     for path in paths:
-        fit = FlightFit(path)
-        try:
-            result, airframe, data = calibrate([path], prior, noise, attitude, "wind", knot_s, link)
-        except (ValueError, OSError, LogError, LinAlgError) as exc:
-            fit.error = fit.left_out = f"its own fit failed: {exc}"
-        else:
-            fit.residual_mps2 = float(np.linalg.norm(result.residual_std_mps2))
-            fit.thrust_scale = float(np.ravel(result.values["thrust_scale"])[0]) \
-                if np.all(result.identified["thrust_scale"]) else 1.0
-            fit.drag_n = _drag_force(airframe, DRAG_SPEED_MPS)
-            fit.samples = int(data.fit_samples)
+        fit = fit_flight(path, prior, noise, attitude, knot_s, link)
+        fit.left_out = fit.error
         fleet.flights.append(fit)
     ok = [f for f in fleet.flights if not f.error]
     if len(ok) >= MIN_FLIGHTS_FOR_OUTLIERS:

@@ -29,26 +29,29 @@ _VEHICLE = re.compile(r"vehicle is system (\d+) \((\w+) profile\)")
 COLUMNS = ("flight", "vehicle", "file", "format", "autopilot", "system_id", "start_utc", "latitude_deg",
            "longitude_deg", "altitude_m", "airborne_s", "wind_valid_share", "wind_mean_n_mps", "wind_mean_e_mps",
            "wind_mean_d_mps", "wind_mean_speed_mps", "wind_mean_from_deg", "wind_max_speed_mps",
-           "gust_std_mps", "nis_accel_mean", "rejections", "estimator_resets", "damage", "key")
+           "gust_std_mps", "nis_accel_mean", "rejections", "estimator_resets", "calib_thrust_scale",
+           "calib_drag_5mps_n", "calib_residual_mps2", "calib_note", "damage", "key")
 
 
 @dataclass(frozen=True)
 class BatchSettings:
     """What the flights of a batch are run with: the service config's TOML text ("" for the defaults), a
     vehicle's own where one is given (``vehicle_configs``: (vehicle, TOML text); a flight's vehicle is the
-    folder its log is in), and whether each flight's own review report is made."""
+    folder its log is in), whether each flight's own review report is made, and whether each flight is
+    calibrated on its own (its thrust scale, drag and residual: the fleet's calibration over time)."""
 
     config_text: str = ""
     review: bool = True
     vehicle_configs: tuple[tuple[str, str], ...] = ()
+    calibrate: bool = True
 
     def for_vehicle(self, vehicle: str) -> BatchSettings:
         """The settings of one vehicle's flights: its own config where it has one."""
         text = dict(self.vehicle_configs).get(vehicle, self.config_text)
-        return BatchSettings(config_text=text, review=self.review)
+        return BatchSettings(config_text=text, review=self.review, calibrate=self.calibrate)
 
     def digest(self) -> str:
-        text = f"{__version__}\0{int(self.review)}\0{self.config_text}"
+        text = f"{__version__}\0{int(self.review)}\0{int(self.calibrate)}\0{self.config_text}"
         return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -105,6 +108,12 @@ def run_flight(path: str, flight_dir: str, settings: BatchSettings, vehicle: str
     row = _row(src, fmt, meta, summary, rep, vehicle or src.parent.name)
     row["key"] = out.name
     row["profile"] = wind_profile(log)
+    if settings.calibrate and len(log.wind_t):
+        from companion.analysis.calibrate_fleet import fit_flight
+
+        fit = fit_flight(str(replayed), cfg.airframe, cfg.estimator.ukf_config().noise, link=cfg.link)
+        row.update(calib_thrust_scale=_finite(fit.thrust_scale), calib_drag_5mps_n=_finite(fit.drag_n),
+                   calib_residual_mps2=_finite(fit.residual_mps2), calib_note=fit.error)
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(row, indent=1, allow_nan=False, default=_nan_safe))
     os.replace(tmp, out / "summary.json")
@@ -192,5 +201,6 @@ def _row(src: Path, fmt: str, meta: dict, s: dict, rep: dict, vehicle: str) -> d
         "nis_accel_mean": _finite((s.get("nis") or {}).get("accel", {}).get("mean")),
         "rejections": int(sum((s.get("rejections") or {}).values())),
         "estimator_resets": int(sum(v for k, v in counters.items() if k.startswith("reset_"))),
+        "calib_thrust_scale": None, "calib_drag_5mps_n": None, "calib_residual_mps2": None, "calib_note": "",
         "damage": meta.get("damage") or rep.get("truncated") or "",
     }

@@ -123,6 +123,28 @@ def wind_profile_svg(rows: list[dict]) -> str:
                       "height above take-off, m")
 
 
+def calibration_svg(rows: list[dict]) -> str:
+    """Each vehicle's thrust scale from each flight's own calibration, against the flight's date (a
+    drifting scale is a worn prop or a tired battery); flights without a start time are left out."""
+    from datetime import datetime
+
+    from companion.analysis.svgplot import line_chart
+
+    dated = [r for r in rows if r.get("calib_thrust_scale") is not None and r.get("start_utc")]
+    if not dated:
+        return ""
+    t0 = min(datetime.fromisoformat(r["start_utc"]) for r in dated)
+    series = []
+    for vehicle in sorted({r["vehicle"] for r in dated}):
+        mine = sorted((datetime.fromisoformat(r["start_utc"]) - t0).total_seconds() / 86400.0 for r in dated
+                      if r["vehicle"] == vehicle)
+        scale = [r["calib_thrust_scale"] for r in sorted(dated, key=lambda r: r["start_utc"])
+                 if r["vehicle"] == vehicle]
+        series.append((vehicle, mine, scale))
+    return line_chart(series, "thrust scale from each flight's own calibration, per vehicle",
+                      f"days since {t0.date().isoformat()}", "thrust scale")
+
+
 def write_html(rows: list[dict], failed: list[tuple[str, str]], path: Path) -> None:
     head = "<th>#</th>" + "".join(f"<th>{html.escape(k)}</th>" for k in COLUMNS)
     body = []
@@ -147,7 +169,8 @@ def write_html(rows: list[dict], failed: list[tuple[str, str]], path: Path) -> N
             + f"<table id='fleet'><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
             + "".join(f"<p><img id='{name}' alt='{name}' src='{data_uri(svg)}'></p>"
                       for name, svg in [*((f"map-{k}", m) for k, m in enumerate(wind_map_svgs(rows))),
-                                        ("profile", wind_profile_svg(rows))] if svg)
+                                        ("profile", wind_profile_svg(rows)),
+                                        ("calibration", calibration_svg(rows))] if svg)
             + f"<script>{_SORT_JS}</script><script>{_SELF_CHECK_END}</script>"
             f"<script type='application/json' id='rows'>{html.escape(json.dumps(rows))}</script></body></html>")
     path.write_text(page)
