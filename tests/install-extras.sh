@@ -26,6 +26,13 @@ if ! command -v cc >/dev/null 2>&1; then
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq gcc >/dev/null
 fi
+# and this Python's headers (a Debian python3 has them in python3-dev; a built one has them already)
+if ! python -c "import os, sysconfig; raise SystemExit(not os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h')))"; then
+    SUDO=""
+    [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq python3-dev >/dev/null
+fi
 
 # Foxglove's own MCAP reader (@mcap/core).
 npm ci --prefix tests/foxglove_reader --no-audit --no-fund --loglevel=error

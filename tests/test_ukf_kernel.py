@@ -213,6 +213,11 @@ def test_where_wx_is_denied_the_cached_kernel_loads_and_a_build_falls_back(tmp_p
         assert (kernel, how) == ("compiled", "loaded"), out.stdout
     else:
         assert kernel == "numpy" and "executable memory" in reason, out.stdout
+        # the failed build is remembered: the next process does not compile again, and says why
+        assert list((tmp_path / "companion-wind").glob("*.failed"))
+        again = subprocess.run([sys.executable, "-c", _UNDER_WX], capture_output=True, text=True, timeout=600,
+                               env=env)
+        assert again.returncode == 0 and "failed before" in again.stdout, again.stdout + again.stderr
 
 
 def test_the_jit_fallback_agrees_too(flight, monkeypatch):

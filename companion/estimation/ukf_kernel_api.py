@@ -9,7 +9,9 @@ until the module is there, and they agree with it to 1e-9.
 
 Where that cannot be built, numba's just-in-time compilation in the process is the fallback (its own
 cache: NUMBA_CACHE_DIR), and where numba does not run at all, the numpy steps. ``KernelLoader`` says which
-and why.
+and why. A build that failed leaves ``NAME.failed`` beside where the module would be, so that later
+processes go straight to the fallback instead of compiling again (delete it to retry; a new kernel,
+numpy or numba has a new name and is tried afresh).
 
 Cache directory: ``$CACHE_DIRECTORY`` (systemd's CacheDirectory=), else ``$XDG_CACHE_HOME/companion-wind``,
 else ``~/.cache/companion-wind``.
@@ -143,9 +145,17 @@ class KernelLoader:
                 directory = self.directory or cache_dir()
                 name = module_name()
                 path = module_path(directory, name)
+                failed = directory / f"{name}.failed"
                 how = "loaded"
                 if not path.exists():
-                    path, how = build(directory, name), "built"
+                    if failed.exists():  # built and failed before, with this kernel, numba and numpy
+                        raise RuntimeError(f"the ahead-of-time build failed before ({failed}: "
+                                           f"{failed.read_text().strip()}); delete that file to try again")
+                    try:
+                        path, how = build(directory, name), "built"
+                    except RuntimeError as exc:
+                        failed.write_text(f"{exc}\n")
+                        raise
                 self.function, self.how, self.path = _import(path, name).imu_interval, how, path
                 return
             except Exception as exc:  # noqa: BLE001 - any failure leaves the fallbacks
