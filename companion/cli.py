@@ -84,13 +84,13 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     print(f"companion batch: {', '.join(args.logs)} -> {args.out}, on {where}", file=sys.stderr, flush=True)
     try:
         res = run_batch(args.logs, args.out, settings, workers=args.workers, scheduler=args.scheduler,
-                        progress=print_progress)
+                        progress=print_progress,
+                        announce=lambda url, n: print(f"companion batch: {n} worker(s) up; the Dask dashboard is at "
+                                                      f"{url}", file=sys.stderr, flush=True))
     except (FileNotFoundError, OSError) as exc:
         print(f"companion batch: {exc}", file=sys.stderr)
         return 2
     paths = write_report(res.rows, res.failed, args.out)
-    if res.dashboard:
-        print(f"companion batch: the Dask dashboard was at {res.dashboard}", file=sys.stderr)
     for f, err in res.failed:
         print(f"companion batch: FAILED {f}: {err}", file=sys.stderr)
     print(f"{len(res.rows)} flights in the table, {len(res.failed)} failed; {res.skipped} done or failed before "

@@ -200,7 +200,10 @@ def test_the_command_line(fleet, tmp_path):
     t0 = time.monotonic()
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
-    assert "1/1 done" in run.stderr and "dashboard" in run.stderr
+    assert "1/1 done" in run.stderr
+    said = run.stderr.splitlines()
+    up = next(i for i, line in enumerate(said) if "the Dask dashboard is at http" in line)
+    assert up < next(i for i, line in enumerate(said) if "1/1 done" in line)  # said before the work, not after
     assert (out / "flights").is_dir() and len(_rows(out)) == 1
     key = _rows(out)[0]["key"]
     assert (out / "flights" / key / "review" / "report.html").exists()

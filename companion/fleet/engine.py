@@ -81,10 +81,11 @@ def find_flights(inputs: list[str]) -> list[Path]:
 
 
 def run_batch(inputs: list[str], out_dir: str, settings: BatchSettings, *, workers: int = 2,
-              scheduler: str | None = None, progress=None, task=run_flight) -> BatchResult:
+              scheduler: str | None = None, progress=None, task=run_flight, announce=None) -> BatchResult:
     """Every flight of ``inputs`` into ``out_dir/flights/KEY/``; the rows of the fleet table.
     ``progress(done, running, failed, total, eta_s)`` is called as flights finish (None: quiet).
-    ``task(path, flight_dir, settings) -> row``: what a worker does with one flight (flight.run_flight)."""
+    ``task(path, flight_dir, settings) -> row``: what a worker does with one flight (flight.run_flight).
+    ``announce(dashboard_url, workers)`` is called once the cluster is up, before the first flight runs."""
     import dask
     from distributed import Client, LocalCluster, as_completed
 
@@ -128,6 +129,8 @@ def run_batch(inputs: list[str], out_dir: str, settings: BatchSettings, *, worke
             client = Client(cluster)
         try:
             result.dashboard = client.dashboard_link or ""
+            if announce is not None:
+                announce(result.dashboard, len(client.nthreads()))
             futures = {client.submit(task, str(paths[0]), str(fdir), flight_settings[fdir], key=f"flight-{fdir.name}",
                                      retries=1, pure=False): (fdir, paths) for fdir, paths in todo.items()}
             done = 0
@@ -146,8 +149,8 @@ def run_batch(inputs: list[str], out_dir: str, settings: BatchSettings, *, worke
                 if progress is not None:
                     elapsed = time.monotonic() - t0
                     left = len(todo) - done
-                    progress(done, min(left, max(len(client.nthreads()), 1)), len(result.failed), len(todo),
-                             elapsed / done * left)
+                    running = sum(len(keys) for keys in client.processing().values()) if left else 0
+                    progress(done, running, len(result.failed), len(todo), elapsed / done * left)
         finally:
             client.close()
             if cluster is not None:
