@@ -40,6 +40,7 @@ class FlightLog:
     wind: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     wind_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     wind_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    wind_valid_vertical: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     est_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     pos_ned: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     nis_accel: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -74,6 +75,7 @@ class FlightLog:
                     cols["wind"].append(p["wind_ned_mps"])
                     cols["wind_cov"].append(p["covariance"])
                     cols["wind_valid"].append(p["valid"])
+                    cols["wind_valid_vertical"].append(p.get("valid_vertical", p["valid"]))
                 elif topic == "/estimator":
                     cols["est_t"].append(stamp_s(p))
                     cols["pos_ned"].append(p["pos_ned_m"])
@@ -101,7 +103,7 @@ class FlightLog:
                   "autopilot_wind": (-1, 3),
                   "gps_innov": (-1, 3), "gps_geo": (-1, 3)}
         for name, values in cols.items():
-            dtype = bool if name in ("wind_valid", "gps_fused") else float
+            dtype = bool if name in ("wind_valid", "wind_valid_vertical", "gps_fused") else float
             arr = np.array(values, dtype=dtype)
             setattr(log, name, arr.reshape(shapes[name]) if name in shapes else arr)
         log.sensor_t = {k: np.array(v) for k, v in sensors.items()}
@@ -148,7 +150,12 @@ def summarise(log: FlightLog, truth_path: str | None = None) -> dict:
     if len(w):
         wv = w[valid] if valid.any() else w
         mean = wv.mean(axis=0)
-        s["wind"] = {"samples": int(len(w)), "valid_share": float(valid.mean()), "mean_ned_mps": mean.tolist(),
+        # the vertical's mean over the samples that vouch for the vertical (it may be unobservable while the
+        # horizontal is valid: there it is no figure at all)
+        vv = log.wind_valid_vertical
+        mean[2] = float(w[vv, 2].mean()) if vv.any() else math.nan
+        s["wind"] = {"samples": int(len(w)), "valid_share": float(valid.mean()),
+                     "valid_vertical_share": float(vv.mean()), "mean_ned_mps": mean.tolist(),
                      "mean_speed_horizontal_mps": float(np.hypot(mean[0], mean[1])),
                      "mean_direction_from_deg": wind_from_direction_deg(mean),
                      "max_speed_horizontal_mps": float(np.nanmax(horiz)),
