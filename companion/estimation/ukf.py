@@ -528,17 +528,14 @@ class WindUKF(WindEstimator):
         # the ahead-of-time module reads every array as C-ordered without checking: the ones that come from
         # outside the filter (a caller's rotation, a sample that is a view) are made so
         c = np.ascontiguousarray
-        vec0, rot0, P, accel_k = c(self._vec), c(self._rot), c(P), c(accel_k)
-        status, nis, vec, rot, P_new, factor, nu = kernel(
-            vec0, rot0, P, c(self._factor) if have_factor else P, have_factor, accel_measured,
-            self.weights.scale, w_mean, w_cov, accel_k, gyro, thrust_k, ev.thrust_n, sd, dt, phi_t, g_t,
-            q_filter, model, layout, self.gate_accel, noise_var, adapt_b, floor2, ceiling2)
-        if status == k.NEEDS_REPAIR:
+        vec0, rot0, P = c(self._vec), c(self._rot), c(P)
+        inputs = (accel_measured, self.weights.scale, w_mean, w_cov, c(accel_k), gyro, thrust_k, ev.thrust_n, sd,
+                  dt, phi_t, g_t, q_filter, model, layout, self.gate_accel, noise_var, adapt_b, floor2, ceiling2)
+        status, nis, vec, rot, P_new, factor, nu = kernel(vec0, rot0, P, c(self._factor) if have_factor else P,
+                                                          have_factor, *inputs)
+        if status == k.NEEDS_REPAIR:  # P is not positive definite: the kernel runs again on a repaired factor
             self.counters["covariance_repair"] += 1
-            status, nis, vec, rot, P_new, factor, nu = kernel(
-                vec0, rot0, P, c(robust_cholesky(P)), True, accel_measured,
-                self.weights.scale, w_mean, w_cov, accel_k, gyro, thrust_k, ev.thrust_n, sd, dt, phi_t, g_t,
-                q_filter, model, layout, self.gate_accel, noise_var, adapt_b, floor2, ceiling2)
+            status, nis, vec, rot, P_new, factor, nu = kernel(vec0, rot0, P, c(robust_cholesky(P)), True, *inputs)
         self.t_s = ev.t_s
         if status == k.SINGULAR:
             self.counters["covariance_repair"] += 1

@@ -59,31 +59,18 @@ from companion.estimation.ukf_kernel_api import (
     SIGNATURE,
     SINGULAR,
 )
+from companion.model import so3
 
-_SMALL_ANGLE2 = 1e-8  # so3._SMALL_ANGLE_RAD ** 2: below it, the series forms of Rodrigues' coefficients
+_rodrigues_entries = njit(cache=True, error_model="numpy", inline="always")(so3._rodrigues)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _rodrigues(wx, wy, wz, out):
-    """``exp(hat(w))`` into out (3, 3): so3._rodrigues, the same formula and series."""
-    t2 = wx * wx + wy * wy + wz * wz
-    if t2 < _SMALL_ANGLE2:
-        a = 1.0 - t2 / 6.0
-        b = 0.5 - t2 / 24.0
-    else:
-        t = math.sqrt(t2)
-        a = math.sin(t) / t
-        b = (1.0 - math.cos(t)) / t2
-    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
-    out[0, 0] = 1.0 - b * (wy * wy + wz * wz)
-    out[0, 1] = bxy - a * wz
-    out[0, 2] = bxz + a * wy
-    out[1, 0] = bxy + a * wz
-    out[1, 1] = 1.0 - b * (wx * wx + wz * wz)
-    out[1, 2] = byz - a * wx
-    out[2, 0] = bxz - a * wy
-    out[2, 1] = byz + a * wx
-    out[2, 2] = 1.0 - b * (wx * wx + wy * wy)
+    """``exp(hat(w))`` into out (3, 3): so3._rodrigues itself, compiled."""
+    r = _rodrigues_entries(wx, wy, wz)
+    out[0, 0], out[0, 1], out[0, 2] = r[0], r[1], r[2]
+    out[1, 0], out[1, 1], out[1, 2] = r[3], r[4], r[5]
+    out[2, 0], out[2, 1], out[2, 2] = r[6], r[7], r[8]
 
 
 @njit(cache=True, error_model="numpy", inline="always")

@@ -54,7 +54,8 @@ SIGNATURE = (
     "float64[::1], float64[::1], float64[::1], float64, float64, float64, float64, float64[:,::1], "
     "float64[:,::1], float64[:,::1], float64[::1], int64[::1], float64, float64[::1], float64, float64, float64)")
 
-SOURCE = Path(__file__).with_name("ukf_kernel.py")
+# what the compiled module is made of: the kernel, and the rotation's exponential it calls (model.so3)
+SOURCES = (Path(__file__).with_name("ukf_kernel.py"), Path(__file__).parents[1] / "model" / "so3.py")
 BUILD_TIMEOUT_S = 900.0
 
 
@@ -73,9 +74,9 @@ def _version(dist: str) -> str:
 
 
 def module_name() -> str:
-    """The compiled module's name: a digest of the kernel's source and of what it is built with, so that
-    a changed kernel, numpy or numba is compiled anew instead of loading a stale library."""
-    key = hashlib.sha256(SOURCE.read_bytes() + SIGNATURE.encode())
+    """The compiled module's name: a digest of its sources and of what it is built with, so that a changed
+    kernel, numpy or numba is compiled anew instead of loading a stale library."""
+    key = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + SIGNATURE.encode())
     key.update(f"{_version('numpy')} {_version('numba')} {sys.implementation.cache_tag}".encode())
     return f"ukf_kernel_aot_{key.hexdigest()[:16]}"
 

@@ -33,9 +33,11 @@ def vee(W: np.ndarray) -> np.ndarray:
     return np.array([W[2, 1], W[0, 2], W[1, 0]])
 
 
-def _rodrigues(wx: float, wy: float, wz: float) -> list[float]:
+def _rodrigues(wx: float, wy: float, wz: float) -> tuple[float, ...]:
     """The nine entries, row by row, of ``exp(hat(w)) = I + (sin t / t) hat(w) + ((1 - cos t) / t^2)
-    hat(w)^2``, t = |w|, with Taylor series of both coefficients below 1e-4 rad (scalar arithmetic)."""
+    hat(w)^2``, t = |w|, with Taylor series of both coefficients below 1e-4 rad (scalar arithmetic). A
+    tuple, so that the compiled filter kernel (estimation.ukf_kernel) runs this same code without
+    allocating."""
     t2 = wx * wx + wy * wy + wz * wz
     if t2 < _SMALL_ANGLE_RAD**2:
         a = 1.0 - t2 / 6.0
@@ -45,9 +47,9 @@ def _rodrigues(wx: float, wy: float, wz: float) -> list[float]:
         a = math.sin(t) / t
         b = (1.0 - math.cos(t)) / t2
     bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
-    return [1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
+    return (1.0 - b * (wy * wy + wz * wz), bxy - a * wz, bxz + a * wy,
             bxy + a * wz, 1.0 - b * (wx * wx + wz * wz), byz - a * wx,
-            bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy)]
+            bxz - a * wy, byz + a * wx, 1.0 - b * (wx * wx + wy * wy))
 
 
 def exp(w: np.ndarray) -> np.ndarray:

@@ -241,7 +241,8 @@ class FlightEstimator:
 
     def vertical_trusted(self) -> bool:
         """The vertical wind is vouched for too (WindUKF.vertical_wind_valid); else WIND_COV's wind_z is NaN."""
-        return self.wind_trusted() and self.estimator.vertical_wind_valid
+        est = self.estimator
+        return est is not None and est.vertical_wind_valid and self._inputs_fresh(est)
 
     def update_status(self) -> int:
         """MAV_STATE for the HEARTBEAT: ACTIVE while the wind is trusted, CRITICAL while it is not (or after
