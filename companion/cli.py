@@ -58,27 +58,25 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         return 2
     from companion.fleet.flight import BatchSettings
     from companion.fleet.table import write_report
+    from companion.service.config import load_config
 
-    text = Path(args.config).read_text() if args.config else ""
-    if args.config:
-        try:
-            _load_service_config(args)
-        except ConfigError as exc:
-            print(f"companion batch: {exc}", file=sys.stderr)
-            return 2
-    own = []
+    configs = [("", args.config, "--config")] if args.config else []
     for spec in args.vehicle_config:
         vehicle, sep, path = spec.partition("=")
         if not sep or not vehicle:
             print(f"companion batch: --vehicle-config {spec!r}: VEHICLE=FILE", file=sys.stderr)
             return 2
+        configs.append((vehicle, path, f"--vehicle-config {spec}"))
+    texts = {}
+    for vehicle, path, flag in configs:
         try:
-            own.append((vehicle, Path(path).read_text()))
-            _load_service_config(argparse.Namespace(config=path, connect=None, airframe=None, estimator=None))
+            load_config(path)  # refused now, with its reason, rather than on every worker
+            texts[vehicle] = Path(path).read_text()
         except (OSError, ConfigError) as exc:
-            print(f"companion batch: --vehicle-config {spec}: {exc}", file=sys.stderr)
+            print(f"companion batch: {flag}: {exc}", file=sys.stderr)
             return 2
-    settings = BatchSettings(config_text=text, review=not args.no_review, vehicle_configs=tuple(own),
+    text = texts.pop("", "")
+    settings = BatchSettings(config_text=text, review=not args.no_review, vehicle_configs=tuple(texts.items()),
                              calibrate=not args.no_calibrate)
     where = args.scheduler or f"a local cluster of {args.workers} worker process(es)"
     print(f"companion batch: {', '.join(args.logs)} -> {args.out}, on {where}", file=sys.stderr, flush=True)
@@ -376,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     bat.add_argument("--no-review", action="store_true", help="no review report per flight (faster)")
     bat.add_argument("--no-calibrate", action="store_true",
                      help="no calibration of each flight on its own (its thrust scale, drag and residual; faster)")
-    bat.set_defaults(func=_cmd_batch, connect=None, airframe=None, estimator=None)
+    bat.set_defaults(func=_cmd_batch)
 
     ker = sub.add_parser("kernel", help="build (once per machine) or load the filter's compiled kernel, and say "
                                         "which runs; exit code 1 where only the JIT or the numpy steps can")

@@ -48,7 +48,11 @@ class FleetCalibration:
 
 
 def _drag_force(af, speed: float) -> float:
-    return float(0.5 * af.air_density_kgm3 * af.drag_quadratic_m2[0] * speed**2 + af.drag_linear_kgps[0] * speed)
+    """The drag's magnitude (N) along body x at ``speed`` through the air (paper eq. 6 with the linear term,
+    RigidBodyModel.drag_body)."""
+    from companion.model.dynamics import RigidBodyModel
+
+    return float(-RigidBodyModel(af).drag_body(np.array([speed, 0.0, 0.0]))[0])
 
 
 def robust_z(values: np.ndarray) -> np.ndarray:

@@ -349,9 +349,13 @@ def render_html(s: dict, chart_list) -> str:
 
 
 def review(log_paths: list[str], out_dir: str, truth_path: str | None = None) -> dict:
-    log = FlightLog.read(log_paths)
+    return review_log(FlightLog.read(log_paths), out_dir, truth_path)
+
+
+def review_log(log: FlightLog, out_dir: str, truth_path: str | None = None) -> dict:
+    """``review`` of a log already read (the batch reads it for its own figures too)."""
     if len(log.wind_t) == 0:
-        raise ValueError(f"{', '.join(log_paths)}: no /wind messages: is this a companion log?")
+        raise ValueError(f"{', '.join(log.paths)}: no /wind messages: is this a companion log?")
     s = summarise(log, truth_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

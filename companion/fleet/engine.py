@@ -95,8 +95,8 @@ def run_batch(inputs: list[str], out_dir: str, settings: BatchSettings, *, worke
     flights = find_flights(inputs)
     result = BatchResult()
     rows: dict[Path, dict] = {}
-    todo: dict[Path, list[Path]] = {}  # flight directory -> the files with that content (run once)
-    flight_settings: dict[Path, BatchSettings] = {}
+    # flight directory -> its settings and the files with that content (run once)
+    todo: dict[Path, tuple[BatchSettings, list[Path]]] = {}
     for path in flights:
         own = settings.for_vehicle(path.parent.name)
         try:
@@ -112,8 +112,7 @@ def run_batch(inputs: list[str], out_dir: str, settings: BatchSettings, *, worke
             result.failed.append((str(path), error))
             result.skipped += 1
         else:
-            todo.setdefault(fdir, []).append(path)
-            flight_settings[fdir] = own
+            todo.setdefault(fdir, (own, []))[1].append(path)
     if todo:
         cluster = None
         if scheduler:
@@ -131,8 +130,8 @@ def run_batch(inputs: list[str], out_dir: str, settings: BatchSettings, *, worke
             result.dashboard = client.dashboard_link or ""
             if announce is not None:
                 announce(result.dashboard, len(client.nthreads()))
-            futures = {client.submit(task, str(paths[0]), str(fdir), flight_settings[fdir], key=f"flight-{fdir.name}",
-                                     retries=1, pure=False): (fdir, paths) for fdir, paths in todo.items()}
+            futures = {client.submit(task, str(paths[0]), str(fdir), own, key=f"flight-{fdir.name}", retries=1,
+                                     pure=False): (fdir, paths) for fdir, (own, paths) in todo.items()}
             done = 0
             for fut in as_completed(futures):
                 fdir, paths = futures[fut]

@@ -20,9 +20,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from companion import __version__
+from companion.importers.sink import sha256_of
 
 SERVICE_LOG_MAGIC = b"\x89MCAP0\r\n"
 _ORIGIN = re.compile(r"NED origin at ([-0-9.]+), ([-0-9.]+), ([-0-9.]+) m")
+UTC_FROM_NS = 946_684_800 * 10**9  # 2000-01-01: an earlier log time is a boot clock's, not UTC
 _VEHICLE = re.compile(r"vehicle is system (\d+) \((\w+) profile\)")
 
 # the fleet table's columns, in order (table.py writes them; docs/fleet.md says what each holds)
@@ -55,17 +57,9 @@ class BatchSettings:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
-def file_digest(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def flight_key(path: str | Path, settings: BatchSettings) -> str:
     """The flight's content hash and the settings': the name of its directory in the batch."""
-    return f"{file_digest(path)[:16]}-{settings.digest()[:8]}"
+    return f"{sha256_of(Path(path))[:16]}-{settings.digest()[:8]}"
 
 
 def done_summary(flight_dir: Path) -> dict | None:
@@ -80,7 +74,7 @@ def run_flight(path: str, flight_dir: str, settings: BatchSettings, vehicle: str
     """Import, replay, review and summarise one flight into ``flight_dir``; its row of the fleet table.
     Raises (with the file named) where the flight cannot be read: the engine reports it, the batch goes on."""
     from companion.analysis.replay import replay
-    from companion.analysis.review import FlightLog, review, summarise
+    from companion.analysis.review import FlightLog, _plain, review_log, summarise
 
     src = Path(path)
     out = Path(flight_dir)
@@ -102,7 +96,7 @@ def run_flight(path: str, flight_dir: str, settings: BatchSettings, vehicle: str
     rep = replay(str(frames), str(replayed), cfg, settings.config_text, progress=False)
     log = FlightLog.read([str(replayed)])
     if settings.review and len(log.wind_t):  # a flight that never left the ground has no wind to review
-        summary = review([str(replayed)], str(out / "review"))
+        summary = review_log(log, str(out / "review"))
     else:
         summary = summarise(log)
     row = _row(src, fmt, meta, summary, rep, vehicle or src.parent.name)
@@ -115,7 +109,7 @@ def run_flight(path: str, flight_dir: str, settings: BatchSettings, vehicle: str
         row.update(calib_thrust_scale=_finite(fit.thrust_scale), calib_drag_5mps_n=_finite(fit.drag_n),
                    calib_residual_mps2=_finite(fit.residual_mps2), calib_note=fit.error)
     tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(row, indent=1, allow_nan=False, default=_nan_safe))
+    tmp.write_text(json.dumps(_plain(row), indent=1, allow_nan=False))
     os.replace(tmp, out / "summary.json")
     return row
 
@@ -167,10 +161,6 @@ def flight_config(config_text: str, imported: Path | None):
     return config_from_table(data, "batch config" + (f" + {Path(imported).name}'s outputs" if imported else ""))
 
 
-def _nan_safe(o):
-    return None
-
-
 def _finite(v):
     return v if isinstance(v, (int, float)) and math.isfinite(v) else None
 
@@ -187,7 +177,7 @@ def _row(src: Path, fmt: str, meta: dict, s: dict, rep: dict, vehicle: str) -> d
         "flight": src.stem, "vehicle": vehicle, "file": str(src), "format": fmt,
         "autopilot": meta.get("autopilot") or system[1] or "", "system_id": int(system[0]) if system[0] else None,
         # a log on the vehicle's boot clock (no GPS time in it) has no start time to give
-        "start_utc": datetime.fromtimestamp(start / 1e9, timezone.utc).isoformat() if start and start > 9.5e17
+        "start_utc": datetime.fromtimestamp(start / 1e9, timezone.utc).isoformat() if start and start > UTC_FROM_NS
         else None,
         "latitude_deg": float(origin[0]) if origin[0] else None,
         "longitude_deg": float(origin[1]) if origin[1] else None,

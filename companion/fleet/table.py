@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import csv
 import html
-import json
 import os
+from datetime import datetime
 from pathlib import Path
 
 from companion.analysis.review import _SELF_CHECK_END, _SELF_CHECK_HEAD
-from companion.analysis.svgplot import data_uri
+from companion.analysis.svgplot import arrow_map, data_uri, line_chart
 from companion.fleet.flight import COLUMNS
+from companion.model.geo import GeoReference
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
@@ -78,9 +79,6 @@ SITE_RADIUS_M = 20_000.0  # flights whose take-off places are this close share a
 def wind_map_svgs(rows: list[dict]) -> list[str]:
     """Each flight's mean wind as an arrow at its take-off place (its origin), one local map per site (the
     flights within SITE_RADIUS_M of the site's first); an arrow's label is the flight's row in the table."""
-    from companion.analysis.svgplot import arrow_map
-    from companion.model.geo import GeoReference
-
     sites: list[tuple[GeoReference, list]] = []
     for i, r in enumerate(rows, 1):
         if r.get("latitude_deg") is None or r.get("wind_mean_n_mps") is None:
@@ -100,8 +98,6 @@ def wind_map_svgs(rows: list[dict]) -> list[str]:
 def wind_profile_svg(rows: list[dict]) -> str:
     """The valid horizontal wind speed against height above the take-off point, pooled over the flights
     (each bin's mean weighted by its samples), beside each vehicle's own."""
-    from companion.analysis.svgplot import line_chart
-
     def pooled(selected):
         acc: dict[float, list[float]] = {}
         for r in selected:
@@ -126,21 +122,16 @@ def wind_profile_svg(rows: list[dict]) -> str:
 def calibration_svg(rows: list[dict]) -> str:
     """Each vehicle's thrust scale from each flight's own calibration, against the flight's date (a
     drifting scale is a worn prop or a tired battery); flights without a start time are left out."""
-    from datetime import datetime
-
-    from companion.analysis.svgplot import line_chart
-
-    dated = [r for r in rows if r.get("calib_thrust_scale") is not None and r.get("start_utc")]
+    dated = sorted((datetime.fromisoformat(r["start_utc"]), r) for r in rows
+                   if r.get("calib_thrust_scale") is not None and r.get("start_utc"))
     if not dated:
         return ""
-    t0 = min(datetime.fromisoformat(r["start_utc"]) for r in dated)
+    t0 = dated[0][0]
     series = []
-    for vehicle in sorted({r["vehicle"] for r in dated}):
-        mine = sorted((datetime.fromisoformat(r["start_utc"]) - t0).total_seconds() / 86400.0 for r in dated
-                      if r["vehicle"] == vehicle)
-        scale = [r["calib_thrust_scale"] for r in sorted(dated, key=lambda r: r["start_utc"])
-                 if r["vehicle"] == vehicle]
-        series.append((vehicle, mine, scale))
+    for vehicle in sorted({r["vehicle"] for _, r in dated}):
+        mine = [(t, r) for t, r in dated if r["vehicle"] == vehicle]
+        series.append((vehicle, [(t - t0).total_seconds() / 86400.0 for t, _ in mine],
+                       [r["calib_thrust_scale"] for _, r in mine]))
     return line_chart(series, "thrust scale from each flight's own calibration, per vehicle",
                       f"days since {t0.date().isoformat()}", "thrust scale")
 
@@ -171,8 +162,7 @@ def write_html(rows: list[dict], failed: list[tuple[str, str]], path: Path) -> N
                       for name, svg in [*((f"map-{k}", m) for k, m in enumerate(wind_map_svgs(rows))),
                                         ("profile", wind_profile_svg(rows)),
                                         ("calibration", calibration_svg(rows))] if svg)
-            + f"<script>{_SORT_JS}</script><script>{_SELF_CHECK_END}</script>"
-            f"<script type='application/json' id='rows'>{html.escape(json.dumps(rows))}</script></body></html>")
+            + f"<script>{_SORT_JS}</script><script>{_SELF_CHECK_END}</script></body></html>")
     path.write_text(page)
 
 
