@@ -66,6 +66,9 @@ class NavNoise:
     gps_pos_noise_m: float = 0.1
     gps_alt_noise_m: float = 0.1
     autopilot_velocity_noise_mps: float = 0.0  # > 0: the autopilot's velocity is fused with this 1-sigma
+    # > 0: the autopilot's attitude (ATTITUDE_QUATERNION) is fused with this 1-sigma per axis (rad); for
+    # IMU streams too slow for the gyro to carry the attitude (10 Hz: ArduPilot's default rates)
+    autopilot_attitude_noise_rad: float = 0.0
     # the held thrust between motor reports (thrust_hold_var; measured by bench/thrust_hold.py)
     thrust_hold_q_n2ps: float = 1.2  # N^2/s: its random walk
     thrust_hold_rate_nps: float = 2.5  # N/s: its unknown rate of change

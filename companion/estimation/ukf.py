@@ -44,14 +44,16 @@ from companion.estimation.nav_models import AccelerometerModel, AccelNoiseAdapte
 from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
 from companion.estimation.ukf_kernel_api import KERNEL
 from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
-from companion.estimation.wind_process import WindProcess
+from companion.estimation.wind_process import VERTICAL_RATE_STD, WindProcess
 from companion.model.airframe import Airframe
-from companion.model.measurements import GpsMeasurement, ImuMeasurement, VelocityMeasurement
+from companion.model import so3
+from companion.model.measurements import AttitudeMeasurement, GpsMeasurement, ImuMeasurement, VelocityMeasurement
 from companion.model.state import RigidBodyState
 
 RESET_VEL_STD_MPS = 2.0  # the velocity's 1-sigma after a reset from the GPS
 RESET_SLOPE_S = 1.0  # a reset's vertical velocity: the slope of the fixes this far back
 RESET_SLOPE_FIXES = 50
+_STALE = {VelocityMeasurement: "velocity_stale", AttitudeMeasurement: "attitude_stale"}
 
 
 @dataclass(frozen=True)
@@ -224,7 +226,13 @@ class WindUKF(WindEstimator):
               "wind": c.init_wind_std_mps, "wind_rate": c.init_wind_rate_std_mps2,
               "force_dist": c.init_force_dist_std_n, "accel_bias": c.init_accel_bias_std_mps2,
               "thrust_scale": c.init_thrust_scale_std}
-        return np.diag(np.square([sd[name] for name, size in self.layout.blocks() for _ in range(size)]))
+        std = [sd[name] for name, size in self.layout.blocks() for _ in range(size)]
+        if c.wind.vertical_std_mps > 0.0:  # the vertical prior (wind_process): from its stationary spread
+            w = self.layout.tangent_slice("wind").start
+            std[w + 2] = min(std[w + 2], c.wind.vertical_std_mps)
+            if self.layout.wind_rate:
+                std[self.layout.tangent_slice("wind_rate").start + 2] = VERTICAL_RATE_STD
+        return np.diag(np.square(std))
 
     def _reset(self, pos, vel, rot, t_s: float, first: bool = False, thrust_scale: float | None = None) -> None:
         scale = self._thrust_scale0 if thrust_scale is None else thrust_scale
@@ -326,6 +334,10 @@ class WindUKF(WindEstimator):
             if isinstance(measurement, VelocityMeasurement):
                 if not (np.all(np.isfinite(measurement.vel_ned_mps)) and np.isfinite(measurement.t_s)):
                     self.counters["velocity_nonfinite"] += 1
+                    return
+            elif isinstance(measurement, AttitudeMeasurement):
+                if not (np.all(np.isfinite(measurement.quat_wxyz)) and np.isfinite(measurement.t_s)):
+                    self.counters["attitude_nonfinite"] += 1
                     return
             elif not (np.all(np.isfinite(measurement.pos_ned_m)) and np.isfinite(measurement.t_s)):
                 self.counters["gps_nonfinite"] += 1
@@ -458,12 +470,14 @@ class WindUKF(WindEstimator):
         tol = self._half_step()
         while self._gps_queue and self._gps_queue[0].t_s <= self.t_s + tol:
             fix = self._gps_queue.pop(0)
-            velocity = type(fix) is VelocityMeasurement
+            kind = type(fix)
             if fix.t_s < self.t_s - tol:
-                self.counters["velocity_stale" if velocity else "gps_stale"] += 1
+                self.counters[_STALE.get(kind, "gps_stale")] += 1
                 continue
-            if velocity:
+            if kind is VelocityMeasurement:
                 self._velocity_update(fix)
+            elif kind is AttitudeMeasurement:
+                self._attitude_update(fix)
             else:
                 self._gps_update(fix)
 
@@ -813,6 +827,15 @@ class WindUKF(WindEstimator):
         nu = np.asarray(meas.vel_ned_mps, float) - self._vec[self._v_vel]
         r = self.config.noise.autopilot_velocity_noise_mps ** 2
         self._linear_update(self._i_vel, nu, (r, r, r), "velocity")
+
+    def _attitude_update(self, meas: AttitudeMeasurement) -> None:
+        """The autopilot's attitude, ``R_ap = R exp(n_R)`` with ``n_R ~ N(0, s^2 I)`` (body frame, the
+        configured 1-sigma s; project model for 10 Hz streams, docs/estimator.md): with the right-
+        perturbation retraction ``R exp(dtheta)`` (nav_state), the measurement is linear in the attitude
+        block, ``log(R^T R_ap) = dtheta + n_R``, so it takes the exact linear update of the other aids."""
+        nu = so3.log(self._rot.T @ so3.from_quaternion_wxyz(meas.quat_wxyz))
+        r = self.config.noise.autopilot_attitude_noise_rad ** 2
+        self._linear_update(slice(0, 3), nu, (r, r, r), "attitude")
 
     def _linear_update(self, i: slice, nu: np.ndarray, r_diag: tuple[float, float, float], kind: str):
         """A measurement of one Euclidean block, ``y = x[i] + n`` with ``n ~ N(0, diag(r_diag))`` and the

@@ -10,6 +10,16 @@ a stochastic model (paper-notes item 6). Two are offered, each discretised exact
   ``F = [[I, tau (1 - a) I], [0, a I]]``; Q is the exact integral of the noise over dt, below.
 
 Units: q_w in m/s/sqrt(s), q_r in m/s^2/sqrt(s), tau in s.
+
+The vertical prior (``vertical_std_mps`` > 0; project model, docs/estimator.md "The vertical wind"): where
+the thrust is not known independently of the vertical wind, nothing in the accelerometer separates the
+two, and an unbounded vertical random walk wanders to metres per second, where, through the tilt
+(``v_r = R^T (v - v_w)``), it moves the body-horizontal airspeed and with it the horizontal wind. The
+vertical component is then a first-order Gauss-Markov process about zero, the atmosphere's own
+vertical turbulence near the ground (Dryden: sigma_w of 0.5-1 m/s, a few seconds to tens of seconds):
+``w_d' = -w_d / tau_v + n``, stationary 1-sigma ``s_v``: ``F = e^(-dt/tau_v)``, ``Q = s_v^2 (1 - F^2)``; its
+rate is held at zero (``F = 0``, a variance of ``VERTICAL_RATE_STD^2`` so that the covariance stays
+positive definite).
 """
 
 from __future__ import annotations
@@ -20,18 +30,25 @@ from dataclasses import dataclass
 import numpy as np
 
 
+VERTICAL_RATE_STD = 1e-3  # m/s^2: the vertical rate's variance under the vertical prior (module docstring)
+
+
 @dataclass(frozen=True)
 class WindProcess:
     kind: str = "constant_rate"
     q_wind: float = 0.1
     q_rate: float = 1.0
     rate_tau_s: float = math.inf
+    vertical_std_mps: float = 0.0  # > 0: the vertical prior (module docstring); 0: the vertical as the others
+    vertical_tau_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("random_walk", "constant_rate"):
             raise ValueError(f"wind process kind must be random_walk or constant_rate, got {self.kind!r}")
         if self.q_wind < 0 or self.q_rate < 0 or self.rate_tau_s <= 0:
             raise ValueError("wind process: q_wind, q_rate must be >= 0 and rate_tau_s > 0")
+        if self.vertical_std_mps < 0 or self.vertical_tau_s <= 0:
+            raise ValueError("wind process: vertical_std_mps must be >= 0 and vertical_tau_s > 0")
 
     @property
     def dim(self) -> int:
@@ -39,6 +56,21 @@ class WindProcess:
 
     def transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """(F, Q) of the discrete model over dt, for the wind block (3 or 6 states)."""
+        F, Q = self._isotropic(dt)
+        if self.vertical_std_mps > 0.0:
+            a = math.exp(-dt / self.vertical_tau_s)
+            z = [2] if self.kind == "random_walk" else [2, 5]
+            F[z, :] = 0.0
+            F[:, z] = 0.0
+            Q[z, :] = 0.0
+            Q[:, z] = 0.0
+            F[2, 2] = a
+            Q[2, 2] = self.vertical_std_mps**2 * (1.0 - a * a)
+            if self.kind != "random_walk":
+                Q[5, 5] = VERTICAL_RATE_STD**2
+        return F, Q
+
+    def _isotropic(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         I3 = np.eye(3)
         if self.kind == "random_walk":
             return I3.copy(), I3 * (self.q_wind**2 * dt)

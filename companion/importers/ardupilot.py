@@ -206,6 +206,21 @@ def _tlog_vehicle(path: Path):
             return m.get_srcSystem(), m.get_srcComponent(), name.get(m.autopilot, f"MAV_AUTOPILOT {m.autopilot}")
 
 
+def _frame_source(m, frame: bytes) -> tuple[int, int]:
+    """(sysid, compid) of a frame. pymavlink leaves them 0 on a message its dialect does not know
+    (MAVLink_unknown: ESC_STATUS 291 is not in its ardupilotmega), so they are read from the frame's
+    own header then: MAVLink 2 (0xFD) has them at bytes 5 and 6, MAVLink 1 (0xFE) at 3 and 4."""
+    if not m.get_type().startswith("UNKNOWN_") or len(frame) < 7:
+        return m.get_srcSystem(), m.get_srcComponent()
+    if frame[0] == 0xFD:
+        return frame[5], frame[6]
+    return frame[3], frame[4]
+
+
+# messages of common.xml that pymavlink's dialects lack, by the name its MAVLink_unknown gives them
+_UNKNOWN_NAMES = {"UNKNOWN_291": "ESC_STATUS"}
+
+
 def import_tlog(path: Path, out: Path, progress: bool = False) -> ImportResult:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
@@ -232,13 +247,14 @@ def import_tlog(path: Path, out: Path, progress: bool = False) -> ImportResult:
         if kind == "BAD_DATA":
             bad += 1
             continue
-        if (m.get_srcSystem(), m.get_srcComponent()) != vehicle:
+        frame = bytes(m.get_msgbuf())
+        if _frame_source(m, frame) != vehicle:
             continue  # the ground station's own frames, or another system's
         t_ns = int(round(m._timestamp * 1e6)) * 1000
         first_ns = t_ns if first_ns is None else first_ns
         last_ns = t_ns
-        sink.writer.write_bytes("/mavlink/in", t_ns, bytes(m.get_msgbuf()))
-        sink.result.frames[kind] += 1
+        sink.writer.write_bytes("/mavlink/in", t_ns, frame)
+        sink.result.frames[_UNKNOWN_NAMES.get(kind, kind)] += 1
         if kind == "PARAM_VALUE":
             params[str(m.param_id)] = float(m.param_value)
         elif kind == "WIND":  # ArduPilot: the direction the wind comes from, degrees; speed m/s

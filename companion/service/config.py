@@ -48,10 +48,15 @@ fusion_horizon_s = 0.12            # at least the GPS latency of the receiver (P
 reorder_window_s = 0.02
 q_wind = 0.1                       # m/s/sqrt(s)
 q_wind_rate = 1.5                  # m/s^2/sqrt(s)
+vertical_wind_prior_std_mps = 0.0  # > 0: the vertical wind held to the atmosphere's own (a Gauss-Markov process
+vertical_wind_prior_tau_s = 10.0   # about 0 with this 1-sigma and time constant), where the thrust does not
+                                   # separate it; 0: estimated as the horizontal is
 accel_noise_mps2 = 0.097            # 1-sigma per sample: the floor of the noise measured from the innovations
 accel_noise_max_mps2 = 6.0         # its ceiling (a real quad vibrates 1-3 m/s^2); = the floor: a fixed noise
 accel_noise_tau_s = 5.0            # how fast the measured noise follows the vibration
 autopilot_velocity_noise_mps = 0.0 # > 0: the aided mode, the autopilot's own velocity (LOCAL_POSITION_NED) fused
+autopilot_attitude_noise_rad = 0.0 # > 0: the autopilot's attitude fused with this 1-sigma per axis; needed where
+                                   # the IMU stream is too slow (under 50 Hz) for its gyro to carry the attitude
 gyro_noise_rps = 0.009
 gps_pos_noise_m = 0.3
 gps_alt_noise_m = 0.5
@@ -132,6 +137,8 @@ class EstimatorConfig:
     reorder_window_s: float = 0.02
     q_wind: float = 0.1
     q_wind_rate: float = 1.5
+    vertical_wind_prior_std_mps: float = 0.0
+    vertical_wind_prior_tau_s: float = 10.0
     accel_noise_mps2: float = 0.097  # the floor of the adapted noise
     accel_noise_max_mps2: float = 6.0  # its ceiling; equal to the floor: fixed
     accel_noise_tau_s: float = 5.0
@@ -148,13 +155,17 @@ class EstimatorConfig:
     thrust_hold_max_std_n: float = 2.5
     # > 0: the autopilot's own velocity (LOCAL_POSITION_NED) is fused with this 1-sigma (the aided mode)
     autopilot_velocity_noise_mps: float = 0.0
+    # > 0: the autopilot's attitude (ATTITUDE_QUATERNION) is fused with this 1-sigma per axis (rad)
+    autopilot_attitude_noise_rad: float = 0.0
 
     def ukf_config(self, imu_bias_corrected: bool = True) -> UkfConfig:
         """The filter's configuration; ``imu_bias_corrected``: whether the IMU it will read has the
         autopilot's bias estimate taken out (decides ``estimate_accel_bias = "auto"``)."""
         accel_bias = self.estimate_accel_bias if isinstance(self.estimate_accel_bias, bool) else \
             not imu_bias_corrected
-        return UkfConfig(wind=WindProcess("constant_rate", q_wind=self.q_wind, q_rate=self.q_wind_rate),
+        return UkfConfig(wind=WindProcess("constant_rate", q_wind=self.q_wind, q_rate=self.q_wind_rate,
+                                          vertical_std_mps=self.vertical_wind_prior_std_mps,
+                                          vertical_tau_s=self.vertical_wind_prior_tau_s),
                          noise=NavNoise(accel_noise_mps2=self.accel_noise_mps2,
                                         accel_noise_max_mps2=self.accel_noise_max_mps2,
                                         accel_noise_tau_s=self.accel_noise_tau_s, gyro_noise_rps=self.gyro_noise_rps,
@@ -162,7 +173,8 @@ class EstimatorConfig:
                                         thrust_hold_q_n2ps=self.thrust_hold_q_n2ps,
                                         thrust_hold_rate_nps=self.thrust_hold_rate_nps,
                                         thrust_hold_max_std_n=self.thrust_hold_max_std_n,
-                                        autopilot_velocity_noise_mps=self.autopilot_velocity_noise_mps),
+                                        autopilot_velocity_noise_mps=self.autopilot_velocity_noise_mps,
+                                        autopilot_attitude_noise_rad=self.autopilot_attitude_noise_rad),
                          estimate_force_disturbance=self.estimate_force_disturbance,
                          estimate_accel_bias=accel_bias,
                          estimate_thrust_scale=self.estimate_thrust_scale,
@@ -260,11 +272,13 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
         est = _section(data, "estimator", EstimatorConfig, {
             "name": ("str", ("ukf",)), "kernel": ("str", ("compiled", "numpy")),
             "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
-            "q_wind_rate": POS, "accel_noise_mps2": POS, "accel_noise_max_mps2": POS, "accel_noise_tau_s": POS,
+            "q_wind_rate": POS, "vertical_wind_prior_std_mps": NONNEG, "vertical_wind_prior_tau_s": POS,
+            "accel_noise_mps2": POS, "accel_noise_max_mps2": POS, "accel_noise_tau_s": POS,
             "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
             "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),
             "estimate_accel_bias": ("custom",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
-            "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG})
+            "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG,
+            "autopilot_attitude_noise_rad": NONNEG})
         bias = ct.subtable(data, "estimator", "").get("estimate_accel_bias", False)
         if not (isinstance(bias, bool) or bias == "auto"):
             raise ct.ConfigError(f"estimator.estimate_accel_bias: true, false or \"auto\", got {bias!r}")

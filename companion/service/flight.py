@@ -96,6 +96,8 @@ class FlightEstimator:
             self._phase_change(self.phase.gps(float(item.pos_ned_m[2]), item.t_s), item.t_s)
         elif kind is AttitudeMeasurement:
             self._attitude = item.quat_wxyz
+            if self.estimator is not None and self.cfg.estimator.autopilot_attitude_noise_rad > 0.0:
+                self.estimator.update(item)
         elif kind is VelocityMeasurement:
             if self.estimator is not None and self.cfg.estimator.autopilot_velocity_noise_mps > 0.0:
                 self.estimator.update(item)
@@ -108,8 +110,12 @@ class FlightEstimator:
         if new is None:
             return
         if new == FlightPhase.IN_AIR:
-            self._event(f"take-off at t={t_s:.2f} s ({self.phase.climb_m():.1f} m above the arming point): the "
-                        "wind estimate starts", mavlink.MAV_SEVERITY_INFO)
+            if self.phase.joined_armed and self.phase.climb_m() < 1e-9:
+                how = (f"joined in flight at t={t_s:.2f} s (armed from the first HEARTBEAT, the rotors carrying "
+                       f"{self.phase.load_fraction:.0%} of the weight)")
+            else:
+                how = f"take-off at t={t_s:.2f} s ({self.phase.climb_m():.1f} m above the arming point)"
+            self._event(f"{how}: the wind estimate starts", mavlink.MAV_SEVERITY_INFO)
             return
         ended = self.estimator is not None
         if ended:

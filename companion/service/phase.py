@@ -16,6 +16,11 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   the estimator then started from the ground's thrust), and a 2 Hz receiver (the real PX4 logs') is
   not made later (a median of five of its fixes started the estimator a second late, mid-climb, and
   its accelerometer NIS doubled);
+- a service that joins a vehicle already flying (started or restarted in flight: its first HEARTBEAT
+  is armed, so it never saw the ground or an arming) takes the air from the land detector saying
+  IN_AIR (or saying nothing) together with the rotors carrying TAKEOFF_THRUST_FRACTION of the weight:
+  there is no ground height to climb from. The rotors' load keeps the six real PX4 ground logs (armed,
+  "not landed", motors barely turning) on the ground;
 - a vehicle that never sends a landed state (a SITL, an autopilot that does not stream it) and is armed
   is in the air as soon as its rotors carry TAKEOFF_THRUST_FRACTION of its weight, or it has climbed;
 - in the air, a touchdown is the rotors carrying less than UNLOADED_FRACTION of the weight for
@@ -38,6 +43,7 @@ UNLOADED_FRACTION = 0.6
 UNLOADED_S = 0.1
 TOUCHDOWN_HEIGHT_M = 2.0
 MAV_LANDED_STATE_ON_GROUND = 1  # MAVLink MAV_LANDED_STATE
+MAV_LANDED_STATE_IN_AIR = 2
 
 
 class FlightPhase:
@@ -56,6 +62,9 @@ class FlightPhase:
         self._touched_down = False
         self.touchdown = False  # the last change to ON_GROUND was the rotors' load, not the land detector
         self.load_fraction = math.nan  # of the weight, the rotors' last (scaled) thrust
+        # the first HEARTBEAT was armed: the service joined a vehicle that may be flying, with no
+        # arming point; cleared by a disarm or the land detector's ON_GROUND
+        self.joined_armed = False
 
     @property
     def in_air(self) -> bool:
@@ -63,11 +72,17 @@ class FlightPhase:
 
     def report(self, armed: bool | None, landed_state: int | None) -> str | None:
         if armed is not None:
+            if self.armed is None and armed:
+                self.joined_armed = True
+            if armed is False:
+                self.joined_armed = False
             if armed and not self.armed:
                 self._ground_alt_m = self._alt_m  # the arming point; NaN until a fix
             self.armed = armed
         if landed_state is not None:
             self.landed_state = landed_state
+            if landed_state == MAV_LANDED_STATE_ON_GROUND:
+                self.joined_armed = False
         return self._decide()
 
     def gps(self, down_m: float, t_s: float) -> str | None:
@@ -111,6 +126,9 @@ class FlightPhase:
             new = self.IN_AIR
         elif self.landed_state is None and self._thrust_n >= TAKEOFF_THRUST_FRACTION * self.weight_n:
             new = self.IN_AIR
+        elif (self.joined_armed and self.landed_state == MAV_LANDED_STATE_IN_AIR
+              and self._thrust_n >= TAKEOFF_THRUST_FRACTION * self.weight_n):
+            new = self.IN_AIR  # joined in flight: no ground to climb from
         else:
             new = self.ON_GROUND
         if new == self.phase:
