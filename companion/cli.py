@@ -234,6 +234,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from companion.logs.reader import LogError
 
     cfg, _ = _load_service_config(args)
+    if args.reference_wind:
+        return _calibrate_reference(args, cfg)
     if args.fleet and args.method != "wind":
         print("companion calibrate: --fleet calibrates in wind (--method wind)", file=sys.stderr)
         return 2
@@ -264,6 +266,31 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     for line in lines:
         print(line)
     cal.write_airframe(args.out, text)
+    print(f"airframe written to {args.out}: fly with `companion run --airframe {args.out}`")
+    return 0
+
+
+def _calibrate_reference(args: argparse.Namespace, cfg) -> int:
+    from numpy.linalg import LinAlgError
+
+    from companion.analysis import calibrate_reference as cr
+    from companion.analysis.calibrate import write_airframe
+    from companion.analysis.reference_wind import ReferenceError_
+    from companion.logs.reader import LogError
+
+    if args.fleet:
+        print("companion calibrate: --reference-wind calibrates one flight (not --fleet)", file=sys.stderr)
+        return 2
+    try:
+        result, data, notes = cr.calibrate_against_reference(args.logs, cfg.airframe, cfg.link, args.reference_wind,
+                                                             cr.parse_window(args.window), args.block_s)
+    except (ValueError, OSError, LogError, LinAlgError, ReferenceError_) as exc:
+        print(f"companion calibrate: {exc}", file=sys.stderr)
+        return 2
+    for line in cr.reference_report_lines(result, data, notes, args.reference_wind):
+        print(line)
+    source = ", ".join(Path(p).name for p in args.logs)
+    write_airframe(args.out, cr.reference_airframe_toml(result, source, args.reference_wind))
     print(f"airframe written to {args.out}: fly with `companion run --airframe {args.out}`")
     return 0
 
@@ -450,6 +477,14 @@ def build_parser() -> argparse.ArgumentParser:
                           "flight, with Delta1 and Delta2")
     cal.add_argument("--wind-knot-s", type=float, default=30.0, metavar="S",
                      help="the fitted wind may change this often (method wind; default 30 s)")
+    cal.add_argument("--reference-wind", metavar="FILE.csv",
+                     help="a wind reference beside the flight (a mast, a tower, a handheld anemometer: columns "
+                          "t_boot_s, wind_n, wind_e, wind_d, m/s NED velocity of the air): the drag, the thrust and "
+                          "the accelerometer offset fitted with the wind known")
+    cal.add_argument("--window", metavar="T0:T1",
+                     help="with --reference-wind: the part of the flight to calibrate on, seconds of the vehicle clock")
+    cal.add_argument("--block-s", type=float, default=10.0, metavar="S",
+                     help="with --reference-wind: the block means the fit compares (default 10 s)")
     cal.set_defaults(func=_cmd_calibrate, connect=None)
 
     sig = sub.add_parser("signing", help="make a MAVLink 2 signing key file")

@@ -63,9 +63,16 @@ class NavNoise:
     # axis; None: fixed at accel_noise_mps2 (the paper's setting)
     accel_noise_max_mps2: float | None = None
     accel_noise_tau_s: float = 5.0  # the adaptation's time constant
+    # where the adapted noise comes from: "innovations" (covariance matching, AccelNoiseAdapter) or
+    # "vibration" (the samples' own content above the band any wind can move, VibrationNoise): only the
+    # latter leaves the accelerometer's NIS a test of the model (docs/estimator.md)
+    accel_noise_source: str = "innovations"
+    vibration_window_s: float = 0.5  # VibrationNoise: the samples' local mean is over this long
     gps_pos_noise_m: float = 0.1
     gps_alt_noise_m: float = 0.1
     autopilot_velocity_noise_mps: float = 0.0  # > 0: the autopilot's velocity is fused with this 1-sigma
+    # > 0: the receiver's own horizontal velocity (GPS_RAW_INT vel and cog) fused with this 1-sigma
+    gps_vel_noise_mps: float = 0.0
     # > 0: the autopilot's attitude (ATTITUDE_QUATERNION) is fused with this 1-sigma per axis (rad); for
     # IMU streams too slow for the gyro to carry the attitude (10 Hz: ArduPilot's default rates)
     autopilot_attitude_noise_rad: float = 0.0
@@ -289,6 +296,8 @@ class AccelNoiseAdapter:
     a sample is the one before it (the sample does not vouch for itself).
     """
 
+    from_innovations = True
+
     def __init__(self, floor_mps2: float, ceiling_mps2: float, tau_s: float):
         self.floor2, self.ceiling2 = floor_mps2**2, max(ceiling_mps2, floor_mps2) ** 2
         self.tau_s = tau_s
@@ -306,4 +315,66 @@ class AccelNoiseAdapter:
             p = pyy_diag[i]
             sample = min(nu[i] * nu[i], 16.0 * (var[i] + p)) - p
             v = (1.0 - b) * var[i] + b * sample
+            var[i] = lo if v < lo else hi if v > hi else v
+
+
+class VibrationNoise:
+    """The accelerometer's noise from the samples themselves, in the band no wind can move (project model
+    for issue 24; docs/estimator.md "The accelerometer's noise").
+
+    The drag follows the wind through the airframe's slow dynamics: over ``W`` = ``vibration_window_s``
+    (0.5 s) the wind's share of a sample's departure from the samples' local mean is hundredths of m/s^2,
+    while the rotors' vibration puts 1-3 m/s^2 there. Per body axis, with ``s_k`` the sample less the
+    held thrust's part (``a_z + f / m``: a commanded thrust change is the model's, not noise) and ``m_k``
+    the mean of the last N samples of the window (N >= 3, the sample included),
+
+        r_i <- (1 - b) r_i + b (N / (N - 1)) (s_k - m_k)^2,   b = dt / tau,  clipped to [floor^2, ceiling^2]
+
+    ``(N / (N - 1))`` makes it unbiased for white noise. The innovations never enter, so a model error
+    (a wrong thrust, a wrong drag, a wind the model cannot follow) shows in the NIS instead of being
+    absorbed into R: covariance matching (AccelNoiseAdapter) drives the NIS to its dof whatever the model.
+    The same interface as AccelNoiseAdapter (``var``, ``floor2``, ``ceiling2``, ``tau_s``, ``start_from``);
+    ``update`` is a no-op and ``from_innovations`` is False, so the filter does not adapt R from them.
+    """
+
+    from_innovations = False
+
+    def __init__(self, floor_mps2: float, ceiling_mps2: float, tau_s: float, window_s: float, inv_mass: float):
+        self.floor2, self.ceiling2 = floor_mps2**2, max(ceiling_mps2, floor_mps2) ** 2
+        self.tau_s = tau_s
+        self.window_s = window_s
+        self.inv_mass = inv_mass
+        self.var = [self.floor2] * 3
+        self._window: list[tuple[float, float, float, float]] = []  # (t_s, s_x, s_y, s_z)
+        self._sums = [0.0, 0.0, 0.0]
+        self._last_t: float | None = None
+
+    def start_from(self, var) -> None:
+        self.var = [min(max(float(v), self.floor2), self.ceiling2) for v in var]
+
+    def update(self, nu, pyy_diag, dt_s: float) -> None:
+        """Not from the innovations (class docstring)."""
+
+    def sample(self, t_s: float, accel, thrust_n: float) -> None:
+        """One accelerometer sample (body FRD, m/s^2) and the thrust (N) held with it."""
+        s = (float(accel[0]), float(accel[1]), float(accel[2]) + thrust_n * self.inv_mass)
+        win, sums = self._window, self._sums
+        win.append((t_s, *s))
+        for i in range(3):
+            sums[i] += s[i]
+        while len(win) > 3 and win[0][0] <= t_s - self.window_s:
+            old = win.pop(0)
+            for i in range(3):
+                sums[i] -= old[i + 1]
+        dt = t_s - self._last_t if self._last_t is not None else 0.0
+        self._last_t = t_s
+        n = len(win)
+        if n < 3 or not dt > 0.0:
+            return
+        b = min(1.0, dt / self.tau_s)
+        gain = n / (n - 1.0)
+        lo, hi, var = self.floor2, self.ceiling2, self.var
+        for i in range(3):
+            d = s[i] - sums[i] / n
+            v = (1.0 - b) * var[i] + b * gain * d * d
             var[i] = lo if v < lo else hi if v > hi else v

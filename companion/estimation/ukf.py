@@ -40,7 +40,13 @@ from scipy.linalg.lapack import dpotrf
 from companion.estimation import ukf_kernel_api as kapi
 from companion.estimation.chi2 import chi2_quantile
 from companion.estimation.interface import Estimate, WindEstimator
-from companion.estimation.nav_models import AccelerometerModel, AccelNoiseAdapter, NavNoise, NavProcessModel
+from companion.estimation.nav_models import (
+    AccelerometerModel,
+    AccelNoiseAdapter,
+    NavNoise,
+    NavProcessModel,
+    VibrationNoise,
+)
 from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
 from companion.estimation.ukf_kernel_api import KERNEL
 from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
@@ -53,6 +59,7 @@ from companion.model.state import RigidBodyState
 RESET_VEL_STD_MPS = 2.0  # the velocity's 1-sigma after a reset from the GPS
 RESET_SLOPE_S = 1.0  # a reset's vertical velocity: the slope of the fixes this far back
 RESET_SLOPE_FIXES = 50
+VELOCITY_UNSEEN_VAR = 1e8  # (m/s)^2: a velocity row a measurement does not have (_gps_velocity_update)
 _STALE = {VelocityMeasurement: "velocity_stale", AttitudeMeasurement: "attitude_stale"}
 
 
@@ -156,8 +163,14 @@ class WindUKF(WindEstimator):
         self._factor: np.ndarray | None = None
         self._accel_var = c.noise.accel_noise_mps2**2
         nz = c.noise
-        self.accel_noise = (AccelNoiseAdapter(nz.accel_noise_mps2, nz.accel_noise_max_mps2, nz.accel_noise_tau_s)
-                            if nz.accel_noise_max_mps2 is not None else None)
+        if nz.accel_noise_max_mps2 is None:
+            self.accel_noise = None
+        elif nz.accel_noise_source == "vibration":
+            self.accel_noise = VibrationNoise(nz.accel_noise_mps2, nz.accel_noise_max_mps2, nz.accel_noise_tau_s,
+                                              nz.vibration_window_s, 1.0 / airframe.mass_kg)
+        else:
+            self.accel_noise = AccelNoiseAdapter(nz.accel_noise_mps2, nz.accel_noise_max_mps2, nz.accel_noise_tau_s)
+        self._vibration = self.accel_noise if isinstance(self.accel_noise, VibrationNoise) else None
         if self.accel_noise is not None and accel_noise_var0 is not None:
             self.accel_noise.start_from(accel_noise_var0)
         self.counters: Counter[str] = Counter()
@@ -323,6 +336,8 @@ class WindUKF(WindEstimator):
                 self.counters["imu_not_newer"] += 1
                 return
             self._newest_imu_s = measurement.t_s
+            if self._vibration is not None:
+                self._vibration.sample(measurement.t_s, accel, self._pending_thrust)
             ev = _Event(measurement.t_s, np.asarray(accel, float), np.asarray(gyro, float), self._pending_thrust,
                         self._pending_thrust_age)
             if self._dt is not None and not self._imu_queue and self.config.fusion_horizon_s == 0.0:
@@ -378,6 +393,11 @@ class WindUKF(WindEstimator):
         i = self._i_wind_rate  # the wind and its rate, together
         Pw = F @ P[i, i] @ F.T + Q
         return Pw[0:3, 0:3]
+
+    def heading_rad(self) -> float:
+        """The estimated heading (yaw of the body x axis from north, rad), for the judge (validity)."""
+        r = self._rot
+        return math.atan2(float(r[1, 0]), float(r[0, 0]))
 
     def thrust_scale(self) -> float:
         """The thrust scale the filter holds now (1 where the layout does not carry it)."""
@@ -535,7 +555,8 @@ class WindUKF(WindEstimator):
         if adapter is None:
             noise_var, adapt_b, floor2, ceiling2 = np.full(3, self._accel_var), 0.0, 0.0, 0.0
         else:
-            noise_var, adapt_b = np.array(adapter.var), min(1.0, dt / adapter.tau_s)
+            noise_var = np.array(adapter.var)
+            adapt_b = min(1.0, dt / adapter.tau_s) if adapter.from_innovations else 0.0
             floor2, ceiling2 = adapter.floor2, adapter.ceiling2
         model, layout, w_mean, w_cov = self._kernel_args
         gyro = np.array(gyro_mid)
@@ -821,6 +842,22 @@ class WindUKF(WindEstimator):
         self._gps_rejections_in_row = 0
         if outcome == "fused":
             self._last_gps_fused_s = self.t_s
+            self._gps_velocity_update(fix)
+
+    def _gps_velocity_update(self, fix: GpsMeasurement) -> None:
+        """The receiver's horizontal velocity (GPS_RAW_INT vel and cog: Doppler, not the position's
+        difference), ``v_gps = v + n_v`` on N and E with the configured 1-sigma (0: not fused), as PX4 EKF2
+        fuses the receiver's velocity beside its position. GPS_RAW_INT has no vertical velocity: the
+        vertical row has a zero innovation and a variance of VELOCITY_UNSEEN_VAR, which carries no
+        information (a 3-row update keeps the one factor-form update of the other aids)."""
+        sd = self.config.noise.gps_vel_noise_mps
+        vel = fix.vel_ned_mps
+        if not sd > 0.0 or vel is None or not (math.isfinite(vel[0]) and math.isfinite(vel[1])):
+            return
+        v = self._vec[self._v_vel]
+        nu = np.array([vel[0] - v[0], vel[1] - v[1], 0.0])
+        r = sd * sd
+        self._linear_update(self._i_vel, nu, (r, r, VELOCITY_UNSEEN_VAR), "gps_velocity")
 
     def _velocity_update(self, meas: VelocityMeasurement) -> None:
         """The autopilot's velocity, ``v_ap = v + n_v``, with the configured 1-sigma (aided mode only)."""

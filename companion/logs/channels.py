@@ -50,7 +50,8 @@ CHANNELS: dict[str, tuple[str, dict | None]] = {
     "/health": ("companion.Health", _schema(
         "companion.Health", status={"type": "string"}, phase={"type": "string"}, profile={"type": "string"},
         streams={"type": "object"}, gps_time_base={"type": "string"}, repeated={"type": "object"},
-        rejections={"type": "object"}, estimator={"type": "object"}, link={"type": "object"},
+        rejections={"type": "object"}, estimator={"type": "object"}, validity={"type": "object"},
+        link={"type": "object"},
         log_dropped={"type": "integer"})),
     # the autopilot's own wind estimate (an imported log's PX4 wind topic or ArduPilot NKF2/XKF2), to compare with
     "/autopilot/wind": ("companion.AutopilotWind", _schema(

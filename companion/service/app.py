@@ -285,4 +285,5 @@ class WindService:
             "streams": self.supervisor.health(), "gps_time_base": self.ingest.gps_time_base,
             "repeated": dict(self.ingest.repeated),
             "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
+            "validity": self.flight.judge.health() if est and self.flight.judge else {},
             "link": {link.url: asdict(link.stats) for link in self.links}, "log_dropped": self.log.dropped})

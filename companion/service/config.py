@@ -54,7 +54,11 @@ vertical_wind_prior_tau_s = 10.0   # about 0 with this 1-sigma and time constant
 accel_noise_mps2 = 0.097            # 1-sigma per sample: the floor of the noise measured from the innovations
 accel_noise_max_mps2 = 6.0         # its ceiling (a real quad vibrates 1-3 m/s^2); = the floor: a fixed noise
 accel_noise_tau_s = 5.0            # how fast the measured noise follows the vibration
+accel_noise_source = "innovations" # measured from: "innovations" (covariance matching) or "vibration" (the
+                                   # samples' content above the band a wind can move: the NIS stays a test)
+vibration_window_s = 0.5
 autopilot_velocity_noise_mps = 0.0 # > 0: the aided mode, the autopilot's own velocity (LOCAL_POSITION_NED) fused
+gps_vel_noise_mps = 0.0            # > 0: the receiver's horizontal velocity (GPS_RAW_INT vel, cog) fused too
 autopilot_attitude_noise_rad = 0.0 # > 0: the autopilot's attitude fused with this 1-sigma per axis; needed where
                                    # the IMU stream is too slow (under 50 Hz) for its gyro to carry the attitude
 gyro_noise_rps = 0.009
@@ -142,6 +146,8 @@ class EstimatorConfig:
     accel_noise_mps2: float = 0.097  # the floor of the adapted noise
     accel_noise_max_mps2: float = 6.0  # its ceiling; equal to the floor: fixed
     accel_noise_tau_s: float = 5.0
+    accel_noise_source: str = "innovations"
+    vibration_window_s: float = 0.5
     gyro_noise_rps: float = 0.009
     gps_pos_noise_m: float = 0.3
     gps_alt_noise_m: float = 0.5
@@ -155,6 +161,7 @@ class EstimatorConfig:
     thrust_hold_max_std_n: float = 2.5
     # > 0: the autopilot's own velocity (LOCAL_POSITION_NED) is fused with this 1-sigma (the aided mode)
     autopilot_velocity_noise_mps: float = 0.0
+    gps_vel_noise_mps: float = 0.0  # > 0: the receiver's horizontal velocity fused with this 1-sigma
     # > 0: the autopilot's attitude (ATTITUDE_QUATERNION) is fused with this 1-sigma per axis (rad)
     autopilot_attitude_noise_rad: float = 0.0
 
@@ -169,12 +176,15 @@ class EstimatorConfig:
                          noise=NavNoise(accel_noise_mps2=self.accel_noise_mps2,
                                         accel_noise_max_mps2=self.accel_noise_max_mps2,
                                         accel_noise_tau_s=self.accel_noise_tau_s, gyro_noise_rps=self.gyro_noise_rps,
+                                        accel_noise_source=self.accel_noise_source,
+                                        vibration_window_s=self.vibration_window_s,
                                         gps_pos_noise_m=self.gps_pos_noise_m, gps_alt_noise_m=self.gps_alt_noise_m,
                                         thrust_hold_q_n2ps=self.thrust_hold_q_n2ps,
                                         thrust_hold_rate_nps=self.thrust_hold_rate_nps,
                                         thrust_hold_max_std_n=self.thrust_hold_max_std_n,
                                         autopilot_velocity_noise_mps=self.autopilot_velocity_noise_mps,
-                                        autopilot_attitude_noise_rad=self.autopilot_attitude_noise_rad),
+                                        autopilot_attitude_noise_rad=self.autopilot_attitude_noise_rad,
+                                        gps_vel_noise_mps=self.gps_vel_noise_mps),
                          estimate_force_disturbance=self.estimate_force_disturbance,
                          estimate_accel_bias=accel_bias,
                          estimate_thrust_scale=self.estimate_thrust_scale,
@@ -274,11 +284,12 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
             "q_wind_rate": POS, "vertical_wind_prior_std_mps": NONNEG, "vertical_wind_prior_tau_s": POS,
             "accel_noise_mps2": POS, "accel_noise_max_mps2": POS, "accel_noise_tau_s": POS,
+            "accel_noise_source": ("str", ("innovations", "vibration")), "vibration_window_s": POS,
             "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
             "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),
             "estimate_accel_bias": ("custom",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
             "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG,
-            "autopilot_attitude_noise_rad": NONNEG})
+            "autopilot_attitude_noise_rad": NONNEG, "gps_vel_noise_mps": NONNEG})
         bias = ct.subtable(data, "estimator", "").get("estimate_accel_bias", False)
         if not (isinstance(bias, bool) or bias == "auto"):
             raise ct.ConfigError(f"estimator.estimate_accel_bias: true, false or \"auto\", got {bias!r}")
@@ -321,3 +332,22 @@ def load_service_config(path: str | None, connect: str | None = None, airframe: 
     if estimator and estimator != "ukf":
         raise ct.ConfigError(f"--estimator: the service runs 'ukf', got {estimator!r}")
     return cfg, text
+
+
+def vertical_observability(cfg: ServiceConfig) -> tuple[bool, str]:
+    """Whether the vertical wind can be told from the thrust with this configuration, and why not (the
+    judge's ``vertical_observable``, companion.estimation.validity): in a hover the thrust scale, the z
+    accelerometer offset and the vertical wind have one signature, so the vertical is observable only
+    where the thrust is known independently of the vertical wind and the specific force depends on it."""
+    est, af = cfg.estimator, cfg.airframe
+    if est.vertical_wind_prior_std_mps > 0.0:
+        return False, ("the vertical wind is held to its prior (estimator.vertical_wind_prior_std_mps): "
+                       "the thrust does not separate it")
+    if est.estimate_thrust_scale:
+        return False, ("the thrust scale is estimated in flight (estimator.estimate_thrust_scale), and it "
+                       "absorbs a vertical wind: calibrate the thrust (companion calibrate) and fly without it")
+    if cfg.link.thrust_source == "esc_rpm" and not af.motors.thrust_coeff_n_s2 > 0.0:
+        return False, "no calibrated thrust coefficient for the ESC speeds ([airframe.motors] thrust_coeff_n_s2)"
+    if not (af.drag_linear_kgps[2] > 0.0 or af.drag_quadratic_m2[2] > 0.0):
+        return False, "the airframe has no vertical drag ([airframe.drag] z): the specific force does not see it"
+    return True, ""

@@ -17,6 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion.estimation.ukf import WindUKF  # noqa: E402
+from companion.estimation.validity import ValidityConfig, WindJudge  # noqa: E402
 from companion.model import so3  # noqa: E402
 from companion.model.geo import GeoReference  # noqa: E402
 from companion.model.measurements import (  # noqa: E402
@@ -28,7 +29,7 @@ from companion.model.measurements import (  # noqa: E402
     VelocityMeasurement,
 )
 from companion.model.state import RigidBodyState  # noqa: E402
-from companion.service.config import ServiceConfig  # noqa: E402
+from companion.service.config import ServiceConfig, vertical_observability  # noqa: E402
 from companion.service.phase import FlightPhase  # noqa: E402
 from companion.service.records import FlightRecorder  # noqa: E402
 
@@ -60,6 +61,7 @@ class FlightEstimator:
         self._imu_bias_corrected = imu_bias_corrected
         self.record_history = record_history
         self.estimator: WindUKF | None = None
+        self.judge: WindJudge | None = None  # the validity of the running estimator's wind (estimation.validity)
         self.finished_estimators: list[WindUKF] = []  # replaced after a gap or a vehicle reboot
         self.status = mavlink.MAV_STATE_STANDBY
         self.step_us: deque[float] = deque(maxlen=20000)
@@ -146,8 +148,26 @@ class FlightEstimator:
         self.latency_us.append((t1 - arrival_ns) / 1e3)
         self._say_resets(est)
         now = est.wind_now()
-        trusted = now[2] and self._inputs_fresh(est)
-        self.recorder.estimate(t_ns, est, trusted, step_us, trusted and now[3], now)
+        judge = self.judge
+        valid, vertical = judge.step(est.t_s, now[0], est.last_nis.get("accel", math.nan), est.heading_rad(),
+                                     now[2], now[3])
+        if judge.changes:
+            self._say_validity(judge)
+        trusted = valid and self._inputs_fresh(est)
+        self.recorder.estimate(t_ns, est, trusted, step_us, trusted and vertical, now)
+
+    def _say_validity(self, judge: WindJudge) -> None:
+        """Every loss and return of validity is an event, with its reason (STATUSTEXT)."""
+        for t_s, text, loss in judge.changes:
+            self._event(f"{text} at t={t_s:.2f} s", mavlink.MAV_SEVERITY_WARNING if loss else mavlink.MAV_SEVERITY_INFO)
+        judge.changes.clear()
+
+    def _validity_config(self) -> ValidityConfig:
+        observable, why = vertical_observability(self.cfg)
+        est = self.cfg.estimator
+        # the NIS tests the model only where R does not come from the innovations (estimation.validity)
+        nis_test = est.accel_noise_source == "vibration" or est.accel_noise_max_mps2 <= est.accel_noise_mps2
+        return ValidityConfig(nis_test=nis_test, vertical_observable=observable, vertical_reason=why)
 
     def _say_resets(self, est: WindUKF) -> None:
         """A reset of the filter (divergence, a covariance that is not positive definite, a non-finite
@@ -179,6 +199,7 @@ class FlightEstimator:
                                  record_history=self.record_history, thrust_scale0=scale0,
                                  accel_noise_var0=self._vibration_now())
         self.estimator.reset_hint = self._reset_hint
+        self.judge = WindJudge(self._validity_config())
         self._resets_said, self._reset_reasons = 0, {}
         self.status = mavlink.MAV_STATE_ACTIVE
         how = "autopilot attitude" if self._attitude is not None else "LEVEL attitude (no ATTITUDE_QUATERNION yet)"
@@ -236,19 +257,21 @@ class FlightEstimator:
 
     # ------------------------------------------------------------------ health
     def wind_trusted(self) -> bool:
-        """The estimator vouches for its wind (``wind_valid``) and its inputs are fresh: motor outputs
+        """The judge vouches for the wind (estimation.validity: the filter's own flag, the accelerometer's
+        consistency, no heading-locked part) and the inputs are fresh: motor outputs
         within MOTOR_STALE_S of vehicle time and, live, IMU samples within the supervisor's wall-clock
         limit (service.supervision.IMU_STALE_WALL_S)."""
         est = self.estimator
-        return est is not None and est.wind_valid and self._inputs_fresh(est)
+        return est is not None and self.judge.valid and self._inputs_fresh(est)
 
     def _inputs_fresh(self, est: WindUKF) -> bool:
         return est.t_s - self._last_motor_t_s <= MOTOR_STALE_S and self._imu_fresh()
 
     def vertical_trusted(self) -> bool:
-        """The vertical wind is vouched for too (WindUKF.vertical_wind_valid); else WIND_COV's wind_z is NaN."""
+        """The vertical wind is vouched for too (the judge: observable with this configuration, and the filter's
+        vertical 1-sigma under its limit); else WIND_COV's wind_z is NaN."""
         est = self.estimator
-        return est is not None and est.vertical_wind_valid and self._inputs_fresh(est)
+        return est is not None and self.judge.vertical_valid and self._inputs_fresh(est)
 
     def update_status(self) -> int:
         """MAV_STATE for the HEARTBEAT: ACTIVE while the wind is trusted, CRITICAL while it is not (or after

@@ -1,0 +1,192 @@
+"""The judge: whether the wind the filter gives is vouched for, from evidence the filter cannot make up.
+
+The filter (``ukf.WindUKF``) says what it believes: its wind, its covariance, and its own settled-and-
+narrow-enough flag (``wind_now``). That is the filter vouching for itself. This module reads the filter's
+outputs, never its insides, as PX4 EKF2 keeps its innovation checks and health flags apart from each aid
+source's fusion, and adds three checks the filter's adaptation cannot satisfy by itself:
+
+1. **Accelerometer consistency.** The accelerometer's NIS, averaged over ``nis_window_s``, against the
+   chi-square bound of that many independent samples. It is a test only where the noise R it is computed
+   with does not come from the same innovations (``accel_noise_source = "vibration"``, nav_models
+   VibrationNoise; or a fixed R): covariance matching drives the NIS to its dof whatever the model error.
+   With R from the innovations the check is not made, and ``/health`` says so (``nis_test``). Innovations
+   are correlated over about ``NIS_CORRELATION_S``, so the window counts ``window / NIS_CORRELATION_S``
+   independent samples (project model, docs/estimator.md "Validity"): the bound on the window's mean NIS
+   is ``chi2_p(3 n) / n``.
+2. **A heading-locked wind.** An offset fixed to the airframe (an accelerometer offset, a thrust axis
+   tilt, a drag asymmetry the model lacks) shows as a wind that turns with the vehicle. Where the heading
+   has changed by at least ``heading_min_change_rad`` within ``heading_window_s``, the horizontal wind of
+   that window is fitted as ``w_ne(t) = w + R_yaw(t) b`` (a constant wind and a body-fixed part b, least
+   squares on 1 Hz samples); ``|b| > heading_locked_max_mps`` (and beyond 2 sigma of its fit) flags the
+   horizontal wind, until a later window clears it. Where the heading does not change the test cannot be
+   made (said in ``/health``; only a calibration removes such an offset then).
+3. **The vertical only where it is observable.** In a hover, the thrust scale, the z accelerometer offset
+   and the vertical wind have one signature. The vertical is valid only where the thrust is known
+   independently of the vertical wind (``vertical_observable``, decided from the configuration by the
+   owner: a calibrated thrust not re-estimated in flight, a vertical drag the specific force depends
+   on, no vertical prior standing in for it); otherwise it is NaN with the reason.
+
+Every change of validity is an event (``changes``), with its reason, for the owner to announce.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+NIS_CORRELATION_S = 0.5  # s: the accelerometer innovations' correlation time taken for the window test
+HEADING_SAMPLE_S = 1.0  # s: the heading test's samples
+
+
+def chi2_quantile_large(p: float, dof: float) -> float:
+    """The chi-square quantile for many degrees of freedom, by Wilson and Hilferty's cube-root normal
+    approximation (Abramowitz and Stegun 26.4.17): ``k (1 - 2/(9k) + z_p sqrt(2/(9k)))^3``, z_p the normal
+    quantile (by bisection on erfc). Within 0.5% of the exact one for k >= 10 at p = 0.999."""
+    lo, hi = -10.0, 10.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < p:
+            lo = mid
+        else:
+            hi = mid
+    z = 0.5 * (lo + hi)
+    c = 2.0 / (9.0 * dof)
+    return dof * (1.0 - c + z * math.sqrt(c)) ** 3
+
+
+@dataclass(frozen=True)
+class ValidityConfig:
+    nis_window_s: float = 10.0
+    nis_probability: float = 0.999
+    nis_test: bool = True  # False where R comes from the innovations (the test would prove nothing)
+    heading_window_s: float = 60.0
+    heading_min_change_rad: float = math.radians(90.0)
+    heading_locked_max_mps: float = 0.5
+    vertical_observable: bool = True
+    vertical_reason: str = ""  # why not, where not
+
+
+class WindJudge:
+    """Feed it every filter step (``step``); it keeps the decision and its reasons."""
+
+    def __init__(self, config: ValidityConfig | None = None, dof: int = 3):
+        self.cfg = c = config or ValidityConfig()
+        self.dof = dof
+        n_eff = max(c.nis_window_s / NIS_CORRELATION_S, 1.0)
+        self.nis_bound = chi2_quantile_large(c.nis_probability, dof * n_eff) / n_eff  # on the window's mean
+        self._nis: deque[tuple[float, float]] = deque()
+        self._nis_sum = 0.0
+        self._heading: deque[tuple[float, float, float, float]] = deque()  # (t, yaw, w_n, w_e)
+        self._next_heading_t = -math.inf
+        self.nis_mean = math.nan
+        self.heading_locked_mps = math.nan  # |b| of the last window whose heading changed enough
+        self.heading_tested = False
+        self.accel_consistent = True
+        self.heading_ok = True
+        self.valid = False
+        self.vertical_valid = False
+        self.changes: list[tuple[float, str, bool]] = []  # (t_s, text, is_loss), drained by the owner
+        self._reason = "the estimator has not started"
+
+    # ------------------------------------------------------------------ the checks
+    def _nis_check(self, t_s: float, nis: float) -> None:
+        c = self.cfg
+        q = self._nis
+        if math.isfinite(nis):
+            q.append((t_s, nis))
+            self._nis_sum += nis
+        while q and q[0][0] <= t_s - c.nis_window_s:
+            self._nis_sum -= q.popleft()[1]
+        if not q:
+            self.nis_mean = math.nan
+            return
+        self.nis_mean = self._nis_sum / len(q)
+        full = q[-1][0] - q[0][0] >= 0.8 * c.nis_window_s
+        if c.nis_test and full:
+            self.accel_consistent = self.nis_mean <= self.nis_bound
+
+    def _heading_check(self, t_s: float, yaw_rad: float, wind_n: float, wind_e: float) -> None:
+        if t_s < self._next_heading_t:
+            return
+        self._next_heading_t = t_s + HEADING_SAMPLE_S
+        c = self.cfg
+        h = self._heading
+        if h and math.isfinite(wind_n + wind_e):
+            yaw_rad = h[-1][1] + math.remainder(yaw_rad - h[-1][1], math.tau)  # unwrapped
+        if math.isfinite(wind_n + wind_e + yaw_rad):
+            h.append((t_s, yaw_rad, wind_n, wind_e))
+        while h and h[0][0] < t_s - c.heading_window_s:
+            h.popleft()
+        if len(h) < 10:
+            return
+        arr = np.array(h)
+        yaw = arr[:, 1]
+        if yaw.max() - yaw.min() < c.heading_min_change_rad:
+            return  # the heading did not change enough: no test (the last result stands)
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        n = len(arr)
+        # w_n = w0_n + cos(yaw) b_x - sin(yaw) b_y ; w_e = w0_e + sin(yaw) b_x + cos(yaw) b_y
+        A = np.zeros((2 * n, 4))
+        A[:n, 0] = 1.0
+        A[n:, 1] = 1.0
+        A[:n, 2], A[:n, 3] = cy, -sy
+        A[n:, 2], A[n:, 3] = sy, cy
+        y = np.concatenate([arr[:, 2], arr[:, 3]])
+        x, *_ = np.linalg.lstsq(A, y, rcond=None)
+        r = y - A @ x
+        s2 = float(r @ r) / max(2 * n - 4, 1)
+        cov = s2 * np.linalg.pinv(A.T @ A)
+        b = x[2:]
+        size = float(np.hypot(*b))
+        sd = math.sqrt(max(float(b @ cov[2:, 2:] @ b) / max(size * size, 1e-12), 0.0))
+        self.heading_tested = True
+        self.heading_locked_mps = size
+        self.heading_ok = not (size > c.heading_locked_max_mps and size > 2.0 * sd)
+
+    # ------------------------------------------------------------------ the decision
+    def step(self, t_s: float, wind_ned, nis_accel: float, yaw_rad: float, filter_valid: bool,
+             filter_vertical_valid: bool) -> tuple[bool, bool]:
+        """One filter step: its time, wind (NED), accelerometer NIS, heading and its own flags. Returns
+        (horizontal valid, vertical valid)."""
+        self._nis_check(t_s, nis_accel)
+        self._heading_check(t_s, yaw_rad, float(wind_ned[0]), float(wind_ned[1]))
+        valid = bool(filter_valid and self.accel_consistent and self.heading_ok)
+        vertical = bool(valid and filter_vertical_valid and self.cfg.vertical_observable)
+        if valid != self.valid:
+            reason = self.reason(filter_valid)
+            self.changes.append((t_s, "the horizontal wind is valid" if valid else
+                                 f"the wind is not valid: {reason}", not valid))
+            self._reason = reason
+        self.valid = valid
+        self.vertical_valid = vertical
+        return valid, vertical
+
+    def reason(self, filter_valid: bool | None = None) -> str:
+        """Why the horizontal wind is not valid now ("" where it is)."""
+        out = []
+        if filter_valid is False:
+            out.append("the filter is settling or its wind is too uncertain")
+        if not self.accel_consistent:
+            out.append(f"the accelerometer disagrees with the model (mean NIS {self.nis_mean:.1f} over "
+                       f"{self.cfg.nis_window_s:.0f} s, bound {self.nis_bound:.1f})")
+        if not self.heading_ok:
+            out.append(f"a wind that turns with the vehicle ({self.heading_locked_mps:.1f} m/s fixed to the "
+                       "airframe): calibrate the accelerometer offset")
+        return "; ".join(out)
+
+    def health(self) -> dict:
+        """The judge's figures and flags for ``/health``."""
+        c = self.cfg
+        return {"valid": self.valid, "vertical_valid": self.vertical_valid,
+                "accel_nis_mean": self.nis_mean, "accel_nis_bound": self.nis_bound if c.nis_test else None,
+                "nis_test": "made" if c.nis_test else "not made: the accelerometer noise is adapted from the "
+                                                      "innovations (accel_noise_source = \"vibration\" makes it)",
+                "accel_consistent": self.accel_consistent,
+                "heading_locked_mps": self.heading_locked_mps if self.heading_tested else None,
+                "heading_test": "made" if self.heading_tested else "not made: the heading has not changed by "
+                                f"{math.degrees(c.heading_min_change_rad):.0f} deg within {c.heading_window_s:.0f} s",
+                "vertical": "observable" if c.vertical_observable else f"not observable: {c.vertical_reason}",
+                "reason": self.reason() if not self.valid else ""}
