@@ -51,8 +51,8 @@ from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
 from companion.estimation.ukf_kernel_api import KERNEL
 from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
 from companion.estimation.wind_process import VERTICAL_RATE_STD, WindProcess
-from companion.model.airframe import Airframe
 from companion.model import so3
+from companion.model.airframe import Airframe
 from companion.model.measurements import AttitudeMeasurement, GpsMeasurement, ImuMeasurement, VelocityMeasurement
 from companion.model.state import RigidBodyState
 
