@@ -124,7 +124,7 @@ def calibrate_against_reference(paths: list[str], prior: Airframe, link: LinkCon
     """(result, data, notes) of the fit; the calibrated airframe is ``result.airframe``."""
     ref = load_reference_wind(reference_path)
     data, notes = reference_fit_data(paths, prior, link, ref, window_s)
-    result = fit_airframe_to_reference(data, prior, block_s)
+    result = fit_airframe_to_reference(data, prior, block_s, reference=(ref.t_s, ref.wind_ned_mps))
     if "thrust_scale" in result.values and result.identified.get("thrust_scale"):
         from dataclasses import replace
 

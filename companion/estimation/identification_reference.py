@@ -16,6 +16,13 @@ a hover in a wind from one side excites one axis only. The fit is on **block mea
 reference's own resolution: a mast beside the vehicle agrees with it on block means, not samples), so the
 reference's sample noise does not enter as noise in the regressor.
 
+The reference is not where the vehicle is: a mast tens of metres away sees the air that passed the
+vehicle seconds before or after it (advection at the wind's speed), and it stamps whole seconds. The fit
+is therefore made at reference time offsets of ``-max_lag_s .. max_lag_s`` in 1 s steps, and the offset
+whose horizontal block residual is smallest is kept and reported (``lag_s``: the reference is read at
+``t + lag_s``). The offset serves the calibration only; the wind the service estimates is of the vehicle,
+now.
+
 What the flight cannot separate is said, not fitted: a parameter whose regressor does not vary over the
 blocks beyond its 1-sigma (the quadratic drag in a hover at one airspeed, the vertical drag without a
 vertical airspeed, the thrust coefficient from an offset in z when the rotors' speed hardly changes) keeps
@@ -59,6 +66,7 @@ class ReferenceFitResult:
     block_s: float
     residual_std_mps2: np.ndarray  # per axis, of the block means
     notes: list[str] = field(default_factory=list)
+    lag_s: float = 0.0  # the reference was read at t + lag_s (module docstring)
 
 
 def _lstsq(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -84,8 +92,34 @@ def block_means(t_s: np.ndarray, columns: np.ndarray, block_s: float, min_rows: 
 
 
 def fit_airframe_to_reference(data: ReferenceFitData, prior: Airframe, block_s: float = 10.0,
-                              fit_quadratic: bool = True) -> ReferenceFitResult:
-    """The fit of the module docstring; returns the prior with what was identified replaced."""
+                              fit_quadratic: bool = True, max_lag_s: float = 10.0,
+                              reference=None) -> ReferenceFitResult:
+    """The fit of the module docstring at the best reference offset; ``reference``: (t_s, wind_ned) of the
+    reference, to read it at other offsets (without it, ``data.wind_ned_mps`` as given, no offset)."""
+    if reference is None or max_lag_s <= 0.0:
+        return _fit_at(data, prior, block_s, fit_quadratic)
+    t_ref, w_ref = reference
+    best = None
+    for lag in np.arange(-max_lag_s, max_lag_s + 0.5, 1.0):
+        shifted = np.column_stack([np.interp(data.t_s + lag, t_ref, w_ref[:, i]) for i in range(3)])
+        trial = ReferenceFitData(data.t_s, data.accel_body_mps2, data.rot_body_to_ned, data.vel_ned_mps, shifted,
+                                 data.speed_sq_sum_rad2ps2, data.thrust_n)
+        try:
+            result = _fit_at(trial, prior, block_s, fit_quadratic)
+        except ValueError:
+            continue
+        result.lag_s = float(lag)
+        if best is None or result.residual_std_mps2[0] < best.residual_std_mps2[0]:
+            best = result
+    if best is None:
+        return _fit_at(data, prior, block_s, fit_quadratic)
+    best.notes.append(f"the reference read {best.lag_s:+.0f} s from the vehicle's time (the offset of "
+                      f"-{max_lag_s:.0f}..+{max_lag_s:.0f} s with the smallest residual: the air's travel between "
+                      "the reference and the vehicle)")
+    return best
+
+
+def _fit_at(data: ReferenceFitData, prior: Airframe, block_s: float, fit_quadratic: bool) -> ReferenceFitResult:
     m, rho = prior.mass_kg, prior.air_density_kgm3
     rel_ned = data.vel_ned_mps - data.wind_ned_mps
     v_r = np.einsum("nji,nj->ni", data.rot_body_to_ned, rel_ned)  # R^T (v - w)
