@@ -203,19 +203,19 @@ def _f(x: float, fmt: str = "{:.2f}") -> str:
     return "n/a" if x is None or not math.isfinite(x) else fmt.format(x)
 
 
+def _row(name: str, s) -> str:
+    h, v = s.horizontal, s.vertical
+    return (f"| {name} | {_f(h[10].rmse_mps)} | {_f(h[60].rmse_mps)} | {s.valid_share:.0%} | "
+            f"{_f(h[10].coverage, '{:.0%}')} of {h[10].scored} | {s.valid_vertical_share:.0%} | {_f(v[10].rmse_mps)} |")
+
+
 def table(report: dict) -> list[str]:
     s = report["score"]
-    h, v = s.horizontal, s.vertical
     lines = [f"scored t={s.t_from_s:.0f}-{s.t_to_s:.0f} s of the vehicle clock (calibrated against the mast before)",
              "| estimate | 10 s RMSE | 60 s RMSE | valid | 10 s blocks in 2 sigma (+0.4) | vertical valid | "
-             "vertical 10 s RMSE |", "| --- | --- | --- | --- | --- | --- | --- |",
-             f"| companion-wind (replay) | {_f(h[10].rmse_mps)} | {_f(h[60].rmse_mps)} | {s.valid_share:.0%} | "
-             f"{_f(h[10].coverage, '{:.0%}')} of {h[10].scored} | {s.valid_vertical_share:.0%} | {_f(v[10].rmse_mps)} |"]
+             "vertical 10 s RMSE |", "| --- | --- | --- | --- | --- | --- | --- |", _row("companion-wind (replay)", s)]
     if "live_score" in report:
-        ls = report["live_score"]
-        lines.append(f"| companion-wind (live, UDP) | {_f(ls.horizontal[10].rmse_mps)} | {_f(ls.horizontal[60].rmse_mps)} "
-                     f"| {ls.valid_share:.0%} | {_f(ls.horizontal[10].coverage, '{:.0%}')} of "
-                     f"{ls.horizontal[10].scored} | {ls.valid_vertical_share:.0%} | {_f(ls.vertical[10].rmse_mps)} |")
+        lines.append(_row("companion-wind (live, UDP)", report["live_score"]))
     for name, p in report["peers"].items():
         lines.append(f"| {name} | {_f(p.horizontal[10].rmse_mps)} | {_f(p.horizontal[60].rmse_mps)} | | | | "
                      f"{_f(p.vertical[10].rmse_mps)} |")
