@@ -221,3 +221,30 @@ def mavlink_module():
     from pymavlink.dialects.v20 import common
 
     return common
+
+
+def test_tlog_import_keeps_frames_pymavlink_does_not_know_from_the_vehicle_only(tmp_path):
+    """ESC_STATUS (291) is not in pymavlink's dialects: its MAVLink_unknown has no source, which the
+    import read as system 0 and dropped (issue 24: the mast flight's thrust was lost). The source now comes
+    from the frame's own header; another system's unknown frames stay out."""
+    import struct
+
+    from logwriters import BOOT0_US
+
+    from companion.link.dialect import MAVLink_esc_status_message, mavlink
+
+    src = tmp_path / "flight.tlog"
+    write_tlog(src)
+    vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    other = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    with src.open("ab") as fh:
+        for k in range(30):
+            t = 1_700_000_000_000_000 + BOOT0_US + 1000 * k
+            esc = MAVLink_esc_status_message(0, BOOT0_US + 1000 * k, [5000 + k, 5100, 5200, 5300], [0.0] * 4, [0.0] * 4)
+            fh.write(struct.pack(">Q", t) + bytes(esc.pack(vehicle)))
+            fh.write(struct.pack(">Q", t + 1) + bytes(esc.pack(other)))
+    res = import_log(src, tmp_path / "flight.mcap")
+    assert res.frames["ESC_STATUS"] == 30
+    raw = [bytes(d) for _, _, d in read_messages(str(tmp_path / "flight.mcap"), ("/mavlink/in",))]
+    esc_frames = [f for f in raw if f[0] == 0xFD and int.from_bytes(f[7:10], "little") == 291]
+    assert len(esc_frames) == 30 and all(f[5] == 1 for f in esc_frames)

@@ -176,3 +176,33 @@ def test_the_touchdown_is_said_only_for_a_touchdown():
     _fixes(q, 0.0)
     assert _fixes(q, -1.5) == FlightPhase.IN_AIR
     assert q.report(armed=None, landed_state=ON_GROUND) == FlightPhase.ON_GROUND and not q.touchdown
+
+
+def test_a_service_that_joins_a_vehicle_in_flight_takes_the_air_from_the_detector_and_the_rotors():
+    """Started or restarted in flight (issue 24): the first HEARTBEAT is armed, the land detector says in
+    air, there is no ground height to climb from; the rotors carrying the weight make it a flight."""
+    p = FlightPhase(weight_n=20.0)
+    _fixes(p, -18.0)  # the first fixes are already at height
+    assert p.report(armed=True, landed_state=IN_AIR) is None and not p.in_air  # no thrust heard yet
+    assert p.thrust(19.0) == FlightPhase.IN_AIR
+    assert p.joined_armed and p.climb_m() == 0.0
+
+
+def test_joining_armed_on_the_ground_with_idle_rotors_is_not_a_flight():
+    """The six PX4 ground logs' case: armed, the detector "not landed", the motors barely turning."""
+    p = FlightPhase(weight_n=20.0)
+    _fixes(p, 0.0)
+    p.report(armed=True, landed_state=IN_AIR)
+    assert p.thrust(4.0) is None and not p.in_air
+    _fixes(p, -0.3)
+    assert not p.in_air
+
+
+def test_after_a_disarm_the_joined_rule_no_longer_applies():
+    p = FlightPhase(weight_n=20.0)
+    p.report(armed=True, landed_state=IN_AIR)
+    p.report(armed=False, landed_state=ON_GROUND)
+    _fixes(p, 0.0)
+    p.report(armed=True, landed_state=IN_AIR)
+    assert p.thrust(25.0) is None and not p.in_air  # a take-off needs its climb again
+    assert _fixes(p, -(TAKEOFF_CLIMB_M + 0.1)) == FlightPhase.IN_AIR

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from companion.estimation.nav_models import NavNoise
 from companion.estimation.nav_state import NavLayout, NavState
 from companion.estimation.ukf import UkfConfig, WindUKF
 from companion.experiments.closed_loop import fly_with_estimator, pool_wind, wind_error_sums
@@ -487,3 +488,38 @@ def test_the_accelerometer_update_keeps_a_positive_definite_factor_where_the_sub
         np.testing.assert_allclose(L @ L.T, P_post, rtol=0, atol=1e-12 * np.abs(P_post).max())
         np.testing.assert_allclose(Kh, Kh_old, rtol=1e-6, atol=1e-9 * np.abs(Kh_old).max())
     assert indefinite_before >= 20 and kept >= 20 and refused >= 1, (indefinite_before, kept, refused)
+
+
+def _ten_hz_flight(attitude_noise_rad: float, gyro_bias_rps=(0.0, 0.03, 0.0)):
+    """The SITL's case 2 hover streamed at 10 Hz (every 20th sample) with a gyro bias, as a DJI or an
+    ArduPilot at its default rates streams it: the attitude error over the flight (deg, max after 5 s)."""
+    from companion.model.measurements import AttitudeMeasurement
+    from companion.model.so3 import to_quaternion_wxyz
+
+    sc, rec = recorded("case2", seed=1, duration=30.0)
+    nz = NavNoise(gyro_noise_rps=0.05, autopilot_attitude_noise_rad=attitude_noise_rad)
+    est = make(sc, rec, UkfConfig(noise=nz, compiled=False))
+    arrivals = np.rint(rec.gps_t_arrival_s / rec.dt_s).astype(int)
+    errs = []
+    for k in range(0, len(rec.imu_accel), 20):
+        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k] + np.array(gyro_bias_rps)))
+        truth = RigidBodyState.from_array(rec.state[k + 1]).rot_body_to_ned
+        if attitude_noise_rad > 0:
+            est.update(AttitudeMeasurement(rec.t_s[k + 1], np.asarray(to_quaternion_wxyz(truth))))
+        for i in np.flatnonzero((arrivals > k - 19) & (arrivals <= k + 1)):
+            est.update(GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i].copy()))
+        if rec.t_s[k + 1] > 5.0:
+            truth_now = RigidBodyState.from_array(rec.state[int(round(est.t_s / rec.dt_s))]).rot_body_to_ned
+            errs.append(np.degrees(np.linalg.norm(so3.log(truth_now.T @ est.mean.rot_body_to_ned))))
+    return max(errs), est
+
+
+def test_at_ten_hertz_the_autopilots_attitude_keeps_the_filters():
+    """A 10 Hz gyro with an offset cannot carry the attitude (on the mast flight's stream, integrated, it
+    drifted 14 deg in 10 s); the autopilot's attitude, fused (autopilot_attitude_noise_rad), holds it."""
+    fused, est = _ten_hz_flight(0.01)
+    alone, _ = _ten_hz_flight(0.0)
+    assert fused < 1.5, fused
+    assert alone > 2.0 * fused, (alone, fused)
+    assert est.counters["attitude_gate"] == 0

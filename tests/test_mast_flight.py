@@ -1,0 +1,65 @@
+"""The mast flight (issue 24): a DJI Phantom 4 RTK hovering beside a sonic-anemometer mast, through the
+pipeline a user runs (bench/mast.py: import, calibrate against the mast on the first 200 s, replay and
+the live service), scored on the remaining 247 s. Read from ../shared/data/real-flights/; skipped where
+the folder is absent."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import mast  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not mast.TLOG.is_file(), reason=f"the mast flight is not here ({mast.FLIGHT})")
+
+
+@pytest.fixture(scope="module", params=["with EXTENDED_SYS_STATE", "without EXTENDED_SYS_STATE"])
+def report(request, tmp_path_factory):
+    ess = request.param.startswith("with ")
+    return mast.mast_run(tmp_path_factory.mktemp("mast"), ess=ess, with_live=ess, speed=40.0)
+
+
+def test_the_service_estimates_from_the_first_frame_and_keeps_every_esc_report(report):
+    assert report["frames"]["ESC_STATUS"] == 4471
+    assert any("joined in flight at t=100.00 s" in e for e in report["events"])
+    assert report["resets"] == 0
+    s = report["score"]
+    assert s.valid_share >= 0.90, s.valid_share
+    assert s.horizontal[10].scored == s.horizontal[10].blocks == 25
+
+
+def test_the_wind_is_inside_its_own_two_sigma_widened_by_the_masts(report):
+    assert report["score"].horizontal[10].coverage >= 0.85
+
+
+def test_the_vertical_is_not_claimed_where_the_thrust_does_not_separate_it(report):
+    s = report["score"]
+    assert s.valid_vertical_share == 0.0 or s.vertical[10].rmse_mps <= 0.3
+    assert "the vertical drag is not identified" in report["calibration"]
+
+
+def test_the_wind_is_nearer_the_mast_than_the_masts_own_sonics_are_to_each_other(report):
+    """Not the issue's target (below): that the estimate beats no wind by far and sits within the mast's
+    own spread (its 21.3 m sonic against its 14.7 m one: 0.71 m/s on 10 s blocks)."""
+    h = report["score"].horizontal
+    spread = report["peers"]["the mast's 21.3 m sonic against its 14.7 m"].horizontal
+    no_wind = report["peers"]["no wind"].horizontal
+    assert h[10].rmse_mps <= spread[10].rmse_mps
+    assert h[60].rmse_mps <= 0.5 * no_wind[60].rmse_mps
+
+
+def test_live_over_udp_gives_the_replays_wind(report):
+    if "live_identical" not in report:
+        pytest.skip("the live run is made with EXTENDED_SYS_STATE only")
+    assert report["live_identical"], (report["live_records"], report["replay_records"])
+
+
+@pytest.mark.xfail(strict=True, reason="issue 24's target, not reached: measured 10 s 0.57, 60 s 0.42 m/s "
+                                       "(DJI 0.43 / 0.20); see the closing note of session 11 for what limits it")
+def test_issue_24_accuracy_target(report):
+    h = report["score"].horizontal
+    assert h[10].rmse_mps <= 0.40 and h[60].rmse_mps <= 0.20

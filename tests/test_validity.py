@@ -1,0 +1,114 @@
+"""The judge (estimation.validity): checks the filter's own adaptation cannot satisfy, and the
+vertical only where the configuration makes it observable (issue 24)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.estimation.nav_models import AccelNoiseAdapter, VibrationNoise
+from companion.estimation.validity import ValidityConfig, WindJudge, chi2_quantile_large
+from companion.service.config import config_from_table, vertical_observability
+
+
+def test_the_large_dof_chi_square_quantile_is_close_to_scipys():
+    from scipy.stats import chi2
+
+    for dof in (30, 60, 300, 6000):
+        assert chi2_quantile_large(0.999, dof) == pytest.approx(chi2.ppf(0.999, dof), rel=5e-3)
+
+
+def _feed(judge, nis_of_t, seconds=30.0, rate_hz=50.0, yaw=lambda t: 0.0, wind=lambda t, y: (2.0, -1.0, 0.0)):
+    out = []
+    for k in range(int(seconds * rate_hz)):
+        t = k / rate_hz
+        out.append(judge.step(t, wind(t, yaw(t)), nis_of_t(t), yaw(t), True, True))
+    return out
+
+
+def test_a_consistent_accelerometer_keeps_the_wind_valid_and_a_model_error_takes_it_away_with_its_reason():
+    rng = np.random.default_rng(1)
+    judge = WindJudge(ValidityConfig())
+    out = _feed(judge, lambda t: float(rng.chisquare(3)))
+    assert all(v for v, _ in out[600:])
+    judge = WindJudge(ValidityConfig())
+    out = _feed(judge, lambda t: float(rng.chisquare(3)) * (1.0 if t < 10.0 else 4.0))
+    assert out[550][0] and not out[-1][0]
+    losses = [text for _, text, loss in judge.changes if loss]
+    assert losses and "accelerometer disagrees" in losses[-1]
+
+
+def test_with_the_noise_from_the_innovations_the_nis_test_is_not_made_and_health_says_so():
+    judge = WindJudge(ValidityConfig(nis_test=False))
+    out = _feed(judge, lambda t: 12.0)
+    assert out[-1][0]
+    assert judge.health()["nis_test"].startswith("not made")
+
+
+def test_covariance_matching_absorbs_a_sustained_residual_and_the_vibration_band_does_not():
+    """A model error of 5 m/s^2 held on one axis (the issue's case): the innovation-matched R grows until
+    the NIS is back at its dof within seconds, so no NIS check can see it; R from the vibration band stays
+    at the vibration, and the NIS shows the error."""
+    rng = np.random.default_rng(2)
+    rate, vib = 200.0, 0.5
+    adapter = AccelNoiseAdapter(0.097, 6.0, 5.0)
+    vibration = VibrationNoise(0.097, 6.0, 5.0, 0.5, 1.0 / 2.0)
+    nis_adapted, nis_vibration = [], []
+    for k in range(int(20 * rate)):
+        t = k / rate
+        sample = rng.normal(0.0, vib, 3) + np.array([0.0, 0.0, -9.81])
+        nu = sample - np.array([0.0, 0.0, -9.81]) + np.array([5.0, 0.0, 0.0])  # the model misses 5 m/s^2 in x
+        r_a = list(adapter.var)
+        adapter.update(nu.tolist(), (0.01, 0.01, 0.01), 1.0 / rate)
+        vibration.sample(t, sample + np.array([5.0, 0.0, 0.0]), 2.0 * 9.81)
+        nis_adapted.append(sum(nu[i] ** 2 / (r_a[i] + 0.01) for i in range(3)))
+        nis_vibration.append(sum(nu[i] ** 2 / (vibration.var[i] + 0.01) for i in range(3)))
+    late = slice(int(15 * rate), None)
+    assert np.mean(nis_adapted[late]) < 5.0  # absorbed: a NIS check would pass
+    assert math.sqrt(vibration.var[0]) == pytest.approx(vib, rel=0.15)  # the vibration, not the error
+    assert np.mean(nis_vibration[late]) > 50.0
+    judge = WindJudge(ValidityConfig())
+    for k, nis in enumerate(nis_vibration):
+        judge.step(k / rate, (1.0, 0.0, 0.0), nis, 0.0, True, True)
+    assert not judge.valid
+
+
+def test_a_wind_that_turns_with_the_vehicle_is_flagged_and_a_true_wind_is_not():
+    turn = lambda t: 0.05 * t  # noqa: E731  a slow yaw, 2.9 deg/s
+    locked = np.array([0.8, 0.4])  # body-fixed part, m/s
+
+    def with_locked(t, yaw):
+        c, s = math.cos(yaw), math.sin(yaw)
+        return (2.0 + c * locked[0] - s * locked[1], -1.0 + s * locked[0] + c * locked[1], 0.0)
+
+    judge = WindJudge(ValidityConfig())
+    out = _feed(judge, lambda t: 3.0, seconds=80.0, yaw=turn, wind=with_locked)
+    assert judge.heading_tested and judge.heading_locked_mps == pytest.approx(float(np.hypot(*locked)), abs=0.05)
+    assert not out[-1][0] and "turns with the vehicle" in judge.reason()
+    judge = WindJudge(ValidityConfig())
+    out = _feed(judge, lambda t: 3.0, seconds=80.0, yaw=turn)
+    assert judge.heading_tested and judge.heading_locked_mps < 0.05 and out[-1][0]
+
+
+def test_without_a_heading_change_the_test_is_not_made():
+    judge = WindJudge(ValidityConfig())
+    _feed(judge, lambda t: 3.0, seconds=80.0)
+    assert not judge.heading_tested and judge.health()["heading_test"].startswith("not made")
+
+
+@pytest.mark.parametrize("table, observable, why", [
+    ({}, True, ""),
+    ({"estimator": {"estimate_thrust_scale": True}}, False, "thrust scale is estimated"),
+    ({"estimator": {"vertical_wind_prior_std_mps": 0.5}}, False, "held to its prior"),
+    ({"link": {"thrust_source": "esc_rpm"}}, False, "no calibrated thrust coefficient"),
+    ({"airframe": {"drag": {"quadratic_m2": [0.03, 0.03, 0.0], "linear_kgps": [0.3, 0.3, 0.0]}}}, False,
+     "no vertical drag"),
+])
+def test_the_vertical_is_observable_only_where_the_thrust_is_known_apart_from_it(table, observable, why):
+    ok, reason = vertical_observability(config_from_table(table))
+    assert ok == observable and why in reason
+    judge = WindJudge(ValidityConfig(vertical_observable=ok, vertical_reason=reason))
+    _, vertical = judge.step(0.0, (1.0, 0.0, 0.5), 3.0, 0.0, True, True)
+    assert vertical == observable
