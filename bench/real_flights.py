@@ -39,6 +39,7 @@ from companion.analysis.frames import logged_frames  # noqa: E402
 from companion.analysis.replay import replay  # noqa: E402
 from companion.fleet.flight import flight_config as batch_flight_config  # noqa: E402
 from companion.importers import import_log  # noqa: E402
+from companion.importers.sink import ImportError_  # noqa: E402
 from companion.logs.reader import read_messages, stamp_s  # noqa: E402
 from companion.model.airframe import load_airframe  # noqa: E402
 
@@ -198,7 +199,11 @@ def main(argv=None) -> int:
     for log in logs:
         imported = work / (log.stem + ".mcap")
         replayed = work / (log.stem + ".replay.mcap")
-        res = import_log(log, imported)
+        try:
+            res = import_log(log, imported)
+        except ImportError_ as exc:
+            print(f"| {log.stem} | not imported: {exc} | | | | | | | | | |")
+            continue
         cfg, text = flight_config(imported, Path(args.config))
         if calibrated is not None and log.parent.name == "px4-quad":
             cfg = replace(cfg, airframe=calibrated)

@@ -27,7 +27,7 @@ MAY_IMPORT = {
     "link": {"link", "model", "base", "pymavlink"},
     "logs": {"logs", "base", "mcap"},
     # other autopilots' logs into the service's layout: they build MAVLink frames and write the log's format
-    "importers": {"importers", "logs", "base", "pymavlink", "pyulog"},
+    "importers": {"importers", "logs", "link", "base", "pymavlink", "pyulog"},  # link: its MAVLink dialect only
     "service": {"service", "link", "estimation", "logs", "model", "base", "pymavlink"},
     # the offline tools parse logged frames with the link's parser, and replay drives the service's code
     "analysis": {"analysis", "logs", "estimation", "service", "link", "model", "base"},

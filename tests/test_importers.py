@@ -190,7 +190,8 @@ REAL_LOGS = sorted(REAL.glob("*/*.ulg")) + sorted(REAL.glob("*/*.bin")) if REAL.
 def test_real_flight_logs_import(log, tmp_path):
     res = import_log(log, tmp_path / "f.mcap")
     assert res.frames["HIGHRES_IMU"] > 1000 and res.frames["GPS_RAW_INT"] > 10 and res.frames["SERVO_OUTPUT_RAW"] > 100
-    assert res.frames["HEARTBEAT"] > 10 and not res.damage
+    # px4-recent's v1.17 log has a message header bit-flipped on purpose (its README): said, not hidden
+    assert res.frames["HEARTBEAT"] > 10 and bool(res.damage) == ("corrupt" in log.name), res.damage
 
 
 def test_the_motors_are_read_from_the_configured_port_and_outputs():

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.importers.sink import U16_MAX, ImportError_, ImportResult, ImportSink, mavlink, u16, vehicle_heartbeat
+from companion.link.dialect import MAVLink_esc_status_message  # ESC_STATUS: not in pymavlink's common
 
 ARMING_STATE_ARMED = 2  # vehicle_status.msg
 
@@ -98,13 +99,21 @@ def _gps_frames(ulog, sysid: int):
         g = _topic(ulog, "sensor_gps")
     if g is None:
         return
+    if "lat" in g:  # PX4 v1.14 and before: int32 1e-7 degrees, mm
+        lat, lon, alt, alt_e = g["lat"], g["lon"], g["alt"], g["alt_ellipsoid"]
+    elif "latitude_deg" in g:  # v1.15 on (msg/SensorGps.msg): float64 degrees and metres
+        lat, lon = np.rint(g["latitude_deg"] * 1e7), np.rint(g["longitude_deg"] * 1e7)
+        alt, alt_e = np.rint(g["altitude_msl_m"] * 1e3), np.rint(g["altitude_ellipsoid_m"] * 1e3)
+    else:
+        raise ImportError_(f"the GPS topic has neither lat/lon/alt (PX4 v1.14) nor latitude_deg/longitude_deg/"
+                           f"altitude_msl_m (v1.15 on): its fields are {', '.join(sorted(g))}")
     for k in range(len(g["timestamp"])):
         vel = float(g["vel_m_s"][k])
         cog = math.degrees(float(g["cog_rad"][k]) % (2 * math.pi)) * 100.0
         yield int(g["timestamp"][k]), sysid, 1, mavlink.MAVLink_gps_raw_int_message(
-            int(g["timestamp"][k]), int(g["fix_type"][k]), int(g["lat"][k]), int(g["lon"][k]), int(g["alt"][k]),
+            int(g["timestamp"][k]), int(g["fix_type"][k]), int(lat[k]), int(lon[k]), int(alt[k]),
             u16(g["hdop"][k] * 100), u16(g["vdop"][k] * 100), u16(vel * 100.0) if math.isfinite(vel) else U16_MAX,
-            u16(cog), int(g["satellites_used"][k]), int(g["alt_ellipsoid"][k]), _u32(g["eph"][k] * 1e3),
+            u16(cog), int(g["satellites_used"][k]), int(alt_e[k]), _u32(g["eph"][k] * 1e3),
             _u32(g["epv"][k] * 1e3), _u32(g["s_variance_m_s"][k] * 1e3),
             _u32(math.degrees(g["c_variance_rad"][k]) * 1e5))
 
@@ -174,7 +183,10 @@ def _state_frames(ulog, sysid: int, mav_type: int, t_end_us: int):
     """HEARTBEAT and EXTENDED_SYS_STATE at 1 Hz, and at once on every change of the armed or landed state."""
     vs = _topic(ulog, "vehicle_status")
     ld = _topic(ulog, "vehicle_land_detected")
-    t0 = int(min(d.data["timestamp"][0] for d in ulog.data_list if len(d.data["timestamp"])))
+    # from the log's own start: a topic published with a zero timestamp (PX4 SITL logs have several) would
+    # otherwise start the 1 Hz ticks at boot zero, 1.7e9 of them before a wall-clock SITL's first sample
+    firsts = [int(d.data["timestamp"][0]) for d in ulog.data_list if len(d.data["timestamp"])]
+    t0 = max(min(firsts), int(ulog.start_timestamp)) if firsts else int(ulog.start_timestamp)
     ticks = set(range(t0, t_end_us + 1, 1_000_000))
     if vs is not None:
         ticks.update(int(x) for x in vs["timestamp"])
@@ -218,7 +230,7 @@ def _esc_frames(ulog, sysid: int):
         return
     for k in range(len(e["timestamp"])):
         rpm = [int(e.get(f"esc[{i}].esc_rpm", [0] * (k + 1))[k]) for i in range(4)]
-        yield int(e["timestamp"][k]), sysid, 1, mavlink.MAVLink_esc_status_message(
+        yield int(e["timestamp"][k]), sysid, 1, MAVLink_esc_status_message(
             0, int(e["timestamp"][k]), rpm, [0.0] * 4, [0.0] * 4)
 
 
@@ -254,6 +266,24 @@ def ulog_damage(path: Path) -> str:
     return ""
 
 
+def _rebase_wall_clock(ulog) -> int:
+    """A ULog whose clock is the wall clock (PX4 SITL: microseconds since 1970) does not fit the 32-bit
+    boot milliseconds of ATTITUDE_QUATERNION and the others: every topic's ``timestamp`` and
+    ``timestamp_sample`` are moved so that the log starts at 1 s of boot (a zero, a topic never stamped,
+    stays zero). Returns the offset taken out (us), 0 where the clock is a boot clock."""
+    if int(ulog.last_timestamp) // 1000 <= 0xFFFFFFFF:
+        return 0
+    offset = int(ulog.start_timestamp) - 1_000_000
+    for d in ulog.data_list:
+        for name in ("timestamp", "timestamp_sample"):
+            if name in d.data:
+                t = d.data[name].astype(np.int64)
+                d.data[name] = np.where(t > offset, t - offset, 0).astype(np.uint64)
+    ulog._start_timestamp = int(ulog.start_timestamp) - offset
+    ulog._last_timestamp = int(ulog.last_timestamp) - offset
+    return offset
+
+
 def import_ulog(path: Path, out: Path, progress: bool = False) -> ImportResult:
     from pyulog import ULog
 
@@ -261,10 +291,14 @@ def import_ulog(path: Path, out: Path, progress: bool = False) -> ImportResult:
         ulog = ULog(str(path))
     except Exception as exc:  # pyulog raises plain exceptions on a header it cannot read
         raise ImportError_(f"{path}: unreadable ULog: {type(exc).__name__}: {exc}") from None
+    rebased_us = _rebase_wall_clock(ulog)
     info = ulog.msg_info_dict
     params = dict(ulog.initial_parameters)
     sink = ImportSink(out, path, "PX4 ULog", "PX4")
     notes = sink.result.notes
+    if rebased_us:
+        notes.append(f"the log's clock is the wall clock (a SITL: {rebased_us * 1e-6:.0f} s at its start), beyond "
+                     "MAVLink's 32-bit boot milliseconds: rebased to a boot clock that starts at 1 s")
     vs = _topic(ulog, "vehicle_status")
     sysid = int(vs["system_id"][0]) if vs is not None and int(vs["system_id"][0]) > 0 else 1
     mav_type = int(params.get("MAV_TYPE", mavlink.MAV_TYPE_QUADROTOR))
