@@ -178,6 +178,7 @@ def mast_run(out: Path, ess: bool = True, with_live: bool = False, speed: float 
         report["live_records"] = len(lv.t_s)
         report["live_score"] = score_against_reference(lv, ref, t_cal)
     report["replay_records"] = len(series.t_s)
+    report["replayed"], report["airframe"] = replayed, airframe
     return report
 
 

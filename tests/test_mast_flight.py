@@ -58,6 +58,18 @@ def test_live_over_udp_gives_the_replays_wind(report):
     assert report["live_identical"], (report["live_records"], report["replay_records"])
 
 
+def test_calibrate_from_the_esc_speeds_alone_says_a_hover_cannot_separate_drag_from_wind(report, tmp_path):
+    """Without the reference, the ESC speeds are enough to calibrate from (it refused: "0 motor outputs"),
+    and on a hover the drag and the offset are reported as not separated from the wind, not printed."""
+    if "live_identical" not in report:
+        pytest.skip("once is enough")
+    out = mast.run(["calibrate", str(report["replayed"]), "--config", str(mast.CONFIG), "--out",
+                    str(tmp_path / "airframe.toml")])
+    assert "the flight hovered" in out and "thrust from ESC telemetry" in out
+    text = (tmp_path / "airframe.toml").read_text()
+    assert "linear_kgps = [0, 0, 0]  # NOT identified" in text
+
+
 @pytest.mark.xfail(strict=True, reason="issue 24's target, not reached: measured 10 s 0.57, 60 s 0.42 m/s "
                                        "(DJI 0.43 / 0.20); see the closing note of session 11 for what limits it")
 def test_issue_24_accuracy_target(report):

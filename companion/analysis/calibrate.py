@@ -92,13 +92,18 @@ def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | N
                 est_t.append(stamp_s(p))
                 if first_state is None:
                     first_state = p
-    if len(imu_t) < 1000 or len(mot_t) < 10 or len(gps_t) < 10 or first_state is None:
+    mot = prior.motors
+    esc = esc_rotor_rpm(paths, mot, link) if link is not None else None
+    motor_reports = len(mot_t) if len(mot_t) else (len(esc[0]) if esc is not None else 0)
+    if len(imu_t) < 1000 or motor_reports < 10 or len(gps_t) < 10 or first_state is None:
         raise ValueError(f"{', '.join(map(str, paths))}: too little to calibrate from ({len(imu_t)} IMU samples, "
-                         f"{len(mot_t)} motor outputs, {len(gps_t)} GPS fixes, estimator "
-                         f"{'running' if first_state else 'never started'}); fly at least 20 s")
+                         f"{len(mot_t)} motor outputs and {len(esc[0]) if esc is not None else 0} ESC reports, "
+                         f"{len(gps_t)} GPS fixes, estimator {'running' if first_state else 'never started'}); "
+                         "fly at least 20 s")
     imu_t, mot_t, gps_t = np.array(imu_t), np.array(mot_t), np.array(gps_t)
     warnings = []
-    motor_hz = (len(mot_t) - 1) / max(mot_t[-1] - mot_t[0], 1e-9)
+    report_t = mot_t if len(mot_t) else esc[0]
+    motor_hz = (len(report_t) - 1) / max(report_t[-1] - report_t[0], 1e-9)
     imu_hz = (len(imu_t) - 1) / max(imu_t[-1] - imu_t[0], 1e-9)
     if motor_hz < 0.5 * imu_hz:
         warnings.append(f"motor outputs at {motor_hz:.0f} Hz against IMU at {imu_hz:.0f} Hz: the thrust between "
@@ -110,14 +115,25 @@ def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | N
     # same timestamp; between reports (50 Hz against 200 Hz) the thrust is interpolated. Offline this is
     # better than holding the last report, which lags by about half a report interval, and a lag in
     # thrust fits as a spurious vertical linear drag.
-    mot = prior.motors
-    esc = esc_rotor_rpm(paths, mot, link) if link is not None else None
     k0 = 0.0
     if esc is not None:
         esc_t, rpm = esc
         w2 = signed_speed_squared(rpm)
         k0 = mot.thrust_coeff_n_s2
-        if k0 <= 0.0:
+        if k0 <= 0.0 and not len(mot_t):
+            # no outputs to start k from (a vehicle that reports its ESCs only): the rotors carry the weight
+            # in the air (where the estimator ran), k0 = m g / median(sum w^2); the fit's thrust scale refines it
+            est_arr = np.sort(np.array(est_t))
+            j = np.clip(np.searchsorted(est_arr, esc_t), 1, max(len(est_arr) - 1, 1))
+            near = np.minimum(np.abs(est_arr[j] - esc_t), np.abs(est_arr[j - 1] - esc_t)) <= 0.2
+            flying = near & (w2.sum(axis=1) > 0)
+            if flying.sum() < 10:
+                raise ValueError("ESC telemetry in the log, but too little of it in the air to start its thrust "
+                                 "coefficient from (or set [airframe.motors] thrust_coeff_n_s2)")
+            k0 = float(prior.mass_kg * prior.gravity_mps2 / np.median(w2[flying].sum(axis=1)))
+            warnings.append(f"no motor outputs: the thrust coefficient starts from the hover, m g / sum w^2 = "
+                            f"{k0:.4g} N s^2")
+        elif k0 <= 0.0:
             f_out = np.interp(esc_t, mot_t, [float(mot.pwm_to_wrench(np.asarray(u, float))[0]) for u in pwm])
             lifting = (f_out > 0.5 * prior.mass_kg * prior.gravity_mps2) & (w2.sum(axis=1) > 0)
             if lifting.sum() < 10:
@@ -145,7 +161,9 @@ def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | N
     est_t = np.sort(np.array(est_t))
     j = np.clip(np.searchsorted(est_t, data.t_s), 1, len(est_t) - 1)
     gap = np.minimum(np.abs(est_t[j] - data.t_s), np.abs(est_t[j - 1] - data.t_s))
-    data.airborne = gap <= 0.1
+    # records every few IMU samples (50 Hz at 200 Hz; at a 10 Hz IMU, seconds apart): within two intervals
+    spacing = float(np.median(np.diff(est_t))) if len(est_t) > 2 else 0.05
+    data.airborne = gap <= max(0.1, 2.0 * spacing)
     # the estimator's state is in the service's NED frame, whose origin is its first fix as here
     g0 = int(np.clip(np.searchsorted(gps_t, data.t_s[0]), 0, len(gps_t) - 1))
     initial = RigidBodyState(gps_ned[g0].copy(), np.array(first_state["vel_ned_mps"], float),
@@ -213,6 +231,7 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
         result = fit_airframe_with_wind(WindFitData(data.t_s, data.accel_body_mps2, data.rotor_u, vel, rot, use,
                                                     thrust_curve_fixed=1.0 if k0 > 0 else None),
                                         prior, knot_s=knot_s)
+        _hover_cannot_separate(result, vel, use, prior)
     airframe = result.airframe(prior)
     if k0 > 0:  # the thrust was the ESCs': the scale is k's; the outputs' curve and T_max were not in the fit
         scale = float(result.values["thrust_scale"]) if result.identified["thrust_scale"] else 1.0
@@ -220,6 +239,31 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
                                                         thrust_curve_fac=prior.motors.thrust_curve_fac,
                                                         thrust_coeff_n_s2=k0 * scale))
     return result, airframe, data
+
+
+HOVER_SPEED_MPS = 2.0  # a flight whose ground speed stays under this 95% of the time is a hover here
+
+
+def _hover_cannot_separate(result, vel: np.ndarray, use: np.ndarray, prior: Airframe) -> None:
+    """In a hover the air-relative velocity is minus the wind: the drag and the wind have one signature,
+    and a fit "identifies" a drag, an offset and a tilt that are the wind's (on the mast flight's hover:
+    a negative drag and an offset of 2.9 m/s^2). Where the flight did not move, those are not identified
+    (the prior's are kept) and the report says why, instead of printing a number."""
+    speed = np.linalg.norm(vel[use][:, :2], axis=1) if use.any() else np.zeros(1)
+    p95 = float(np.percentile(speed, 95))
+    if p95 >= HOVER_SPEED_MPS:
+        return
+    priors = {"drag_quadratic_m2": np.array(prior.drag_quadratic_m2, float),
+              "drag_linear_kgps": np.array(prior.drag_linear_kgps, float),
+              "accel_offset_body_mps2": np.zeros(2), "thrust_tilt_rad": np.zeros(2)}  # beyond the prior's offset
+    for name, value in priors.items():
+        result.identified[name] = np.zeros_like(np.atleast_1d(result.identified[name]), dtype=bool)
+        result.values[name] = value
+    result.messages.insert(0, f"the flight hovered (95% of its ground speed under {p95:.1f} m/s): in a hover the "
+                              "drag and the wind have one signature, so the drag, the accelerometer offset and the "
+                              "thrust tilt cannot be told from the wind and the prior's are kept (the fitted wind "
+                              "below means nothing either); calibrate against a wind reference (--reference-wind) "
+                              "or fly legs at several speeds and headings")
 
 
 def _trimmed(t_s: np.ndarray, airborne: np.ndarray) -> np.ndarray:

@@ -26,7 +26,9 @@ source's fusion, and adds three checks the filter's adaptation cannot satisfy by
    owner: a calibrated thrust not re-estimated in flight, a vertical drag the specific force depends
    on, no vertical prior standing in for it); otherwise it is NaN with the reason.
 
-Every change of validity is an event (``changes``), with its reason, for the owner to announce.
+Every change of validity is an event (``changes``), with its reason, for the owner to announce. A loss
+is at once; the return only after every check has passed for ``return_after_s`` (a wind on the edge of
+a bound would otherwise come and go every second, and every change is a STATUSTEXT).
 """
 
 from __future__ import annotations
@@ -67,6 +69,7 @@ class ValidityConfig:
     heading_locked_max_mps: float = 0.5
     vertical_observable: bool = True
     vertical_reason: str = ""  # why not, where not
+    return_after_s: float = 2.0
 
 
 class WindJudge:
@@ -90,6 +93,8 @@ class WindJudge:
         self.vertical_valid = False
         self.changes: list[tuple[float, str, bool]] = []  # (t_s, text, is_loss), drained by the owner
         self._reason = "the estimator has not started"
+        self._passing_since: float | None = None
+        self._ever_valid = False
 
     # ------------------------------------------------------------------ the checks
     def _nis_check(self, t_s: float, nis: float) -> None:
@@ -153,7 +158,16 @@ class WindJudge:
         (horizontal valid, vertical valid)."""
         self._nis_check(t_s, nis_accel)
         self._heading_check(t_s, yaw_rad, float(wind_ned[0]), float(wind_ned[1]))
-        valid = bool(filter_valid and self.accel_consistent and self.heading_ok)
+        passing = bool(filter_valid and self.accel_consistent and self.heading_ok)
+        if not passing:
+            self._passing_since = None
+        elif self._passing_since is None:
+            self._passing_since = t_s
+        # the first validity after the start at once (the filter's own settling already waited); a return
+        # after a loss only once the checks have held for return_after_s
+        valid = passing and (not self._ever_valid or self.valid
+                             or t_s - self._passing_since >= self.cfg.return_after_s)
+        self._ever_valid = self._ever_valid or valid
         vertical = bool(valid and filter_vertical_valid and self.cfg.vertical_observable)
         if valid != self.valid:
             reason = self.reason(filter_valid)
