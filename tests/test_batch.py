@@ -215,19 +215,29 @@ def test_the_command_line(fleet, tmp_path):
 @pytest.mark.skipif(not REAL.is_dir(), reason=f"the real flights are not here ({REAL}); they are never copied "
                                               "into the project")
 def test_the_real_flights(tmp_path):
-    """The 15 PX4 logs and the ArduPilot one with the PX4 quad's example config (and the motor outputs each
-    import found), as bench/real_flights.py replays them: every flight in the table; the six PX4 logs that
-    never leave the ground (the folder's README) without wind, the others with a valid wind most of their
-    airborne time."""
+    """Every real log in the table, with the PX4 quad's example config (and the motor outputs each import
+    found), as bench/real_flights.py replays them; of the PX4 quad's and the ArduPilot flights: the six PX4
+    logs that never leave the ground (the folder's README) without wind, the others with a valid wind
+    where the judge finds nothing against it."""
     px4 = (ROOT / "companion" / "data" / "px4-quad.toml").read_text()
     settings = BatchSettings(config_text=px4, review=False)  # each flight calibrated on its own too
     res = run_batch([str(REAL)], str(tmp_path), settings, workers=2)
     print(f"{len(res.rows)} real flights in {res.seconds:.0f} s; failed: {res.failed}")
-    assert not res.failed and len(res.rows) == len(list(REAL.rglob("*.ulg"))) + len(list(REAL.rglob("*.bin")))
-    grounded = [r for r in res.rows if not r["airborne_s"]]
-    flown = [r for r in res.rows if r["airborne_s"] and r["airborne_s"] > 10.0]
+    logs = [p for ext in ("*.ulg", "*.bin", "*.tlog") for p in REAL.rglob(ext)]
+    assert not res.failed and len(res.rows) == len(logs)
+    # the folders this config is for (px4-recent's and the mast's vehicles have configs of their own)
+    own = [r for r in res.rows if Path(r["file"]).parent.name in ("px4-quad", "ardupilot-copter")]
+    grounded = [r for r in own if not r["airborne_s"]]
+    flown = [r for r in own if r["airborne_s"] and r["airborne_s"] > 10.0]
     assert len(grounded) == 6 and all(r["wind_valid_share"] is None for r in grounded)
-    assert len(flown) >= 9 and all(r["wind_valid_share"] >= 0.8 for r in flown), flown
+    assert len(flown) >= 9 and all(r["wind_valid_share"] > 0.1 for r in flown), flown
+    # valid most of the time where nothing flags it (2023-06-26); the 2023-06-07 flights carry a specific force
+    # fixed to the airframe (the folder's README: -0.3..-0.5 m/s^2 in body y), which the judge finds as a
+    # heading-locked wind and does not vouch for (issue 24)
+    by_day = {day: [r["wind_valid_share"] for r in flown if day in r["flight"]]
+              for day in ("LetzteTestsGerolfing", "ZweiterFlugtag")}
+    assert len(by_day["LetzteTestsGerolfing"]) >= 4 and min(by_day["LetzteTestsGerolfing"]) >= 0.8, by_day
+    assert len(by_day["ZweiterFlugtag"]) >= 4 and max(by_day["ZweiterFlugtag"]) < 0.6, by_day
     assert {r["autopilot"].split()[0] for r in res.rows} >= {"PX4", "ArduPilot"}
     calibrated = [r for r in flown if r["calib_thrust_scale"] is not None]
     assert len(calibrated) >= 6 and all(0.4 < r["calib_thrust_scale"] < 1.2 for r in calibrated), calibrated
