@@ -123,9 +123,9 @@ def test_wind_cov_is_filled_as_the_contract_says(tmp_path):
         svc.on_bytes(d)
     m = svc.wind_cov_message()  # still settling: NaN wind, zero accuracies
     assert math.isnan(m.wind_x) and math.isnan(m.var_horiz) and m.horiz_accuracy == 0.0
+    svc.estimator.t_reset_s = -10.0  # as if settled long ago (the judge reads it at the samples that follow)
     for d in data[len(data) // 4 :]:
         svc.on_bytes(d)
-    svc.estimator.t_reset_s = -10.0  # as if settled long ago
     m = svc.wind_cov_message()
     est = svc.estimator
     assert m.time_usec == round(est.t_s * 1e6)

@@ -17,7 +17,8 @@ source's fusion, and adds three checks the filter's adaptation cannot satisfy by
    tilt, a drag asymmetry the model lacks) shows as a wind that turns with the vehicle. Where the heading
    has changed by at least ``heading_min_change_rad`` within ``heading_window_s``, the horizontal wind of
    that window is fitted as ``w_ne(t) = w + R_yaw(t) b`` (a constant wind and a body-fixed part b, least
-   squares on 1 Hz samples); ``|b| > heading_locked_max_mps`` (and beyond 2 sigma of its fit) flags the
+   squares on 1 Hz samples, its 1-sigma counting one independent sample per ``HEADING_CORRELATION_S`` of
+   the wind's own turbulence); ``|b| > heading_locked_max_mps`` (and beyond 2 sigma of its fit) flags the
    horizontal wind, until a later window clears it. Where the heading does not change the test cannot be
    made (said in ``/health``; only a calibration removes such an offset then).
 3. **The vertical only where it is observable.** In a hover, the thrust scale, the z accelerometer offset
@@ -41,6 +42,9 @@ import numpy as np
 
 NIS_CORRELATION_S = 0.5  # s: the accelerometer innovations' correlation time taken for the window test
 HEADING_SAMPLE_S = 1.0  # s: the heading test's samples
+# s: the wind's own correlation time the heading test allows for: turbulence that happens to follow the
+# heading over a window is not an offset, so the fit's 1-sigma counts one independent sample per this long
+HEADING_CORRELATION_S = 10.0
 
 
 def chi2_quantile_large(p: float, dof: float) -> float:
@@ -147,6 +151,7 @@ class WindJudge:
         b = x[2:]
         size = float(np.hypot(*b))
         sd = math.sqrt(max(float(b @ cov[2:, 2:] @ b) / max(size * size, 1e-12), 0.0))
+        sd *= math.sqrt(max(HEADING_CORRELATION_S / HEADING_SAMPLE_S, 1.0))
         self.heading_tested = True
         self.heading_locked_mps = size
         self.heading_ok = not (size > c.heading_locked_max_mps and size > 2.0 * sd)
