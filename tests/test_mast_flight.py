@@ -70,8 +70,8 @@ def test_calibrate_from_the_esc_speeds_alone_says_a_hover_cannot_separate_drag_f
     assert "linear_kgps = [0, 0, 0]  # NOT identified" in text
 
 
-@pytest.mark.xfail(strict=True, reason="issue 24's target, not reached: measured 10 s 0.57, 60 s 0.42 m/s "
-                                       "(DJI 0.43 / 0.20); see the closing note of session 11 for what limits it")
+@pytest.mark.xfail(strict=True, reason="issue 24's target, not reached: measured 10 s 0.61, 60 s 0.47 m/s "
+                                       "(DJI 0.43 / 0.20); docs/estimator.md 'The mast flight' says what limits it")
 def test_issue_24_accuracy_target(report):
     h = report["score"].horizontal
     assert h[10].rmse_mps <= 0.40 and h[60].rmse_mps <= 0.20
