@@ -43,24 +43,33 @@ from companion.model.state import RigidBodyState
 from companion.service.config import LinkConfig
 
 
-def esc_rotor_rpm(paths: list[str], motors: MotorModel, link: LinkConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    """(vehicle time s, (K, rotors) rpm) of the ESC telemetry the log holds raw (PX4's ESC_STATUS, ArduPilot's
-    ESC_TELEMETRY_*), read as the service reads it (link.ingest: the same motor order and times); None when
-    the log has none. Logged whether or not the service used it for the thrust."""
+def logged_measurements(paths: list[str], motors: MotorModel, link: LinkConfig, outputs: bool = False):
+    """Every measurement the log's raw frames make, read as the service reads them (link.ingest: the same
+    checks, motor order and times), the IMU message and the ESC telemetry the vehicle streamed learnt from
+    the frames; ``outputs``: the motor outputs too where there is no ESC telemetry."""
     ingest = Ingest(motors, link.vehicle_sysid, link.vehicle_compid, link.motor_port,
                     link.motor_outputs, 0.0, link.motor_encoding, link.motor_range, link.imu_filter_hz, link.dshot_min)
     ingest.imu_message = ingest.motor_message = ""
-    t, rpm = [], []
     for _, m in logged_frames(paths):
         kind = m.get_type()
         if not ingest.imu_message and kind in IMU_MESSAGES:
             ingest.imu_message = kind  # the IMU message the vehicle streamed
         if not ingest.motor_message and kind in ("ESC_STATUS",) + ESC_TELEMETRY_MESSAGES:
             ingest.motor_message = "ESC_STATUS" if kind == "ESC_STATUS" else ESC_TELEMETRY_MESSAGES[0]
-        for item in ingest.handle(m):
-            if isinstance(item, MotorMeasurement):
-                t.append(item.t_s)
-                rpm.append(item.rotor_rpm)
+        if outputs and not ingest.motor_message and kind in ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS"):
+            ingest.motor_message = kind
+        yield from ingest.handle(m)
+
+
+def esc_rotor_rpm(paths: list[str], motors: MotorModel, link: LinkConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """(vehicle time s, (K, rotors) rpm) of the ESC telemetry the log holds raw (PX4's ESC_STATUS, ArduPilot's
+    ESC_TELEMETRY_*), read as the service reads it; None when the log has none. Logged whether or not the
+    service used it for the thrust."""
+    t, rpm = [], []
+    for item in logged_measurements(paths, motors, link):
+        if isinstance(item, MotorMeasurement):
+            t.append(item.t_s)
+            rpm.append(item.rotor_rpm)
     return (np.array(t), np.array(rpm)) if len(t) >= 10 else None
 
 

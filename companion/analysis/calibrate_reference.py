@@ -10,19 +10,17 @@ companion.analysis.reference_wind. Calibrate once against a reference, then fly 
 from __future__ import annotations
 
 import math
+from collections import defaultdict
 
 import numpy as np
 
-from companion.analysis.calibrate import _airframe_tables, _vec
-from companion.analysis.frames import logged_frames
+from companion.analysis.calibrate import _airframe_tables, _vec, logged_measurements
 from companion.analysis.reference_wind import ReferenceWind, load_reference_wind
 from companion.estimation.identification_reference import (
     ReferenceFitData,
     ReferenceFitResult,
     fit_airframe_to_reference,
 )
-from companion.link.dialect import ESC_TELEMETRY_MESSAGES
-from companion.link.ingest import IMU_MESSAGES, Ingest
 from companion.model.airframe import Airframe
 from companion.model.measurements import (
     AttitudeMeasurement,
@@ -42,41 +40,21 @@ def _interp_rows(t: np.ndarray, ts: np.ndarray, values: np.ndarray) -> np.ndarra
 def reference_fit_data(paths: list[str], prior: Airframe, link: LinkConfig, ref: ReferenceWind,
                        window_s: tuple[float, float] | None = None) -> tuple[ReferenceFitData, list[str]]:
     """The flight on its IMU grid inside the window and the reference's span, and what was used (notes)."""
-    ingest = Ingest(prior.motors, link.vehicle_sysid, link.vehicle_compid, link.motor_port, link.motor_outputs,
-                    0.0, link.motor_encoding, link.motor_range, link.imu_filter_hz, link.dshot_min)
-    ingest.imu_message = ingest.motor_message = ""
-    imu_t, accel, att_t, quat, vel_t, vel, gps_t, gps_v, gps_p, mot_t, rpm, thrust = ([] for _ in range(12))
-    for _, m in logged_frames(paths):
-        kind = m.get_type()
-        if not ingest.imu_message and kind in IMU_MESSAGES:
-            ingest.imu_message = kind
-        if not ingest.motor_message and kind in ("ESC_STATUS",) + ESC_TELEMETRY_MESSAGES:
-            ingest.motor_message = "ESC_STATUS" if kind == "ESC_STATUS" else ESC_TELEMETRY_MESSAGES[0]
-        if not ingest.motor_message and kind in ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS"):
-            ingest.motor_message = kind
-        for item in ingest.handle(m):
-            k = type(item)
-            if k is ImuMeasurement:
-                imu_t.append(item.t_s)
-                accel.append(item.accel_body_mps2)
-            elif k is AttitudeMeasurement:
-                att_t.append(item.t_s)
-                quat.append(item.quat_wxyz)
-            elif k is VelocityMeasurement:
-                vel_t.append(item.t_s)
-                vel.append(item.vel_ned_mps)
-            elif k is GpsMeasurement:
-                gps_t.append(item.t_s)
-                gps_p.append(item.pos_ned_m)
-                gps_v.append(item.vel_ned_mps if item.vel_ned_mps is not None else np.full(3, math.nan))
-            elif k is MotorMeasurement:
-                mot_t.append(item.t_s)
-                rpm.append(item.rotor_rpm if item.rotor_rpm is not None else None)
-                thrust.append(item.thrust_n)
+    seen: dict[type, list] = defaultdict(list)
+    for item in logged_measurements(paths, prior.motors, link, outputs=True):
+        seen[type(item)].append(item)
+    imus, atts, vels = seen[ImuMeasurement], seen[AttitudeMeasurement], seen[VelocityMeasurement]
+    fixes, motors = seen[GpsMeasurement], seen[MotorMeasurement]
+    imu_t, accel = [i.t_s for i in imus], [i.accel_body_mps2 for i in imus]
+    att_t, quat = [a.t_s for a in atts], [a.quat_wxyz for a in atts]
+    vel_t, vel = [v.t_s for v in vels], [v.vel_ned_mps for v in vels]
+    gps_t, gps_p = [f.t_s for f in fixes], [f.pos_ned_m for f in fixes]
+    gps_v = [f.vel_ned_mps if f.vel_ned_mps is not None else np.full(3, math.nan) for f in fixes]
+    mot_t, rpm, thrust = [m.t_s for m in motors], [m.rotor_rpm for m in motors], [m.thrust_n for m in motors]
     if len(imu_t) < 100 or len(att_t) < 10:
         raise ValueError(f"{len(imu_t)} IMU samples and {len(att_t)} ATTITUDE_QUATERNION in the log: calibrating "
                          "against a reference needs both (the attitude turns the reference wind into the body)")
-    notes = [f"the IMU from {ingest.imu_message}, the attitude from ATTITUDE_QUATERNION"]
+    notes = ["the attitude from ATTITUDE_QUATERNION"]
     imu_t, accel = np.array(imu_t), np.array(accel)
     lo, hi = max(imu_t[0], ref.t_s[0], att_t[0]), min(imu_t[-1], ref.t_s[-1], att_t[-1])
     if window_s is not None:
