@@ -79,3 +79,21 @@ def test_too_short_an_overlap_is_refused_with_a_reason():
     data, _ = hover(seconds=40.0)
     with pytest.raises(ValueError, match="too short to calibrate"):
         fit_airframe_to_reference(data, prior())
+
+
+def test_a_reference_file_that_cannot_serve_is_refused_naming_what_is_wrong(tmp_path):
+    from companion.analysis.reference_wind import ReferenceError_, load_reference_wind
+
+    bad = tmp_path / "r.csv"
+    bad.write_text("time,speed\n1,2\n2,3\n")
+    with pytest.raises(ReferenceError_, match="needs a time column .* it has time, speed"):
+        load_reference_wind(bad)
+    bad.write_text("t_boot_s,wind_n,wind_e,wind_d\n2,1,0,0\n1,1,0,0\n")
+    with pytest.raises(ReferenceError_, match="not increasing"):
+        load_reference_wind(bad)
+    good = tmp_path / "g.csv"
+    good.write_text("t_boot_s,utc,wind_n,wind_e,wind_d,dji_wind_n,dji_wind_e,dji_wind_d\n"
+                    "1,2021-04-20 09:29:26,1,2,0.1,0.5,0.5,0\n2,x,nan,2,0,0.5,0.5,0\n3,y,1.5,2,0,0.5,0.5,0\n")
+    ref = load_reference_wind(good)
+    assert list(ref.t_s) == [1.0, 3.0]  # the row with a NaN wind dropped
+    assert ref.column_wind("dji_").shape == (2, 3) and ref.column_wind("_2130cm") is None
