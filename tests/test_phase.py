@@ -206,3 +206,14 @@ def test_after_a_disarm_the_joined_rule_no_longer_applies():
     p.report(armed=True, landed_state=IN_AIR)
     assert p.thrust(25.0) is None and not p.in_air  # a take-off needs its climb again
     assert _fixes(p, -(TAKEOFF_CLIMB_M + 0.1)) == FlightPhase.IN_AIR
+
+
+def test_the_estimator_starts_with_the_climb_rate_of_the_last_fixes():
+    """A take-off is detected a metre into the climb: the start's vertical velocity is the fixes' slope,
+    not zero (issue 24)."""
+    from companion.service.flight import climb_rate_down_mps
+
+    fixes = [(10.0 + 0.1 * k, -1.5 * 0.1 * k) for k in range(20)]  # climbing at 1.5 m/s
+    assert abs(climb_rate_down_mps(fixes, 11.9) + 1.5) < 1e-9
+    assert climb_rate_down_mps(fixes[:2], 10.1) == 0.0  # too few to tell
+    assert climb_rate_down_mps([(0.0, 0.0), (0.05, 0.0), (0.1, -1.0)], 0.1) == 0.0  # over too short a time

@@ -112,3 +112,12 @@ def test_the_vertical_is_observable_only_where_the_thrust_is_known_apart_from_it
     judge = WindJudge(ValidityConfig(vertical_observable=ok, vertical_reason=reason))
     _, vertical = judge.step(0.0, (1.0, 0.0, 0.5), 3.0, 0.0, True, True)
     assert vertical == observable
+
+
+def test_a_streak_of_gated_accelerometer_samples_takes_the_validity_and_is_said():
+    judge = WindJudge(ValidityConfig(accel_gate=25.9, nis_test=False))  # the streak alone
+    out = _feed(judge, lambda t: 3.0 if t < 10.0 or t > 12.5 else 400.0, seconds=20.0)
+    at = lambda s: out[int(s * 50)][0]  # noqa: E731
+    assert at(9.9) and at(10.5) and not at(11.2) and not at(12.4)
+    assert at(19.0)  # back once the samples are fused again, after the 2 s return delay
+    assert any("gated" in text for _, text, loss in judge.changes if loss)

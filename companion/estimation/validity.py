@@ -3,7 +3,8 @@
 The filter (``ukf.WindUKF``) says what it believes: its wind, its covariance, and its own settled-and-
 narrow-enough flag (``wind_now``). That is the filter vouching for itself. This module reads the filter's
 outputs, never its insides, as PX4 EKF2 keeps its innovation checks and health flags apart from each aid
-source's fusion, and adds three checks the filter's adaptation cannot satisfy by itself:
+source's fusion, and adds checks the filter's adaptation cannot satisfy by itself (and one it can, said
+as such: a streak of gated accelerometer samples, the filter running on its model alone):
 
 1. **Accelerometer consistency.** The accelerometer's NIS, averaged over ``nis_window_s``, against the
    chi-square bound of that many independent samples. It is a test only where the noise R it is computed
@@ -74,6 +75,8 @@ class ValidityConfig:
     vertical_observable: bool = True
     vertical_reason: str = ""  # why not, where not
     return_after_s: float = 2.0
+    accel_gate: float = math.inf  # the filter's accelerometer gate (NIS): a sample beyond it was not fused
+    gated_streak_s: float = 1.0  # this long of samples all gated: the filter is not following the vehicle
 
 
 class WindJudge:
@@ -98,6 +101,8 @@ class WindJudge:
         self.changes: list[tuple[float, str, bool]] = []  # (t_s, text, is_loss), drained by the owner
         self._reason = "the estimator has not started"
         self._passing_since: float | None = None
+        self._gated_since: float | None = None
+        self.gated_streak = False
         self._ever_valid = False
 
     # ------------------------------------------------------------------ the checks
@@ -116,6 +121,18 @@ class WindJudge:
         full = q[-1][0] - q[0][0] >= 0.8 * c.nis_window_s
         if c.nis_test and full:
             self.accel_consistent = self.nis_mean <= self.nis_bound
+
+    def _gate_check(self, t_s: float, nis: float) -> None:
+        """Every accelerometer sample gated for ``gated_streak_s``: the filter runs on its model alone."""
+        if math.isfinite(nis) and nis <= self.cfg.accel_gate:
+            self._gated_since = None
+            self.gated_streak = False
+            return
+        if not math.isfinite(nis):
+            return
+        if self._gated_since is None:
+            self._gated_since = t_s
+        self.gated_streak = t_s - self._gated_since >= self.cfg.gated_streak_s
 
     def _heading_check(self, t_s: float, yaw_rad: float, wind_n: float, wind_e: float) -> None:
         if t_s < self._next_heading_t:
@@ -162,8 +179,9 @@ class WindJudge:
         """One filter step: its time, wind (NED), accelerometer NIS, heading and its own flags. Returns
         (horizontal valid, vertical valid)."""
         self._nis_check(t_s, nis_accel)
+        self._gate_check(t_s, nis_accel)
         self._heading_check(t_s, yaw_rad, float(wind_ned[0]), float(wind_ned[1]))
-        passing = bool(filter_valid and self.accel_consistent and self.heading_ok)
+        passing = bool(filter_valid and self.accel_consistent and self.heading_ok and not self.gated_streak)
         if not passing:
             self._passing_since = None
         elif self._passing_since is None:
@@ -191,6 +209,9 @@ class WindJudge:
         if not self.accel_consistent:
             out.append(f"the accelerometer disagrees with the model (mean NIS {self.nis_mean:.1f} over "
                        f"{self.cfg.nis_window_s:.0f} s, bound {self.nis_bound:.1f})")
+        if self.gated_streak:
+            out.append(f"every accelerometer sample gated for {self.cfg.gated_streak_s:g} s or more: the filter "
+                       "runs on its model alone")
         if not self.heading_ok:
             out.append(f"a wind that turns with the vehicle ({self.heading_locked_mps:.1f} m/s fixed to the "
                        "airframe): calibrate the accelerometer offset")
@@ -203,7 +224,7 @@ class WindJudge:
                 "accel_nis_mean": self.nis_mean, "accel_nis_bound": self.nis_bound if c.nis_test else None,
                 "nis_test": "made" if c.nis_test else "not made: the accelerometer noise is adapted from the "
                                                       "innovations (accel_noise_source = \"vibration\" makes it)",
-                "accel_consistent": self.accel_consistent,
+                "accel_consistent": self.accel_consistent, "accel_gated_streak": self.gated_streak,
                 "heading_locked_mps": self.heading_locked_mps if self.heading_tested else None,
                 "heading_test": "made" if self.heading_tested else "not made: the heading has not changed by "
                                 f"{math.degrees(c.heading_min_change_rad):.0f} deg within {c.heading_window_s:.0f} s",

@@ -45,6 +45,23 @@ STATUS_NAMES = {mavlink.MAV_STATE_STANDBY: "STANDBY", mavlink.MAV_STATE_ACTIVE: 
                 mavlink.MAV_STATE_CRITICAL: "CRITICAL"}
 
 
+CLIMB_FIT_S = 1.0  # the start's vertical velocity: the slope of the fixes of this last second
+
+
+def climb_rate_down_mps(fixes: list[tuple[float, float]], t_s: float) -> float:
+    """The vertical velocity (down, m/s) at the estimator's start: the least-squares slope of the fixes'
+    heights (t_s, down_m) of the last CLIMB_FIT_S, at least three over 0.3 s; 0 where there are not. A
+    take-off is detected after a metre of climb: started at v_z = 0 mid-climb, the filter read the climb's
+    deceleration as a vertical wind (issue 24)."""
+    recent = [(t, d) for t, d in fixes if t_s - CLIMB_FIT_S <= t <= t_s + 1e-9]
+    if len(recent) < 3 or recent[-1][0] - recent[0][0] < 0.3:
+        return 0.0
+    t = np.array([r[0] for r in recent])
+    d = np.array([r[1] for r in recent])
+    tc = t - t.mean()
+    return float(tc @ (d - d.mean()) / (tc @ tc))
+
+
 class FlightEstimator:
     def __init__(self, config: ServiceConfig, recorder: FlightRecorder, event: Callable[[str, int], None],
                  imu_fresh: Callable[[], bool], origin: Callable[[], GeoReference | None],
@@ -70,6 +87,7 @@ class FlightEstimator:
         self._last_motor_t_s = -math.inf
         self._attitude: np.ndarray | None = None
         self._last_fix: GpsMeasurement | None = None
+        self._recent_fixes: deque[tuple[float, float]] = deque(maxlen=64)  # (t_s, down_m): the start's climb rate
         self._resets_said = 0  # of the running estimator's resets, how many have been told
         self._reset_reasons: dict[str, int] = {}
         self.phase = FlightPhase(config.airframe.mass_kg * config.airframe.gravity_mps2)
@@ -91,6 +109,7 @@ class FlightEstimator:
             self._phase_change(self.phase.thrust(item.thrust_n, item.t_s, scale), item.t_s)
         elif kind is GpsMeasurement:
             self._last_fix = item
+            self._recent_fixes.append((item.t_s, float(item.pos_ned_m[2])))
             self.recorder.gps(t_ns, item, self._origin())
             if self.estimator is not None:
                 self.estimator.update(item)
@@ -167,7 +186,8 @@ class FlightEstimator:
         est = self.cfg.estimator
         # the NIS tests the model only where R does not come from the innovations (estimation.validity)
         nis_test = est.accel_noise_source == "vibration" or est.accel_noise_max_mps2 <= est.accel_noise_mps2
-        return ValidityConfig(nis_test=nis_test, vertical_observable=observable, vertical_reason=why)
+        return ValidityConfig(nis_test=nis_test, vertical_observable=observable, vertical_reason=why,
+                              accel_gate=self.estimator.gate_accel)
 
     def _say_resets(self, est: WindUKF) -> None:
         """A reset of the filter (divergence, a covariance that is not positive definite, a non-finite
@@ -191,6 +211,7 @@ class FlightEstimator:
         vel = np.zeros(3)
         if fix.vel_ned_mps is not None and np.all(np.isfinite(fix.vel_ned_mps[:2])):
             vel[:2] = fix.vel_ned_mps[:2]
+        vel[2] = climb_rate_down_mps(list(self._recent_fixes), t_s)
         init = RigidBodyState(np.asarray(fix.pos_ned_m, float), vel, rot, np.zeros(3))
         scale0 = self._thrust_scale_now() if self.cfg.estimator.estimate_thrust_scale else 1.0
         ukf_config = self.cfg.estimator.ukf_config(self._imu_bias_corrected())
