@@ -221,12 +221,14 @@ def test_the_real_flights(tmp_path):
     where the judge finds nothing against it."""
     px4 = (ROOT / "companion" / "data" / "px4-quad.toml").read_text()
     settings = BatchSettings(config_text=px4, review=False)  # each flight calibrated on its own too
-    res = run_batch([str(REAL)], str(tmp_path), settings, workers=2)
+    # the folders this config is for (px4-recent's and the mast's vehicles have configs of their own: the mast
+    # flight is tests/test_mast_flight.py's, px4-recent's imports tests/test_importers.py's)
+    folders = [REAL / "px4-quad", REAL / "ardupilot-copter"]
+    res = run_batch([str(f) for f in folders], str(tmp_path), settings, workers=2)
     print(f"{len(res.rows)} real flights in {res.seconds:.0f} s; failed: {res.failed}")
-    logs = [p for ext in ("*.ulg", "*.bin", "*.tlog") for p in REAL.rglob(ext)]
+    logs = [p for f in folders for ext in ("*.ulg", "*.bin", "*.tlog") for p in f.rglob(ext)]
     assert not res.failed and len(res.rows) == len(logs)
-    # the folders this config is for (px4-recent's and the mast's vehicles have configs of their own)
-    own = [r for r in res.rows if Path(r["file"]).parent.name in ("px4-quad", "ardupilot-copter")]
+    own = res.rows
     grounded = [r for r in own if not r["airborne_s"]]
     flown = [r for r in own if r["airborne_s"] and r["airborne_s"] > 10.0]
     assert len(grounded) == 6 and all(r["wind_valid_share"] is None for r in grounded)
