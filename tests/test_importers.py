@@ -249,3 +249,16 @@ def test_tlog_import_keeps_frames_pymavlink_does_not_know_from_the_vehicle_only(
     raw = [bytes(d) for _, _, d in read_messages(str(tmp_path / "flight.mcap"), ("/mavlink/in",))]
     esc_frames = [f for f in raw if f[0] == 0xFD and int.from_bytes(f[7:10], "little") == 291]
     assert len(esc_frames) == 30 and all(f[5] == 1 for f in esc_frames)
+
+
+def test_calibrate_on_an_import_says_to_replay_first(tmp_path):
+    """A new user's first try after `companion import` (issue 25, point 18): it said "too little to
+    calibrate from (0 IMU samples)" for a whole flight."""
+    from companion.analysis.calibrate import calibrate
+    from companion.model.airframe import Airframe
+
+    src = tmp_path / "flight.ulg"
+    write_ulog(src)
+    import_log(src, tmp_path / "flight.mcap")
+    with pytest.raises(ValueError, match="run `companion replay"):
+        calibrate([str(tmp_path / "flight.mcap")], Airframe())
