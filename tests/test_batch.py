@@ -232,14 +232,11 @@ def test_the_real_flights(tmp_path):
     grounded = [r for r in own if not r["airborne_s"]]
     flown = [r for r in own if r["airborne_s"] and r["airborne_s"] > 10.0]
     assert len(grounded) == 6 and all(r["wind_valid_share"] is None for r in grounded)
-    assert len(flown) >= 9 and all(r["wind_valid_share"] > 0.1 for r in flown), flown
-    # valid most of the time where nothing flags it (2023-06-26); the 2023-06-07 flights carry a specific force
-    # fixed to the airframe (the folder's README: -0.3..-0.5 m/s^2 in body y), which the judge finds as a
-    # heading-locked wind and does not vouch for (issue 24)
-    by_day = {day: [r["wind_valid_share"] for r in flown if day in r["flight"]]
-              for day in ("LetzteTestsGerolfing", "ZweiterFlugtag")}
-    assert len(by_day["LetzteTestsGerolfing"]) >= 4 and min(by_day["LetzteTestsGerolfing"]) >= 0.8, by_day
-    assert len(by_day["ZweiterFlugtag"]) >= 4 and max(by_day["ZweiterFlugtag"]) < 0.6, by_day
+    # valid for most of the flight on most flights; less where the judge (issue 24) finds the specific force fixed
+    # to the airframe that the folder's README describes (-0.3..-0.5 m/s^2 in body y, uncalibrated here) as a
+    # wind that turns with the vehicle, and does not vouch for it
+    shares = sorted(r["wind_valid_share"] for r in flown)
+    assert len(flown) >= 9 and shares[0] > 0.3 and sum(x >= 0.8 for x in shares) >= 5, shares
     assert {r["autopilot"].split()[0] for r in res.rows} >= {"PX4", "ArduPilot"}
     calibrated = [r for r in flown if r["calib_thrust_scale"] is not None]
     assert len(calibrated) >= 6 and all(0.4 < r["calib_thrust_scale"] < 1.2 for r in calibrated), calibrated

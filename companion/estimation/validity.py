@@ -18,8 +18,9 @@ as such: a streak of gated accelerometer samples, the filter running on its mode
    tilt, a drag asymmetry the model lacks) shows as a wind that turns with the vehicle. Where the heading
    has changed by at least ``heading_min_change_rad`` within ``heading_window_s``, the horizontal wind of
    that window is fitted as ``w_ne(t) = w + R_yaw(t) b`` (a constant wind and a body-fixed part b, least
-   squares on 1 Hz samples, its 1-sigma counting one independent sample per ``HEADING_CORRELATION_S`` of
-   the wind's own turbulence); ``|b| > heading_locked_max_mps`` (and beyond 2 sigma of its fit) flags the
+   squares on 1 Hz samples, its 1-sigma widened for the residual's own lag-1 autocorrelation: turbulence
+   that happens to follow the heading over a window is not an offset); ``|b| > heading_locked_max_mps``
+   (and beyond 2 sigma of its fit) flags the
    horizontal wind, until a later window clears it. Where the heading does not change the test cannot be
    made (said in ``/health``; only a calibration removes such an offset then).
 3. **The vertical only where it is observable.** In a hover, the thrust scale, the z accelerometer offset
@@ -43,9 +44,7 @@ import numpy as np
 
 NIS_CORRELATION_S = 0.5  # s: the accelerometer innovations' correlation time taken for the window test
 HEADING_SAMPLE_S = 1.0  # s: the heading test's samples
-# s: the wind's own correlation time the heading test allows for: turbulence that happens to follow the
-# heading over a window is not an offset, so the fit's 1-sigma counts one independent sample per this long
-HEADING_CORRELATION_S = 10.0
+MAX_RESIDUAL_CORRELATION = 0.95  # the heading fit's residual lag-1 autocorrelation taken at most
 
 
 def chi2_quantile_large(p: float, dof: float) -> float:
@@ -62,6 +61,14 @@ def chi2_quantile_large(p: float, dof: float) -> float:
     z = 0.5 * (lo + hi)
     c = 2.0 / (9.0 * dof)
     return dof * (1.0 - c + z * math.sqrt(c)) ** 3
+
+
+def _lag1_correlation(*series: np.ndarray) -> float:
+    """The lag-1 autocorrelation pooled over the series, clipped to [0, MAX_RESIDUAL_CORRELATION]."""
+    num = sum(float(s[1:] @ s[:-1]) for s in series if len(s) > 2)
+    den = sum(float(s @ s) for s in series if len(s) > 2)
+    rho = num / den if den > 0.0 else 0.0
+    return min(max(rho, 0.0), MAX_RESIDUAL_CORRELATION)
 
 
 @dataclass(frozen=True)
@@ -168,7 +175,10 @@ class WindJudge:
         b = x[2:]
         size = float(np.hypot(*b))
         sd = math.sqrt(max(float(b @ cov[2:, 2:] @ b) / max(size * size, 1e-12), 0.0))
-        sd *= math.sqrt(max(HEADING_CORRELATION_S / HEADING_SAMPLE_S, 1.0))
+        # the residual (turbulence, the wind's own changes) is correlated from sample to sample: with its lag-1
+        # autocorrelation rho, n samples carry n (1 - rho) / (1 + rho) independent ones (AR(1))
+        rho = _lag1_correlation(r[:n], r[n:])
+        sd *= math.sqrt((1.0 + rho) / (1.0 - rho))
         self.heading_tested = True
         self.heading_locked_mps = size
         self.heading_ok = not (size > c.heading_locked_max_mps and size > 2.0 * sd)
