@@ -236,3 +236,19 @@ def test_a_rotation_that_is_not_c_ordered_is_read_right(flight):
     """The ahead-of-time module reads arrays as C-ordered without checking; the filter hands it such."""
     sc, rec = flight
     _fly_both(_pair(sc, rec), rec, fortran_rot_at=50)
+
+
+def test_the_compiled_modules_name_covers_the_constants_it_compiles_in(tmp_path, monkeypatch):
+    """ukf_kernel_api's slot constants are compiled into the module: a change to that file must name a new
+    module (issue 25, point 14), as a change to the kernel or to so3 does."""
+    from pathlib import Path
+
+    from companion.estimation import ukf_kernel_api as kapi
+
+    before = kapi.module_name()
+    copy = tmp_path / "ukf_kernel_api.py"
+    copy.write_bytes(Path(kapi.__file__).read_bytes() + b"\n# a slot moved\n")
+    swapped = tuple(copy if Path(p).name == "ukf_kernel_api.py" else p for p in kapi.SOURCES)
+    assert swapped != kapi.SOURCES  # the file is among the sources
+    monkeypatch.setattr(kapi, "SOURCES", swapped)
+    assert kapi.module_name() != before

@@ -55,7 +55,9 @@ SIGNATURE = (
     "float64[:,::1], float64[:,::1], float64[::1], int64[::1], float64, float64[::1], float64, float64, float64)")
 
 # what the compiled module is made of: the kernel, and the rotation's exponential it calls (model.so3)
-SOURCES = (Path(__file__).with_name("ukf_kernel.py"), Path(__file__).parents[1] / "model" / "so3.py")
+# what the compiled module is made of: the kernel, the rotations it calls, and this module, whose slot
+# constants the kernel compiles in (issue 25, point 14: a module built before a slot moved read wrong slots)
+SOURCES = (Path(__file__).with_name("ukf_kernel.py"), Path(__file__).parents[1] / "model" / "so3.py", Path(__file__))
 BUILD_TIMEOUT_S = 900.0
 
 
