@@ -101,13 +101,13 @@ def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | N
                 est_t.append(stamp_s(p))
                 if first_state is None:
                     first_state = p
-    mot = prior.motors
-    esc = esc_rotor_rpm(paths, mot, link) if link is not None else None
-    motor_reports = len(mot_t) if len(mot_t) else (len(esc[0]) if esc is not None else 0)
     if not imu_t and not est_t and any(True for _ in read_messages(str(paths[0]), ("/mavlink/in",))):
         raise ValueError(f"{paths[0]}: only the vehicle's raw frames (a `companion import`, or a log whose records "
                          "were not written): run `companion replay LOG --config ... --out REPLAYED.mcap` first, "
                          "then calibrate REPLAYED.mcap")
+    mot = prior.motors
+    esc = esc_rotor_rpm(paths, mot, link) if link is not None else None  # a pass over the raw frames
+    motor_reports = len(mot_t) if len(mot_t) else (len(esc[0]) if esc is not None else 0)
     if len(imu_t) < 1000 or motor_reports < 10 or len(gps_t) < 10 or first_state is None:
         raise ValueError(f"{', '.join(map(str, paths))}: too little to calibrate from ({len(imu_t)} IMU samples, "
                          f"{len(mot_t)} motor outputs and {len(esc[0]) if esc is not None else 0} ESC reports, "

@@ -35,6 +35,7 @@ GPS position: ``x_gps = x + n_p`` (linear; fused by the exact Kalman update).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -345,7 +346,7 @@ class VibrationNoise:
         self.window_s = window_s
         self.inv_mass = inv_mass
         self.var = [self.floor2] * 3
-        self._window: list[tuple[float, float, float, float]] = []  # (t_s, s_x, s_y, s_z)
+        self._window: deque[tuple[float, float, float, float]] = deque()  # (t_s, s_x, s_y, s_z)
         self._sums = [0.0, 0.0, 0.0]
         self._last_t: float | None = None
 
@@ -363,7 +364,7 @@ class VibrationNoise:
         for i in range(3):
             sums[i] += s[i]
         while len(win) > 3 and win[0][0] <= t_s - self.window_s:
-            old = win.pop(0)
+            old = win.popleft()
             for i in range(3):
                 sums[i] -= old[i + 1]
         dt = t_s - self._last_t if self._last_t is not None else 0.0

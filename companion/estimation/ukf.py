@@ -63,6 +63,19 @@ VELOCITY_UNSEEN_VAR = 1e8  # (m/s)^2: a velocity row a measurement does not have
 _STALE = {VelocityMeasurement: "velocity_stale", AttitudeMeasurement: "attitude_stale"}
 
 
+def fix_slope(t_s: np.ndarray, pos: np.ndarray):
+    """The velocity and its 1-sigma from a least-squares straight line through positions ``pos`` (N, k)
+    at times ``t_s`` (N,), or None with fewer than three of them or less than 0.3 s between the first and
+    the last: ``v = sum tc (p - mean p) / sum tc^2``, tc the times about their mean."""
+    if len(t_s) < 3 or t_s[-1] - t_s[0] < 0.3:
+        return None
+    tc = t_s - t_s.mean()
+    v = tc @ (pos - pos.mean(axis=0)) / (tc @ tc)
+    resid = pos - pos.mean(axis=0) - np.outer(tc, v)
+    noise = np.sqrt(np.maximum(np.sum(resid**2, axis=0) / max(len(t_s) - 2, 1), 0.0))
+    return v, noise / math.sqrt(tc @ tc)
+
+
 @dataclass(frozen=True)
 class UkfConfig:
     wind: WindProcess = field(default_factory=lambda: WindProcess("constant_rate", q_wind=0.1, q_rate=1.5))
@@ -299,17 +312,7 @@ class WindUKF(WindEstimator):
         RESET_SLOPE_S (at least three fixes over 0.3 s), or None."""
         fixes = [f for f in self._recent_fixes if f.t_s >= self._recent_fixes[-1].t_s - RESET_SLOPE_S] \
             if self._recent_fixes else []
-        if len(fixes) < 3:
-            return None
-        t = np.array([f.t_s for f in fixes])
-        if t[-1] - t[0] < 0.3:
-            return None
-        p = np.array([f.pos_ned_m for f in fixes], float)
-        tc = t - t.mean()
-        v = tc @ (p - p.mean(axis=0)) / (tc @ tc)
-        resid = p - p.mean(axis=0) - np.outer(tc, v)
-        noise = np.sqrt(np.maximum(np.sum(resid**2, axis=0) / max(len(t) - 2, 1), 0.0))
-        return v, noise / math.sqrt(tc @ tc)
+        return fix_slope(np.array([f.t_s for f in fixes]), np.array([f.pos_ned_m for f in fixes], float))
 
     # ------------------------------------------------------------------ WindEstimator
     def hold_thrust(self, thrust_n: float, thrust_age_s: float = 0.0) -> None:

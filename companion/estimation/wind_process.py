@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-VERTICAL_RATE_STD = 1e-3  # m/s^2: the vertical rate's variance under the vertical prior (module docstring)
+VERTICAL_RATE_STD = 1e-3  # m/s^2: the vertical rate's 1-sigma under the vertical prior (module docstring)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.estimation.ukf import WindUKF  # noqa: E402
+from companion.estimation.ukf import WindUKF, fix_slope  # noqa: E402
 from companion.estimation.validity import ValidityConfig, WindJudge  # noqa: E402
 from companion.model import so3  # noqa: E402
 from companion.model.geo import GeoReference  # noqa: E402
@@ -54,12 +54,8 @@ def climb_rate_down_mps(fixes: list[tuple[float, float]], t_s: float) -> float:
     take-off is detected after a metre of climb: started at v_z = 0 mid-climb, the filter read the climb's
     deceleration as a vertical wind (issue 24)."""
     recent = [(t, d) for t, d in fixes if t_s - CLIMB_FIT_S <= t <= t_s + 1e-9]
-    if len(recent) < 3 or recent[-1][0] - recent[0][0] < 0.3:
-        return 0.0
-    t = np.array([r[0] for r in recent])
-    d = np.array([r[1] for r in recent])
-    tc = t - t.mean()
-    return float(tc @ (d - d.mean()) / (tc @ tc))
+    slope = fix_slope(np.array([r[0] for r in recent]), np.array([[r[1]] for r in recent], float).reshape(-1, 1))
+    return float(slope[0][0]) if slope is not None else 0.0
 
 
 class FlightEstimator:
