@@ -9,7 +9,7 @@ from companion.analysis.replay import replay
 from companion.importers import import_log
 from companion.logs.reader import read_messages, stamp_s
 from companion.service.config import config_from_table
-from companion.service.phase import ALTITUDE_WINDOW_S, TAKEOFF_CLIMB_M, FlightPhase
+from companion.service.phase import ALTITUDE_WINDOW_S, TAKEOFF_CLIMB_M, TAKEOFF_THRUST_S, FlightPhase
 
 ON_GROUND, IN_AIR = 1, 2  # MAV_LANDED_STATE
 
@@ -33,7 +33,8 @@ def test_the_land_detector_alone_does_not_make_a_take_off():
     assert p.phase == FlightPhase.DISARMED
     assert p.report(armed=True, landed_state=None) == FlightPhase.ON_GROUND
     p.report(armed=None, landed_state=IN_AIR)  # PX4's detector on six ground logs: "not landed"
-    p.thrust(30.0)  # and a thrust model that reads more than the weight
+    p.thrust(30.0, _clock[0])  # and a thrust model that reads more than the weight
+    p.thrust(30.0, _clock[0] + 1.0)
     _fixes(p, -(TAKEOFF_CLIMB_M - 0.2))
     assert not p.in_air
     assert _fixes(p, -(TAKEOFF_CLIMB_M + 0.1)) == FlightPhase.IN_AIR
@@ -46,8 +47,25 @@ def test_without_a_land_detector_the_thrust_carrying_the_weight_is_a_take_off():
     p = FlightPhase(weight_n=20.0)
     p.report(armed=True, landed_state=None)
     _fixes(p, -50.0)
-    assert p.thrust(5.0) is None and not p.in_air
-    assert p.thrust(19.0) == FlightPhase.IN_AIR
+    t = _clock[0]
+    assert p.thrust(5.0, t) is None and not p.in_air
+    assert p.thrust(19.0, t + 0.1) is None  # the first report of it: a spool-up, maybe
+    assert p.thrust(19.0, t + 0.1 + TAKEOFF_THRUST_S) == FlightPhase.IN_AIR
+
+
+def test_a_spool_up_that_over_reads_the_motor_model_is_not_a_take_off():
+    """A throttle punched on the ground: the static motor model reads the command's thrust before the
+    rotors have it. Short of TAKEOFF_THRUST_S of it, the vehicle is still on the ground (issue 24: it was
+    a take-off at the first report, and the estimator then started on the ground)."""
+    p = FlightPhase(weight_n=20.0)
+    p.report(armed=True, landed_state=None)
+    _fixes(p, 0.0)
+    t = _clock[0]
+    for k in range(int(TAKEOFF_THRUST_S / 0.02)):  # 50 Hz motor reports, short of TAKEOFF_THRUST_S
+        assert p.thrust(24.0, t + 0.02 * k) is None
+    assert p.thrust(8.0, t + TAKEOFF_THRUST_S) is None and not p.in_air
+    assert p.thrust(24.0, t + TAKEOFF_THRUST_S + 0.02) is None  # the clock of the load starts again
+    assert not p.in_air
 
 
 def test_the_climb_counts_from_where_the_vehicle_armed():
@@ -184,7 +202,8 @@ def test_a_service_that_joins_a_vehicle_in_flight_takes_the_air_from_the_detecto
     p = FlightPhase(weight_n=20.0)
     _fixes(p, -18.0)  # the first fixes are already at height
     assert p.report(armed=True, landed_state=IN_AIR) is None and not p.in_air  # no thrust heard yet
-    assert p.thrust(19.0) == FlightPhase.IN_AIR
+    assert p.thrust(19.0, _clock[0]) is None
+    assert p.thrust(19.0, _clock[0] + TAKEOFF_THRUST_S) == FlightPhase.IN_AIR
     assert p.joined_armed and p.climb_m() == 0.0
 
 
@@ -193,7 +212,7 @@ def test_joining_armed_on_the_ground_with_idle_rotors_is_not_a_flight():
     p = FlightPhase(weight_n=20.0)
     _fixes(p, 0.0)
     p.report(armed=True, landed_state=IN_AIR)
-    assert p.thrust(4.0) is None and not p.in_air
+    assert p.thrust(4.0, _clock[0]) is None and p.thrust(4.0, _clock[0] + 1.0) is None and not p.in_air
     _fixes(p, -0.3)
     assert not p.in_air
 
@@ -204,7 +223,8 @@ def test_after_a_disarm_the_joined_rule_no_longer_applies():
     p.report(armed=False, landed_state=ON_GROUND)
     _fixes(p, 0.0)
     p.report(armed=True, landed_state=IN_AIR)
-    assert p.thrust(25.0) is None and not p.in_air  # a take-off needs its climb again
+    assert p.thrust(25.0, _clock[0]) is None and p.thrust(25.0, _clock[0] + 1.0) is None
+    assert not p.in_air  # a take-off needs its climb again
     assert _fixes(p, -(TAKEOFF_CLIMB_M + 0.1)) == FlightPhase.IN_AIR
 
 
@@ -217,3 +237,54 @@ def test_the_estimator_starts_with_the_climb_rate_of_the_last_fixes():
     assert abs(climb_rate_down_mps(fixes, 11.9) + 1.5) < 1e-9
     assert climb_rate_down_mps(fixes[:2], 10.1) == 0.0  # too few to tell
     assert climb_rate_down_mps([(0.0, 0.0), (0.05, 0.0), (0.1, -1.0)], 0.1) == 0.0  # over too short a time
+
+
+def _airborne(p, seconds, accel_z, thrust_n, rate_hz=200.0):
+    """IMU samples at ``rate_hz`` for ``seconds``; the last phase change they make."""
+    out = None
+    for _ in range(int(round(seconds * rate_hz))):
+        _clock[0] += 1.0 / rate_hz
+        out = p.imu(_clock[0], accel_z, thrust_n) or out
+    return out
+
+
+def test_the_airborne_thrust_scale_is_the_accelerometer_against_the_motor_model_without_the_newest_second():
+    from companion.service.phase import AirborneThrustScale
+
+    s = AirborneThrustScale(mass_kg=2.0)
+    assert s.value(fallback=0.9) == 0.9
+    t = 0.0
+    for _ in range(600):  # 3 s of hover on a motor model that reads 25% high: 25 N for 20 N
+        t += 0.005
+        s.add(t, -10.0, 25.0)
+    assert abs(s.value(1.0) - 0.8) < 1e-9
+    for _ in range(150):  # the newest 0.75 s: a touchdown, the ground carrying half
+        t += 0.005
+        s.add(t, -10.0, 12.5)
+    assert abs(s.value(1.0) - 0.8) < 1e-9
+
+
+def test_the_ground_reaction_is_a_touchdown_while_the_rotors_still_carry_most_of_the_weight():
+    """At a SITL touchdown the rotors carried 65% of the weight for 0.2 s and the ground a third (issue 24:
+    the load test alone vouched for 40 ms of wind on the ground). The accelerometer feels the ground's
+    reaction; a descent at the same thrust, with nothing under it, does not."""
+    from companion.service.phase import GROUND_REACTION_FRACTION, UNLOADED_S
+
+    p = FlightPhase(weight_n=20.0, mass_kg=2.0)
+    p.report(armed=True, landed_state=IN_AIR)
+    _fixes(p, 0.0)
+    assert _fixes(p, -1.5) == FlightPhase.IN_AIR
+    assert _airborne(p, 3.0, -10.0, 25.0) is None  # hover on a motor model 25% high
+    # a descent at 70% of the weight: the specific force is the thrust's, 7 m/s^2
+    assert _airborne(p, 0.5, -0.8 * 25.0 * 0.7 / 2.0, 25.0 * 0.7) is None and p.in_air
+    # touchdown: the same thrust, the accelerometer reading 1 g (the ground carries 30%)
+    assert _airborne(p, UNLOADED_S / 2, -10.0, 25.0 * 0.7 / 0.8 * 0.7) is None  # briefly: not yet
+    assert _airborne(p, UNLOADED_S, -10.0, 25.0 * 0.7 / 0.8 * 0.7) == FlightPhase.ON_GROUND
+    assert p.touchdown and p.reaction_fraction > GROUND_REACTION_FRACTION
+    # high up, the same reading (a hard pull-up) is not a touchdown
+    q = FlightPhase(weight_n=20.0, mass_kg=2.0)
+    q.report(armed=True, landed_state=IN_AIR)
+    _fixes(q, 0.0)
+    assert _fixes(q, -10.0) == FlightPhase.IN_AIR
+    assert _airborne(q, 3.0, -10.0, 25.0) is None
+    assert _airborne(q, 0.5, -10.0, 12.0) is None and q.in_air

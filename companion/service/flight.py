@@ -80,13 +80,14 @@ class FlightEstimator:
         self.step_us: deque[float] = deque(maxlen=20000)
         self.latency_us: deque[float] = deque(maxlen=20000)
         self._held_thrust_n = config.airframe.hover_thrust_n
+        self._start_thrust_scale = 1.0  # the running estimator's thrust scale at its start (service.phase)
         self._last_motor_t_s = -math.inf
         self._attitude: np.ndarray | None = None
         self._last_fix: GpsMeasurement | None = None
         self._recent_fixes: deque[tuple[float, float]] = deque(maxlen=64)  # (t_s, down_m): the start's climb rate
         self._resets_said = 0  # of the running estimator's resets, how many have been told
         self._reset_reasons: dict[str, int] = {}
-        self.phase = FlightPhase(config.airframe.mass_kg * config.airframe.gravity_mps2)
+        self.phase = FlightPhase(config.airframe.mass_kg * config.airframe.gravity_mps2, config.airframe.mass_kg)
         # the last samples (about 1 s) and the thrust held with each: the vibration and the thrust scale
         # an estimator starts from
         self._recent: deque[tuple[np.ndarray, float]] = deque(maxlen=400)
@@ -101,8 +102,8 @@ class FlightEstimator:
             self._held_thrust_n = item.thrust_n
             self._last_motor_t_s = item.t_s
             self.recorder.motors(t_ns, item)
-            scale = self.estimator.thrust_scale() if self.estimator is not None else 1.0
-            self._phase_change(self.phase.thrust(item.thrust_n, item.t_s, scale), item.t_s)
+            # the touchdown test's scale is measured apart from the running filter (service.phase)
+            self._phase_change(self.phase.thrust(item.thrust_n, item.t_s, self._start_thrust_scale), item.t_s)
         elif kind is GpsMeasurement:
             self._last_fix = item
             self._recent_fixes.append((item.t_s, float(item.pos_ned_m[2])))
@@ -137,13 +138,19 @@ class FlightEstimator:
         ended = self.estimator is not None
         if ended:
             self._stop()
-        why = f" (the rotors carry {self.phase.load_fraction:.0%} of the weight)" if self.phase.touchdown else ""
+        why = ""
+        if self.phase.touchdown:
+            ground = self.phase.reaction_fraction
+            why = (f" (the rotors carry {self.phase.load_fraction:.0%} of the weight"
+                   + (f", the ground {ground:.0%})" if math.isfinite(ground) else ")"))
         self._event(f"{new} at t={t_s:.2f} s{why}: no wind while on the ground"
                     + ("; the wind estimate ends" if ended else ""), mavlink.MAV_SEVERITY_INFO)
 
     def _imu(self, item: ImuMeasurement, arrival_ns: int, t_ns: int) -> None:
         self.recorder.imu(t_ns, item)
         self._recent.append((item.accel_body_mps2, self._held_thrust_n))
+        self._phase_change(self.phase.imu(item.t_s, float(item.accel_body_mps2[2]), self._held_thrust_n,
+                                          self._start_thrust_scale), item.t_s)
         est = self.estimator
         if est is not None and item.t_s - est.t_s > MAX_IMU_GAP_S + est.config.fusion_horizon_s:
             self._stop()
@@ -164,8 +171,10 @@ class FlightEstimator:
         self._say_resets(est)
         now = est.wind_now()
         judge = self.judge
+        aided = (est.counters.get("velocity_fused", 0), est.counters.get("velocity_gate", 0)) \
+            if self.cfg.estimator.autopilot_velocity_noise_mps > 0.0 else None
         valid, vertical = judge.step(est.t_s, now[0], est.last_nis.get("accel", math.nan), est.heading_rad(),
-                                     now[2], now[3])
+                                     now[2], now[3], aided)
         if judge.changes:
             self._say_validity(judge)
         trusted = valid and self._inputs_fresh(est)
@@ -210,6 +219,7 @@ class FlightEstimator:
         vel[2] = climb_rate_down_mps(list(self._recent_fixes), t_s)
         init = RigidBodyState(np.asarray(fix.pos_ned_m, float), vel, rot, np.zeros(3))
         scale0 = self._thrust_scale_now() if self.cfg.estimator.estimate_thrust_scale else 1.0
+        self._start_thrust_scale = scale0
         ukf_config = self.cfg.estimator.ukf_config(self._imu_bias_corrected())
         self.estimator = WindUKF(self.cfg.airframe, init, ukf_config,
                                  force_dist_ned_n=self.cfg.airframe.disturbance_force_ned_n, t0_s=t_s,

@@ -22,10 +22,23 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   there is no ground height to climb from. The rotors' load keeps the six real PX4 ground logs (armed,
   "not landed", motors barely turning) on the ground;
 - a vehicle that never sends a landed state (a SITL, an autopilot that does not stream it) and is armed
-  is in the air as soon as its rotors carry TAKEOFF_THRUST_FRACTION of its weight, or it has climbed;
+  is in the air once its rotors have carried TAKEOFF_THRUST_FRACTION of its weight for TAKEOFF_THRUST_S,
+  or it has climbed. Not at the first report of that thrust: in a spool-up the command leads the rotors
+  (a motor's time constant is tens of milliseconds, a throttle punched to take-off over-reads the
+  static motor model for a moment), and an estimator started then, on the ground, reads the ground's
+  reaction as an updraft (issue 24);
 - in the air, a touchdown is the rotors carrying less than UNLOADED_FRACTION of the weight for
-  UNLOADED_S within TOUCHDOWN_HEIGHT_M of where the vehicle took off (the thrust as the estimator's
-  thrust scale corrects it): the ground is carrying the rest. A land detector takes a second or more to
+  UNLOADED_S within TOUCHDOWN_HEIGHT_M of where the vehicle took off: the ground is carrying the rest;
+  or, as directly, the ground's reaction there: the body-z force the accelerometer measures beyond the
+  rotors' thrust, ``N = m (-a_z) - k T`` (the rotors carry thrust only; in the air the rest is vertical
+  drag, a fraction of a newton at a landing's speed), over GROUND_REACTION_FRACTION of the weight as a
+  mean over UNLOADED_S. At a SITL touchdown the rotors still carried 65% of the weight for 0.2 s while
+  the ground carried a third: the load test alone vouched for 40 ms of wind on the ground.
+  The thrust is the motor model's times the scale the accelerometer measured in the air before the
+  last whole second (AirborneThrustScale), never the running filter's scale: at a touchdown the filter
+  explains the ground's reaction by changing its scale, and a test that used it saw the touchdown late
+  (issue 24: 40 ms of wind vouched for on the ground at a SITL landing). The scale measured at the
+  estimator's start stands in until a second of flight is measured. A land detector takes a second or more to
   say so (PX4's needs its criteria to hold for a while; the SITL's 0.5 s), and in that time the filter
   read the ground's reaction as an updraft: on the SITL's landings its wind went 3-4 m/s off
   horizontally and 30 m/s vertically while still valid.
@@ -38,19 +51,68 @@ from collections import deque
 
 TAKEOFF_CLIMB_M = 1.0
 TAKEOFF_THRUST_FRACTION = 0.9
+TAKEOFF_THRUST_S = 0.5
 ALTITUDE_WINDOW_S = 0.5
 UNLOADED_FRACTION = 0.6
 UNLOADED_S = 0.1
 TOUCHDOWN_HEIGHT_M = 2.0
+GROUND_REACTION_FRACTION = 0.25
 MAV_LANDED_STATE_ON_GROUND = 1  # MAVLink MAV_LANDED_STATE
 MAV_LANDED_STATE_IN_AIR = 2
+
+
+AIRBORNE_SCALE_BIN_S = 1.0
+AIRBORNE_SCALE_BINS = 10
+
+
+class AirborneThrustScale:
+    """The motor model's thrust scale as the accelerometer measured it in the air, apart from the filter:
+
+        k = m * sum(-a_z) / sum(T_model)
+
+    over the IMU samples of the last AIRBORNE_SCALE_BINS whole bins of AIRBORNE_SCALE_BIN_S before the
+    newest whole bin, ``a_z`` the body-z specific force and ``T_model`` the motor model's thrust held at
+    that sample (project model: ``a_z = -(k T_model + D_z) / m``; the vertical drag averages out over
+    seconds of flight and is left out). The newest second is left out: a touchdown's samples, the ground
+    carrying part of the weight, must not lower the scale that is to find it."""
+
+    def __init__(self, mass_kg: float):
+        self.mass_kg = mass_kg
+        self._bins: deque[tuple[float, float]] = deque(maxlen=AIRBORNE_SCALE_BINS + 1)  # (sum m(-a_z), sum T)
+        self._bin_end_s = math.nan
+        self._force = self._thrust = 0.0
+
+    def clear(self) -> None:
+        self._bins.clear()
+        self._bin_end_s = math.nan
+        self._force = self._thrust = 0.0
+
+    def add(self, t_s: float, accel_z_mps2: float, thrust_n: float) -> None:
+        if not t_s < self._bin_end_s:  # also the first sample (NaN)
+            if math.isfinite(self._bin_end_s) and self._thrust > 0.0:
+                self._bins.append((self._force, self._thrust))
+            if math.isfinite(self._bin_end_s) and t_s > self._bin_end_s + AIRBORNE_SCALE_BIN_S:
+                self._bins.clear()  # a gap: the bins before it are not of this stretch of flight
+            self._bin_end_s = t_s + AIRBORNE_SCALE_BIN_S
+            self._force = self._thrust = 0.0
+        self._force -= self.mass_kg * accel_z_mps2
+        self._thrust += thrust_n
+
+    def value(self, fallback: float) -> float:
+        """The scale, or ``fallback`` until two whole bins are in (the newest is left out)."""
+        if len(self._bins) < 2:
+            return fallback
+        older = list(self._bins)[:-1]
+        thrust = sum(t for _, t in older)
+        return sum(f for f, _ in older) / thrust if thrust > 0.0 else fallback
 
 
 class FlightPhase:
     DISARMED, ON_GROUND, IN_AIR = "disarmed", "on ground", "in air"
 
-    def __init__(self, weight_n: float):
+    def __init__(self, weight_n: float, mass_kg: float | None = None):
         self.weight_n = weight_n
+        self.airborne_scale = AirborneThrustScale(mass_kg if mass_kg is not None else weight_n / 9.80665)
         self.armed: bool | None = None  # None: no HEARTBEAT yet
         self.landed_state: int | None = None  # None: the vehicle never said
         self.phase = self.ON_GROUND
@@ -58,10 +120,15 @@ class FlightPhase:
         self._alt_m = math.nan  # the mean altitude of the fixes of the last ALTITUDE_WINDOW_S
         self._alts: deque[tuple[float, float]] = deque()  # (t_s, altitude up)
         self._thrust_n = 0.0
+        self._loaded_since: float | None = None  # since when the rotors carry TAKEOFF_THRUST_FRACTION
+        self._loaded_s = -math.inf  # for how long, at the last motor report
         self._unloaded_since: float | None = None
+        self._reactions: deque[tuple[float, float]] = deque()  # (t_s, N) of the last UNLOADED_S near the ground
+        self._reaction_sum_n = 0.0
         self._touched_down = False
         self.touchdown = False  # the last change to ON_GROUND was the rotors' load, not the land detector
         self.load_fraction = math.nan  # of the weight, the rotors' last (scaled) thrust
+        self.reaction_fraction = math.nan  # of the weight, the ground's reaction that made the touchdown
         # the first HEARTBEAT was armed: the service joined a vehicle that may be flying, with no
         # arming point; cleared by a disarm or the land detector's ON_GROUND
         self.joined_armed = False
@@ -97,11 +164,43 @@ class FlightPhase:
             self._ground_alt_m = self._alt_m  # no arming point yet: the ground is where a fix found it
         return self._decide()
 
-    def thrust(self, thrust_n: float, t_s: float | None = None, scale: float = 1.0) -> str | None:
-        """A motor report's thrust (N, from the motor model), and the estimator's thrust scale for it."""
+    def imu(self, t_s: float, accel_z_mps2: float, thrust_n: float, scale: float = 1.0) -> str | None:
+        """An IMU sample's body-z specific force and the motor model's thrust held with it: in the air,
+        they measure the thrust scale (AirborneThrustScale) and, near the take-off height, the ground's
+        reaction (``scale`` as in ``thrust``). The new phase if it changed."""
+        if self.phase != self.IN_AIR:
+            return None
+        airborne = self.airborne_scale
+        reactions = self._reactions
+        if self.climb_m() < TOUCHDOWN_HEIGHT_M:
+            reaction_n = -airborne.mass_kg * accel_z_mps2 - airborne.value(scale) * thrust_n
+            reactions.append((t_s, reaction_n))
+            self._reaction_sum_n += reaction_n
+            while reactions[0][0] <= t_s - UNLOADED_S:
+                self._reaction_sum_n -= reactions.popleft()[1]
+            if (t_s - reactions[0][0] >= UNLOADED_S * 0.8
+                    and self._reaction_sum_n > GROUND_REACTION_FRACTION * self.weight_n * len(reactions)):
+                self._touched_down = True
+                self.reaction_fraction = self._reaction_sum_n / len(reactions) / self.weight_n
+                return self._decide()
+        elif reactions:
+            reactions.clear()
+            self._reaction_sum_n = 0.0
+        airborne.add(t_s, accel_z_mps2, thrust_n)
+        return None
+
+    def thrust(self, thrust_n: float, t_s: float, scale: float = 1.0) -> str | None:
+        """A motor report's thrust (N, from the motor model) at vehicle time ``t_s``; ``scale`` the thrust
+        scale until the air has measured one (AirborneThrustScale): the estimator's at its start."""
+        scale = self.airborne_scale.value(scale)
         self._thrust_n = thrust_n
+        if thrust_n < TAKEOFF_THRUST_FRACTION * self.weight_n:
+            self._loaded_since = None
+        elif self._loaded_since is None or t_s < self._loaded_since:
+            self._loaded_since = t_s
+        self._loaded_s = t_s - self._loaded_since if self._loaded_since is not None else -math.inf
         self.load_fraction = thrust_n * scale / self.weight_n
-        if (t_s is not None and self.phase == self.IN_AIR and self.load_fraction < UNLOADED_FRACTION
+        if (self.phase == self.IN_AIR and self.load_fraction < UNLOADED_FRACTION
                 and self.climb_m() < TOUCHDOWN_HEIGHT_M):
             if self._unloaded_since is None:
                 self._unloaded_since = t_s
@@ -124,10 +223,10 @@ class FlightPhase:
             new = self.IN_AIR  # until a disarm or the land detector says otherwise
         elif self.climb_m() >= TAKEOFF_CLIMB_M:
             new = self.IN_AIR
-        elif self.landed_state is None and self._thrust_n >= TAKEOFF_THRUST_FRACTION * self.weight_n:
+        elif self.landed_state is None and self._loaded_s >= TAKEOFF_THRUST_S:
             new = self.IN_AIR
         elif (self.joined_armed and self.landed_state == MAV_LANDED_STATE_IN_AIR
-              and self._thrust_n >= TAKEOFF_THRUST_FRACTION * self.weight_n):
+              and self._loaded_s >= TAKEOFF_THRUST_S):
             new = self.IN_AIR  # joined in flight: no ground to climb from
         else:
             new = self.ON_GROUND
@@ -136,7 +235,12 @@ class FlightPhase:
         self.phase = new
         self.touchdown = new == self.ON_GROUND and self._touched_down and \
             self.landed_state != MAV_LANDED_STATE_ON_GROUND
+        if not self.touchdown:
+            self.reaction_fraction = math.nan
         self._touched_down, self._unloaded_since = False, None
+        self.airborne_scale.clear()
+        self._reactions.clear()
+        self._reaction_sum_n = 0.0
         if new != self.IN_AIR:
             self._ground_alt_m = self._alt_m
         return new
