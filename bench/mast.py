@@ -165,7 +165,7 @@ def mast_run(out: Path, ess: bool = True, with_live: bool = False, speed: float 
     replayed = out / "replayed.mcap"
     run(["replay", str(mcap), "--config", str(config), "--airframe", str(airframe), "--out", str(replayed)])
     series = series_of([replayed])
-    report = {"frames": dict(result.frames), "calibration": cal_text, "t_from_s": t_cal,
+    report = {"frames": dict(result.frames), "calibration": cal_text, "t_from_s": t_cal, "ess": ess,
               "score": score_against_reference(series, ref, t_cal), "events": events_of([replayed])}
     report["resets"] = sum("estimator reset" in e for e in report["events"])
     report["peers"] = peers(ref, t_cal)

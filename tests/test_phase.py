@@ -202,8 +202,7 @@ def test_a_service_that_joins_a_vehicle_in_flight_takes_the_air_from_the_detecto
     p = FlightPhase(weight_n=20.0)
     _fixes(p, -18.0)  # the first fixes are already at height
     assert p.report(armed=True, landed_state=IN_AIR) is None and not p.in_air  # no thrust heard yet
-    assert p.thrust(19.0, _clock[0]) is None
-    assert p.thrust(19.0, _clock[0] + TAKEOFF_THRUST_S) == FlightPhase.IN_AIR
+    assert p.thrust(19.0, _clock[0]) == FlightPhase.IN_AIR  # the detector's word: no spool-up wait
     assert p.joined_armed and p.climb_m() == 0.0
 
 

@@ -30,7 +30,7 @@ from companion.model.measurements import (  # noqa: E402
 )
 from companion.model.state import RigidBodyState  # noqa: E402
 from companion.service.config import ServiceConfig, vertical_observability  # noqa: E402
-from companion.service.phase import FlightPhase  # noqa: E402
+from companion.service.phase import TAKEOFF_CLIMB_M, FlightPhase  # noqa: E402
 from companion.service.records import FlightRecorder  # noqa: E402
 
 # The estimate is not vouched for when the motor outputs are this old in vehicle time: the thrust is
@@ -128,7 +128,7 @@ class FlightEstimator:
         if new is None:
             return
         if new == FlightPhase.IN_AIR:
-            if self.phase.joined_armed and self.phase.climb_m() < 1e-9:
+            if self.phase.joined_armed and self.phase.climb_m() < TAKEOFF_CLIMB_M:
                 how = (f"joined in flight at t={t_s:.2f} s (armed from the first HEARTBEAT, the rotors carrying "
                        f"{self.phase.load_fraction:.0%} of the weight)")
             else:

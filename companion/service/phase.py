@@ -20,7 +20,8 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   is armed, so it never saw the ground or an arming) takes the air from the land detector saying
   IN_AIR (or saying nothing) together with the rotors carrying TAKEOFF_THRUST_FRACTION of the weight:
   there is no ground height to climb from. The rotors' load keeps the six real PX4 ground logs (armed,
-  "not landed", motors barely turning) on the ground;
+  "not landed", motors barely turning) on the ground; the land detector's word stands for the
+  persistence the thrust-alone rule below needs;
 - a vehicle that never sends a landed state (a SITL, an autopilot that does not stream it) and is armed
   is in the air once its rotors have carried TAKEOFF_THRUST_FRACTION of its weight for TAKEOFF_THRUST_S,
   or it has climbed. Not at the first report of that thrust: in a spool-up the command leads the rotors
@@ -226,7 +227,7 @@ class FlightPhase:
         elif self.landed_state is None and self._loaded_s >= TAKEOFF_THRUST_S:
             new = self.IN_AIR
         elif (self.joined_armed and self.landed_state == MAV_LANDED_STATE_IN_AIR
-              and self._loaded_s >= TAKEOFF_THRUST_S):
+              and self._thrust_n >= TAKEOFF_THRUST_FRACTION * self.weight_n):
             new = self.IN_AIR  # joined in flight: no ground to climb from
         else:
             new = self.ON_GROUND
