@@ -109,3 +109,44 @@ def test_the_autopilots_velocity_makes_the_filters_velocity_better_and_an_outlie
     aided, with_velocity = _flight(0.2, outlier_at=1999)
     assert np.all(with_velocity < 0.7 * alone), (alone, with_velocity)
     assert aided.counters["velocity_gate"] == 1 and aided.counters["reset"] == 0
+
+
+def _correlated_flight(correlation_s):
+    """The autopilot's velocity at 50 Hz with a 3 s-correlated 0.2 m/s error (its own estimate of the same
+    GPS: issue 24), fused with ``autopilot_velocity_correlation_s = correlation_s``; the filter's velocity
+    NEES per axis (the mean of err^2 / P) after 5 s."""
+    sc = load_scenario("gusty-figure8").copy(duration_s=20.0, gps=GpsSpec(rate_hz=5.0, pos_noise_m=0.5,
+                                                                           alt_noise_m=0.8, latency_s=0.0))
+    rec = fly(sc, 3)
+    noise = replace(NavNoise(), gps_pos_noise_m=0.5, gps_alt_noise_m=0.8, autopilot_velocity_noise_mps=0.2,
+                    autopilot_velocity_correlation_s=correlation_s)
+    est = WindUKF(sc.airframe, RigidBodyState.from_array(rec.state[0]), UkfConfig(noise=noise))
+    rng = np.random.default_rng(1)
+    tau, dt_v = 3.0, 0.02
+    phi = np.exp(-dt_v / tau)
+    e = 0.2 * rng.standard_normal(3)
+    g = 0
+    nees = []
+    for k in range(len(rec.imu_accel)):
+        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
+        est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+        while g < len(rec.gps_t_sample_s) and rec.gps_t_sample_s[g] <= rec.t_s[k + 1] + 1e-9:
+            est.update(GpsMeasurement(rec.gps_t_sample_s[g], rec.gps_pos_ned[g]))
+            g += 1
+        if k % 4 == 3:
+            e = phi * e + 0.2 * np.sqrt(1.0 - phi * phi) * rng.standard_normal(3)
+            est.update(VelocityMeasurement(rec.t_s[k + 1], rec.vel_ned[k + 1] + e))
+        if rec.t_s[k + 1] > 5.0:
+            err = est.mean.vel_ned - rec.vel_ned[k + 1]
+            nees.append(err * err / np.diag(est.space.cov_to_filter(est.cov))[est.space.index("vel")])
+    return est, np.mean(nees, axis=0)
+
+
+def test_a_correlated_autopilot_velocity_fused_as_white_is_overconfident_and_its_correlation_cures_it():
+    """Fused as white at 50 Hz, the autopilot's 3 s-correlated error makes the filter believe its velocity
+    many times too much (NEES far above 1); with its correlation time the NEES is of order one."""
+    _, white = _correlated_flight(0.0)
+    modelled_est, modelled = _correlated_flight(3.0)
+    assert white.mean() > 10.0 and white.max() > 30.0, white  # measured 4.3, 12.5, 50.5
+    assert np.all(modelled < 2.0), modelled  # measured 0.44, 0.53, 0.18
+    assert modelled_est.counters["velocity_fused"] > 0 and modelled_est.counters["reset"] == 0

@@ -121,3 +121,26 @@ def test_a_streak_of_gated_accelerometer_samples_takes_the_validity_and_is_said(
     assert at(9.9) and at(10.5) and not at(11.2) and not at(12.4)
     assert at(19.0)  # back once the samples are fused again, after the 2 s return delay
     assert any("gated" in text for _, text, loss in judge.changes if loss)
+
+
+def test_the_autopilots_velocity_rejected_for_a_second_is_a_loss_said_with_its_reason():
+    """The aided mode: the autopilot's velocity keeps arriving and every sample is gated for 1 s. Its
+    return needs fused samples again; a stream that stops is not a rejection."""
+    judge = WindJudge(ValidityConfig(nis_test=False))
+    t, fused, gated = 0.0, 0, 0
+    for _ in range(200):  # 1 s at 200 Hz, a velocity fused every fourth step
+        t += 0.005
+        fused += 1 if round(t / 0.005) % 4 == 0 else 0
+        judge.step(t, (1.0, 0.0, 0.0), 3.0, 0.0, True, False, (fused, gated))
+    assert judge.valid
+    for k in range(int(1.2 / 0.005)):  # every velocity gated
+        t += 0.005
+        gated += 1 if k % 4 == 0 else 0
+        judge.step(t, (1.0, 0.0, 0.0), 3.0, 0.0, True, False, (fused, gated))
+    assert not judge.valid and judge.aided_rejected
+    assert "autopilot's velocity rejected" in judge.changes[-1][1] and judge.changes[-1][2]
+    assert judge.health()["aided_velocity_rejected"] is True
+    for _ in range(int(2.5 / 0.005)):  # the stream stops: no more rejections, the streak ends
+        t += 0.005
+        judge.step(t, (1.0, 0.0, 0.0), 3.0, 0.0, True, False, (fused, gated))
+    assert judge.valid and not judge.aided_rejected

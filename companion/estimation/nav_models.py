@@ -72,6 +72,9 @@ class NavNoise:
     gps_pos_noise_m: float = 0.1
     gps_alt_noise_m: float = 0.1
     autopilot_velocity_noise_mps: float = 0.0  # > 0: the autopilot's velocity is fused with this 1-sigma
+    # the correlation time of the autopilot's velocity error (s): its own estimate of the same GPS is wrong
+    # in the same way for seconds, so each of its samples carries only dt / (2 tau) of a sample's information
+    autopilot_velocity_correlation_s: float = 0.0
     # > 0: the receiver's own horizontal velocity (GPS_RAW_INT vel and cog) fused with this 1-sigma
     gps_vel_noise_mps: float = 0.0
     # > 0: the autopilot's attitude (ATTITUDE_QUATERNION) is fused with this 1-sigma per axis (rad); for

@@ -193,6 +193,7 @@ class WindUKF(WindEstimator):
         if self._wants_kernel:
             self._adopt_kernel(KERNEL.function if KERNEL.pending else KERNEL.load())
         self.last_nis: dict[str, float] = {}
+        self._last_velocity_t_s = -math.inf  # the autopilot velocity's last sample (its correlation)
         self.last_accel_innovation = np.zeros(3)  # measured minus predicted specific force, m/s^2
         # every GPS fix the filter has looked at: (t_s, innovation NED m, NIS, fused); a reader drains it
         self.gps_innovations: deque[tuple[float, np.ndarray, float, bool]] = deque(maxlen=1000)
@@ -863,10 +864,25 @@ class WindUKF(WindEstimator):
         self._linear_update(self._i_vel, nu, (r, r, VELOCITY_UNSEEN_VAR), "gps_velocity")
 
     def _velocity_update(self, meas: VelocityMeasurement) -> None:
-        """The autopilot's velocity, ``v_ap = v + n_v``, with the configured 1-sigma (aided mode only)."""
+        """The autopilot's velocity, ``v_ap = v + n_v``, with the configured 1-sigma s (aided mode only).
+
+        Its error is the autopilot's own estimate's, of the same GPS: first-order Gauss-Markov with the
+        configured correlation time tau rather than white. Over a stretch T >> tau such an error averages
+        down as 2 tau s^2 / T, as T / (2 tau) independent samples would, so a sample dt after the last is
+        fused with ``s^2 max(1, 2 tau / dt)`` (project model, docs/estimator.md "Aided velocity"; issue 24:
+        a 3 s-correlated 0.2 m/s error fused white at 50 Hz doubled the vertical RMSE)."""
+        noise = self.config.noise
         nu = np.asarray(meas.vel_ned_mps, float) - self._vec[self._v_vel]
-        r = self.config.noise.autopilot_velocity_noise_mps ** 2
-        self._linear_update(self._i_vel, nu, (r, r, r), "velocity")
+        r = noise.autopilot_velocity_noise_mps ** 2
+        tau = noise.autopilot_velocity_correlation_s
+        if tau > 0.0:
+            dt = meas.t_s - self._last_velocity_t_s
+            if dt > 0.0:
+                r *= max(1.0, 2.0 * tau / dt)
+            self._last_velocity_t_s = meas.t_s
+        outcome, _ = self._linear_update(self._i_vel, nu, (r, r, r), "velocity")
+        if outcome == "fused":
+            self.counters["velocity_fused"] += 1
 
     def _attitude_update(self, meas: AttitudeMeasurement) -> None:
         """The autopilot's attitude, ``R_ap = R exp(n_R)`` with ``n_R ~ N(0, s^2 I)`` (body frame, the

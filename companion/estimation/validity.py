@@ -29,6 +29,12 @@ as such: a streak of gated accelerometer samples, the filter running on its mode
    owner: a calibrated thrust not re-estimated in flight, a vertical drag the specific force depends
    on, no vertical prior standing in for it); otherwise it is NaN with the reason.
 
+4. **The autopilot's velocity rejected** (the aided mode): every one of its samples for
+   ``aided_rejected_streak_s`` beyond the filter's gate, none fused. The filter and the autopilot
+   disagree on how the vehicle moves; whichever is wrong, the wind from that filter is not vouched for
+   (PX4 EKF2 resets on a velocity that fails its innovation test for seconds; here the reset is the
+   filter's own, and the loss is said).
+
 Every change of validity is an event (``changes``), with its reason, for the owner to announce. A loss
 is at once; the return only after every check has passed for ``return_after_s`` (a wind on the edge of
 a bound would otherwise come and go every second, and every change is a STATUSTEXT).
@@ -84,6 +90,7 @@ class ValidityConfig:
     return_after_s: float = 2.0
     accel_gate: float = math.inf  # the filter's accelerometer gate (NIS): a sample beyond it was not fused
     gated_streak_s: float = 1.0  # this long of samples all gated: the filter is not following the vehicle
+    aided_rejected_streak_s: float = 1.0  # this long of the autopilot's velocity all gated (the aided mode)
 
 
 class WindJudge:
@@ -110,6 +117,10 @@ class WindJudge:
         self._passing_since: float | None = None
         self._gated_since: float | None = None
         self.gated_streak = False
+        self._aided_counts = (0, 0)  # the filter's (fused, gated) autopilot velocities at the last step
+        self._aided_rejected_since: float | None = None
+        self._aided_last_gated_s = -math.inf
+        self.aided_rejected = False
         self._ever_valid = False
 
     # ------------------------------------------------------------------ the checks
@@ -140,6 +151,21 @@ class WindJudge:
         if self._gated_since is None:
             self._gated_since = t_s
         self.gated_streak = t_s - self._gated_since >= self.cfg.gated_streak_s
+
+    def _aided_check(self, t_s: float, counts: tuple[int, int]) -> None:
+        """The autopilot's velocity all gated for ``aided_rejected_streak_s`` while it keeps arriving."""
+        fused, gated = counts
+        if fused != self._aided_counts[0]:
+            self._aided_rejected_since = None
+        elif gated != self._aided_counts[1]:
+            self._aided_last_gated_s = t_s
+            if self._aided_rejected_since is None:
+                self._aided_rejected_since = t_s
+        self._aided_counts = counts
+        since = self._aided_rejected_since
+        streak = self.cfg.aided_rejected_streak_s
+        self.aided_rejected = (since is not None and t_s - since >= streak
+                               and t_s - self._aided_last_gated_s <= 0.5 * streak)
 
     def _heading_check(self, t_s: float, yaw_rad: float, wind_n: float, wind_e: float) -> None:
         if t_s < self._next_heading_t:
@@ -185,13 +211,17 @@ class WindJudge:
 
     # ------------------------------------------------------------------ the decision
     def step(self, t_s: float, wind_ned, nis_accel: float, yaw_rad: float, filter_valid: bool,
-             filter_vertical_valid: bool) -> tuple[bool, bool]:
-        """One filter step: its time, wind (NED), accelerometer NIS, heading and its own flags. Returns
-        (horizontal valid, vertical valid)."""
+             filter_vertical_valid: bool, aided_counts: tuple[int, int] | None = None) -> tuple[bool, bool]:
+        """One filter step: its time, wind (NED), accelerometer NIS, heading and its own flags, and in the
+        aided mode its counts of the autopilot's velocities (fused, gated). Returns (horizontal valid,
+        vertical valid)."""
         self._nis_check(t_s, nis_accel)
         self._gate_check(t_s, nis_accel)
         self._heading_check(t_s, yaw_rad, float(wind_ned[0]), float(wind_ned[1]))
-        passing = bool(filter_valid and self.accel_consistent and self.heading_ok and not self.gated_streak)
+        if aided_counts is not None:
+            self._aided_check(t_s, aided_counts)
+        passing = bool(filter_valid and self.accel_consistent and self.heading_ok and not self.gated_streak
+                       and not self.aided_rejected)
         if not passing:
             self._passing_since = None
         elif self._passing_since is None:
@@ -222,6 +252,9 @@ class WindJudge:
         if self.gated_streak:
             out.append(f"every accelerometer sample gated for {self.cfg.gated_streak_s:g} s or more: the filter "
                        "runs on its model alone")
+        if self.aided_rejected:
+            out.append(f"the autopilot's velocity rejected for {self.cfg.aided_rejected_streak_s:g} s or more: "
+                       "the filter and the autopilot disagree on the vehicle's motion")
         if not self.heading_ok:
             out.append(f"a wind that turns with the vehicle ({self.heading_locked_mps:.1f} m/s fixed to the "
                        "airframe): calibrate the accelerometer offset")
@@ -235,6 +268,7 @@ class WindJudge:
                 "nis_test": "made" if c.nis_test else "not made: the accelerometer noise is adapted from the "
                                                       "innovations (accel_noise_source = \"vibration\" makes it)",
                 "accel_consistent": self.accel_consistent, "accel_gated_streak": self.gated_streak,
+                "aided_velocity_rejected": self.aided_rejected,
                 "heading_locked_mps": self.heading_locked_mps if self.heading_tested else None,
                 "heading_test": "made" if self.heading_tested else "not made: the heading has not changed by "
                                 f"{math.degrees(c.heading_min_change_rad):.0f} deg within {c.heading_window_s:.0f} s",

@@ -58,6 +58,7 @@ accel_noise_source = "innovations" # measured from: "innovations" (covariance ma
                                    # samples' content above the band a wind can move: the NIS stays a test)
 vibration_window_s = 0.5
 autopilot_velocity_noise_mps = 0.0 # > 0: the aided mode, the autopilot's own velocity (LOCAL_POSITION_NED) fused
+autopilot_velocity_correlation_s = 0.0 # its error's correlation time: each sample weighed as dt / (2 tau) of one
 gps_vel_noise_mps = 0.0            # > 0: the receiver's horizontal velocity (GPS_RAW_INT vel, cog) fused too
 autopilot_attitude_noise_rad = 0.0 # > 0: the autopilot's attitude fused with this 1-sigma per axis; needed where
                                    # the IMU stream is too slow (under 50 Hz) for its gyro to carry the attitude
@@ -161,6 +162,7 @@ class EstimatorConfig:
     thrust_hold_max_std_n: float = 2.5
     # > 0: the autopilot's own velocity (LOCAL_POSITION_NED) is fused with this 1-sigma (the aided mode)
     autopilot_velocity_noise_mps: float = 0.0
+    autopilot_velocity_correlation_s: float = 0.0  # its error's correlation time (the aided mode; s)
     gps_vel_noise_mps: float = 0.0  # > 0: the receiver's horizontal velocity fused with this 1-sigma
     # > 0: the autopilot's attitude (ATTITUDE_QUATERNION) is fused with this 1-sigma per axis (rad)
     autopilot_attitude_noise_rad: float = 0.0
@@ -183,6 +185,7 @@ class EstimatorConfig:
                                         thrust_hold_rate_nps=self.thrust_hold_rate_nps,
                                         thrust_hold_max_std_n=self.thrust_hold_max_std_n,
                                         autopilot_velocity_noise_mps=self.autopilot_velocity_noise_mps,
+                                        autopilot_velocity_correlation_s=self.autopilot_velocity_correlation_s,
                                         autopilot_attitude_noise_rad=self.autopilot_attitude_noise_rad,
                                         gps_vel_noise_mps=self.gps_vel_noise_mps),
                          estimate_force_disturbance=self.estimate_force_disturbance,
@@ -289,6 +292,7 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),
             "estimate_accel_bias": ("custom",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
             "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG,
+            "autopilot_velocity_correlation_s": NONNEG,
             "autopilot_attitude_noise_rad": NONNEG, "gps_vel_noise_mps": NONNEG})
         bias = ct.subtable(data, "estimator", "").get("estimate_accel_bias", False)
         if not (isinstance(bias, bool) or bias == "auto"):
