@@ -315,7 +315,7 @@ def _cmd_setup(args: argparse.Namespace) -> int:
                 return 2
             autopilot = profile_for("auto", heartbeat_autopilot).name
             source = args.connect
-        result = setup_from_parameters(params, autopilot)
+        result = setup_from_parameters(params, autopilot, mass_kg=args.mass_kg)
     except (ValueError, OSError) as exc:
         print(f"companion setup: {exc}", file=sys.stderr)
         return 2
@@ -425,6 +425,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--log", metavar="FLIGHT.mcap", help="an imported log's parameters (companion import)")
     stp.add_argument("--out", required=True, metavar="FILE", help="the configuration to write (TOML)")
     stp.add_argument("--timeout", type=float, default=60.0, help="seconds to read the parameters in (default 60)")
+    stp.add_argument("--mass-kg", type=float, metavar="KG",
+                     help="the vehicle's take-off mass: the rotors' full thrust is derived from it and the "
+                          "autopilot's hover thrust (MPC_THR_HOVER, MOT_THST_HOVER)")
     stp.set_defaults(func=_cmd_setup)
 
     cfg = sub.add_parser("config", help="print the default configuration, or check a file")

@@ -197,3 +197,39 @@ def test_setup_against_a_px4_dronecan_hexacopter_gives_its_layout(tmp_path):
     assert np.allclose(got.rotor_km_signed_m, truth.rotor_km_signed_m, rtol=0, atol=1e-9)
     assert got.thrust_max_n == truth.thrust_max_n and got.thrust_curve_fac == truth.thrust_curve_fac
     assert "change on the vehicle: motors on DroneCAN ESCs" in printed  # the port is the user's to check
+
+
+def _quadratic_root(fac, t):
+    """u in [0, 1] with fac u^2 + (1 - fac) u = t: how both autopilots map a thrust fraction to a signal."""
+    return t if fac == 0 else ((1 - fac) ** 2 + 4 * fac * t) ** 0.5 / (2 * fac) - (1 - fac) / (2 * fac)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_setup_gives_the_hover_thrust_from_the_hover_parameters_not_px4s_untuned_rotor_thrust(autopilot):
+    """Issue 25, point 2: PX4's CA_ROTORn_CT is left at its 6.5 N default by its users (a 2 kg quad read 13 N
+    at half thrust); MPC_THR_HOVER and MOT_THST_HOVER say what hovering takes. The motor model that setup
+    writes, at the command the autopilot sends to hover, carries the weight within 5%."""
+    mass = 2.0
+    if autopilot == "px4":
+        p = {"CA_ROTOR_COUNT": 4, "THR_MDL_FAC": 0.3, "MPC_THR_HOVER": 0.42, "IMU_INTEG_RATE": 250}
+        for i, (x, y, km) in enumerate([(0.16, 0.16, 0.05), (-0.16, -0.16, 0.05), (0.16, -0.16, -0.05),
+                                        (-0.16, 0.16, -0.05)]):
+            p.update({f"CA_ROTOR{i}_PX": x, f"CA_ROTOR{i}_PY": y, f"CA_ROTOR{i}_KM": km, f"CA_ROTOR{i}_CT": 6.5,
+                      f"PWM_MAIN_FUNC{i + 1}": 101 + i, f"PWM_MAIN_MIN{i + 1}": 1100, f"PWM_MAIN_MAX{i + 1}": 1900})
+        signal = _quadratic_root(0.3, 0.42)
+        hover_pwm = 1100 + signal * 800
+    else:
+        p = {"FRAME_CLASS": 1, "FRAME_TYPE": 1, "MOT_PWM_MIN": 1000, "MOT_PWM_MAX": 2000, "MOT_SPIN_MIN": 0.15,
+             "MOT_SPIN_MAX": 0.95, "MOT_THST_EXPO": 0.65, "MOT_THST_HOVER": 0.31, "MOT_HOVER_LEARN": 2}
+        p.update({f"SERVO{i}_FUNCTION": 32 + i for i in range(1, 5)})
+        actuator = 0.15 + (0.95 - 0.15) * _quadratic_root(0.65, 0.31)  # AP_MotorsMulticopter::thrust_to_actuator
+        hover_pwm = 1000 + actuator * 1000
+    result = setup_from_parameters(p, autopilot, mass_kg=mass)
+    cfg = config_from_table(parse_toml(result.toml("test")), "test")
+    motors = cfg.airframe.motors
+    hover = float(np.sum(motors.pwm_to_rotor_thrust(np.full(4, hover_pwm))))
+    assert abs(hover / (mass * 9.80665) - 1.0) <= 0.05, (hover, result.notes)
+    assert cfg.airframe.mass_kg == mass
+    # without the mass, no thrust is written from the untuned CA_ROTORn_CT, and setup says what it needs
+    bare = setup_from_parameters(p, autopilot)
+    assert "thrust_max_n" not in bare.motors and any("--mass-kg" in w for w in bare.warnings)

@@ -6,13 +6,17 @@ What each parameter holds, from the autopilots' sources and docs (docs/autopilot
 - PX4: CA_ROTOR_COUNT; CA_ROTORn_PX, _PY (m, body FRD), _KM (yaw moment per thrust, m; positive for a
   CCW rotor), _CT (thrust at full command, N) for rotor n = 0..; PWM_MAIN_FUNCn / PWM_AUX_FUNCn (101 is
   motor 1); PWM_MAIN_TIMn / PWM_AUX_TIMn (-5..-2: DShot150..1200); PWM_MAIN_MINn/MAXn; UAVCAN_EC_FUNCn
-  (DroneCAN ESCs); THR_MDL_FAC; IMU_INTEG_RATE (Hz; HIGHRES_IMU cannot be faster); EKF2_GPS_DELAY (ms);
+  (DroneCAN ESCs); THR_MDL_FAC; MPC_THR_HOVER (the collective thrust that hovers, 0..1 of the rotors'
+  full thrust, in thrust space: THR_MDL_FAC maps it to the signal); IMU_INTEG_RATE (Hz; HIGHRES_IMU
+  cannot be faster); EKF2_GPS_DELAY (ms);
   MAV_n_CONFIG, MAV_n_MODE (2: onboard), MAV_n_RATE (B/s, 0: half the link's), MAV_n_FORWARD;
   DSHOT_BIDIR_EN, DSHOT_TEL_CFG (the ESCs' speed over DShot: ESC_STATUS).
 - ArduPilot: FRAME_CLASS (1 quad, 2 hexa, 3 octa, 4 octaquad), FRAME_TYPE (0 plus, 1 X, 13 DJI X, 14
   clockwise X); SERVOn_FUNCTION (33 is motor 1); MOT_PWM_MIN/MAX (0: RC3_MIN/MAX); MOT_SPIN_MIN/MAX (the
   share of the PWM range where the thrust curve starts and ends); MOT_THST_EXPO (the curve, PX4's
-  THR_MDL_FAC form); SCHED_LOOP_RATE (Hz; intervals faster than 0.8 x it are refused); GPS_DELAY_MS /
+  THR_MDL_FAC form); MOT_THST_HOVER (the thrust that hovers, 0..1 of the full thrust after the curve's
+  linearisation; learnt in flight where MOT_HOVER_LEARN is 1 or 2); SCHED_LOOP_RATE (Hz; intervals
+  faster than 0.8 x it are refused); GPS_DELAY_MS /
   GPS1_DELAY_MS (ms); SERVO_BLH_BDMASK, SERIALn_PROTOCOL = 16 (ESC telemetry: ESC_TELEMETRY_1_TO_4).
 
 PX4 gives any layout rotor by rotor (CA_ROTORn_*), written as the motor model's rotor_px_m, rotor_py_m and
@@ -21,6 +25,12 @@ rotor_km_m (the quad X in PX4 order as arm_length_m and yaw_moment_coeff_m). Ard
 (companion.model.motors.ARDUPILOT_FRAMES), at the motor model's arm length, said; a frame not in that
 table is said and left out rather than written wrong. Where the ESCs report their speed,
 ``thrust_source = "esc_rpm"`` is written.
+
+The rotors' full thrust (``thrust_max_n``) comes from the hover: with the vehicle's take-off mass m (no
+parameter holds it: ``--mass-kg``), N rotors and the hover thrust fraction h (MPC_THR_HOVER, MOT_THST_HOVER),
+``thrust_max_n = m g / (N h)``, so that the motor model at the autopilot's hover command carries the weight.
+Not from PX4's CA_ROTORn_CT: the allocator uses it only relative to the others, its 6.5 N default is what
+users keep, and a 2 kg quad then read 13 N at half thrust against 19.6 N of weight (issue 25).
 """
 
 from __future__ import annotations
@@ -50,6 +60,8 @@ ARDUPILOT_ESC_TELEMETRY_PROTOCOL = 16  # SERIALn_PROTOCOL: ESC telemetry (BLHeli
 # ArduPilot has no parameter for the rotors' distance and yaw moment: the motor model's defaults
 ARDUPILOT_ARM_M, ARDUPILOT_KM_M = MotorModel().arm_length_m, MotorModel().yaw_moment_coeff_m
 GEOMETRY_TOLERANCE = 1e-3  # relative: a rotor position or coefficient that differs by more is not the quad X
+GRAVITY_MPS2 = 9.80665
+PX4_CT_DEFAULT_N = 6.5  # CA_ROTORn_CT's default: a normalisation, not a measurement
 
 
 @dataclass
@@ -58,13 +70,15 @@ class Setup:
     link: dict = field(default_factory=dict)
     estimator: dict = field(default_factory=dict)
     motors: dict = field(default_factory=dict)
+    airframe: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)  # what was read, and from which parameter
     warnings: list[str] = field(default_factory=list)  # settings that starve or hide the service
 
     def toml(self, source: str) -> str:
         lines = [f"# companion-wind configuration from the {self.autopilot} parameters of {source}",
                  "# (companion setup). Check the [airframe] mass, inertia and drag: parameters do not hold them.", ""]
-        for section, values in (("link", self.link), ("estimator", self.estimator), ("airframe.motors", self.motors)):
+        for section, values in (("link", self.link), ("estimator", self.estimator), ("airframe", self.airframe),
+                                ("airframe.motors", self.motors)):
             if not values:
                 continue
             lines.append(f"[{section}]")
@@ -88,15 +102,49 @@ def _toml_value(v) -> str:
     return str(v)
 
 
-def setup_from_parameters(params: dict, autopilot: str, link: LinkConfig | None = None) -> Setup:
+def setup_from_parameters(params: dict, autopilot: str, link: LinkConfig | None = None,
+                          mass_kg: float | None = None) -> Setup:
     """The settings for a vehicle with these parameters (``autopilot`` "px4" or "ardupilot"); ``link``: the
-    rates the service will ask for (the defaults without one)."""
+    rates the service will ask for (the defaults without one); ``mass_kg``: the vehicle's take-off mass, for
+    the rotors' full thrust from the hover (module docstring)."""
     link = link or LinkConfig()
+    if mass_kg is not None and not (math.isfinite(mass_kg) and mass_kg > 0.0):
+        raise ValueError(f"--mass-kg {mass_kg}: the vehicle's take-off mass, in kg, above 0")
     if autopilot == "px4":
-        return _px4(params, link)
-    if autopilot == "ardupilot":
-        return _ardupilot(params, link)
-    raise ValueError(f"autopilot {autopilot!r}: setup knows px4 and ardupilot")
+        s = _px4(params, link)
+        hover_name = "MPC_THR_HOVER"
+        rotors = int(params.get("CA_ROTOR_COUNT", 0)) or len(s.link.get("motor_outputs", []))
+    elif autopilot == "ardupilot":
+        s = _ardupilot(params, link)
+        hover_name = "MOT_THST_HOVER"
+        rotors = len(s.link.get("motor_outputs", [])) or len(s.motors.get("rotor_px_m", [])) or ROTOR_COUNT
+        if hover_name in params and not int(params.get("MOT_HOVER_LEARN", 2)):
+            s.warnings.append("MOT_HOVER_LEARN = 0: MOT_THST_HOVER is not learnt in flight, and the thrust the "
+                              "service derives from it is only as good as its setting")
+    else:
+        raise ValueError(f"autopilot {autopilot!r}: setup knows px4 and ardupilot")
+    _hover_thrust(params, hover_name, rotors, mass_kg, s)
+    return s
+
+
+def _hover_thrust(p: dict, name: str, rotors: int, mass_kg: float | None, s: Setup) -> None:
+    """``thrust_max_n = m g / (N h)`` from the hover thrust fraction h (module docstring)."""
+    hover = float(p[name]) if name in p else math.nan
+    if mass_kg is None:
+        s.motors.pop("thrust_max_n", None)
+        s.warnings.append(f"the rotors' full thrust needs the vehicle's take-off mass: give --mass-kg and setup "
+                          f"derives it from {name} (thrust_max_n not written)")
+        return
+    s.airframe["mass_kg"] = round(float(mass_kg), 6)
+    if not (0.0 < hover < 1.0) or rotors <= 0:
+        s.motors.pop("thrust_max_n", None)
+        s.warnings.append(f"{name} {'missing' if name not in p else f'= {hover:g}'}: the rotors' full thrust "
+                          "cannot be derived from the hover (thrust_max_n not written)")
+        return
+    thrust_max = mass_kg * GRAVITY_MPS2 / (rotors * hover)
+    s.motors["thrust_max_n"] = round(thrust_max, 4)
+    s.notes.append(f"{name} = {hover:g} with {rotors} rotors and {mass_kg:g} kg: thrust_max_n = "
+                   f"{thrust_max:.3f} N a rotor (m g / (N h))")
 
 
 def _geometry(px, py, km, ct, s: Setup, source: str) -> None:
@@ -119,11 +167,9 @@ def _geometry(px, py, km, ct, s: Setup, source: str) -> None:
         s.motors["rotor_py_m"] = [float(v) for v in py]
         s.motors["rotor_km_m"] = [float(v) for v in km]
         s.notes.append(f"{n} rotors from {source}, rotor by rotor")
-    if ct is not None:
-        if np.max(np.abs(np.asarray(ct) - ct[0])) <= GEOMETRY_TOLERANCE * abs(ct[0]) and ct[0] > 0:
-            s.motors["thrust_max_n"] = round(float(ct[0]), 6)
-        else:
-            s.warnings.append(f"{source}: rotors of different thrust ({list(ct)}): thrust_max_n not written")
+    if ct is not None and np.max(np.abs(np.asarray(ct) - ct[0])) > GEOMETRY_TOLERANCE * abs(ct[0]):
+        s.warnings.append(f"{source}: rotors of different thrust ({list(ct)}): the motor model gives them one "
+                          "thrust_max_n")
 
 
 def _px4(p: dict, link: LinkConfig) -> Setup:
