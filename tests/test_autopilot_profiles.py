@@ -196,6 +196,18 @@ def test_motor_encodings_are_read_into_the_motor_model(encoding, half, stop):
     assert ingest.rejections["motor_out_of_range"] == 1
 
 
+def test_dronecan_outputs_of_a_disarmed_vehicle_read_as_stopped_motors_not_errors():
+    """Issue 25, point 8: PX4 sends DroneCAN ESCs no command while disarmed and reports UINT16_MAX
+    (uavcan/actuators/esc.hpp, DISARMED_OUTPUT_VALUE); it was refused as out of range on every power-up."""
+    ingest = Ingest(MotorModel(), motor_encoding="dronecan")
+    out = _frames(ingest, [mavlink.MAVLink_servo_output_raw_message(1_000_000, 0, 65535, 65535, 65535, 65535,
+                                                                     0, 0, 0, 0)])
+    motors = [x for x in out if isinstance(x, MotorMeasurement)]
+    assert len(motors) == 1 and motors[0].thrust_n == 0.0 and not ingest.rejections
+    _frames(ingest, [mavlink.MAVLink_servo_output_raw_message(1_020_000, 0, 65534, 0, 0, 0, 0, 0, 0, 0)])
+    assert ingest.rejections["motor_out_of_range"] == 1  # any other value beyond 8191 is still refused
+
+
 def test_dshot_read_as_pwm_is_refused_not_taken_for_zero_thrust():
     ingest = Ingest(MotorModel())
     _frames(ingest, [mavlink.MAVLink_servo_output_raw_message(1_000_000, 0, 1000, 1000, 1000, 1000, 0, 0, 0, 0),

@@ -48,9 +48,11 @@ from companion.model.motors import MotorModel  # noqa: E402
 # How each motor output encoding reads: (stop, low, high), the output at stop, zero and full throttle; a
 # value outside [stop, high] is refused. PX4's driver units (vehicle-interface.md, "Real autopilots
 # differ"): DShot 0 stop, DSHOT_MIN x 1999 at zero throttle (the driver's minimum), 1999 full; DroneCAN ESC
-# raw command 0..8191; "range" is [link] motor_range (Gazebo 150..1000).
+# raw command 0..8191, and UINT16_MAX while disarmed (PX4 uavcan/actuators/esc.hpp, DISARMED_OUTPUT_VALUE: the
+# ESCs are sent no command): a stopped motor, not an error; "range" is [link] motor_range (Gazebo 150..1000).
 DSHOT_MAX = 1999.0
 DRONECAN_MAX = 8191.0
+DRONECAN_DISARMED = 65535
 IMU_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 MOTOR_MESSAGES = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS", "ESC_STATUS") + ESC_TELEMETRY_MESSAGES
 ESC_GROUP = 4  # ESCs a telemetry message carries
@@ -122,6 +124,7 @@ class Ingest:
         self._esc_of_rotor = {"ESC_STATUS": tuple(range(motors.rotor_count)), "ESC_TELEMETRY": self._motor_index}
         self._esc_rpm = np.full(max(motors.rotor_count, max(self._motor_index) + 1), np.nan)
         self.motor_encoding = motor_encoding
+        self._motor_disarmed = DRONECAN_DISARMED if motor_encoding == "dronecan" else None  # read as stopped
         if motor_encoding == "pwm":
             self._motor_code = None
         elif motor_encoding == "dshot":
@@ -444,6 +447,8 @@ class Ingest:
             return np.array(raw, dtype=float)
         stop, low, high = self._motor_code
         v = np.array(raw, dtype=float)
+        if self._motor_disarmed is not None:
+            v[v == self._motor_disarmed] = stop
         if v.min() < stop or v.max() > high:
             return None
         throttle = np.clip((v - low) / (high - low), 0.0, 1.0)
