@@ -179,3 +179,27 @@ def test_commands_from_the_link_are_not_acted_on(tmp_path):
         svc.on_bytes(bytes(mavlink.MAVLink_command_long_message(1, 191, cmd, 0, 1, 0, 0, 0, 0, 0, 0).pack(vehicle)))
     assert (svc.status, dict(svc.ingest.accepted), list(svc.events)) == before
     svc.log.close()
+
+
+def test_the_services_signing_timestamp_follows_the_clock_so_a_rebooted_autopilot_takes_it():
+    """Issue 25, point 6: pymavlink adds one per frame to the outgoing timestamp; an hour later it was an hour
+    behind, and an autopilot that rebooted (a new stream: accepted within a minute of its own time) dropped
+    every signed frame from us. The service's sender brings it up to its clock before each frame."""
+    from companion.service.config import OutputConfig
+    from companion.service.outputs import Outputs
+
+    clock = [int(NOW_S * 1e9)]
+    out = Outputs(OutputConfig(), 1, lambda *a: None, lambda: clock[0])
+    enable_outgoing(out.mav, KEY, unix_s=NOW_S)
+    sent = []
+    out.links.append(type("Link", (), {"send": lambda self, b: sent.append(b)})())
+    out.send(out.mav.heartbeat_encode(18, 8, 0, 0, 0))
+    clock[0] += int(3600e9)  # an hour of a few frames a second would add only ~10^4 ticks
+    out.send(out.mav.heartbeat_encode(18, 8, 0, 0, 0))
+    stamps = [int.from_bytes(b[-12:-6], "little") for b in sent]
+    assert stamps[1] >= signing_timestamp(NOW_S + 3600.0) > stamps[0]
+    rebooted = SignatureVerifier(KEY, clock_s=lambda: NOW_S + 3600.0)  # the autopilot, a new stream
+    assert rebooted.check(sent[1], 1, 191) is None
+    clock[0] -= int(10e9)  # the clock stepped back: the timestamp still only grows
+    out.send(out.mav.heartbeat_encode(18, 8, 0, 0, 0))
+    assert int.from_bytes(sent[2][-12:-6], "little") > stamps[1]

@@ -85,11 +85,25 @@ def write_key(path: str | Path, key: bytes) -> None:
 
 
 def enable_outgoing(mav, key: bytes, link_id: int = 0, unix_s: float | None = None) -> None:
-    """Sign every frame a pymavlink ``MAVLink`` object packs from now on."""
+    """Sign every frame a pymavlink ``MAVLink`` object packs from now on. Its timestamp then advances by one
+    per frame only: the sender keeps it on the clock with ``advance_outgoing`` before each frame."""
     mav.signing.secret_key = key
     mav.signing.link_id = link_id
     mav.signing.sign_outgoing = True
     mav.signing.timestamp = signing_timestamp(time.time() if unix_s is None else unix_s)
+
+
+def advance_outgoing(mav, unix_s: float) -> None:
+    """The outgoing signing timestamp brought up to the clock, never back (the MAVLink signing spec: the
+    timestamp is the time, 10 us units since 2015, and strictly increasing per stream). pymavlink adds one
+    per frame only, so an hour later it was an hour behind, and a rebooted autopilot, which accepts a new
+    stream only within a minute of its own time (NEW_STREAM_WINDOW), dropped every signed frame from us
+    (issue 25, point 6)."""
+    signing = mav.signing
+    if signing.sign_outgoing:
+        now = signing_timestamp(unix_s)
+        if now > signing.timestamp:
+            signing.timestamp = now
 
 
 class SignatureVerifier:

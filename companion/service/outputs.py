@@ -15,6 +15,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion.estimation.postfilter import CausalButterworth  # noqa: E402
+from companion.link.signing import advance_outgoing  # noqa: E402
 from companion.service.config import OutputConfig  # noqa: E402
 
 COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -56,6 +57,8 @@ class Outputs:
         self._gust_t_s = -math.inf
 
     def send(self, msg) -> None:
+        if self.mav.signing.sign_outgoing:
+            advance_outgoing(self.mav, self._clock_ns() * 1e-9)
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.frames_out += 1
