@@ -37,9 +37,9 @@ def flight():
     return cap.datagrams
 
 
-def restamped(datagrams, utc_from_s=0.0, system_time=True):
+def restamped(datagrams, utc_from_s=0.0, system_time=True, system_time_off_s=0.0):
     """The same frames with each fix at or after ``utc_from_s`` stamped in UTC, and SYSTEM_TIME once a
-    second (as PX4 streams it) when ``system_time``."""
+    second (as PX4 streams it) when ``system_time``, its clock ``system_time_off_s`` off the GPS's."""
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     out_mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -57,7 +57,8 @@ def restamped(datagrams, utc_from_s=0.0, system_time=True):
             due = m.get_type() == "HEARTBEAT" and next_system_time_s == 0.0 or \
                 m.get_type() == "HIGHRES_IMU" and 0.0 < next_system_time_s <= boot_ms * 1e-3
             if system_time and due:
-                out.append(bytes(mavlink.MAVLink_system_time_message(UTC_AT_BOOT_US + boot_ms * 1000,
+                off_us = int(system_time_off_s * 1e6)
+                out.append(bytes(mavlink.MAVLink_system_time_message(UTC_AT_BOOT_US + boot_ms * 1000 + off_us,
                                                                      boot_ms).pack(out_mav)))
                 next_system_time_s = boot_ms * 1e-3 + 1.0
     return out
@@ -102,3 +103,17 @@ def test_a_switch_from_boot_time_to_utc_mid_flight_loses_no_fix(tmp_path, flight
     assert not any(k.startswith("gps") for k in switched.ingest.rejections), switched.ingest.rejections
     assert any("UTC" in e for e in switched.events)
     assert np.array_equal(switched.estimator.mean.wind_ned, boot.estimator.mean.wind_ned)
+
+
+@pytest.mark.parametrize("off_s", [3.0, -2.0])
+def test_a_system_clock_off_the_gps_is_not_trusted_to_map_the_fixes(tmp_path, flight, off_s):
+    """Issue 25, point 5: SYSTEM_TIME is the autopilot's clock (PX4 steps it only when 5 s off the GPS; a board
+    clock that survives power-off starts seconds off). Taken blindly it shifted every UTC fix by its error;
+    held against the fixes' own arrival, it is refused, said, and the fixes are mapped by their arrival."""
+    utc = run(tmp_path, restamped(flight, utc_from_s=0.0, system_time_off_s=off_s))
+    assert utc.ingest.utc_offset_source == "arrival"
+    assert utc.ingest.system_time_off_s == pytest.approx(off_s, abs=0.3)
+    assert any("SYSTEM_TIME's clock is" in e for e in utc.events)
+    offset_error_s = (UTC_AT_BOOT_US - utc.ingest._utc_offset_us) * 1e-6
+    assert -0.006 <= offset_error_s < 0.3  # as good as without SYSTEM_TIME
+    assert utc.estimator is not None and utc.ingest.accepted["GPS_RAW_INT"] > 50

@@ -17,7 +17,11 @@ its reason (``Ingest.rejections``):
   mapped onto the vehicle clock with SYSTEM_TIME's offset (time_unix_usec - time_boot_ms, the least of the
   last ten) where it is streamed, else with the largest (UTC - newest IMU time) of the last 20 fixes at
   their arrival, which is short of the true offset by the fixes' least latency; each fix is told apart on
-  its own, so a switch mid-flight is seamless.
+  its own, so a switch mid-flight is seamless. SYSTEM_TIME is the autopilot's system clock, not the GPS's:
+  PX4 steps it only when it is 5 s off the receiver's time, and a board clock that survives power-off
+  starts seconds off. So its offset is held against the fixes' own (their arrival): where SYSTEM_TIME
+  would put the fixes before they could have been made, or later than any receiver's latency
+  (SYSTEM_TIME_SLACK_S, GPS_LATENCY_MAX_S), the fixes are mapped by their arrival, and that is said.
 """
 
 from __future__ import annotations
@@ -70,6 +74,9 @@ VELOCITY_LIMIT_MPS = 100.0
 _U32 = 1 << 32
 # A GPS_RAW_INT time_usec above this is UTC (2001-09-09), below it boot time (31 years of uptime).
 UTC_THRESHOLD_US = 1_000_000_000_000_000
+SYSTEM_TIME_SLACK_S = 0.05  # SYSTEM_TIME may put a fix this much before its arrival (time_boot_ms truncation)
+GPS_LATENCY_MAX_S = 0.5  # a fix older than this at its arrival: SYSTEM_TIME's clock is not the GPS's
+UTC_RETRUST_FIXES = 5  # fixes heard at their arrival before a refused SYSTEM_TIME is taken back
 # By arrival, the offset is the largest (UTC - newest IMU time) of this many recent fixes: short of the
 # truth by the fix's least latency; a fix that came while the IMU stalled ages out
 UTC_ARRIVAL_FIXES = 20
@@ -157,6 +164,7 @@ class Ingest:
         self._utc_offset_us: float | None = None  # UTC minus vehicle boot time, us
         self._utc_by_arrival: deque = deque(maxlen=UTC_ARRIVAL_FIXES)  # (UTC - newest IMU) at recent fixes
         self._utc_by_system_time: deque = deque(maxlen=10)  # time_unix_usec - time_boot_ms of recent SYSTEM_TIMEs
+        self.system_time_off_s: float | None = None  # SYSTEM_TIME's offset against the fixes', where refused
 
     def reject(self, reason: str) -> list:
         self.rejections[reason] += 1
@@ -198,6 +206,8 @@ class Ingest:
             if unix_us > UTC_THRESHOLD_US:
                 # time_boot_ms truncates: each offset is too large by up to 1 ms, the least of a few is the best
                 self._utc_by_system_time.append(float(unix_us - int(msg.time_boot_ms) * 1000))
+                if self.system_time_off_s is not None:
+                    return out  # its clock is not the GPS's (_gps_time_s decides again at each fix)
                 self._utc_offset_us = min(self._utc_by_system_time)
                 if self.utc_offset_source != "SYSTEM_TIME":
                     self.utc_offset_source = "SYSTEM_TIME"
@@ -255,6 +265,7 @@ class Ingest:
                 self._utc_offset_us, self.utc_offset_source = None, ""  # boot time restarted
                 self._utc_by_arrival.clear()
                 self._utc_by_system_time.clear()
+                self.system_time_off_s = None
                 self._accept_time(stream, t_s)
                 return True, [VehicleEvent("reboot", f"vehicle clock went back {step_back:.1f} s: reboot")]
             self._accept_time(stream, t_s)
@@ -335,7 +346,7 @@ class Ingest:
         ok, more = self._check_time("gps", t)
         events += more
         if not ok:
-            return []
+            return events  # the fix is not taken; what was learnt on the way is still said
         if self.origin is None:
             self.origin = GeoReference(lat, lon, alt)
             events.append(VehicleEvent("origin", f"NED origin at {lat:.7f}, {lon:.7f}, {alt:.1f} m"))
@@ -366,13 +377,31 @@ class Ingest:
             events.append(VehicleEvent("gps_time", "GPS fixes stamped in UTC: mapped onto the vehicle clock by "
                                        + ("SYSTEM_TIME" if self.utc_offset_source == "SYSTEM_TIME"
                                           else "their arrival (until SYSTEM_TIME is heard)")))
-        if self.utc_offset_source != "SYSTEM_TIME":
-            imu_t = self._last_t.get("imu")
-            if imu_t is None:
-                return None, events
+        imu_t = self._last_t.get("imu")
+        if imu_t is not None:
             self._utc_by_arrival.append(time_us - imu_t * 1e6)  # short of the true offset by the fix's latency
-            self._utc_offset_us = max(self._utc_by_arrival)
-            self.utc_offset_source = "arrival"
+        arrival = max(self._utc_by_arrival) if self._utc_by_arrival else None
+        system = min(self._utc_by_system_time) if self._utc_by_system_time else None
+        if system is not None and arrival is not None:
+            # the fixes' least latency, where SYSTEM_TIME is the GPS's clock; held from the first fix, so that
+            # a refused clock never maps a fix (a switch later would step the fixes' time)
+            gap_s = (system - arrival) * 1e-6
+            trusted = -SYSTEM_TIME_SLACK_S <= gap_s <= GPS_LATENCY_MAX_S
+            if trusted and self.system_time_off_s is not None and len(self._utc_by_arrival) >= UTC_RETRUST_FIXES:
+                events.append(VehicleEvent("gps_time", "SYSTEM_TIME agrees with the GPS fixes again: they are "
+                                                       "mapped onto the vehicle clock by it"))
+                self.system_time_off_s = None
+            elif not trusted and self.system_time_off_s is None:
+                events.append(VehicleEvent("gps_time", f"SYSTEM_TIME's clock is {gap_s:+.2f} s off the GPS fixes' "
+                                                       "own (the autopilot's clock is not the receiver's): fixes "
+                                                       "mapped onto the vehicle clock by their arrival"))
+                self.system_time_off_s = gap_s
+        if system is not None and self.system_time_off_s is None:
+            self._utc_offset_us, self.utc_offset_source = system, "SYSTEM_TIME"
+        elif arrival is not None:
+            self._utc_offset_us, self.utc_offset_source = arrival, "arrival"
+        else:
+            return None, events
         return (time_us - self._utc_offset_us) * 1e-6, events
 
     def _servo_output_raw(self, m) -> list:
