@@ -5,7 +5,12 @@ vehicle's example config (companion/data/px4-quad.toml, the motor outputs the im
 system id learned from its HEARTBEAT) and, for the PX4 quad, one airframe that ``companion calibrate``
 (in wind) fitted from one of its flights (``--calibrate-from``, replayed first with the example config;
 ``--calibrate-from none``: the example's airframe), then a table of what issue 14's acceptance asks:
-- valid wind samples while landed or disarmed (must be 0), and divergence resets (must be 0);
+- valid wind samples on the ground (must be 0), and divergence resets (must be 0). On the ground is
+  disarmed, the land detector saying ON_GROUND, and the window before it from the ground contact
+  (``ground_windows``: the vehicle's own height and vertical velocity still, near the arming height, up to
+  the land detector's word): a land detector takes a second or more to say so, and the service's own
+  touchdown test must have stopped the wind in that time. Disarmed and ON_GROUND alone would be zero by
+  construction (the service stops its estimator on them);
 - the share of airborne time with a valid horizontal wind, after the first 15 s in the air (>= 90%);
 - the accelerometer NIS mean over its 3 degrees of freedom (within 0.5..2);
 - the heading-locked part |b| of the horizontal wind (fit wind_ne(t) = w + R_yaw(t) b; <= 0.5 m/s);
@@ -50,13 +55,36 @@ REFERENCE = {"1x_wo_Last_5m": (1.0, 4.5), "Luca_uebt_Fliegen": (0.8, 1.0), "log_
              "log_39": (-0.7, 2.2), "log_40": (-1.2, 0.0)}
 
 
+CONTACT_HEIGHT_M = 1.0  # the ground contact: within this of the arming height,
+CONTACT_STILL_MPS = 0.2  # the vertical velocity under this (the autopilot's own), until the land detector
+CONTACT_LOOKBACK_S = 10.0  # at most this long before the land detector
+
+
+def ground_windows(t_lp, height, vz, t_landed) -> list[tuple[float, float]]:
+    """(contact, detector) for each landing at ``t_landed``: back from the land detector's word over the
+    autopilot's own height (above the arming point) and vertical velocity, the earliest time from which the
+    vehicle was still (|v_z| < CONTACT_STILL_MPS) within CONTACT_HEIGHT_M of the arming height."""
+    out = []
+    for t_l in t_landed:
+        k = int(np.searchsorted(t_lp, t_l))
+        start = t_l
+        while k > 0:
+            k -= 1
+            if (t_lp[k] < t_l - CONTACT_LOOKBACK_S or abs(vz[k]) >= CONTACT_STILL_MPS
+                    or height[k] > CONTACT_HEIGHT_M):
+                break
+            start = t_lp[k]
+        out.append((start, t_l))
+    return out
+
+
 def vehicle_series(mcap: Path):
     """From the imported frames, in one pass: (t_s, armed, landed_state, height_m) at every IMU sample
-    (height from LOCAL_POSITION_NED, above where the vehicle armed), and (t_s, yaw_rad) of the autopilot's
-    attitude, unwrapped."""
+    (height from LOCAL_POSITION_NED, above where the vehicle armed), (t_s, yaw_rad) of the autopilot's
+    attitude, unwrapped, and the ground windows before each landing (``ground_windows``)."""
     t_state, armed, air = [], [], []
     last_armed, last_air = False, 0
-    z_t, z = [], []
+    z_t, z, vz = [], [], []
     yaw_t, yaw = [], []
     for _, m in logged_frames([mcap]):
         kind = m.get_type()
@@ -71,6 +99,7 @@ def vehicle_series(mcap: Path):
         elif kind == "LOCAL_POSITION_NED":
             z_t.append(m.time_boot_ms * 1e-3)
             z.append(-m.z)
+            vz.append(m.vz)
         elif kind == "ATTITUDE_QUATERNION":
             w, x, y, zq = m.q1, m.q2, m.q3, m.q4
             yaw_t.append(m.time_boot_ms * 1e-3)
@@ -79,7 +108,10 @@ def vehicle_series(mcap: Path):
     height = np.interp(t, z_t, z) if z_t else np.zeros_like(t)
     k = np.flatnonzero(armed)
     ground = height[k[0]] if len(k) else (height[0] if len(height) else 0.0)
-    return (t, armed, air, height - ground), (np.array(yaw_t), np.unwrap(np.array(yaw)))
+    flying = armed & (air == 2)
+    t_landed = t[1:][flying[:-1] & ~flying[1:]] if len(t) > 1 else np.array([])
+    windows = ground_windows(np.array(z_t), np.array(z) - ground, np.array(vz), t_landed) if z_t else []
+    return (t, armed, air, height - ground), (np.array(yaw_t), np.unwrap(np.array(yaw))), windows
 
 
 def heading_locked(t, wind_ne, t_yaw, yaw) -> float:
@@ -99,7 +131,7 @@ def heading_locked(t, wind_ne, t_yaw, yaw) -> float:
 
 
 def score(imported: Path, replayed: Path) -> dict:
-    (t_ph, armed, air, height), (t_yaw, yaw) = vehicle_series(imported)
+    (t_ph, armed, air, height), (t_yaw, yaw), windows = vehicle_series(imported)
     wt, wind, valid, valid_v, nis, events = [], [], [], [], [], []
     for topic, _, p in read_messages(str(replayed), ("/wind", "/estimator", "/events")):
         if topic == "/wind":
@@ -122,6 +154,8 @@ def score(imported: Path, replayed: Path) -> dict:
     air_w = air[k] if len(t_ph) else np.zeros(len(wt), int)
     airborne = armed_w & (air_w == 2) & (height[k] > 1.0 if len(t_ph) else False)
     on_ground = ~armed_w | (air_w == 1)  # disarmed, or the land detector: ON_GROUND
+    for contact, detector in windows:  # and from the contact to the land detector's word
+        on_ground |= (wt >= contact) & (wt < detector)
     first_air = wt[airborne][0] if airborne.any() else math.inf
     scored = airborne & (wt >= first_air + 15.0)
     horiz_valid = valid & np.isfinite(wind[:, 0])
@@ -130,6 +164,7 @@ def score(imported: Path, replayed: Path) -> dict:
         "wind_samples": len(wt), "resets": resets,
         "airborne_s": float(np.sum(airborne)) / max(len(wt), 1) * (wt[-1] - wt[0]),
         "valid_on_ground": int(np.sum(horiz_valid & on_ground)),
+        "ground_window_s": sum(d - c for c, d in windows),
         "valid_share_air": float(np.mean(horiz_valid[scored])) if scored.any() else math.nan,
         "nis_ratio": float(np.mean(nis)) / 3.0 if nis else math.nan,
         "heading_b": heading_locked(wt[airborne & horiz_valid], wind[airborne & horiz_valid, :2], t_yaw, yaw),
@@ -192,7 +227,8 @@ def main(argv=None) -> int:
     calibrated = None
     if args.calibrate_from != "none":
         calibrated = calibrate_from(flights, args.calibrate_from, Path(args.config), work)
-    print("| flight | airborne s | resets | valid on ground | valid horiz. (air, after 15 s) | NIS/dof | "
+    print("| flight | airborne s | resets | valid on ground (contact to detector s) | valid horiz. (air, after 15 s) "
+          "| NIS/dof | "
           "heading-locked m/s | mean wind N, E | reference N, E | mean w_z | vert. valid |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     t0 = time.monotonic()
@@ -211,7 +247,8 @@ def main(argv=None) -> int:
         s = score(imported, replayed)
         ref = next((v for k, v in REFERENCE.items() if k in log.name), None)
         mean = s.get("mean_ne", np.array([np.nan, np.nan]))
-        print(f"| {log.stem} | {fmt(s.get('airborne_s'), '.0f')} | {s['resets']} | {s.get('valid_on_ground', '-')} | "
+        print(f"| {log.stem} | {fmt(s.get('airborne_s'), '.0f')} | {s['resets']} | "
+              f"{s.get('valid_on_ground', '-')} ({fmt(s.get('ground_window_s'), '.1f')}) | "
               f"{fmt(s.get('valid_share_air', math.nan) * 100, '.0f')}% | {fmt(s.get('nis_ratio'))} | "
               f"{fmt(s.get('heading_b'))} | {fmt(mean[0], '+.1f')}, {fmt(mean[1], '+.1f')} | "
               f"{f'{ref[0]:+.1f}, {ref[1]:+.1f}' if ref else '-'} | {fmt(s.get('mean_wz'), '+.1f')} | "
