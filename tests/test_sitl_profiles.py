@@ -267,3 +267,12 @@ def test_a_vehicle_without_esc_telemetry_falls_back_to_its_outputs(tmp_path):
     assert any("ESC_STATUS denied" in e for e in svc.events), svc.events
     print(f"\nPX4 1.14 PWM asked for ESC_STATUS: RMSE {np.round(rmse, 3)} against {np.round(ideal_rmse, 3)}")
     assert np.all(rmse <= 1.3 * ideal_rmse + 1e-3)
+
+
+def test_a_configured_vehicle_sysid_still_takes_the_autopilots_profile(tmp_path):
+    """Issue 25, point 4: with [link] vehicle_sysid set, the autopilot was learnt only while learning the system
+    id, so ArduPilot 4.5 got the generic profile: no RAW_IMU fallback, no wind at all."""
+    svc, _, start_s, rmse, n = fly(tmp_path, "ardupilot", "4.5", vehicle_sysid=1, imu_filter_hz=20.0)
+    assert svc.supervisor.profile.name == "ardupilot"
+    assert svc.supervisor.health()["imu"]["message"] == "RAW_IMU"
+    assert start_s is not None and n > 0

@@ -184,6 +184,12 @@ class Ingest:
                 self.sysid = src_sys
                 self.autopilot = int(msg.autopilot)
                 out.append(VehicleEvent("sysid", f"vehicle is system {src_sys}"))
+            elif self.autopilot is None and src_sys == self.sysid and src_comp == self.compid and \
+                    msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                # a configured system id: its autopilot is still learnt from its first HEARTBEAT (the profile:
+                # ArduPilot's RAW_IMU fallback, its WIND; issue 25, point 4)
+                self.autopilot = int(msg.autopilot)
+                out.append(VehicleEvent("sysid", f"vehicle is system {src_sys} (configured)"))
             if src_sys != self.sysid:
                 return self.reject("wrong_source")
             self.accepted[kind] += 1
