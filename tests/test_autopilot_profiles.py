@@ -342,3 +342,28 @@ def test_a_stream_back_after_a_dropout_is_said_back_and_its_rate_measured_afresh
     _stream_for(sup, clock, 5.0, kinds)
     assert "stream imu lost" in events and "stream imu back" in events
     assert not any(e.startswith("stream imu at") for e in events), events  # no low rate from the gap
+
+
+def test_a_gyro_filtered_apart_from_the_accelerometer_is_put_at_the_accelerometers_time():
+    """Issue 25, point 12: ArduPilot low-passes its gyro by INS_GYRO_FILTER, not INS_ACCEL_FILTER; the sample's
+    time was the accelerometer's delay taken out for both, so an 80 Hz gyro led a 20 Hz accelerometer by 8 ms.
+    A gyro ramp (1 rad/s^2) as the autopilot sends it, each axis delayed by its own filter: the gyro comes out
+    as it was at the accelerometer's time."""
+    from companion.link.ingest import _lowpass_lag_s
+
+    ingest = Ingest(MotorModel(), imu_filter_hz=20.0, gyro_filter_hz=80.0)
+    lag_a, lag_g = _lowpass_lag_s(20.0), _lowpass_lag_s(80.0)
+    assert 0.008 < lag_a - lag_g < 0.0085
+    frames = []
+    for k in range(40):
+        stamp = 1.0 + 0.005 * k
+        rate = 0.1 + (stamp - lag_g - 1.0)  # what the gyro measured lag_g before the stamp
+        frames.append(mavlink.MAVLink_highres_imu_message(int(round(stamp * 1e6)), 0.0, 0.0, -9.81, rate, 0.0, 0.0,
+                                                          0, 0, 0, 0, 0, 0, 0, 0x3F, 0))
+    out = [x for x in _frames(ingest, frames) if isinstance(x, ImuMeasurement)]
+    assert len(out) == 40
+    for m in out[3:]:
+        assert m.gyro_body_rps[0] == pytest.approx(0.1 + (m.t_s - 1.0), abs=1e-6)  # the ramp at its time
+    same = Ingest(MotorModel(), imu_filter_hz=20.0)  # one filter: the gyro as sent
+    plain = [x for x in _frames(same, frames) if isinstance(x, ImuMeasurement)]
+    assert plain[10].gyro_body_rps[0] == pytest.approx(0.1 + (plain[10].t_s + lag_a - lag_g - 1.0), abs=1e-6)

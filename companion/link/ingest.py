@@ -103,11 +103,17 @@ class FrameParser:
             return [bad]
 
 
+def _lowpass_lag_s(cutoff_hz: float) -> float:
+    """The group delay at low frequency of a second-order Butterworth low-pass, ``sqrt(2) / (2 pi f_c)``
+    (ArduPilot's LowPassFilter2p on its IMU; project model); 0 for no filter."""
+    return math.sqrt(2.0) / (2.0 * math.pi * cutoff_hz) if cutoff_hz > 0 else 0.0
+
+
 class Ingest:
     def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
                  motor_outputs: tuple[int, ...] = (), reorder_window_s: float = 0.0,
                  motor_encoding: str = "pwm", motor_range: tuple[float, float] = (1000.0, 2000.0),
-                 imu_filter_hz: float = 0.0, dshot_min: float = 0.055):
+                 imu_filter_hz: float = 0.0, dshot_min: float = 0.055, gyro_filter_hz: float = -1.0):
         """``motor_port``, ``motor_outputs``: the SERVO_OUTPUT_RAW port that carries the motors and the
         1-based output channel of motor 1, 2, ... (default 1..n for the motor model's n rotors; frames of
         other ports are not motors: not ours).
@@ -117,7 +123,9 @@ class Ingest:
         throttle): read into the motor model's PWM range. ``imu_filter_hz``: the cut-off of the autopilot's
         second-order Butterworth low-pass on its IMU messages (ArduPilot's INS_ACCEL_FILTER); its delay at
         low frequency, ``sqrt(2) / (2 pi f_c)`` (11.3 ms at 20 Hz), is taken out of each sample's time, so
-        that the specific force lines up with the motors and the fixes."""
+        that the specific force lines up with the motors and the fixes. ``gyro_filter_hz``: the gyro's own
+        (ArduPilot's INS_GYRO_FILTER; negative: the same); where it differs, the gyro is interpolated
+        between its recent samples to the accelerometer's time (at 80 Hz against 20 Hz it leads by 8 ms)."""
         self.motors = motors
         self.motor_port = motor_port
         motor_outputs = tuple(motor_outputs) or tuple(range(1, motors.rotor_count + 1))
@@ -147,7 +155,9 @@ class Ingest:
         self._motor_handlers = {"SERVO_OUTPUT_RAW": self._servo_output_raw,
                                 "ACTUATOR_OUTPUT_STATUS": self._actuator_output_status, "ESC_STATUS": self._esc_status}
         self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
-        self.imu_lag_s = math.sqrt(2.0) / (2.0 * math.pi * imu_filter_hz) if imu_filter_hz > 0 else 0.0
+        self.imu_lag_s = _lowpass_lag_s(imu_filter_hz)
+        self.gyro_lag_s = self.imu_lag_s if gyro_filter_hz < 0 else _lowpass_lag_s(gyro_filter_hz)
+        self._gyro_recent: deque[tuple[float, np.ndarray]] = deque(maxlen=4)  # (sample time, gyro)
         self.sysid = vehicle_sysid
         self.compid = vehicle_compid
         self.rejections: Counter[str] = Counter()
@@ -331,13 +341,34 @@ class Ingest:
         return self._imu_at(m.time_usec * 1e-6 if kind == "RAW_IMU" else m.time_boot_ms * 1e-3, acc, gyro, kind)
 
     def _imu_at(self, stamp_s: float, acc: list, gyro: list, kind: str) -> list:
-        """An IMU sample stamped ``stamp_s``, its time less the autopilot's low-pass delay."""
+        """An IMU sample stamped ``stamp_s``, its time less the autopilot's low-pass delay; the gyro at the
+        accelerometer's time where their filters differ (``_gyro_at``)."""
         t = stamp_s - self.imu_lag_s
         ok, events = self._check_time("imu", t)
         if not ok:
             return []
         self.accepted[kind] += 1
-        return events + [ImuMeasurement(t, np.array(acc), np.array(gyro))]
+        rate = np.array(gyro)
+        if self.gyro_lag_s != self.imu_lag_s:
+            rate = self._gyro_at(t, stamp_s - self.gyro_lag_s, rate)
+        return events + [ImuMeasurement(t, np.array(acc), rate)]
+
+    def _gyro_at(self, t_s: float, own_t_s: float, gyro: np.ndarray) -> np.ndarray:
+        """The gyro at ``t_s`` from its samples at their own times (``own_t_s``: the stamp less the gyro's
+        filter delay): linear between the two that bracket it (beyond them, from the nearest two); as sent
+        across a gap and before there are two."""
+        recent = self._gyro_recent
+        if recent and own_t_s <= recent[-1][0]:
+            recent.clear()  # the clock went back (a reboot)
+        recent.append((own_t_s, gyro))
+        if len(recent) < 2:
+            return gyro
+        pts = list(recent)
+        k = next((i for i in range(1, len(pts)) if pts[i][0] >= t_s), len(pts) - 1)
+        (t0, g0), (t1, g1) = pts[k - 1], pts[k]
+        if t1 - t0 > 0.05 or min(abs(t_s - t0), abs(t_s - t1)) > 0.05:
+            return gyro  # a gap: nothing to interpolate over
+        return g0 + (g1 - g0) * ((t_s - t0) / (t1 - t0))
 
     def _gps_raw_int(self, m) -> list:
         if m.fix_type < mavlink.GPS_FIX_TYPE_3D_FIX:

@@ -330,6 +330,10 @@ def _ardupilot(p: dict, link: LinkConfig) -> Setup:
         s.link["imu_filter_hz"] = float(p["INS_ACCEL_FILTER"])
         s.notes.append(f"INS_ACCEL_FILTER = {p['INS_ACCEL_FILTER']:g} Hz: the IMU is low-passed; its delay is taken "
                        "out of the IMU's time")
+    if "INS_GYRO_FILTER" in p and float(p["INS_GYRO_FILTER"]) != float(p.get("INS_ACCEL_FILTER", -1)):
+        s.link["gyro_filter_hz"] = float(p["INS_GYRO_FILTER"])
+        s.notes.append(f"INS_GYRO_FILTER = {p['INS_GYRO_FILTER']:g} Hz: the gyro's own low-pass; it is put at the "
+                       "accelerometer's time (its notch filters are not modelled)")
     loop = float(p.get("SCHED_LOOP_RATE", 400))
     if 0.8 * loop < link.imu_rate_hz:
         s.warnings.append(f"SCHED_LOOP_RATE = {loop:g}: ArduPilot refuses intervals faster than 0.8 x it "
