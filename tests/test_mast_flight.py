@@ -25,10 +25,7 @@ def report(request, tmp_path_factory):
 
 def test_the_service_estimates_from_the_first_frame_and_keeps_every_esc_report(report):
     assert report["frames"]["ESC_STATUS"] == 4471
-    # with the land detector's word at once; without it, after the thrust-alone rule's 0.5 s (a spool-up
-    # over-reads the motor model: service.phase)
-    joined = "joined in flight at t=100.00 s" if report["ess"] else "joined in flight at t=100.50 s"
-    assert any(joined in e for e in report["events"]), report["events"][:5]
+    assert any("joined in flight at t=100.00 s" in e for e in report["events"]), report["events"][:5]
     assert report["resets"] == 0
     s = report["score"]
     assert s.valid_share >= 0.90, s.valid_share

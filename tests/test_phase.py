@@ -49,8 +49,12 @@ def test_without_a_land_detector_the_thrust_carrying_the_weight_is_a_take_off():
     _fixes(p, -50.0)
     t = _clock[0]
     assert p.thrust(5.0, t) is None and not p.in_air
-    assert p.thrust(19.0, t + 0.1) is None  # the first report of it: a spool-up, maybe
+    assert p.thrust(19.0, t + 0.1) is None  # the first report of it after a lower one: a spool-up, maybe
     assert p.thrust(19.0, t + 0.1 + TAKEOFF_THRUST_S) == FlightPhase.IN_AIR
+    q = FlightPhase(weight_n=20.0)  # loaded from the first report heard: joined in the air, nothing to wait out
+    q.report(armed=True, landed_state=None)
+    _fixes(q, -50.0)
+    assert q.thrust(19.0, _clock[0]) == FlightPhase.IN_AIR
 
 
 def test_a_spool_up_that_over_reads_the_motor_model_is_not_a_take_off():
@@ -58,9 +62,11 @@ def test_a_spool_up_that_over_reads_the_motor_model_is_not_a_take_off():
     rotors have it. Short of TAKEOFF_THRUST_S of it, the vehicle is still on the ground (issue 24: it was
     a take-off at the first report, and the estimator then started on the ground)."""
     p = FlightPhase(weight_n=20.0)
-    p.report(armed=True, landed_state=None)
+    p.report(armed=False, landed_state=None)
     _fixes(p, 0.0)
+    p.report(armed=True, landed_state=None)
     t = _clock[0]
+    assert p.thrust(1.0, t - 0.02) is None  # idle after the arming
     for k in range(int(TAKEOFF_THRUST_S / 0.02)):  # 50 Hz motor reports, short of TAKEOFF_THRUST_S
         assert p.thrust(24.0, t + 0.02 * k) is None
     assert p.thrust(8.0, t + TAKEOFF_THRUST_S) is None and not p.in_air
@@ -270,9 +276,10 @@ def test_the_ground_reaction_is_a_touchdown_while_the_rotors_still_carry_most_of
     from companion.service.phase import GROUND_REACTION_FRACTION, UNLOADED_S
 
     p = FlightPhase(weight_n=20.0, mass_kg=2.0)
-    p.report(armed=True, landed_state=IN_AIR)
+    p.report(armed=False, landed_state=ON_GROUND)  # the ground is seen: where the vehicle armed
     _fixes(p, 0.0)
-    assert _fixes(p, -1.5) == FlightPhase.IN_AIR
+    p.report(armed=True, landed_state=IN_AIR)
+    assert _fixes(p, -1.5) == FlightPhase.IN_AIR and p.ground_seen
     assert _airborne(p, 3.0, -10.0, 25.0) is None  # hover on a motor model 25% high
     # a descent at 70% of the weight: the specific force is the thrust's, 7 m/s^2
     assert _airborne(p, 0.5, -0.8 * 25.0 * 0.7 / 2.0, 25.0 * 0.7) is None and p.in_air
@@ -282,8 +289,17 @@ def test_the_ground_reaction_is_a_touchdown_while_the_rotors_still_carry_most_of
     assert p.touchdown and p.reaction_fraction > GROUND_REACTION_FRACTION
     # high up, the same reading (a hard pull-up) is not a touchdown
     q = FlightPhase(weight_n=20.0, mass_kg=2.0)
-    q.report(armed=True, landed_state=IN_AIR)
+    q.report(armed=False, landed_state=ON_GROUND)
     _fixes(q, 0.0)
+    q.report(armed=True, landed_state=IN_AIR)
     assert _fixes(q, -10.0) == FlightPhase.IN_AIR
     assert _airborne(q, 3.0, -10.0, 25.0) is None
     assert _airborne(q, 0.5, -10.0, 12.0) is None and q.in_air
+    # nor where the service joined the vehicle in the air: its first fix is no ground (a SITL flight that
+    # starts aloft manoeuvres at that height; the thrust model's error in a manoeuvre is no reaction)
+    j = FlightPhase(weight_n=20.0, mass_kg=2.0)
+    _fixes(j, -10.0)
+    j.report(armed=True, landed_state=IN_AIR)
+    assert j.thrust(25.0, _clock[0]) == FlightPhase.IN_AIR and not j.ground_seen
+    assert _airborne(j, 3.0, -10.0, 25.0) is None
+    assert _airborne(j, 0.5, -10.0, 12.0) is None and j.in_air

@@ -149,8 +149,7 @@ class FlightEstimator:
     def _imu(self, item: ImuMeasurement, arrival_ns: int, t_ns: int) -> None:
         self.recorder.imu(t_ns, item)
         self._recent.append((item.accel_body_mps2, self._held_thrust_n))
-        self._phase_change(self.phase.imu(item.t_s, float(item.accel_body_mps2[2]), self._held_thrust_n,
-                                          self._start_thrust_scale), item.t_s)
+        self._phase_change(self.phase.imu(item.t_s, float(item.accel_body_mps2[2]), self._held_thrust_n), item.t_s)
         est = self.estimator
         if est is not None and item.t_s - est.t_s > MAX_IMU_GAP_S + est.config.fusion_horizon_s:
             self._stop()

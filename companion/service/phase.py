@@ -24,17 +24,21 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   persistence the thrust-alone rule below needs;
 - a vehicle that never sends a landed state (a SITL, an autopilot that does not stream it) and is armed
   is in the air once its rotors have carried TAKEOFF_THRUST_FRACTION of its weight for TAKEOFF_THRUST_S,
-  or it has climbed. Not at the first report of that thrust: in a spool-up the command leads the rotors
-  (a motor's time constant is tens of milliseconds, a throttle punched to take-off over-reads the
-  static motor model for a moment), and an estimator started then, on the ground, reads the ground's
-  reaction as an updraft (issue 24);
+  or it has climbed. Not at the first report of that thrust after a lower one: in a spool-up the
+  command leads the rotors (a motor's time constant is tens of milliseconds, a throttle punched to
+  take-off over-reads the static motor model for a moment), and an estimator started then, on the
+  ground, reads the ground's reaction as an updraft (issue 24). Rotors that carry the weight from the
+  first report the service hears (it joined a vehicle in the air) had no spool-up to see;
 - in the air, a touchdown is the rotors carrying less than UNLOADED_FRACTION of the weight for
   UNLOADED_S within TOUCHDOWN_HEIGHT_M of where the vehicle took off: the ground is carrying the rest;
   or, as directly, the ground's reaction there: the body-z force the accelerometer measures beyond the
   rotors' thrust, ``N = m (-a_z) - k T`` (the rotors carry thrust only; in the air the rest is vertical
   drag, a fraction of a newton at a landing's speed), over GROUND_REACTION_FRACTION of the weight as a
-  mean over UNLOADED_S. At a SITL touchdown the rotors still carried 65% of the weight for 0.2 s while
-  the ground carried a third: the load test alone vouched for 40 ms of wind on the ground.
+  mean over UNLOADED_S, where the take-off height is a ground the service saw (``ground_seen``) and the
+  thrust scale has been measured in this flight (two seconds in: before, the motor model's own error,
+  65% of the weight on an uncalibrated model, would read as the ground's reaction). At a
+  SITL touchdown the rotors still carried 65% of the weight for 0.2 s while the ground carried a third:
+  the load test alone vouched for 40 ms of wind on the ground.
   The thrust is the motor model's times the scale the accelerometer measured in the air before the
   last whole second (AirborneThrustScale), never the running filter's scale: at a touchdown the filter
   explains the ground's reaction by changing its scale, and a test that used it saw the touchdown late
@@ -123,6 +127,7 @@ class FlightPhase:
         self._thrust_n = 0.0
         self._loaded_since: float | None = None  # since when the rotors carry TAKEOFF_THRUST_FRACTION
         self._loaded_s = -math.inf  # for how long, at the last motor report
+        self._seen_unloaded = False  # a report under it since the service started or the vehicle armed
         self._unloaded_since: float | None = None
         self._reactions: deque[tuple[float, float]] = deque()  # (t_s, N) of the last UNLOADED_S near the ground
         self._reaction_sum_n = 0.0
@@ -133,6 +138,14 @@ class FlightPhase:
         # the first HEARTBEAT was armed: the service joined a vehicle that may be flying, with no
         # arming point; cleared by a disarm or the land detector's ON_GROUND
         self.joined_armed = False
+
+    @property
+    def ground_seen(self) -> bool:
+        """The height the vehicle took off from is a ground the service saw (a disarmed or landed report
+        before the flight), not the first fix of a vehicle it joined in the air (a SITL flight that starts
+        aloft, a restart in flight): only near a ground is a body-z force beyond the thrust its reaction
+        (in the air it is the thrust model's error in a manoeuvre, or vertical drag)."""
+        return self.armed is not None and not self.joined_armed
 
     @property
     def in_air(self) -> bool:
@@ -146,6 +159,7 @@ class FlightPhase:
                 self.joined_armed = False
             if armed and not self.armed:
                 self._ground_alt_m = self._alt_m  # the arming point; NaN until a fix
+                self._seen_unloaded = self.armed is not None  # an arming seen: its spool-up is to come
             self.armed = armed
         if landed_state is not None:
             self.landed_state = landed_state
@@ -165,16 +179,17 @@ class FlightPhase:
             self._ground_alt_m = self._alt_m  # no arming point yet: the ground is where a fix found it
         return self._decide()
 
-    def imu(self, t_s: float, accel_z_mps2: float, thrust_n: float, scale: float = 1.0) -> str | None:
+    def imu(self, t_s: float, accel_z_mps2: float, thrust_n: float) -> str | None:
         """An IMU sample's body-z specific force and the motor model's thrust held with it: in the air,
         they measure the thrust scale (AirborneThrustScale) and, near the take-off height, the ground's
-        reaction (``scale`` as in ``thrust``). The new phase if it changed."""
+        reaction. The new phase if it changed."""
         if self.phase != self.IN_AIR:
             return None
         airborne = self.airborne_scale
         reactions = self._reactions
-        if self.climb_m() < TOUCHDOWN_HEIGHT_M:
-            reaction_n = -airborne.mass_kg * accel_z_mps2 - airborne.value(scale) * thrust_n
+        k_air = airborne.value(math.nan)  # measured in this flight: a motor model's error is no reaction
+        if self.ground_seen and self.climb_m() < TOUCHDOWN_HEIGHT_M and math.isfinite(k_air):
+            reaction_n = -airborne.mass_kg * accel_z_mps2 - k_air * thrust_n
             reactions.append((t_s, reaction_n))
             self._reaction_sum_n += reaction_n
             while reactions[0][0] <= t_s - UNLOADED_S:
@@ -197,9 +212,13 @@ class FlightPhase:
         self._thrust_n = thrust_n
         if thrust_n < TAKEOFF_THRUST_FRACTION * self.weight_n:
             self._loaded_since = None
+            self._seen_unloaded = True
         elif self._loaded_since is None or t_s < self._loaded_since:
             self._loaded_since = t_s
-        self._loaded_s = t_s - self._loaded_since if self._loaded_since is not None else -math.inf
+        if self._loaded_since is None:
+            self._loaded_s = -math.inf
+        else:  # loaded from the first report heard: no spool-up to wait out
+            self._loaded_s = t_s - self._loaded_since if self._seen_unloaded else math.inf
         self.load_fraction = thrust_n * scale / self.weight_n
         if (self.phase == self.IN_AIR and self.load_fraction < UNLOADED_FRACTION
                 and self.climb_m() < TOUCHDOWN_HEIGHT_M):
