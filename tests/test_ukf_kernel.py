@@ -239,16 +239,63 @@ def test_a_rotation_that_is_not_c_ordered_is_read_right(flight):
 
 
 def test_the_compiled_modules_name_covers_the_constants_it_compiles_in(tmp_path, monkeypatch):
-    """ukf_kernel_api's slot constants are compiled into the module: a change to that file must name a new
-    module (issue 25, point 14), as a change to the kernel or to so3 does."""
+    """The slot constants (ukf_kernel_slots) are compiled into the module: a change to that file must name a
+    new module (issue 25, point 14), as a change to the kernel or to so3 does."""
+    from pathlib import Path
+
+    from companion.estimation import ukf_kernel_api as kapi
+    from companion.estimation import ukf_kernel_slots
+
+    before = kapi.module_name()
+    copy = tmp_path / "ukf_kernel_slots.py"
+    copy.write_bytes(Path(ukf_kernel_slots.__file__).read_bytes() + b"\n# a slot moved\n")
+    swapped = tuple(copy if Path(p).name == "ukf_kernel_slots.py" else p for p in kapi.SOURCES)
+    assert swapped != kapi.SOURCES  # the file is among the sources
+    monkeypatch.setattr(kapi, "SOURCES", swapped)
+    assert kapi.module_name() != before
+
+
+
+def test_a_build_that_times_out_is_remembered_and_a_failure_is_tried_again_a_day_later(tmp_path, monkeypatch):
+    """Issue 25, point 14: a build's TimeoutExpired was not remembered (a Pi would start a 15-minute build at every
+    start) while any failure was remembered for good. Both are remembered now, and tried again after a day."""
+    import os
+    import subprocess
+    import time
+
+    from companion.estimation import ukf_kernel_api as kapi
+
+    calls = []
+
+    def slow(*args, **kwargs):
+        calls.append(args)
+        raise subprocess.TimeoutExpired(args[0], kwargs.get("timeout"))
+
+    monkeypatch.setattr(kapi.subprocess, "run", slow)
+    first = kapi.KernelLoader(directory=tmp_path)
+    first.load()
+    assert "timed out" in first.error and len(calls) == 1
+    failed = next(tmp_path.glob("*.failed"))
+    second = kapi.KernelLoader(directory=tmp_path)
+    second.load()
+    assert "failed before" in second.error and len(calls) == 1  # not built again at the next start
+    old = time.time() - kapi.RETRY_FAILED_BUILD_S - 60.0
+    os.utime(failed, (old, old))
+    third = kapi.KernelLoader(directory=tmp_path)
+    third.load()
+    assert len(calls) == 2 and "timed out" in third.error  # a day on: tried again
+
+
+def test_the_kernel_and_its_loader_do_not_import_each_other():
+    """ukf_kernel takes its slots from ukf_kernel_slots, not from ukf_kernel_api (which imports ukf_kernel for the
+    JIT fallback): the two no longer import each other (issue 25, point 14)."""
+    import ast
     from pathlib import Path
 
     from companion.estimation import ukf_kernel_api as kapi
 
-    before = kapi.module_name()
-    copy = tmp_path / "ukf_kernel_api.py"
-    copy.write_bytes(Path(kapi.__file__).read_bytes() + b"\n# a slot moved\n")
-    swapped = tuple(copy if Path(p).name == "ukf_kernel_api.py" else p for p in kapi.SOURCES)
-    assert swapped != kapi.SOURCES  # the file is among the sources
-    monkeypatch.setattr(kapi, "SOURCES", swapped)
-    assert kapi.module_name() != before
+    tree = ast.parse(Path(kapi.__file__).with_name("ukf_kernel.py").read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert "companion.estimation.ukf_kernel_api" not in imported
+    assert "companion.estimation.ukf_kernel_slots" in imported

@@ -36,7 +36,7 @@ import sys
 import numpy as np
 from numba import njit
 
-from companion.estimation.ukf_kernel_api import (
+from companion.estimation.ukf_kernel_slots import (
     FUSED,
     GATED,
     L_BIAS,

@@ -9,9 +9,11 @@ until the module is there, and they agree with it to 1e-9.
 
 Where that cannot be built, numba's just-in-time compilation in the process is the fallback (its own
 cache: NUMBA_CACHE_DIR), and where numba does not run at all, the numpy steps. ``KernelLoader`` says which
-and why. A build that failed leaves ``NAME.failed`` beside where the module would be, so that later
-processes go straight to the fallback instead of compiling again (delete it to retry; a new kernel,
-numpy or numba has a new name and is tried afresh).
+and why. A build that failed or timed out leaves ``NAME.failed`` beside where the module would be, so that later
+processes go straight to the fallback instead of compiling again (a Pi would otherwise start a
+15-minute build at every start); it is tried again once the record is RETRY_FAILED_BUILD_S old (a
+failure may have been passing: memory, a full disk, a package being upgraded), or at once when the file is
+deleted; a new kernel, numpy or numba has a new name and is tried afresh.
 
 Cache directory: ``$CACHE_DIRECTORY`` (systemd's CacheDirectory=), else ``$XDG_CACHE_HOME/companion-wind``,
 else ``~/.cache/companion-wind``.
@@ -31,34 +33,37 @@ import threading
 import time
 from pathlib import Path
 
-# what an interval came to (WindUKF._imu_step_compiled maps each to the numpy steps' handling)
-FUSED = 0  # the sample fused
-PROPAGATED = 1  # not a measurement (a split point): propagated only
-GATED = 2  # the sample outside its chi-square gate
-NOT_PD = 3  # the joint covariance not positive definite: the sample refused
-SINGULAR = 4  # Pyy + R not positive definite: the filter resets
-NONFINITE = 5  # a non-finite correction or posterior: the filter resets
-NEEDS_REPAIR = 6  # P not positive definite: the caller repairs its factor and calls again
+from companion.estimation.ukf_kernel_slots import (  # noqa: F401 - the filter reads them from here
+    FUSED,
+    GATED,
+    L_BIAS,
+    L_DIST,
+    L_POS,
+    L_SCALE,
+    L_VEL,
+    L_WIND,
+    LAYOUT_SIZE,
+    M_FORCE_DIST,
+    M_G,
+    M_INV_MASS,
+    M_K_LIN,
+    M_NEG_HALF_RHO_CD,
+    M_OFFSET,
+    MODEL_SIZE,
+    NEEDS_REPAIR,
+    NONFINITE,
+    NOT_PD,
+    PROPAGATED,
+    SIGNATURE,
+    SINGULAR,
+)
 
-# model[...]: the airframe's constants, fixed for a filter
-M_INV_MASS, M_G, M_NEG_HALF_RHO_CD, M_K_LIN, M_OFFSET, M_FORCE_DIST = 0, 1, 2, 5, 8, 11
-MODEL_SIZE = 14
-# layout[...]: where the Euclidean blocks start in the flat mean (-1: not carried)
-L_POS, L_VEL, L_WIND, L_DIST, L_BIAS, L_SCALE = 0, 1, 2, 3, 4, 5
-LAYOUT_SIZE = 6
-
-# imu_interval's types, for the ahead-of-time module (numba's signature syntax)
-SIGNATURE = (
-    "Tuple((int64, float64, float64[::1], float64[:,::1], float64[:,::1], float64[:,::1], float64[::1]))("
-    "float64[::1], float64[:,::1], float64[:,::1], float64[:,::1], boolean, boolean, float64, float64[::1], "
-    "float64[::1], float64[::1], float64[::1], float64, float64, float64, float64, float64[:,::1], "
-    "float64[:,::1], float64[:,::1], float64[::1], int64[::1], float64, float64[::1], float64, float64, float64)")
-
-# what the compiled module is made of: the kernel, and the rotation's exponential it calls (model.so3)
-# what the compiled module is made of: the kernel, the rotations it calls, and this module, whose slot
-# constants the kernel compiles in (issue 25, point 14: a module built before a slot moved read wrong slots)
-SOURCES = (Path(__file__).with_name("ukf_kernel.py"), Path(__file__).parents[1] / "model" / "so3.py", Path(__file__))
+# what the compiled module is made of: the kernel, the rotations it calls, and the slot constants it compiles
+# in (issue 25, point 14: a module built before a slot moved read wrong slots)
+SOURCES = (Path(__file__).with_name("ukf_kernel.py"), Path(__file__).parents[1] / "model" / "so3.py",
+           Path(__file__).with_name("ukf_kernel_slots.py"))
 BUILD_TIMEOUT_S = 900.0
+RETRY_FAILED_BUILD_S = 86400.0  # a failed build is tried again after a day
 
 
 def cache_dir() -> Path:
@@ -100,8 +105,11 @@ def build(directory: Path, name: str) -> Path:
     --aot``); the library appears there whole or not at all. RuntimeError, with the child's last words,
     where it fails."""
     directory.mkdir(parents=True, exist_ok=True)
-    out = subprocess.run([sys.executable, "-m", "companion.estimation.ukf_kernel", "--aot", str(directory), name],
-                         capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
+    try:
+        out = subprocess.run([sys.executable, "-m", "companion.estimation.ukf_kernel", "--aot", str(directory),
+                              name], capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
+    except subprocess.TimeoutExpired as exc:  # remembered as a failure (the caller), not tried at every start
+        raise RuntimeError(f"the ahead-of-time build timed out after {BUILD_TIMEOUT_S:.0f} s") from exc
     path = module_path(directory, name)
     if out.returncode != 0 or not path.exists():
         tail = (out.stderr or out.stdout).strip().splitlines()[-1:] or [f"exit code {out.returncode}"]
@@ -151,9 +159,11 @@ class KernelLoader:
                 failed = directory / f"{name}.failed"
                 how = "loaded"
                 if not path.exists():
-                    if failed.exists():  # built and failed before, with this kernel, numba and numpy
+                    if failed.exists() and time.time() - failed.stat().st_mtime < RETRY_FAILED_BUILD_S:
+                        # built and failed before, with this kernel, numba and numpy: not again for a while
                         raise RuntimeError(f"the ahead-of-time build failed before ({failed}: "
-                                           f"{failed.read_text().strip()}); delete that file to try again")
+                                           f"{failed.read_text().strip()}); it is tried again a day after, "
+                                           "or at once if that file is deleted")
                     try:
                         path, how = build(directory, name), "built"
                     except RuntimeError as exc:
