@@ -568,6 +568,14 @@ class SitlVehicle:
             name, (value, kind) = self.parameters[i]
             self._send(param_value_message(name, value, kind, i, n, bytewise), mavlink.MAVLINK_MSG_ID_PARAM_VALUE)
 
+    def _too_fast(self, interval_us: float) -> bool:
+        """ArduPilot refuses an interval its main loop cannot keep (GCS_Common.cpp cap_message_interval: the
+        interval in whole ms times 800 under the loop period in us, SCHED_LOOP_RATE)."""
+        if self.profile.autopilot != "ardupilot" or interval_us <= 0:
+            return False
+        loop_hz = next((float(v) for k, (v, _) in self.parameters if k == "SCHED_LOOP_RATE"), 400.0)
+        return int(interval_us // 1000) * 800 < 1e6 / loop_hz
+
     def _on_command(self, m) -> None:
         if m.target_system not in (0, self.sysid) or m.target_component not in (0, 1):
             return
@@ -576,7 +584,7 @@ class SitlVehicle:
         if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, interval_us = int(m.param1), m.param2
             st = self.streams.get(mid)
-            if st is None:
+            if st is None or self._too_fast(interval_us):
                 result = mavlink.MAV_RESULT_DENIED
             else:
                 if interval_us < 0:

@@ -367,3 +367,56 @@ def test_a_gyro_filtered_apart_from_the_accelerometer_is_put_at_the_acceleromete
     same = Ingest(MotorModel(), imu_filter_hz=20.0)  # one filter: the gyro as sent
     plain = [x for x in _frames(same, frames) if isinstance(x, ImuMeasurement)]
     assert plain[10].gyro_body_rps[0] == pytest.approx(0.1 + (plain[10].t_s + lag_a - lag_g - 1.0), abs=1e-6)
+
+
+def test_an_imu_too_fast_for_ardupilots_loop_is_asked_slower_not_given_up():
+    """Issue 25, point 7: ArduPilot DENIES an interval its loop cannot keep ("too fast, increase
+    SCHED_LOOP_RATE"); the service walked every IMU message to "missing". Refused at every message at
+    200 Hz, it is asked from the first again at 140, then 100 (the floor), and only then missing."""
+    selected, events = {}, []
+    sup, sent, clock, _ = supervisor(ARDUPILOT, events, selected)
+    sup.request_streams(1)
+    for _ in range(len(ARDUPILOT.candidates["imu"])):
+        sup.on_ack(ack(mavlink.MAV_RESULT_DENIED))
+    assert asked(sent[-1]) == "HIGHRES_IMU" and sent[-1].param2 == pytest.approx(1e6 / 140.0)
+    assert any("imu asked at 140 Hz" in e and "SCHED_LOOP_RATE" in e for e in events)
+    sup.on_ack(ack(mavlink.MAV_RESULT_ACCEPTED))
+    assert sup.health()["imu"]["message"] == "HIGHRES_IMU" and sup.streams["imu"].rate_hz == pytest.approx(140.0)
+
+
+def _answer_all(sup, sent, clock, seconds, answer, frames=()):
+    """Every request answered at once by ``answer(message)``, the clock run ``seconds`` in 0.5 s checks, the
+    ``frames`` (message, count per check) arriving meanwhile."""
+    answered = 0
+    for _ in range(int(seconds / 0.5)):
+        while answered < len(sent):
+            answered += 1
+            if sup._in_flight is not None:
+                sup.on_ack(ack(answer(asked(sent[answered - 1]))))
+        for kind, count in frames:
+            for _ in range(count):
+                sup.frame(kind)
+        clock.t += 0.5
+        sup.check(1)
+
+
+def test_failed_answers_end_as_a_refusal_not_retries_for_ever():
+    """PX4 answers FAILED to an id it has no stream for, every time: after three the next message is asked."""
+    selected = {}
+    sup, sent, clock, _ = supervisor(PX4, [], selected)
+    sup.request_streams(1)
+    _answer_all(sup, sent, clock, 60.0, lambda m: mavlink.MAV_RESULT_FAILED if m == "SERVO_OUTPUT_RAW"
+                else mavlink.MAV_RESULT_ACCEPTED)
+    assert selected["motors"] == "ACTUATOR_OUTPUT_STATUS"
+    assert sum(asked(m) == "SERVO_OUTPUT_RAW" for m in sent) == 3, [asked(m) for m in sent]
+
+
+def test_a_stream_under_its_floor_is_asked_for_again():
+    """A ground station's REQUEST_DATA_STREAM on ArduPilot overwrites the service's intervals: a stream that
+    fell under its floor is asked for again (it was only warned of)."""
+    sup, sent, clock, _ = supervisor(ARDUPILOT, [])
+    sup.request_streams(1)
+    frames = [("HIGHRES_IMU", 25), ("GPS_RAW_INT", 5), ("SERVO_OUTPUT_RAW", 25), ("ATTITUDE_QUATERNION", 25)]
+    _answer_all(sup, sent, clock, 10.0, lambda m: mavlink.MAV_RESULT_ACCEPTED, frames)  # the IMU at 50 Hz
+    assert sup.streams["imu"].state == "low"
+    assert sum(asked(m) == "HIGHRES_IMU" for m in sent) >= 2, [asked(m) for m in sent]

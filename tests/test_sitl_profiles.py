@@ -276,3 +276,15 @@ def test_a_configured_vehicle_sysid_still_takes_the_autopilots_profile(tmp_path)
     assert svc.supervisor.profile.name == "ardupilot"
     assert svc.supervisor.health()["imu"]["message"] == "RAW_IMU"
     assert start_s is not None and n > 0
+
+
+def test_ardupilot_on_a_200_hz_loop_refuses_a_200_hz_imu_and_the_service_asks_slower(tmp_path):
+    """Issue 25, point 7, on the SITL: ArduPilot with SCHED_LOOP_RATE = 200 DENIES 200 Hz (cap_message_interval);
+    the service walked every IMU message to "missing" and had no wind. It asks at 140 Hz and estimates."""
+    svc, _, start_s, rmse, n = fly(tmp_path, "ardupilot", "4.6", params={"SCHED_LOOP_RATE": 200},
+                                   imu_filter_hz=20.0)
+    health = svc.supervisor.health()["imu"]
+    assert health["state"] == "ok" and health["request"] == "accepted", health
+    assert 120 < health["rate_hz"] < 150
+    assert any("asked at 140 Hz" in e for e in svc.events)
+    assert start_s is not None and n > 0

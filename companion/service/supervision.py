@@ -6,13 +6,20 @@ what arrives, and asks again only for a stream that went quiet.
   keeps one per command id for the same reason). An unanswered request is sent again with a growing
   back-off (confirmation counting up, as the command protocol asks); ACCEPTED ends it; DENIED or
   UNSUPPORTED moves to the profile's next message for that stream (ArduPilot 4.5: RAW_IMU when
-  HIGHRES_IMU is refused), and with none left the stream is said to be missing and why.
+  HIGHRES_IMU is refused); with none left at this rate, the stream is asked for again from the first
+  at RATE_STEP of the rate, down to the floor the wind needs (ArduPilot DENIES an interval shorter than
+  its main loop allows, ``cap_message_interval``: "too fast, increase SCHED_LOOP_RATE"; a 200 Hz IMU on
+  a 200 Hz loop gets 140), and with none left at the floor it is said to be missing and why. FAILED is
+  retried with back-off, and after FAILED_LIMIT of them taken as a refusal (PX4 answers FAILED for an
+  id it has no stream for, for ever).
 - **Rates.** Every frame of a stream's message counts, on the wall clock, whatever its content (a GPS
   without a fix still arrives: it is not a quiet stream). The achieved rate is in ``health()`` (logged on
   ``/health``); below the floor the wind needs (IMU 100 Hz, motors 20 Hz, GPS 4 Hz) a warning names the
   stream, its rate and the vehicle parameter that limits it.
 - **Quiet streams.** A stream heard before and quiet for ``stream_timeout_s`` is "lost", and only it is
-  asked for again, with back-off; one never heard is "missing", not lost.
+  asked for again, with back-off; one never heard is "missing", not lost. A stream under its floor
+  ("low") is asked for again too, with the same back-off: a ground station's REQUEST_DATA_STREAM on
+  ArduPilot overwrites the intervals the service set.
 
 Freshness is kept on the wall clock (``time.monotonic``): with the IMU gone the vehicle clock the
 estimator runs on stops, so only the wall clock shows it.
@@ -56,6 +63,8 @@ ACK_TIMEOUT_S = 1.0  # a request unanswered this long is sent again
 # after a timeout nothing is sent for this long, so that a late answer cannot be taken for the next request's
 ACK_GRACE_S = 1.0
 MAX_BACKOFF_S = 8.0
+RATE_STEP = 0.7  # a stream refused at every message at a rate is asked for at this share of it
+FAILED_LIMIT = 3  # FAILED answers in a row taken as a refusal
 RATE_WINDOW_S = 2.0  # the achieved rate is measured over this much wall time
 RATE_SETTLE_S = 3.0  # a stream is judged on its rate only this long after it was first heard
 # A stream whose message never came is read from another of its candidates once that one has come this
@@ -73,6 +82,8 @@ class StreamState:
 
     candidates: tuple[str, ...]
     rate_hz: float  # asked for
+    wanted_hz: float = 0.0  # what the configuration asks (rate_hz is lowered where it is refused)
+    failures: int = 0  # FAILED answers in a row
     choice: int = 0  # index into candidates: the message in use
     request: str = "not sent"  # the last answer: accepted, denied, unsupported, no answer, ...
     attempts: int = 0
@@ -125,7 +136,7 @@ class StreamSupervisor:
                  "attitude": lc.attitude_rate_hz}
         esc_thrust = lc.thrust_source == "esc_rpm" and self.esc_thrust_known
         candidates = dict(profile.candidates, motors=motor_candidates(profile, "esc_rpm" if esc_thrust else "outputs"))
-        self.streams: dict[str, StreamState] = {k: StreamState(candidates[k], rates[k]) for k in REQUIRED}
+        self.streams: dict[str, StreamState] = {k: StreamState(candidates[k], rates[k], rates[k]) for k in REQUIRED}
         # optional: the land detector (service.phase) and the vehicle's UTC (link.ingest), at 1 Hz; the
         # autopilot's velocity where the estimator is aided by it
         self.streams["state"] = StreamState(("EXTENDED_SYS_STATE",), 1.0)
@@ -209,21 +220,32 @@ class StreamSupervisor:
             self._send_next()
             return
         s.request = _RESULT_NAMES.get(result, f"result {result}")
+        s.failures = s.failures + 1 if result == mavlink.MAV_RESULT_FAILED else 0
+        refusal = result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED) or s.failures >= FAILED_LIMIT
         if result == mavlink.MAV_RESULT_ACCEPTED:
             s.attempts = 0
-        elif result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED) and name in REQUIRED:
+        elif refusal and name in REQUIRED:
             refused = s.message
-            s.attempts = 0
+            s.attempts = s.failures = 0
+            floor = RATE_FLOOR_HZ.get(name, 0.0)
             if s.choice + 1 < len(s.candidates):
                 self._use(name, s.choice + 1)
                 self._event(f"{refused} {s.request}: {name} from {s.message} instead", mavlink.MAV_SEVERITY_WARNING)
                 self._queue.appendleft(name)
+            elif s.rate_hz > floor + 1e-9:
+                s.rate_hz = max(floor, RATE_STEP * s.rate_hz)  # every message refused at this rate: a slower one
+                self._use(name, 0)
+                limit = self.profile.rate_parameter.get(name, "its rate on the vehicle")
+                self._event(f"{refused} {s.request}: {name} asked at {s.rate_hz:.0f} Hz (raise {limit} for more)",
+                            mavlink.MAV_SEVERITY_WARNING)
+                self._queue.appendleft(name)
             else:
                 self._use(name, 0)  # none left: start again from the best, later
+                s.rate_hz = s.wanted_hz
                 s.next_request_wall = s.rerequest_wall = now + 30.0
-                self._event(f"stream {name} missing: {refused} {s.request} and no other message carries it",
-                            mavlink.MAV_SEVERITY_ERROR)
-        elif result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED):
+                self._event(f"stream {name} missing: {refused} {s.request} and no other message carries it "
+                            f"down to {floor:.0f} Hz", mavlink.MAV_SEVERITY_ERROR)
+        elif refusal:
             s.next_request_wall = math.inf  # an optional stream the vehicle does not have: not asked again
         else:  # temporarily rejected, failed: again, after a while
             self._back_off(s, now)
@@ -316,12 +338,14 @@ class StreamSupervisor:
         s.state = state
         if name not in REQUIRED:
             return  # optional: measured and reported, never warned of
-        if state in ("lost", "missing") and now >= s.rerequest_wall and name not in self._queue and \
+        if state in ("lost", "missing", "low") and now >= s.rerequest_wall and name not in self._queue and \
                 (self._in_flight is None or self._in_flight[0] != name):
-            s.quiet_requests += 1  # only this stream is asked for again, less and less often
+            # only this stream is asked for again, less and less often; a low one too (a ground station's
+            # REQUEST_DATA_STREAM on ArduPilot overwrites our intervals)
+            s.quiet_requests += 1
             s.rerequest_wall = now + min(timeout * 2 ** (s.quiet_requests - 1), MAX_BACKOFF_S * 4)
             self._queue.append(name)
-        elif state in ("ok", "low"):
+        elif state == "ok":
             s.quiet_requests, s.rerequest_wall = 0, 0.0
         if state == s.said:
             return
