@@ -420,3 +420,16 @@ def test_a_stream_under_its_floor_is_asked_for_again():
     _answer_all(sup, sent, clock, 10.0, lambda m: mavlink.MAV_RESULT_ACCEPTED, frames)  # the IMU at 50 Hz
     assert sup.streams["imu"].state == "low"
     assert sum(asked(m) == "HIGHRES_IMU" for m in sent) >= 2, [asked(m) for m in sent]
+
+
+def test_px4_motors_on_aux_that_never_come_are_said_with_the_way_to_start_them():
+    """Issue 25, point 3: PX4 ACCEPTS the request and never streams the AUX bank; the service waited in silence."""
+    events = []
+    sent, clock = [], Clock()
+    sup = StreamSupervisor(LinkConfig(motor_port=1), sent.append, ENC, lambda text, sev: events.append(text), 0.0,
+                           PX4, lambda s, m: None, clock)
+    sup.request_streams(1)
+    _answer_all(sup, sent, clock, 10.0, lambda m: mavlink.MAV_RESULT_ACCEPTED,
+                [("HIGHRES_IMU", 100), ("GPS_RAW_INT", 5), ("ATTITUDE_QUATERNION", 25)])
+    said = [e for e in events if e.startswith("stream motors missing")]
+    assert said and "SERVO_OUTPUT_RAW_1" in said[0] and "extras.txt" in said[0], events

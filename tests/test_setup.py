@@ -233,3 +233,13 @@ def test_setup_gives_the_hover_thrust_from_the_hover_parameters_not_px4s_untuned
     # without the mass, no thrust is written from the untuned CA_ROTORn_CT, and setup says what it needs
     bare = setup_from_parameters(p, autopilot)
     assert "thrust_max_n" not in bare.motors and any("--mass-kg" in w for w in bare.warnings)
+
+
+def test_px4_motors_on_aux_name_the_stream_px4_does_not_start():
+    """Issue 25, point 3: SET_MESSAGE_INTERVAL for SERVO_OUTPUT_RAW starts PX4's first bank only (ACCEPTED); the
+    AUX bank's SERVO_OUTPUT_RAW_1 runs only in Config mode. setup says how to start it."""
+    p = {"CA_ROTOR_COUNT": 4, "MPC_THR_HOVER": 0.5}
+    p.update({f"PWM_AUX_FUNC{i + 1}": 101 + i for i in range(4)})
+    s = setup_from_parameters(p, "px4", mass_kg=1.5)
+    assert s.link["motor_port"] == 1
+    assert any("SERVO_OUTPUT_RAW_1" in w and "extras.txt" in w for w in s.warnings), s.warnings

@@ -62,6 +62,13 @@ ARDUPILOT_ARM_M, ARDUPILOT_KM_M = MotorModel().arm_length_m, MotorModel().yaw_mo
 GEOMETRY_TOLERANCE = 1e-3  # relative: a rotor position or coefficient that differs by more is not the quad X
 GRAVITY_MPS2 = 9.80665
 PX4_CT_DEFAULT_N = 6.5  # CA_ROTORn_CT's default: a normalisation, not a measurement
+# PX4 streams SERVO_OUTPUT_RAW of its second output bank (SERVO_OUTPUT_RAW_1) only in the Config mode of a
+# MAVLink instance: SET_MESSAGE_INTERVAL for id 36 starts SERVO_OUTPUT_RAW_0 alone (mavlink_receiver.cpp takes
+# the first stream of an id), and is ACCEPTED (issue 25, point 3)
+AUX_STREAM_HINT = ("motors on PX4's AUX outputs: PX4 streams them (SERVO_OUTPUT_RAW_1) only in a Config-mode "
+                   "MAVLink instance; add `mavlink stream -d <the companion's serial port> -s SERVO_OUTPUT_RAW_1 "
+                   "-r 50` to the SD card's etc/extras.txt, or give the ESCs telemetry (DSHOT_TEL_CFG, "
+                   "DSHOT_BIDIR_EN: ESC_STATUS)")
 
 
 @dataclass
@@ -220,6 +227,8 @@ def _px4_outputs(p: dict, s: Setup) -> None:
             s.warnings.append(f"{group}_FUNCn hold {len(motors)} of the {rotors} motors: the service reads one "
                               "SERVO_OUTPUT_RAW port; put every motor on one bank")
         s.notes.append(f"motors on {group} outputs {s.link['motor_outputs']} ({group}_FUNCn = 101..)")
+        if port == 1:
+            s.warnings.append(AUX_STREAM_HINT)
         protocols = {int(v) for k, v in p.items() if k.startswith(timers) and k[len(timers):].isdigit()}
         dshot = {v for v in protocols if -5 <= v <= -2}
         if dshot:

@@ -352,7 +352,12 @@ class StreamSupervisor:
         if state == "lost":
             self._event(f"stream {name} lost", mavlink.MAV_SEVERITY_WARNING)
         elif state == "missing" and self._requested_wall is not None and now - self._requested_wall > timeout:
-            self._event(f"stream {name} missing: no {s.message} heard (request {s.request})",
+            hint = ""
+            if name == "motors" and s.message == "SERVO_OUTPUT_RAW" and self.cfg.motor_port == 1 and \
+                    self.profile.name == "px4":  # ACCEPTED, but PX4 starts only its first bank's stream
+                hint = ("; PX4 streams the AUX bank (SERVO_OUTPUT_RAW_1) only in Config mode: add `mavlink stream "
+                        "-d <port> -s SERVO_OUTPUT_RAW_1 -r 50` to etc/extras.txt on its SD card")
+            self._event(f"stream {name} missing: no {s.message} heard (request {s.request}){hint}",
                         mavlink.MAV_SEVERITY_WARNING)
         elif state == "low":
             self._event(f"stream {name} at {s.achieved_hz:.0f} Hz, under {RATE_FLOOR_HZ[name]:.0f}: raise "
