@@ -2,7 +2,10 @@
 1.0 s here, with the bytecode cache warm; the cold start, without one, measured and stated).
 
 `companion run --connect udpout:127.0.0.1:PORT` is started as a systemd unit would start it, and the time
-from just before the process is spawned to the first HEARTBEAT received on PORT is taken. Warm: the tree's
+from just before the process is spawned to the first HEARTBEAT received on PORT is taken. Where the vehicle
+receives it (issue 25, point 16): ``companion run --connect udpin:127.0.0.1:PORT`` with a peer that plays the
+vehicle, sending its own HEARTBEAT every 20 ms from before the spawn, and the time to the first of the
+service's HEARTBEATs that peer receives (a listening link learns its peer from the vehicle's frames). Warm: the tree's
 bytecode cache as it is (each tree is started once first to fill it). Cold: a fresh, empty
 PYTHONPYCACHEPREFIX, so that every module of ours and of the libraries is compiled again (the OS file cache
 is not dropped: that needs the machine's root). With ``--ref REV`` the same is measured for an earlier commit
@@ -54,6 +57,43 @@ def first_heartbeat_s(tree: Path, cold: bool) -> float:
             proc.wait(timeout=10)
 
 
+def first_heartbeat_at_vehicle_s(tree: Path, cold: bool) -> float:
+    """Seconds from spawning a service that listens to the first HEARTBEAT of it that a vehicle receives, the
+    vehicle sending its HEARTBEAT every 20 ms (as the issue measured it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock, tempfile.TemporaryDirectory() as tmp:
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        probe.close()
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(0.02)
+        env = {**os.environ, "PYTHONPATH": str(tree), "MAVLINK20": "1"}
+        if cold:
+            env["PYTHONPYCACHEPREFIX"] = os.path.join(tmp, "pycache")
+        vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        beat = bytes(vehicle.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0,
+                                              mavlink.MAV_STATE_STANDBY).pack(vehicle))
+        parser = mavlink.MAVLink(None)
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
+                                 "--log-dir", os.path.join(tmp, "logs")], cwd=tmp, env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            while time.perf_counter() - t0 < 30.0:
+                sock.sendto(beat, ("127.0.0.1", port))
+                try:
+                    data = sock.recv(65536)
+                except (TimeoutError, ConnectionRefusedError):
+                    continue
+                msgs = parser.parse_buffer(data) or []
+                if any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() != 1 for m in msgs):
+                    return time.perf_counter() - t0
+            raise RuntimeError("no HEARTBEAT from the service within 30 s")
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=7)
@@ -71,9 +111,11 @@ def main(argv=None) -> int:
             first_heartbeat_s(tree, cold=False)  # fills the bytecode cache
         warm = {name: [] for name in trees}
         cold = {name: [] for name in trees}
+        at_vehicle = {name: [] for name in trees}
         for _ in range(args.runs):
             for name, tree in trees.items():
                 warm[name].append(first_heartbeat_s(tree, cold=False))
+                at_vehicle[name].append(first_heartbeat_at_vehicle_s(tree, cold=False))
         for _ in range(max(1, args.runs // 3)):
             for name, tree in trees.items():
                 cold[name].append(first_heartbeat_s(tree, cold=True))
@@ -86,6 +128,11 @@ def main(argv=None) -> int:
         w, c = warm[name], cold[name]
         print(f"  {name:10s} warm: median {statistics.median(w):.3f} s (min {min(w):.3f}, max {max(w):.3f}, "
               f"{len(w)} runs); cold (no bytecode cache): median {statistics.median(c):.3f} s ({len(c)} runs)")
+    print("process start to the first HEARTBEAT the vehicle receives (listening; the vehicle beats every 20 ms)")
+    for name in trees:
+        v = at_vehicle[name]
+        print(f"  {name:10s} warm: median {statistics.median(v):.3f} s (min {min(v):.3f}, max {max(v):.3f}, "
+              f"{len(v)} runs)")
     return 0
 
 

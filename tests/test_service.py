@@ -385,3 +385,19 @@ def test_an_estimator_reset_is_told_as_an_event(tmp_path):
     svc.log.close()
     logged = [p["text"] for _, _, p in read_messages(str(tmp_path / "out.mcap"), ("/events",))]
     assert told[0] in logged
+
+
+def test_the_vehicles_first_heartbeat_is_answered_at_once(tmp_path):
+    """Issue 25, point 16: the service's first HEARTBEAT reached the vehicle on the next 1 Hz tick (1.4-1.8 s
+    after start); a link that listens learns its peer only from the vehicle's frames. It answers the frame
+    that makes the vehicle known, before any stream request."""
+    svc = WindService(calibrated_config(), str(tmp_path))
+    sent = []
+    svc.outputs.links = [type("Link", (), {"send": lambda self, b: sent.append(b)})()]
+    vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    svc.on_bytes(bytes(vehicle.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0,
+                                                mavlink.MAV_STATE_STANDBY).pack(vehicle)))
+    parser = mavlink.MAVLink(None)
+    kinds = [m.get_type() for b in sent for m in parser.parse_buffer(b) or []]
+    assert kinds and kinds[0] == "HEARTBEAT", kinds
+    svc.log.close()

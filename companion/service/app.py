@@ -191,6 +191,8 @@ class WindService:
             profile = profile_for(self.cfg.link.autopilot, self.ingest.autopilot)
             if profile is not self.supervisor.profile:
                 self.supervisor.set_profile(profile)
+            if self.outputs.links:  # live: the vehicle hears us at once, not at the next 1 Hz tick (a link that
+                self.outputs.heartbeat(self.flight.update_status())  # listens learns its peer from this frame)
             self.event(f"{ev.text} ({profile.name} profile)", mavlink.MAV_SEVERITY_INFO)
             self.supervisor.request_streams(self.ingest.sysid)
         elif ev.kind == "reboot":
