@@ -94,6 +94,11 @@ class AutopilotProfile:
     # ESC_TELEMETRY_1_TO_4 ...): each rotor's speed as it turns (battery sag included); else the request is
     # DENIED, as from a vehicle on PWM ESCs
     esc_telemetry: bool = False
+    # GPS_RAW_INT stamped as the firmware stamps a fix on its own clock: PX4 with gps.timestamp (the driver's
+    # publish time: streams/GPS_RAW_INT.hpp), ArduPilot with last_fix_time_ms (its arrival: AP_GPS
+    # send_mavlink_gps_raw), the receiver's latency in both; a fix in UTC (PX4 main) is the receiver's time
+    # of the fix. False: the fix's sample time (the contract)
+    gps_stamp_arrival: bool = False
 
 
 # what an accelerometer calibration (INS_ACCOFFS) leaves, and the gyros a while after their calibration at boot
@@ -153,8 +158,12 @@ class SitlVehicle:
                                  motors=MotorSpec(rate_hz=scenario.motors.rate_hz, realisation="pwm"))
         self.scenario = scenario
         self.profile = profile
-        params = vehicle_parameters(profile.autopilot, scenario.airframe.motors, scenario.gps.latency_s,
-                                    profile.motor_encoding, parameter_overrides, profile.esc_telemetry)
+        af = scenario.airframe
+        hover = af.mass_kg * af.gravity_mps2 / (af.motors.rotor_count * af.motors.thrust_max_n)
+        # the delay of a fix at its stamp: the receiver's latency where the SITL stamps as the firmware does
+        stamp_delay_s = scenario.gps.latency_s if profile.gps_stamp_arrival and not profile.gps_utc else 0.0
+        params = vehicle_parameters(profile.autopilot, af.motors, stamp_delay_s, profile.motor_encoding,
+                                    parameter_overrides, profile.esc_telemetry, hover)
         self.parameters = list(params.items())
         # PX4: HIGHRES_IMU is the box-car mean over 1/IMU_INTEG_RATE, and cannot come faster
         integ_rate = params.get("IMU_INTEG_RATE", (1.0 / scenario.dt_s, 0))[0] if profile.autopilot == "px4" \
@@ -333,7 +342,8 @@ class SitlVehicle:
                 truth.write("/truth/motors", ns, {"t_s": t, "boot_us": boot, "pwm_us": samples.pwm_us.tolist()})
         for t_fix, t_arr, pos, vel in samples.gps:
             lat, lon, alt = self.scenario.home.to_geodetic(*pos)
-            self._last_fix = (self.boot_us(t_fix), pos, vel, lat, lon, alt)
+            stamp = t_arr if self.profile.gps_stamp_arrival and not self.profile.gps_utc else t_fix
+            self._last_fix = (self.boot_us(stamp), pos, vel, lat, lon, alt)
             if truth:
                 truth.write("/truth/gps", int(round(t * 1e9)), {
                     "t_sample_s": t_fix, "t_arrival_s": t_arr, "boot_us": self.boot_us(t_fix), "pos_ned": pos.tolist(),

@@ -18,10 +18,14 @@ INT32, REAL32 = mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
 
 
 def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encoding: str = "pwm",
-                       overrides: dict | None = None, esc_telemetry: bool = False) -> dict[str, tuple[float, int]]:
+                       overrides: dict | None = None, esc_telemetry: bool = False,
+                       hover_fraction: float | None = None) -> dict[str, tuple[float, int]]:
     """{name: (value, MAV_PARAM_TYPE)} for this airframe's ``motors`` (companion.model.motors.MotorModel);
-    ``esc_telemetry``: the ESCs report their speed (PX4: bidirectional DShot, DSHOT_BIDIR_EN; ArduPilot:
-    SERVO_BLH_BDMASK over the motors' outputs)."""
+    ``gps_latency_s``: how old a fix is at its GPS_RAW_INT stamp (EKF2_GPS_DELAY, GPS_DELAY_MS: 0 where the
+    SITL stamps the sample time, the contract); ``esc_telemetry``: the ESCs report their speed (PX4:
+    bidirectional DShot, DSHOT_BIDIR_EN; ArduPilot: SERVO_BLH_BDMASK over the motors' outputs);
+    ``hover_fraction``: the thrust that hovers over the rotors' full thrust (MPC_THR_HOVER, MOT_THST_HOVER, as
+    the autopilots learn it in flight)."""
     p: dict[str, tuple[float, int]] = {}
     if autopilot == "px4":
         pos, km = motors.rotor_positions_body_m, motors.rotor_km_signed_m
@@ -46,6 +50,8 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
         p["THR_MDL_FAC"] = (float(motors.thrust_curve_fac), REAL32)
         p["IMU_INTEG_RATE"] = (200, INT32)
         p["EKF2_GPS_DELAY"] = (gps_latency_s * 1e3, REAL32)
+        if hover_fraction is not None:
+            p["MPC_THR_HOVER"] = (float(hover_fraction), REAL32)
         p["MAV_0_CONFIG"] = (102, INT32)  # TELEM 2
         p["MAV_0_MODE"] = (2, INT32)  # onboard
         p["MAV_0_RATE"] = (0, INT32)
@@ -68,6 +74,8 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
         p["MOT_THST_EXPO"] = (float(motors.thrust_curve_fac), REAL32)
         p["SCHED_LOOP_RATE"] = (400, INT32)
         p["GPS_DELAY_MS"] = (gps_latency_s * 1e3, INT32)
+        if hover_fraction is not None:
+            p["MOT_THST_HOVER"] = (float(hover_fraction), REAL32)
         p["INS_ACCEL_FILTER"] = (20, INT32)
     for name, value in (overrides or {}).items():
         kind = p.get(name, (0, REAL32 if isinstance(value, float) and not value.is_integer() else INT32))[1]

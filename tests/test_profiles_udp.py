@@ -36,21 +36,24 @@ def layout_toml(rotors: int) -> str:
     return "[airframe.motors]\n" + "".join(f"{k} = {list(v)}\n" for k, v in frame.items())
 
 
-def fly(tmp_path, autopilot, firmware, link="", rotors=4, outputs=None):
+def fly(tmp_path, autopilot, firmware, link="", rotors=4, outputs=None, gps_latency_s=0.0, gps_stamp="sample"):
+    """The flight; ``gps_latency_s`` the receiver's latency, ``gps_stamp`` how the SITL stamps its fixes."""
     layout = layout_toml(rotors)
     cfg = tmp_path / "service.toml"
     # ArduPilot's IMU keeps what its calibration left of the accelerometer's offset (the SITL's
     # ARDUPILOT_ACCEL_BIAS_MPS2): the vehicle's offset as companion calibrate gives it, exactly here
     offset = f"[airframe.imu]\naccel_offset_body_mps2 = {list(ARDUPILOT_ACCEL_BIAS_MPS2)}\n" \
         if autopilot == "ardupilot" else ""
+    horizon = max(0.02, gps_latency_s + 0.02)  # at least the receiver's latency
     cfg.write_text(f"[link]\n{link}\n[estimator]\ngps_pos_noise_m = 0.1\ngps_alt_noise_m = 0.1\n"
-                   "fusion_horizon_s = 0.02\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + layout
+                   f"fusion_horizon_s = {horizon}\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + layout
                    + offset)
     # case 3 at the rates the service asks for (GPS 10 Hz, motors 50 Hz): a request then changes no rate,
     # and the flight does not depend on when it lands (the load)
     sc_text = (resources.files("sitl_stub") / "scenarios" / "case3.toml").read_text()
     sc_text = sc_text.replace("rate_hz = 200.0\npos_noise_m", "rate_hz = 10.0\npos_noise_m")
     sc_text = sc_text.replace('[sensors.motors]\nrate_hz = 200.0', '[sensors.motors]\nrate_hz = 50.0')
+    sc_text = sc_text.replace("latency_s = 0.0", f"latency_s = {gps_latency_s}")
     scenario = tmp_path / "scenario.toml"
     scenario.write_text(sc_text + "\n" + layout)
     port = free_port()
@@ -62,7 +65,7 @@ def fly(tmp_path, autopilot, firmware, link="", rotors=4, outputs=None):
     sitl = subprocess.run([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}",
                            "--scenario", str(scenario), "--duration", "20", "--speed", str(SPEED), "--seed", "3",
                            "--truth", str(truth), "--autopilot", autopilot, "--firmware", firmware]
-                          + (["--outputs", outputs] if outputs else []),
+                          + (["--outputs", outputs] if outputs else []) + ["--gps-stamp", gps_stamp],
                           env=ENV, capture_output=True, text=True, timeout=120)
     assert sitl.returncode == 0, sitl.stderr[-2000:]
     service.send_signal(signal.SIGTERM)
@@ -111,3 +114,29 @@ def test_the_service_against_a_profile_over_udp(tmp_path_factory, autopilot, fir
         assert any("HIGHRES_IMU denied" in text for _, text in events)
     if (autopilot, firmware) == ("px4", "main"):
         assert health[-2]["gps_time_base"] == "utc"
+
+
+# the firmware's default receiver latency: PX4's EKF2_GPS_DELAY (110 ms), ArduPilot's AP_GPS::get_lag (0.1 s)
+FIRMWARE_GPS_LATENCY_S = {"px4": 0.11, "ardupilot": 0.1}
+
+
+@pytest.mark.parametrize("autopilot, firmware, link", [
+    ("px4", "1.14", ""),
+    ("ardupilot", "4.6", "imu_filter_hz = 20.0"),
+])
+def test_fixes_stamped_as_the_firmware_stamps_them_with_its_latency_taken_out(tmp_path_factory, autopilot, firmware,
+                                                                             link):
+    """Issue 25, point 1: PX4 stamps GPS_RAW_INT with the driver's publish time and ArduPilot with the fix's
+    arrival, the receiver's latency in both. With the latency taken out (``gps_delay_s``, which companion setup
+    writes from EKF2_GPS_DELAY or GPS_DELAY_MS) the service is within 1.15 x of the same flight with the fixes
+    stamped at their sample time; the lag-blind service (gps_delay_s = 0) is worse."""
+    lag = FIRMWARE_GPS_LATENCY_S[autopilot]
+    runs = {}
+    for name, stamp, delay in (("sample", "sample", 0.0), ("aware", "firmware", lag), ("blind", "firmware", 0.0)):
+        runs[name] = fly(tmp_path_factory.mktemp(f"{autopilot}-{name}"), autopilot, firmware,
+                         f"{link}\ngps_delay_s = {delay}", gps_latency_s=lag, gps_stamp=stamp)[0]
+    print(f"\n{autopilot} {firmware}, GPS latency {lag:g} s: RMSE sample stamps {np.round(runs['sample'], 3)}, "
+          f"firmware stamps with the delay taken out {np.round(runs['aware'], 3)}, lag-blind "
+          f"{np.round(runs['blind'], 3)}")
+    assert np.all(runs["aware"] <= 1.15 * runs["sample"]), runs
+    assert np.linalg.norm(runs["blind"]) > np.linalg.norm(runs["aware"]), runs

@@ -36,7 +36,7 @@ def test_parameter_values_decode_bytewise_and_cast():
     assert encode_value(101, mavlink.MAV_PARAM_TYPE_INT32, True) == struct.unpack("<f", struct.pack("<i", 101))[0]
 
 
-def _setup_live(tmp_path, autopilot, firmware, params, extra=()):
+def _setup_live(tmp_path, autopilot, firmware, params, extra=(), setup_args=()):
     port = free_port()
     out = tmp_path / f"{autopilot}.toml"
     sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}",
@@ -45,7 +45,8 @@ def _setup_live(tmp_path, autopilot, firmware, params, extra=()):
                             env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         res = subprocess.run([sys.executable, "-m", "companion", "setup", "--connect", f"udpin:127.0.0.1:{port}",
-                              "--out", str(out), "--timeout", "60"], env=ENV, capture_output=True, text=True,
+                              "--out", str(out), "--timeout", "60", *setup_args], env=ENV, capture_output=True,
+                             text=True,
                              timeout=120)
     finally:
         sitl.terminate()
@@ -68,15 +69,22 @@ def _setup_live(tmp_path, autopilot, firmware, params, extra=()):
 ])
 def test_setup_against_the_sitl_gives_its_airframe_and_names_the_starving_settings(
         tmp_path, autopilot, firmware, params, starving, link):
-    out, printed = _setup_live(tmp_path, autopilot, firmware, params)
+    airframe = load_scenario("case3").airframe
+    out, printed = _setup_live(tmp_path, autopilot, firmware, params, setup_args=("--mass-kg", str(airframe.mass_kg)))
     cfg = config_from_table(parse_toml(out.read_text()), str(out))
-    truth = load_scenario("case3").airframe.motors
+    truth = airframe.motors
     got = cfg.airframe.motors
-    for name in ("arm_length_m", "yaw_moment_coeff_m", "thrust_max_n", "pwm_min_us", "pwm_max_us",
-                 "thrust_curve_fac"):
-        if autopilot == "ardupilot" and name in ("arm_length_m", "yaw_moment_coeff_m", "thrust_max_n"):
-            continue  # ArduPilot's parameters hold no geometry or thrust: FRAME_CLASS/TYPE name the layout
+    for name in ("arm_length_m", "yaw_moment_coeff_m", "pwm_min_us", "pwm_max_us", "thrust_curve_fac"):
+        if autopilot == "ardupilot" and name in ("arm_length_m", "yaw_moment_coeff_m"):
+            continue  # ArduPilot's parameters hold no geometry: FRAME_CLASS/TYPE name the layout
         assert getattr(got, name) == pytest.approx(getattr(truth, name), rel=1e-6), name
+    # the rotors' full thrust from the hover the autopilot learnt (MPC_THR_HOVER, MOT_THST_HOVER) and the mass
+    assert got.thrust_max_n == pytest.approx(truth.thrust_max_n, rel=1e-3)
+    # PX4: EKF2_GPS_DELAY is the delay of a fix at its stamp (0 in the SITL's contract: the sample time);
+    # ArduPilot's GPS_DELAY_MS = 0 means the driver's own lag, 0.1 s where it knows none (AP_GPS::get_lag)
+    from companion.service.setup import ARDUPILOT_GPS_LAG_S
+
+    assert cfg.link.gps_delay_s == (0.0 if autopilot == "px4" else ARDUPILOT_GPS_LAG_S)
     for key, value in link.items():
         assert getattr(cfg.link, key) == value, key
     for name in starving:

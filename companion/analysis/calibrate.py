@@ -49,7 +49,7 @@ def logged_measurements(paths: list[str], motors: MotorModel, link: LinkConfig, 
     the frames; ``outputs``: the motor outputs too where there is no ESC telemetry."""
     ingest = Ingest(motors, link.vehicle_sysid, link.vehicle_compid, link.motor_port,
                     link.motor_outputs, 0.0, link.motor_encoding, link.motor_range, link.imu_filter_hz, link.dshot_min,
-                    link.gyro_filter_hz)
+                    link.gyro_filter_hz, link.gps_delay_s)
     ingest.imu_message = ingest.motor_message = ""
     for _, m in logged_frames(paths):
         kind = m.get_type()

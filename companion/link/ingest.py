@@ -113,7 +113,8 @@ class Ingest:
     def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
                  motor_outputs: tuple[int, ...] = (), reorder_window_s: float = 0.0,
                  motor_encoding: str = "pwm", motor_range: tuple[float, float] = (1000.0, 2000.0),
-                 imu_filter_hz: float = 0.0, dshot_min: float = 0.055, gyro_filter_hz: float = -1.0):
+                 imu_filter_hz: float = 0.0, dshot_min: float = 0.055, gyro_filter_hz: float = -1.0,
+                 gps_delay_s: float = 0.0):
         """``motor_port``, ``motor_outputs``: the SERVO_OUTPUT_RAW port that carries the motors and the
         1-based output channel of motor 1, 2, ... (default 1..n for the motor model's n rotors; frames of
         other ports are not motors: not ours).
@@ -125,7 +126,9 @@ class Ingest:
         low frequency, ``sqrt(2) / (2 pi f_c)`` (11.3 ms at 20 Hz), is taken out of each sample's time, so
         that the specific force lines up with the motors and the fixes. ``gyro_filter_hz``: the gyro's own
         (ArduPilot's INS_GYRO_FILTER; negative: the same); where it differs, the gyro is interpolated
-        between its recent samples to the accelerometer's time (at 80 Hz against 20 Hz it leads by 8 ms)."""
+        between its recent samples to the accelerometer's time (at 80 Hz against 20 Hz it leads by 8 ms).
+        ``gps_delay_s``: how old a fix is at its boot-time stamp (PX4's publish time, ArduPilot's arrival:
+        the receiver's latency), taken out of its time; a fix in UTC carries the receiver's time of fix."""
         self.motors = motors
         self.motor_port = motor_port
         motor_outputs = tuple(motor_outputs) or tuple(range(1, motors.rotor_count + 1))
@@ -157,6 +160,7 @@ class Ingest:
         self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
         self.imu_lag_s = _lowpass_lag_s(imu_filter_hz)
         self.gyro_lag_s = self.imu_lag_s if gyro_filter_hz < 0 else _lowpass_lag_s(gyro_filter_hz)
+        self.gps_delay_s = gps_delay_s
         self._gyro_recent: deque[tuple[float, np.ndarray]] = deque(maxlen=4)  # (sample time, gyro)
         self.sysid = vehicle_sysid
         self.compid = vehicle_compid
@@ -408,7 +412,7 @@ class Ingest:
             if self.gps_time_base != "boot":
                 self.gps_time_base = "boot"
                 events.append(VehicleEvent("gps_time", "GPS fixes stamped in boot time again"))
-            return time_us * 1e-6, events
+            return time_us * 1e-6 - self.gps_delay_s, events
         if self.gps_time_base != "utc":
             self.gps_time_base = "utc"
             events.append(VehicleEvent("gps_time", "GPS fixes stamped in UTC: mapped onto the vehicle clock by "

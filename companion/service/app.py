@@ -56,7 +56,8 @@ class WindService:
         self.ingest = Ingest(config.airframe.motors, config.link.vehicle_sysid, config.link.vehicle_compid,
                              config.link.motor_port, config.link.motor_outputs, config.estimator.reorder_window_s,
                              config.link.motor_encoding, config.link.motor_range, config.link.imu_filter_hz,
-                             config.link.dshot_min, config.link.gyro_filter_hz)
+                             config.link.dshot_min, config.link.gyro_filter_hz,
+                             config.link.gps_delay_s)
         self.reorder = ReorderWindow(config.estimator.reorder_window_s, self.ingest.reject)
         self.frames_in = 0
         self.events: list[str] = []

@@ -38,6 +38,8 @@ dshot_min = 0.055                  # for motor_encoding = "dshot": PX4's DSHOT_M
 autopilot = "auto"                 # auto (from the HEARTBEAT), px4, ardupilot, generic: what to ask for, and how
 imu_filter_hz = 0.0                # the autopilot's IMU low-pass (ArduPilot: INS_ACCEL_FILTER, 20); 0: none
 gyro_filter_hz = -1.0              # its gyro's, where it differs (ArduPilot: INS_GYRO_FILTER); -1: imu_filter_hz's
+gps_delay_s = 0.0                  # how old a fix is at its GPS_RAW_INT time (boot-time stamps): PX4 EKF2_GPS_DELAY,
+                                   # ArduPilot GPS_DELAY_MS (companion setup writes it); 0: the stamp is the fix's time
 thrust_source = "outputs"          # outputs (the motor commands), esc_rpm (ESC telemetry: T = k w^2 with
                                    # [airframe.motors] thrust_coeff_n_s2; until that is known, the telemetry
                                    # is logged for companion calibrate and the thrust is the outputs')
@@ -133,6 +135,10 @@ class LinkConfig:
     # the gyro's low-pass where it is not the accelerometer's (ArduPilot: INS_GYRO_FILTER, with its notches
     # apart); -1: the same as imu_filter_hz
     gyro_filter_hz: float = -1.0
+    # how old a fix is at its boot-time GPS_RAW_INT stamp: PX4 stamps the driver's publish time and ArduPilot the
+    # fix's arrival, the receiver's latency in both (their EKFs subtract EKF2_GPS_DELAY, GPS_DELAY_MS); a fix in
+    # UTC (PX4 main) carries the receiver's own time of the fix and is not shifted
+    gps_delay_s: float = 0.0
     # where the rotor thrust comes from: "outputs" (the motor commands through the thrust curve) or "esc_rpm"
     # (the ESCs' reported speed, T = k w^2: what the rotors make, battery sag and ESC lag included)
     thrust_source: str = "outputs"
@@ -271,7 +277,8 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "stream_timeout_s": POS, "signing_key_file": ("str",), "motor_port": ("int", 0, 255),
             "motor_outputs": ("custom",), "motor_encoding": ("str", ("pwm", "dshot", "dronecan", "range")),
             "motor_range": ("custom",), "autopilot": ("str", ("auto", "px4", "ardupilot", "generic")),
-            "imu_filter_hz": NONNEG, "gyro_filter_hz": ("num", -1.0, False), "dshot_min": ("num", 0.0, False),
+            "imu_filter_hz": NONNEG, "gyro_filter_hz": ("num", -1.0, False), "gps_delay_s": NONNEG,
+            "dshot_min": ("num", 0.0, False),
             "thrust_source": ("str", ("outputs", "esc_rpm"))})
         if link.dshot_min >= 1.0:
             raise ct.ConfigError(f"link.dshot_min: a share of the DShot range, under 1, got {link.dshot_min}")

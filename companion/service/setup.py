@@ -62,6 +62,7 @@ ARDUPILOT_ARM_M, ARDUPILOT_KM_M = MotorModel().arm_length_m, MotorModel().yaw_mo
 GEOMETRY_TOLERANCE = 1e-3  # relative: a rotor position or coefficient that differs by more is not the quad X
 GRAVITY_MPS2 = 9.80665
 PX4_CT_DEFAULT_N = 6.5  # CA_ROTORn_CT's default: a normalisation, not a measurement
+ARDUPILOT_GPS_LAG_S = 0.1  # AP_GPS::get_lag where GPS_DELAY_MS is 0 and the driver knows no better
 # PX4 streams SERVO_OUTPUT_RAW of its second output bank (SERVO_OUTPUT_RAW_1) only in the Config mode of a
 # MAVLink instance: SET_MESSAGE_INTERVAL for id 36 starts SERVO_OUTPUT_RAW_0 alone (mavlink_receiver.cpp takes
 # the first stream of an id), and is ACCEPTED (issue 25, point 3)
@@ -207,7 +208,9 @@ def _px4(p: dict, link: LinkConfig) -> Setup:
     if "EKF2_GPS_DELAY" in p:
         delay_s = float(p["EKF2_GPS_DELAY"]) * 1e-3
         s.estimator["fusion_horizon_s"] = round(max(0.12, delay_s + 0.02), 3)
-        s.notes.append(f"EKF2_GPS_DELAY = {p['EKF2_GPS_DELAY']:g} ms: the fusion horizon covers it")
+        s.link["gps_delay_s"] = round(delay_s, 4)
+        s.notes.append(f"EKF2_GPS_DELAY = {p['EKF2_GPS_DELAY']:g} ms: PX4 stamps a fix with its publish time, so "
+                       "gps_delay_s takes it out of the fix's time (not of a fix in UTC); the fusion horizon covers it")
     _px4_mavlink_instances(p, s)
     return s
 
@@ -350,9 +353,12 @@ def _ardupilot(p: dict, link: LinkConfig) -> Setup:
                           "set SCHED_LOOP_RATE = 400")
     for name in ("GPS1_DELAY_MS", "GPS_DELAY_MS"):
         if name in p:
-            delay_s = float(p[name]) * 1e-3
+            # 0 is the driver's own lag (AP_GPS::get_lag: 0.1 s where it knows none; u-blox drivers say more)
+            delay_s = float(p[name]) * 1e-3 or ARDUPILOT_GPS_LAG_S
             s.estimator["fusion_horizon_s"] = round(max(0.12, delay_s + 0.02), 3)
-            s.notes.append(f"{name} = {p[name]:g} ms: the fusion horizon covers it")
+            s.link["gps_delay_s"] = round(delay_s, 4)
+            s.notes.append(f"{name} = {p[name]:g} ms: ArduPilot stamps a fix with its arrival, so gps_delay_s = "
+                           f"{delay_s:g} s takes it out; the fusion horizon covers it")
             break
     return s
 
