@@ -32,20 +32,25 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _spawn(tree: Path, cold: bool, connect: str, tmp: str) -> subprocess.Popen:
+    """``companion run --connect CONNECT`` from ``tree``; ``cold``: with an empty bytecode cache."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "MAVLINK20": "1"}
+    if cold:
+        env["PYTHONPYCACHEPREFIX"] = os.path.join(tmp, "pycache")
+    return subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", connect, "--log-dir",
+                             os.path.join(tmp, "logs")], cwd=tmp, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+
+
 def first_heartbeat_s(tree: Path, cold: bool) -> float:
     """Seconds from spawning the service to its first HEARTBEAT on a local UDP port."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock, tempfile.TemporaryDirectory() as tmp:
         sock.bind(("127.0.0.1", 0))
         sock.settimeout(30.0)
         port = sock.getsockname()[1]
-        env = {**os.environ, "PYTHONPATH": str(tree), "MAVLINK20": "1"}
-        if cold:
-            env["PYTHONPYCACHEPREFIX"] = os.path.join(tmp, "pycache")
         parser = mavlink.MAVLink(None)
         t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpout:127.0.0.1:{port}",
-                                 "--log-dir", os.path.join(tmp, "logs")], cwd=tmp, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = _spawn(tree, cold, f"udpout:127.0.0.1:{port}", tmp)
         try:
             while True:
                 data = sock.recv(65536)
@@ -67,17 +72,12 @@ def first_heartbeat_at_vehicle_s(tree: Path, cold: bool) -> float:
         probe.close()
         sock.bind(("127.0.0.1", 0))
         sock.settimeout(0.02)
-        env = {**os.environ, "PYTHONPATH": str(tree), "MAVLINK20": "1"}
-        if cold:
-            env["PYTHONPYCACHEPREFIX"] = os.path.join(tmp, "pycache")
         vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         beat = bytes(vehicle.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0,
                                               mavlink.MAV_STATE_STANDBY).pack(vehicle))
         parser = mavlink.MAVLink(None)
         t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
-                                 "--log-dir", os.path.join(tmp, "logs")], cwd=tmp, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = _spawn(tree, cold, f"udpin:127.0.0.1:{port}", tmp)
         try:
             while time.perf_counter() - t0 < 30.0:
                 sock.sendto(beat, ("127.0.0.1", port))

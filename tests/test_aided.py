@@ -77,21 +77,33 @@ def test_the_sitl_vehicle_streams_its_own_velocity():
         assert np.allclose([m.vx, m.vy, m.vz], truth, atol=0.15)
 
 
-def _flight(aided_sigma, outlier_at=None):
-    sc = load_scenario("gusty-figure8").copy(duration_s=20.0, gps=GpsSpec(rate_hz=5.0, pos_noise_m=0.5,
-                                                                           alt_noise_m=0.8, latency_s=0.0))
-    rec = fly(sc, 3)
-    noise = replace(NavNoise(), gps_pos_noise_m=0.5, gps_alt_noise_m=0.8, autopilot_velocity_noise_mps=aided_sigma)
-    est = WindUKF(sc.airframe, RigidBodyState.from_array(rec.state[0]), UkfConfig(noise=noise))
-    rng = np.random.default_rng(0)
+_RECORDED: dict = {}
+
+
+def _steps(**noise):
+    """The filter over one recorded gusty figure eight (20 s, a 5 Hz receiver of 0.5 m), with the NavNoise
+    settings ``noise``: (k, filter, record) after each IMU sample and the fixes due by it."""
+    if not _RECORDED:
+        sc = load_scenario("gusty-figure8").copy(duration_s=20.0, gps=GpsSpec(rate_hz=5.0, pos_noise_m=0.5,
+                                                                               alt_noise_m=0.8, latency_s=0.0))
+        _RECORDED["flight"] = (sc, fly(sc, 3))
+    sc, rec = _RECORDED["flight"]
+    est = WindUKF(sc.airframe, RigidBodyState.from_array(rec.state[0]),
+                  UkfConfig(noise=replace(NavNoise(), gps_pos_noise_m=0.5, gps_alt_noise_m=0.8, **noise)))
     g = 0
-    err = []
     for k in range(len(rec.imu_accel)):
         est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
         est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
         while g < len(rec.gps_t_sample_s) and rec.gps_t_sample_s[g] <= rec.t_s[k + 1] + 1e-9:
             est.update(GpsMeasurement(rec.gps_t_sample_s[g], rec.gps_pos_ned[g]))
             g += 1
+        yield k, est, rec
+
+
+def _flight(aided_sigma, outlier_at=None):
+    rng = np.random.default_rng(0)
+    err = []
+    for k, est, rec in _steps(autopilot_velocity_noise_mps=aided_sigma):
         if aided_sigma > 0 and k % 20 == 19:  # 10 Hz, the autopilot's estimate good to 0.05 m/s
             v = rec.vel_ned[k + 1] + 0.05 * rng.standard_normal(3)
             if outlier_at is not None and k == outlier_at:
@@ -115,24 +127,11 @@ def _correlated_flight(correlation_s):
     """The autopilot's velocity at 50 Hz with a 3 s-correlated 0.2 m/s error (its own estimate of the same
     GPS: issue 24), fused with ``autopilot_velocity_correlation_s = correlation_s``; the filter's velocity
     NEES per axis (the mean of err^2 / P) after 5 s."""
-    sc = load_scenario("gusty-figure8").copy(duration_s=20.0, gps=GpsSpec(rate_hz=5.0, pos_noise_m=0.5,
-                                                                           alt_noise_m=0.8, latency_s=0.0))
-    rec = fly(sc, 3)
-    noise = replace(NavNoise(), gps_pos_noise_m=0.5, gps_alt_noise_m=0.8, autopilot_velocity_noise_mps=0.2,
-                    autopilot_velocity_correlation_s=correlation_s)
-    est = WindUKF(sc.airframe, RigidBodyState.from_array(rec.state[0]), UkfConfig(noise=noise))
     rng = np.random.default_rng(1)
-    tau, dt_v = 3.0, 0.02
-    phi = np.exp(-dt_v / tau)
+    phi = np.exp(-0.02 / 3.0)  # 50 Hz samples, 3 s correlation
     e = 0.2 * rng.standard_normal(3)
-    g = 0
     nees = []
-    for k in range(len(rec.imu_accel)):
-        est.set_inputs(rec.thrust_n[k], rec.moment_nm[k], rec.dt_s)
-        est.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
-        while g < len(rec.gps_t_sample_s) and rec.gps_t_sample_s[g] <= rec.t_s[k + 1] + 1e-9:
-            est.update(GpsMeasurement(rec.gps_t_sample_s[g], rec.gps_pos_ned[g]))
-            g += 1
+    for k, est, rec in _steps(autopilot_velocity_noise_mps=0.2, autopilot_velocity_correlation_s=correlation_s):
         if k % 4 == 3:
             e = phi * e + 0.2 * np.sqrt(1.0 - phi * phi) * rng.standard_normal(3)
             est.update(VelocityMeasurement(rec.t_s[k + 1], rec.vel_ned[k + 1] + e))

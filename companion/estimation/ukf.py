@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg.lapack import dpotrf
 
-from companion.estimation import ukf_kernel_api as kapi
+from companion.estimation import ukf_kernel_slots as kslots
 from companion.estimation.chi2 import chi2_quantile
 from companion.estimation.interface import Estimate, WindEstimator
 from companion.estimation.nav_models import (
@@ -518,7 +518,7 @@ class WindUKF(WindEstimator):
     def _kernel_constants(self):
         """The compiled interval's fixed inputs (ukf_kernel.imu_interval): the airframe's constants, where
         the layout's blocks sit, the weights."""
-        k = kapi
+        k = kslots
         model = np.zeros(k.MODEL_SIZE)
         body = self.accel_model.body
         model[k.M_INV_MASS], model[k.M_G] = self.accel_model.inv_mass, self.process.g
@@ -547,7 +547,7 @@ class WindUKF(WindEstimator):
     def _imu_step_compiled(self, ev: _Event, dt: float) -> None:
         """``_imu_step_numpy`` in one compiled call (ukf_kernel.imu_interval), with the same outcomes:
         what the kernel returns is counted, reset and kept here as the numpy steps do."""
-        k, kernel = kapi, self._kernel
+        k, kernel = kslots, self._kernel
         accel_measured = self._last_accel_measured
         accel_k, thrust_k, thrust_age_k, gyro_mid = self._interval_inputs(ev)
         P = self._P

@@ -33,30 +33,7 @@ import threading
 import time
 from pathlib import Path
 
-from companion.estimation.ukf_kernel_slots import (  # noqa: F401 - the filter reads them from here
-    FUSED,
-    GATED,
-    L_BIAS,
-    L_DIST,
-    L_POS,
-    L_SCALE,
-    L_VEL,
-    L_WIND,
-    LAYOUT_SIZE,
-    M_FORCE_DIST,
-    M_G,
-    M_INV_MASS,
-    M_K_LIN,
-    M_NEG_HALF_RHO_CD,
-    M_OFFSET,
-    MODEL_SIZE,
-    NEEDS_REPAIR,
-    NONFINITE,
-    NOT_PD,
-    PROPAGATED,
-    SIGNATURE,
-    SINGULAR,
-)
+from companion.estimation.ukf_kernel_slots import SIGNATURE
 
 # what the compiled module is made of: the kernel, the rotations it calls, and the slot constants it compiles
 # in (issue 25, point 14: a module built before a slot moved read wrong slots)

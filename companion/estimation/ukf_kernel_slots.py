@@ -1,4 +1,4 @@
-"""The slots the compiled IMU interval (ukf_kernel) and the filter (ukf, through ukf_kernel_api) share: the
+"""The slots the compiled IMU interval (ukf_kernel) and the filter (ukf) share: the
 interval's outcome codes, where the airframe's constants and the state's blocks sit in the arrays it is
 given, and its signature. The kernel compiles these in, so the compiled module's name covers this file
 (ukf_kernel_api.SOURCES). A module of its own so that the kernel and its loader do not import each other
