@@ -59,10 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--firmware", default=None,
                         help="its release: px4 1.14 (default; boot-time GPS, PWM) or main (UTC GPS, DShot); "
                              "ardupilot 4.5 (no HIGHRES_IMU: RAW_IMU) or 4.6 (default)")
-    parser.add_argument("--gps-stamp", choices=("sample", "firmware"), default="sample",
-                        help="GPS_RAW_INT's time: the fix's sample time (the contract, default), or as the firmware "
-                             "stamps it: PX4 its publish time and ArduPilot the fix's arrival (the receiver's "
-                             "latency in it), PX4 main's UTC the receiver's time of the fix")
+    parser.add_argument("--gps-stamp", choices=("sample", "firmware"), default="firmware",
+                        help="GPS_RAW_INT's time: as the firmware stamps it (default: PX4 its publish time and "
+                             "ArduPilot the fix's arrival, the receiver's latency in it; PX4 main's UTC the "
+                             "receiver's time of the fix), or the fix's sample time (the contract)")
     parser.add_argument("--fault", action="append", default=[], metavar="KIND[:k=v,...]",
                         help="inject a fault (drop_stream, gps_fix_loss, reboot, corrupt, duplicate, reorder)")
     parser.add_argument("--list", action="store_true", help="list the shipped scenarios and exit")
@@ -122,8 +122,7 @@ def _run_link(args, scenario, faults, duration) -> int:
         profile = replace(profile, motor_encoding=args.outputs)
     if args.esc_telemetry:
         profile = replace(profile, esc_telemetry=args.esc_telemetry == "on")
-    if args.gps_stamp == "firmware":
-        profile = replace(profile, gps_stamp_arrival=True)
+    profile = replace(profile, gps_stamp_arrival=args.gps_stamp == "firmware")
     try:
         overrides = {k: float(v) for k, _, v in (p.partition("=") for p in args.param)}
     except ValueError:

@@ -97,8 +97,8 @@ class AutopilotProfile:
     # GPS_RAW_INT stamped as the firmware stamps a fix on its own clock: PX4 with gps.timestamp (the driver's
     # publish time: streams/GPS_RAW_INT.hpp), ArduPilot with last_fix_time_ms (its arrival: AP_GPS
     # send_mavlink_gps_raw), the receiver's latency in both; a fix in UTC (PX4 main) is the receiver's time
-    # of the fix. False: the fix's sample time (the contract)
-    gps_stamp_arrival: bool = False
+    # of the fix. False: the fix's sample time (the contract: sitl-stub --gps-stamp sample)
+    gps_stamp_arrival: bool = True
 
 
 # what an accelerometer calibration (INS_ACCOFFS) leaves, and the gyros a while after their calibration at boot

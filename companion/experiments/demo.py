@@ -51,7 +51,9 @@ def run_demo(scenario: str, speed: float, out_dir: str, seed: int = 0, duration:
 
     sc = load_scenario(scenario)
     cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
-    cfg = replace(cfg, link=replace(cfg.link, connect=f"udpin:127.0.0.1:{port}"),
+    # the SITL stamps its fixes as PX4 does (their publish time): the delay is its receiver's latency, as
+    # companion setup reads it from EKF2_GPS_DELAY
+    cfg = replace(cfg, link=replace(cfg.link, connect=f"udpin:127.0.0.1:{port}", gps_delay_s=sc.gps.latency_s),
                   estimator=replace(cfg.estimator, gps_pos_noise_m=sc.gps.pos_noise_m,
                                     gps_alt_noise_m=sc.gps.alt_noise_m,
                                     fusion_horizon_s=max(0.02, sc.gps.latency_s + 0.02)))
