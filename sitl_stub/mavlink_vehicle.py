@@ -100,6 +100,11 @@ class AutopilotProfile:
     # of the fix. False: the fix's sample time (the contract: sitl-stub --gps-stamp sample)
     gps_stamp_arrival: bool = True
 
+    @property
+    def gps_stamped_late(self) -> bool:
+        """A fix's stamp carries the receiver's latency (on the boot clock, as the firmware stamps it)."""
+        return self.gps_stamp_arrival and not self.gps_utc
+
 
 # what an accelerometer calibration (INS_ACCOFFS) leaves, and the gyros a while after their calibration at boot
 # (INS_GYR_CAL) with the vehicle still
@@ -161,7 +166,7 @@ class SitlVehicle:
         af = scenario.airframe
         hover = af.mass_kg * af.gravity_mps2 / (af.motors.rotor_count * af.motors.thrust_max_n)
         # the delay of a fix at its stamp: the receiver's latency where the SITL stamps as the firmware does
-        stamp_delay_s = scenario.gps.latency_s if profile.gps_stamp_arrival and not profile.gps_utc else 0.0
+        stamp_delay_s = scenario.gps.latency_s if profile.gps_stamped_late else 0.0
         params = vehicle_parameters(profile.autopilot, af.motors, stamp_delay_s, profile.motor_encoding,
                                     parameter_overrides, profile.esc_telemetry, hover)
         self.parameters = list(params.items())
@@ -342,7 +347,7 @@ class SitlVehicle:
                 truth.write("/truth/motors", ns, {"t_s": t, "boot_us": boot, "pwm_us": samples.pwm_us.tolist()})
         for t_fix, t_arr, pos, vel in samples.gps:
             lat, lon, alt = self.scenario.home.to_geodetic(*pos)
-            stamp = t_arr if self.profile.gps_stamp_arrival and not self.profile.gps_utc else t_fix
+            stamp = t_arr if self.profile.gps_stamped_late else t_fix
             self._last_fix = (self.boot_us(stamp), pos, vel, lat, lon, alt)
             if truth:
                 truth.write("/truth/gps", int(round(t * 1e9)), {

@@ -367,9 +367,9 @@ class Ingest:
         recent.append((own_t_s, gyro))
         if len(recent) < 2:
             return gyro
-        pts = list(recent)
-        k = next((i for i in range(1, len(pts)) if pts[i][0] >= t_s), len(pts) - 1)
-        (t0, g0), (t1, g1) = pts[k - 1], pts[k]
+        n = len(recent)
+        k = next((i for i in range(1, n) if recent[i][0] >= t_s), n - 1)
+        (t0, g0), (t1, g1) = recent[k - 1], recent[k]
         if t1 - t0 > 0.05 or min(abs(t_s - t0), abs(t_s - t1)) > 0.05:
             return gyro  # a gap: nothing to interpolate over
         return g0 + (g1 - g0) * ((t_s - t0) / (t1 - t0))

@@ -43,6 +43,14 @@ GENERIC = AutopilotProfile(
                     "gps": "the GPS receiver's rate"},
 )
 
+# PX4 streams SERVO_OUTPUT_RAW of its second output bank (SERVO_OUTPUT_RAW_1) only in the Config mode of a
+# MAVLink instance: SET_MESSAGE_INTERVAL for id 36 starts SERVO_OUTPUT_RAW_0 alone (mavlink_receiver.cpp takes
+# the first stream of an id) and is ACCEPTED (issue 25, point 3); what a user does about it
+PX4_AUX_STREAM_HINT = ("PX4 streams the AUX outputs (SERVO_OUTPUT_RAW_1) only in a Config-mode MAVLink instance: "
+                       "add `mavlink stream -d <the companion's serial port> -s SERVO_OUTPUT_RAW_1 -r 50` to the "
+                       "SD card's etc/extras.txt, or give the ESCs telemetry (DSHOT_TEL_CFG, DSHOT_BIDIR_EN: "
+                       "ESC_STATUS)")
+
 # PX4 (v1.14 to main): HIGHRES_IMU is vehicle_imu's integral over 1/IMU_INTEG_RATE with EKF2's biases
 # taken out (src/modules/mavlink/streams/HIGHRES_IMU.hpp); a MAVLink instance's whole budget is MAV_n_RATE;
 # ACTUATOR_OUTPUT_STATUS carries the same outputs as SERVO_OUTPUT_RAW with a uint64 time.

@@ -38,12 +38,12 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   thrust scale has been measured in this flight (two seconds in: before, the motor model's own error,
   65% of the weight on an uncalibrated model, would read as the ground's reaction). At a
   SITL touchdown the rotors still carried 65% of the weight for 0.2 s while the ground carried a third:
-  the load test alone vouched for 40 ms of wind on the ground.
-  The thrust is the motor model's times the scale the accelerometer measured in the air before the
-  last whole second (AirborneThrustScale), never the running filter's scale: at a touchdown the filter
-  explains the ground's reaction by changing its scale, and a test that used it saw the touchdown late
-  (issue 24: 40 ms of wind vouched for on the ground at a SITL landing). The scale measured at the
-  estimator's start stands in until a second of flight is measured. A land detector takes a second or more to
+  the load test alone vouched for 40 ms of wind on the ground (issue 24).
+  The thrust in both is the motor model's times the scale the accelerometer measured in the air before
+  the last whole second (AirborneThrustScale), never the running filter's: at a touchdown the filter
+  explains the ground's reaction by changing its scale, and a test that used it saw the touchdown late.
+  For the load test the scale measured at the estimator's start stands in until two seconds of flight
+  are measured. A land detector takes a second or more to
   say so (PX4's needs its criteria to hold for a while; the SITL's 0.5 s), and in that time the filter
   read the ground's reaction as an updraft: on the SITL's landings its wind went 3-4 m/s off
   horizontally and 30 m/s vertically while still valid.
@@ -53,6 +53,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
+
+from companion.model.airframe import Airframe
 
 TAKEOFF_CLIMB_M = 1.0
 TAKEOFF_THRUST_FRACTION = 0.9
@@ -84,13 +86,13 @@ class AirborneThrustScale:
     def __init__(self, mass_kg: float):
         self.mass_kg = mass_kg
         self._bins: deque[tuple[float, float]] = deque(maxlen=AIRBORNE_SCALE_BINS + 1)  # (sum m(-a_z), sum T)
-        self._bin_end_s = math.nan
-        self._force = self._thrust = 0.0
+        self.clear()
 
     def clear(self) -> None:
         self._bins.clear()
         self._bin_end_s = math.nan
         self._force = self._thrust = 0.0
+        self._scale = math.nan  # of the whole bins but the newest, computed as a bin closes
 
     def add(self, t_s: float, accel_z_mps2: float, thrust_n: float) -> None:
         if not t_s < self._bin_end_s:  # also the first sample (NaN)
@@ -100,16 +102,20 @@ class AirborneThrustScale:
                 self._bins.clear()  # a gap: the bins before it are not of this stretch of flight
             self._bin_end_s = t_s + AIRBORNE_SCALE_BIN_S
             self._force = self._thrust = 0.0
+            self._scale = self._older_bins_scale()
         self._force -= self.mass_kg * accel_z_mps2
         self._thrust += thrust_n
 
-    def value(self, fallback: float) -> float:
-        """The scale, or ``fallback`` until two whole bins are in (the newest is left out)."""
+    def _older_bins_scale(self) -> float:
         if len(self._bins) < 2:
-            return fallback
+            return math.nan
         older = list(self._bins)[:-1]
         thrust = sum(t for _, t in older)
-        return sum(f for f, _ in older) / thrust if thrust > 0.0 else fallback
+        return sum(f for f, _ in older) / thrust if thrust > 0.0 else math.nan
+
+    def value(self, fallback: float) -> float:
+        """The scale, or ``fallback`` until two whole bins are in (the newest is left out)."""
+        return self._scale if math.isfinite(self._scale) else fallback
 
 
 class FlightPhase:
@@ -117,7 +123,7 @@ class FlightPhase:
 
     def __init__(self, weight_n: float, mass_kg: float | None = None):
         self.weight_n = weight_n
-        self.airborne_scale = AirborneThrustScale(mass_kg if mass_kg is not None else weight_n / 9.80665)
+        self.airborne_scale = AirborneThrustScale(mass_kg if mass_kg is not None else weight_n / Airframe.gravity_mps2)
         self.armed: bool | None = None  # None: no HEARTBEAT yet
         self.landed_state: int | None = None  # None: the vehicle never said
         self.phase = self.ON_GROUND

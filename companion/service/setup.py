@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.link.profiles import PX4_AUX_STREAM_HINT
+from companion.model.airframe import Airframe
 from companion.model.motors import (
     ARDUPILOT_FRAMES,
     ROTOR_COUNT,
@@ -60,16 +62,7 @@ ARDUPILOT_ESC_TELEMETRY_PROTOCOL = 16  # SERIALn_PROTOCOL: ESC telemetry (BLHeli
 # ArduPilot has no parameter for the rotors' distance and yaw moment: the motor model's defaults
 ARDUPILOT_ARM_M, ARDUPILOT_KM_M = MotorModel().arm_length_m, MotorModel().yaw_moment_coeff_m
 GEOMETRY_TOLERANCE = 1e-3  # relative: a rotor position or coefficient that differs by more is not the quad X
-GRAVITY_MPS2 = 9.80665
-PX4_CT_DEFAULT_N = 6.5  # CA_ROTORn_CT's default: a normalisation, not a measurement
 ARDUPILOT_GPS_LAG_S = 0.1  # AP_GPS::get_lag where GPS_DELAY_MS is 0 and the driver knows no better
-# PX4 streams SERVO_OUTPUT_RAW of its second output bank (SERVO_OUTPUT_RAW_1) only in the Config mode of a
-# MAVLink instance: SET_MESSAGE_INTERVAL for id 36 starts SERVO_OUTPUT_RAW_0 alone (mavlink_receiver.cpp takes
-# the first stream of an id), and is ACCEPTED (issue 25, point 3)
-AUX_STREAM_HINT = ("motors on PX4's AUX outputs: PX4 streams them (SERVO_OUTPUT_RAW_1) only in a Config-mode "
-                   "MAVLink instance; add `mavlink stream -d <the companion's serial port> -s SERVO_OUTPUT_RAW_1 "
-                   "-r 50` to the SD card's etc/extras.txt, or give the ESCs telemetry (DSHOT_TEL_CFG, "
-                   "DSHOT_BIDIR_EN: ESC_STATUS)")
 
 
 @dataclass
@@ -149,7 +142,7 @@ def _hover_thrust(p: dict, name: str, rotors: int, mass_kg: float | None, s: Set
         s.warnings.append(f"{name} {'missing' if name not in p else f'= {hover:g}'}: the rotors' full thrust "
                           "cannot be derived from the hover (thrust_max_n not written)")
         return
-    thrust_max = mass_kg * GRAVITY_MPS2 / (rotors * hover)
+    thrust_max = mass_kg * Airframe.gravity_mps2 / (rotors * hover)  # the weight the service's model flies
     s.motors["thrust_max_n"] = round(thrust_max, 4)
     s.notes.append(f"{name} = {hover:g} with {rotors} rotors and {mass_kg:g} kg: thrust_max_n = "
                    f"{thrust_max:.3f} N a rotor (m g / (N h))")
@@ -231,7 +224,7 @@ def _px4_outputs(p: dict, s: Setup) -> None:
                               "SERVO_OUTPUT_RAW port; put every motor on one bank")
         s.notes.append(f"motors on {group} outputs {s.link['motor_outputs']} ({group}_FUNCn = 101..)")
         if port == 1:
-            s.warnings.append(AUX_STREAM_HINT)
+            s.warnings.append(f"motors on PX4's AUX outputs: {PX4_AUX_STREAM_HINT}")
         protocols = {int(v) for k, v in p.items() if k.startswith(timers) and k[len(timers):].isdigit()}
         dshot = {v for v in protocols if -5 <= v <= -2}
         if dshot:

@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion.link.profiles import (  # noqa: E402
     GENERIC,
+    PX4_AUX_STREAM_HINT,
     RATE_FLOOR_HZ,
     AutopilotProfile,
     message_id,
@@ -355,8 +356,7 @@ class StreamSupervisor:
             hint = ""
             if name == "motors" and s.message == "SERVO_OUTPUT_RAW" and self.cfg.motor_port == 1 and \
                     self.profile.name == "px4":  # ACCEPTED, but PX4 starts only its first bank's stream
-                hint = ("; PX4 streams the AUX bank (SERVO_OUTPUT_RAW_1) only in Config mode: add `mavlink stream "
-                        "-d <port> -s SERVO_OUTPUT_RAW_1 -r 50` to etc/extras.txt on its SD card")
+                hint = f"; {PX4_AUX_STREAM_HINT}"
             self._event(f"stream {name} missing: no {s.message} heard (request {s.request}){hint}",
                         mavlink.MAV_SEVERITY_WARNING)
         elif state == "low":
