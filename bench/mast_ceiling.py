@@ -42,9 +42,8 @@ from companion.analysis.reference_wind import (  # noqa: E402
 )
 from companion.model import so3  # noqa: E402
 
-FLIGHT = ROOT.parent / "shared" / "data" / "real-flights" / "dji-phantom4-mast"
-TLOG = FLIGHT / "FLY139__20210420_092926__Hover.tlog"
-REFERENCE = FLIGHT / "FLY139__20210420_092926__Hover.reference.csv"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from mast import REFERENCE, TLOG  # noqa: E402  (the flight bench/mast.py runs)
 
 
 def flight_series(tlog: Path):
