@@ -73,7 +73,9 @@ def vehicle_parameters(autopilot: str, motors, gps_latency_s: float, motor_encod
         p["MOT_SPIN_MAX"] = (1.0, REAL32)
         p["MOT_THST_EXPO"] = (float(motors.thrust_curve_fac), REAL32)
         p["SCHED_LOOP_RATE"] = (400, INT32)
-        p["GPS_DELAY_MS"] = (gps_latency_s * 1e3, INT32)
+        # 0 would say the driver's own lag to ArduPilot (AP_GPS::get_lag: 0.1 s), which a SITL receiver with no
+        # latency has not: 1 ms, the least it can say
+        p["GPS_DELAY_MS"] = (max(1, round(gps_latency_s * 1e3)), INT32)
         if hover_fraction is not None:
             p["MOT_THST_HOVER"] = (float(hover_fraction), REAL32)
         p["INS_ACCEL_FILTER"] = (20, INT32)

@@ -80,11 +80,12 @@ def test_setup_against_the_sitl_gives_its_airframe_and_names_the_starving_settin
         assert getattr(got, name) == pytest.approx(getattr(truth, name), rel=1e-6), name
     # the rotors' full thrust from the hover the autopilot learnt (MPC_THR_HOVER, MOT_THST_HOVER) and the mass
     assert got.thrust_max_n == pytest.approx(truth.thrust_max_n, rel=1e-3)
-    # PX4: EKF2_GPS_DELAY is the delay of a fix at its stamp (0 in the SITL's contract: the sample time);
-    # ArduPilot's GPS_DELAY_MS = 0 means the driver's own lag, 0.1 s where it knows none (AP_GPS::get_lag)
-    from companion.service.setup import ARDUPILOT_GPS_LAG_S
+    # EKF2_GPS_DELAY, GPS_DELAY_MS: the delay of a fix at its stamp (the SITL's receiver here has none: PX4 0;
+    # ArduPilot 1 ms, as 0 would mean the driver's own lag, 0.1 s where it knows none: AP_GPS::get_lag)
+    from companion.service.setup import ARDUPILOT_GPS_LAG_S, setup_from_parameters
 
-    assert cfg.link.gps_delay_s == (0.0 if autopilot == "px4" else ARDUPILOT_GPS_LAG_S)
+    assert cfg.link.gps_delay_s == (0.0 if autopilot == "px4" else 0.001)
+    assert setup_from_parameters({"GPS_DELAY_MS": 0}, "ardupilot").link["gps_delay_s"] == ARDUPILOT_GPS_LAG_S
     for key, value in link.items():
         assert getattr(cfg.link, key) == value, key
     for name in starving:

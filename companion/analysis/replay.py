@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import replace
 
 from companion.logs.reader import read_messages, summary_message_count
 from companion.logs.scan import TruncatedLog, topic_messages
@@ -35,6 +36,10 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
     """Replay ``log_path`` into ``out_path``. A log its writer never finished (SIGKILL, power loss) is
     replayed up to its last complete record, and ``truncated`` in the result says where it stopped."""
     total = summary_message_count(log_path, "/mavlink/in") if progress else 0
+    if config.link.from_parameters and not _read_vehicle_parameters(log_path):
+        # its service did not read the vehicle's parameters: neither does the replay (the frames would wait
+        # for answers that are not in the log)
+        config = replace(config, link=replace(config.link, from_parameters=frozenset()))
     clock = [0]
     service = WindService(config, config_text=config_text, log_file=out_path, clock_ns=lambda: clock[0],
                           record_history=smooth)
@@ -82,6 +87,19 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
     return {"frames": n, "elapsed_s": elapsed, "out": out_path, "rejections": dict(service.ingest.rejections),
             "smoothed": smoothed, "truncated": truncated, "autopilot_wind": carried,
             "smoother_max_history": smoother.max_history if smoother is not None else 0}
+
+
+def _read_vehicle_parameters(path: str) -> bool:
+    """Whether the service that wrote the log read the vehicle's parameters (its /vehicle/parameters record;
+    a log its writer never finished has no summary to count it by, and is scanned)."""
+    if summary_message_count(path, "/vehicle/parameters"):
+        return True
+    if summary_message_count(path, "/mavlink/in"):
+        return False  # a finished log without the record
+    try:
+        return next(topic_messages(path, "/vehicle/parameters"), None) is not None
+    except TruncatedLog:
+        return False
 
 
 class WindowedSmoother:

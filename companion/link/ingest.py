@@ -130,27 +130,7 @@ class Ingest:
         ``gps_delay_s``: how old a fix is at its boot-time stamp (PX4's publish time, ArduPilot's arrival:
         the receiver's latency), taken out of its time; a fix in UTC carries the receiver's time of fix."""
         self.motors = motors
-        self.motor_port = motor_port
-        motor_outputs = tuple(motor_outputs) or tuple(range(1, motors.rotor_count + 1))
-        if len(motor_outputs) != motors.rotor_count:
-            raise ConfigError(f"link.motor_outputs: {len(motor_outputs)} outputs for {motors.rotor_count} rotors")
-        self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
-        self._motor_index = tuple(c - 1 for c in motor_outputs)
-        # ESC telemetry: each rotor's ESC (PX4's ESC_STATUS in motor order, DShot.cpp's esc_status; ArduPilot's
-        # ESC_TELEMETRY by output channel, AP_ESC_Telem), the newest speed of each ESC, and the group (of four)
-        # whose arrival completes a set of the motors' speeds
-        self._esc_of_rotor = {"ESC_STATUS": tuple(range(motors.rotor_count)), "ESC_TELEMETRY": self._motor_index}
-        self._esc_rpm = np.full(max(motors.rotor_count, max(self._motor_index) + 1), np.nan)
-        self.motor_encoding = motor_encoding
-        self._motor_disarmed = DRONECAN_DISARMED if motor_encoding == "dronecan" else None  # read as stopped
-        if motor_encoding == "pwm":
-            self._motor_code = None
-        elif motor_encoding == "dshot":
-            self._motor_code = (0.0, dshot_min * DSHOT_MAX, DSHOT_MAX)
-        elif motor_encoding == "dronecan":
-            self._motor_code = (0.0, 0.0, DRONECAN_MAX)
-        else:  # "range"
-            self._motor_code = (motor_range[0], motor_range[0], motor_range[1])
+        self.set_motor_reading(motor_port, motor_outputs, motor_encoding, dshot_min, motor_range)
         # the messages that carry the IMU and the motors (the stream negotiation may fall back to others);
         # frames of the others are not ours
         self.imu_message = "HIGHRES_IMU"
@@ -158,9 +138,11 @@ class Ingest:
         self._motor_handlers = {"SERVO_OUTPUT_RAW": self._servo_output_raw,
                                 "ACTUATOR_OUTPUT_STATUS": self._actuator_output_status, "ESC_STATUS": self._esc_status}
         self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
-        self.imu_lag_s = _lowpass_lag_s(imu_filter_hz)
-        self.gyro_lag_s = self.imu_lag_s if gyro_filter_hz < 0 else _lowpass_lag_s(gyro_filter_hz)
+        self.set_imu_filters(imu_filter_hz, gyro_filter_hz)
         self.gps_delay_s = gps_delay_s
+        # the vehicle's parameters are being read (service.vehicle_parameters): its measurements wait, counted,
+        # rather than be read with settings the parameters are about to change
+        self.awaiting_parameters = False
         self._gyro_recent: deque[tuple[float, np.ndarray]] = deque(maxlen=4)  # (sample time, gyro)
         self.sysid = vehicle_sysid
         self.compid = vehicle_compid
@@ -179,6 +161,41 @@ class Ingest:
         self._utc_by_arrival: deque = deque(maxlen=UTC_ARRIVAL_FIXES)  # (UTC - newest IMU) at recent fixes
         self._utc_by_system_time: deque = deque(maxlen=10)  # time_unix_usec - time_boot_ms of recent SYSTEM_TIMEs
         self.system_time_off_s: float | None = None  # SYSTEM_TIME's offset against the fixes', where refused
+
+    def set_motor_reading(self, motor_port: int, motor_outputs: tuple[int, ...], motor_encoding: str,
+                          dshot_min: float, motor_range: tuple[float, float] = (1000.0, 2000.0)) -> None:
+        """How the motors are read (the constructor's arguments of the same names); raises ConfigError for
+        outputs that are not one per rotor."""
+        motors = self.motors
+        motor_outputs = tuple(motor_outputs) or tuple(range(1, motors.rotor_count + 1))
+        if len(motor_outputs) != motors.rotor_count:
+            raise ConfigError(f"link.motor_outputs: {len(motor_outputs)} outputs for {motors.rotor_count} rotors")
+        self.motor_port = motor_port
+        self.motor_outputs = motor_outputs
+        self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
+        self._motor_index = tuple(c - 1 for c in motor_outputs)
+        # ESC telemetry: each rotor's ESC (PX4's ESC_STATUS in motor order, DShot.cpp's esc_status; ArduPilot's
+        # ESC_TELEMETRY by output channel, AP_ESC_Telem), the newest speed of each ESC, and the group (of four)
+        # whose arrival completes a set of the motors' speeds
+        self._esc_of_rotor = {"ESC_STATUS": tuple(range(motors.rotor_count)), "ESC_TELEMETRY": self._motor_index}
+        self._esc_rpm = np.full(max(motors.rotor_count, max(self._motor_index) + 1), np.nan)
+        self.motor_encoding = motor_encoding
+        self.dshot_min = dshot_min
+        self._motor_disarmed = DRONECAN_DISARMED if motor_encoding == "dronecan" else None  # read as stopped
+        if motor_encoding == "pwm":
+            self._motor_code = None
+        elif motor_encoding == "dshot":
+            self._motor_code = (0.0, dshot_min * DSHOT_MAX, DSHOT_MAX)
+        elif motor_encoding == "dronecan":
+            self._motor_code = (0.0, 0.0, DRONECAN_MAX)
+        else:  # "range"
+            self._motor_code = (motor_range[0], motor_range[0], motor_range[1])
+
+    def set_imu_filters(self, imu_filter_hz: float, gyro_filter_hz: float = -1.0) -> None:
+        """The autopilot's low-pass on its IMU and on its gyro (the constructor's arguments of the same names)."""
+        self.imu_filter_hz, self.gyro_filter_hz = imu_filter_hz, gyro_filter_hz
+        self.imu_lag_s = _lowpass_lag_s(imu_filter_hz)
+        self.gyro_lag_s = self.imu_lag_s if gyro_filter_hz < 0 else _lowpass_lag_s(gyro_filter_hz)
 
     def reject(self, reason: str) -> list:
         self.rejections[reason] += 1
@@ -252,6 +269,8 @@ class Ingest:
             return self.reject("before_vehicle_heartbeat")
         if src_sys != self.sysid or src_comp != self.compid:
             return self.reject("wrong_source")
+        if self.awaiting_parameters:
+            return self.reject("awaiting_parameters")
         try:
             out.extend(handler(msg))
         except (TypeError, ValueError, OverflowError):

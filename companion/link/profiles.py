@@ -32,6 +32,9 @@ class AutopilotProfile:
     wind_message: bool = False  # also send ArduPilot's WIND (168): Mission Planner shows only that
     # the message of the ESCs' telemetry ([link] thrust_source = "esc_rpm"; the outputs are its fallback)
     esc_message: str = "ESC_STATUS"
+    # how old a fix is at its boot-time GPS_RAW_INT stamp where the vehicle's parameters are not known: the
+    # firmware's default receiver latency ([link] gps_delay_s; issue 25, point 1)
+    gps_delay_default_s: float = 0.0
 
 
 GENERIC = AutopilotProfile(
@@ -61,6 +64,7 @@ PX4 = AutopilotProfile(
     imu_bias_corrected={"HIGHRES_IMU": True},
     rate_parameter={"imu": "IMU_INTEG_RATE and the link's MAV_n_RATE", "motors": "the link's MAV_n_RATE",
                     "gps": "the receiver's rate (GPS_UBX_RATE on u-blox) and MAV_n_RATE"},
+    gps_delay_default_s=0.11,  # EKF2_GPS_DELAY's default (110 ms); GPS_RAW_INT carries the publish time
 )
 
 # ArduPilot (Copter 4.5 to master): HIGHRES_IMU only from 4.6 on boards with more than 1 MB of flash, low-
@@ -77,6 +81,7 @@ ARDUPILOT = AutopilotProfile(
                     "gps": "GPS_RATE_MS (GPS1_RATE_MS from 4.6)"},
     wind_message=True,
     esc_message="ESC_TELEMETRY_1_TO_4",  # asked for, ArduPilot sends every group with ESCs (AP_ESC_Telem)
+    gps_delay_default_s=0.1,  # AP_GPS::get_lag with GPS_DELAY_MS = 0 and a driver that knows no better
 )
 
 PROFILES = {p.name: p for p in (GENERIC, PX4, ARDUPILOT)}

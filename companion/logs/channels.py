@@ -56,5 +56,9 @@ CHANNELS: dict[str, tuple[str, dict | None]] = {
     # the autopilot's own wind estimate (an imported log's PX4 wind topic or ArduPilot NKF2/XKF2), to compare with
     "/autopilot/wind": ("companion.AutopilotWind", _schema(
         "companion.AutopilotWind", wind_ned_mps=_ARR, sigma_ned_mps=_ARR, source={"type": "string"})),
+    # the autopilot's parameters the service read at start, the [link] settings it took from them, or why none
+    "/vehicle/parameters": ("companion.VehicleParameters", _schema(
+        "companion.VehicleParameters", parameters={"type": "object"}, settings={"type": "object"},
+        failure={"type": "string"})),
     "/events": ("companion.Event", _schema("companion.Event", severity={"type": "integer"}, text={"type": "string"})),
 }

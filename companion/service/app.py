@@ -17,7 +17,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
@@ -37,6 +37,7 @@ from companion.service.records import FlightRecorder  # noqa: E402
 from companion.service.reorder import ReorderWindow  # noqa: E402
 from companion.service.supervision import StreamSupervisor  # noqa: E402
 from companion.service.systemd import sd_notify  # noqa: E402
+from companion.service.vehicle_parameters import ParameterReader, is_bytewise, settings_from_parameters  # noqa: E402
 
 WATCHDOG_PERIOD_S = 0.5
 HEARTBEAT_PERIOD_S = 1.0
@@ -74,6 +75,8 @@ class WindService:
                                            else 0.0, profile_for(config.link.autopilot, None), self._select,
                                            esc_thrust_known=config.airframe.motors.thrust_coeff_n_s2 > 0.0)
         self._said_motor_range = False
+        self.parameter_reader = ParameterReader(self.outputs.send, self.outputs.mav, self._on_parameters) \
+            if config.link.from_parameters else None
         self.recorder = FlightRecorder(self.put, config.estimator.gps_pos_noise_m, config.estimator.gps_alt_noise_m,
                                        record_history)
         imu_fresh = (lambda: True) if self._replay else self.supervisor.imu_fresh
@@ -167,6 +170,9 @@ class WindService:
                 kind = msg.get_type()
                 if kind == "COMMAND_ACK":
                     self.supervisor.on_ack(msg)
+                elif kind == "PARAM_VALUE":
+                    if self.parameter_reader is not None:
+                        self.parameter_reader.on_param_value(msg, now_ns * 1e-9)
                 elif kind == "SERVO_OUTPUT_RAW":
                     if msg.port == self.ingest.motor_port:  # another port's servos are not the motors' rate
                         self.supervisor.frame(kind)
@@ -183,6 +189,8 @@ class WindService:
                     continue
                 if self.reorder.push(item):
                     self.supervisor.heard(item)
+        if self.parameter_reader is not None:
+            self.parameter_reader.poll(now_ns * 1e-9)
         for item in self.reorder.pop_due():
             self.flight.process(item, arrival, self._clock_ns())
 
@@ -195,6 +203,7 @@ class WindService:
             if self.outputs.links:  # live: the vehicle hears us at once, not at the next 1 Hz tick (a link that
                 self.outputs.heartbeat(self.flight.update_status())  # listens learns its peer from this frame)
             self.event(f"{ev.text} ({profile.name} profile)", mavlink.MAV_SEVERITY_INFO)
+            self._read_parameters(profile)
             self.supervisor.request_streams(self.ingest.sysid)
         elif ev.kind == "reboot":
             self.reorder.clear()
@@ -203,6 +212,66 @@ class WindService:
             self.supervisor.request_streams(self.ingest.sysid)  # a rebooted vehicle forgets what it was asked
         else:
             self.event(ev.text, mavlink.MAV_SEVERITY_INFO)
+
+    # ------------------------------------------------------------------ the vehicle's parameters
+    def _read_parameters(self, profile) -> None:
+        """The link settings the config leaves out: the profile's GPS delay at once, then what the vehicle's
+        parameters say (service.vehicle_parameters), its measurements held until they are in."""
+        wanted = self.cfg.link.from_parameters
+        if "gps_delay_s" in wanted:
+            self.ingest.gps_delay_s = profile.gps_delay_default_s
+        reader = self.parameter_reader
+        if reader is None or reader.state != "idle":
+            return
+        if profile.name not in ("px4", "ardupilot"):
+            reader.state = "failed"
+            self.event(f"the {profile.name} profile's parameters are not known to the service: the [link] "
+                       "settings are the config's defaults", mavlink.MAV_SEVERITY_WARNING)
+            return
+        self.ingest.awaiting_parameters = True
+        reader.start(self.ingest.sysid, self.ingest.compid, is_bytewise(self.ingest.autopilot),
+                     self._clock_ns() * 1e-9)
+
+    def _on_parameters(self, params: dict | None, failure: str) -> None:
+        self.ingest.awaiting_parameters = False
+        link, taken, left_out = self.cfg.link, {}, []
+        if params is not None:
+            taken, left_out = settings_from_parameters(params, self.supervisor.profile.name, link.from_parameters,
+                                                       self.cfg.airframe.motors.rotor_count, link)
+            self._apply_link_settings(taken)
+        t = self.reorder.newest_imu_s
+        self.put("/vehicle/parameters", self._clock_ns(), {
+            "timestamp": timestamp(t if math.isfinite(t) else 0.0), "parameters": params or {},
+            "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in taken.items()}, "failure": failure})
+        if params is None:
+            self.event(f"vehicle parameters not read ({failure}): motor_encoding = {self.ingest.motor_encoding}, "
+                       f"gps_delay_s = {self.ingest.gps_delay_s:g} (the profile's default); companion setup writes "
+                       "them into the config", mavlink.MAV_SEVERITY_WARNING)
+            return
+        said = ", ".join(f"{k} = {v}" for k, v in taken.items()) or "nothing the config leaves out"
+        self.event(f"from the vehicle's {len(params)} parameters: {said}", mavlink.MAV_SEVERITY_INFO)
+        for text in left_out:
+            self.event(text, mavlink.MAV_SEVERITY_WARNING)
+
+    def _apply_link_settings(self, taken: dict) -> None:
+        ing = self.ingest
+        if {"motor_port", "motor_outputs", "motor_encoding", "dshot_min"} & taken.keys():
+            ing.set_motor_reading(taken.get("motor_port", ing.motor_port),
+                                  taken.get("motor_outputs", ing.motor_outputs),
+                                  taken.get("motor_encoding", ing.motor_encoding),
+                                  taken.get("dshot_min", ing.dshot_min), self.cfg.link.motor_range)
+            self.supervisor.cfg = replace(self.supervisor.cfg, motor_port=ing.motor_port)  # its AUX hint
+        if {"imu_filter_hz", "gyro_filter_hz"} & taken.keys():
+            ing.set_imu_filters(taken.get("imu_filter_hz", ing.imu_filter_hz),
+                                taken.get("gyro_filter_hz", ing.gyro_filter_hz))
+        if "gps_delay_s" in taken:
+            ing.gps_delay_s = taken["gps_delay_s"]
+            horizon = self.cfg.estimator.fusion_horizon_s
+            if ing.gps_delay_s + 0.02 > horizon:  # a fix older than the horizon could not be fused
+                self.flight.cfg = replace(self.flight.cfg, estimator=replace(
+                    self.flight.cfg.estimator, fusion_horizon_s=round(ing.gps_delay_s + 0.02, 3)))
+                self.event(f"fusion horizon {horizon:g} s raised to {ing.gps_delay_s + 0.02:.3f} s for the GPS "
+                           "delay", mavlink.MAV_SEVERITY_INFO)
 
     # ------------------------------------------------------------------ live: links and timers
     async def run(self, stop: asyncio.Event) -> None:
@@ -280,7 +349,7 @@ class WindService:
         rejected_motors = self.ingest.rejections.get("motor_out_of_range", 0)
         if rejected_motors >= 50 and not self._said_motor_range:
             self._said_motor_range = True
-            self.event(f"{rejected_motors} motor reports out of the {self.cfg.link.motor_encoding} range: check "
+            self.event(f"{rejected_motors} motor reports out of the {self.ingest.motor_encoding} range: check "
                        "[link] motor_encoding (PX4 DShot: dshot) and motor_outputs", mavlink.MAV_SEVERITY_ERROR)
         self.put("/health", self._clock_ns(), {
             "timestamp": timestamp(t), "status": STATUS_NAMES.get(self.flight.status, "?"),

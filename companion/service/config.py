@@ -43,6 +43,9 @@ gps_delay_s = 0.0                  # how old a fix is at its GPS_RAW_INT time (b
 thrust_source = "outputs"          # outputs (the motor commands), esc_rpm (ESC telemetry: T = k w^2 with
                                    # [airframe.motors] thrust_coeff_n_s2; until that is known, the telemetry
                                    # is logged for companion calibrate and the thrust is the outputs')
+read_parameters = "auto"           # auto: at start, the motor_*, dshot_min, *_filter_hz and gps_delay_s this
+                                   # file leaves out are read from the autopilot's parameters (as companion
+                                   # setup reads them); off: this file's values, or these defaults
 
 [estimator]
 name = "ukf"
@@ -142,6 +145,15 @@ class LinkConfig:
     # where the rotor thrust comes from: "outputs" (the motor commands through the thrust curve) or "esc_rpm"
     # (the ESCs' reported speed, T = k w^2: what the rotors make, battery sag and ESC lag included)
     thrust_source: str = "outputs"
+    # the settings of PARAMETER_SETTINGS to take from the autopilot's parameters at start (service.
+    # vehicle_parameters): a config file's ``read_parameters = "auto"`` names those it leaves out; a config
+    # built in code names none
+    from_parameters: frozenset[str] = frozenset()
+
+
+# what the autopilot's parameters say of the link (companion setup writes them; issue 25, point 17)
+PARAMETER_SETTINGS = ("motor_port", "motor_outputs", "motor_encoding", "dshot_min", "imu_filter_hz",
+                      "gyro_filter_hz", "gps_delay_s")
 
 
 @dataclass(frozen=True)
@@ -236,9 +248,9 @@ def _section(data: Mapping[str, Any], name: str, cls, fields: dict[str, tuple]) 
     kwargs = {}
     for key, spec in fields.items():
         kind = spec[0]
-        default = getattr(d, key)
         if kind == "custom":
             continue  # read by its own function
+        default = getattr(d, key)
         if kind == "str":
             kwargs[key] = ct.string(table, key, name, default, choices=spec[1] if len(spec) > 1 else None)
         elif kind == "bool":
@@ -279,7 +291,7 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "motor_range": ("custom",), "autopilot": ("str", ("auto", "px4", "ardupilot", "generic")),
             "imu_filter_hz": NONNEG, "gyro_filter_hz": ("num", -1.0, False), "gps_delay_s": NONNEG,
             "dshot_min": ("num", 0.0, False),
-            "thrust_source": ("str", ("outputs", "esc_rpm"))})
+            "thrust_source": ("str", ("outputs", "esc_rpm")), "read_parameters": ("custom",)})
         if link.dshot_min >= 1.0:
             raise ct.ConfigError(f"link.dshot_min: a share of the DShot range, under 1, got {link.dshot_min}")
         link_table = ct.subtable(data, "link", "")
@@ -287,8 +299,11 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
         if not motor_range[1] > motor_range[0]:
             raise ct.ConfigError(f"link.motor_range: [zero throttle, full throttle], increasing, got {motor_range}")
         airframe = airframe_from_table(ct.subtable(data, "airframe", ""), "airframe")
+        read = ct.string(link_table, "read_parameters", "link", "auto", choices=("auto", "off"))
         link = replace(link, motor_outputs=_motor_outputs(link_table, airframe.motors.rotor_count),
-                       motor_range=tuple(float(v) for v in motor_range))
+                       motor_range=tuple(float(v) for v in motor_range),
+                       from_parameters=frozenset(k for k in PARAMETER_SETTINGS if k not in link_table)
+                       if read == "auto" else frozenset())
         if link.signing_key_file:
             from companion.link.signing import load_key
 
@@ -321,8 +336,10 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
 
 
 def load_config(path: str | Path | None) -> ServiceConfig:
+    """The config of the file at ``path``; without one, a file's defaults (the link's settings read from the
+    autopilot's parameters at start)."""
     if path is None:
-        return ServiceConfig()
+        return config_from_table({}, "<defaults>")
     return config_from_table(ct.read_toml(path), str(path))
 
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.link.profiles import PX4_AUX_STREAM_HINT
+from companion.link.profiles import ARDUPILOT, PX4_AUX_STREAM_HINT
 from companion.model.airframe import Airframe
 from companion.model.motors import (
     ARDUPILOT_FRAMES,
@@ -62,7 +62,7 @@ ARDUPILOT_ESC_TELEMETRY_PROTOCOL = 16  # SERIALn_PROTOCOL: ESC telemetry (BLHeli
 # ArduPilot has no parameter for the rotors' distance and yaw moment: the motor model's defaults
 ARDUPILOT_ARM_M, ARDUPILOT_KM_M = MotorModel().arm_length_m, MotorModel().yaw_moment_coeff_m
 GEOMETRY_TOLERANCE = 1e-3  # relative: a rotor position or coefficient that differs by more is not the quad X
-ARDUPILOT_GPS_LAG_S = 0.1  # AP_GPS::get_lag where GPS_DELAY_MS is 0 and the driver knows no better
+ARDUPILOT_GPS_LAG_S = ARDUPILOT.gps_delay_default_s  # AP_GPS::get_lag where GPS_DELAY_MS is 0
 
 
 @dataclass
