@@ -263,6 +263,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         text = cal.wind_airframe_toml(airframe, result, source, rpm=data.rpm_k0_n_s2 > 0)
     else:
         lines, text = cal.report_lines(result, data), cal.airframe_toml(airframe, result, source)
+    lag = cal.gps_lag_lines(getattr(data, "gps_lag", None), cfg.link)
+    lines += lag
+    text += "".join(f"# {line.strip()}\n" for line in lag)
     for line in lines:
         print(line)
     cal.write_airframe(args.out, text)

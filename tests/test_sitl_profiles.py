@@ -60,14 +60,18 @@ def scenario(rotors=4, thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0):
 
 
 def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_rate_hz=None, auto_bias=False,
-        thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0, estimator=None, log_file=None, calibrated=True, **link):
+        thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0, estimator=None, log_file=None, calibrated=True, gps_latency_s=0.0,
+        **link):
     """``thrust_loss_per_s``: the SITL's battery sag; ``thrust_coeff_n_s2``: the rotors' T = k w^2 (the SITL's and
     the service's airframe); ``estimator``: [estimator] settings changed; ``log_file``: the service's log,
     written whole; ``calibrated``: an ArduPilot vehicle's accelerometer offset (what its calibration left,
-    the SITL's ARDUPILOT_ACCEL_BIAS_MPS2) given to the service, as companion calibrate would."""
+    the SITL's ARDUPILOT_ACCEL_BIAS_MPS2) given to the service, as companion calibrate would; ``gps_latency_s``:
+    the GPS receiver's latency."""
     sc = scenario(rotors, thrust_loss_per_s, thrust_coeff_n_s2)
     if gps_rate_hz:
         sc = sc.copy(gps=replace(sc.gps, rate_hz=gps_rate_hz))
+    if gps_latency_s:  # the receiver's; the SITL stamps its fixes as the profile's firmware does
+        sc = sc.copy(gps=replace(sc.gps, latency_s=gps_latency_s))
     cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
     if autopilot == "ardupilot" and calibrated:
         offset = np.array(ARDUPILOT_ACCEL_BIAS_MPS2)

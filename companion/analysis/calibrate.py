@@ -236,6 +236,7 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
         else:
             data.warnings.append("the log does not cover the flight with ATTITUDE_QUATERNION at 5 Hz or more: "
                                  "the INS's attitude was used, which can bias Delta1 by a few percent")
+    data.gps_lag = gps_lag_of_flight(paths, prior, link or LinkConfig(), data, rot)
     k0 = data.rpm_k0_n_s2
     if method == "still-air":
         result = identify_airframe(data, vel, rot, prior)
@@ -253,6 +254,40 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
                                                         thrust_curve_fac=prior.motors.thrust_curve_fac,
                                                         thrust_coeff_n_s2=k0 * scale))
     return result, airframe, data
+
+
+def gps_lag_of_flight(paths: list[str], prior: Airframe, link: LinkConfig, data: FlightData, rot: np.ndarray):
+    """The GpsLagFit of the log's raw fixes at their stamps (read as the service reads them, with no delay taken
+    out) against its IMU in the air (analysis.gps_lag); None without fixes."""
+    from companion.analysis.gps_lag import fit_gps_lag
+    from companion.model.measurements import GpsMeasurement
+
+    ingest_link = replace(link, gps_delay_s=0.0)
+    t, ned = [], []
+    for item in logged_measurements(paths, prior.motors, ingest_link):
+        if isinstance(item, GpsMeasurement) and (not t or item.t_s > t[-1]):
+            t.append(item.t_s)
+            ned.append(item.pos_ned_m)
+    if len(t) <= 20:
+        return None
+    return fit_gps_lag(data.t_s, data.accel_body_mps2, rot, prior.gravity_mps2, np.array(t), np.array(ned),
+                       data.airborne)
+
+
+def gps_lag_lines(fit, link: LinkConfig | None) -> list[str]:
+    """What the fitted GPS lag says to set ([link] gps_delay_s), for the report and the file's comments."""
+    if fit is None:
+        return ["GPS lag: no fixes in the log's raw frames to fit it from"]
+    if not fit.identifiable:
+        return [f"GPS lag: not identifiable from this flight ({fit.why_not}); keep [link] gps_delay_s from the "
+                "vehicle's parameters (EKF2_GPS_DELAY, GPS_DELAY_MS)"]
+    lines = [f"GPS lag at the fix's stamp: {fit.lag_s:.3f} +- {fit.std_s:.3f} s ({fit.fixes} fixes in the air, "
+             "against the IMU)"]
+    configured = link.gps_delay_s if link is not None else 0.0
+    if abs(fit.lag_s - configured) > 2.0 * fit.std_s:
+        lines.append(f"  set [link] gps_delay_s = {max(fit.lag_s, 0.0):.3f} in the service's config (it is "
+                     f"{configured:g}; a fix in UTC carries no lag and ignores it)")
+    return lines
 
 
 HOVER_SPEED_MPS = 2.0  # a flight whose ground speed stays under this 95% of the time is a hover here
