@@ -101,6 +101,15 @@ class AutopilotProfile:
     gps_stamp_arrival: bool = True
 
     @property
+    def version(self) -> tuple[int, int, int, int]:
+        """AUTOPILOT_VERSION's (major, minor, patch, FIRMWARE_VERSION_TYPE): "main" is PX4's development line
+        after v1.17 (type 0: dev), a numbered firmware its official release."""
+        if self.firmware == "main":
+            return (1, 18, 0, 0)
+        major, minor = (int(x) for x in self.firmware.split(".")[:2])
+        return (major, minor, 0, 255)
+
+    @property
     def gps_stamped_late(self) -> bool:
         """A fix's stamp carries the receiver's latency (on the boot clock, as the firmware stamps it)."""
         return self.gps_stamp_arrival and not self.gps_utc
@@ -419,6 +428,11 @@ class SitlVehicle:
             self._send_imu()
         elif mid == MSG_RAW_IMU:
             self._send_raw_imu()
+        elif mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            major, minor, patch, kind = self.profile.version
+            self._send(self.mav.autopilot_version_encode(
+                mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT,
+                major << 24 | minor << 16 | patch << 8 | kind, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0), mid)
         elif mid == MSG_SYSTEM_TIME:
             boot = self.boot_us(self.sim.t_s)
             self._send(self.mav.system_time_encode(UTC_AT_BOOT_US + boot, boot // 1000 & 0xFFFFFFFF), mid)
@@ -480,8 +494,10 @@ class SitlVehicle:
         ArduPilot's ESC_TELEMETRY_1_TO_4, _5_TO_8 (no time; rpm in uint16)."""
         rpm = [int(round(v)) for v in self.rotor_rpm()]
         boot = self.boot_us(self.sim.t_s)
+        # PX4 before v1.16 (PR #23596) copied ESCs 1-4 into every batch (streams/ESC_STATUS.hpp)
+        repeats = self.profile.autopilot == "px4" and self.profile.version[:2] < (1, 16)
         for g in range(0, len(rpm), 4):
-            four = (rpm[g:g + 4] + [0] * 4)[:4]
+            four = (rpm[(0 if repeats else g):(4 if repeats else g + 4)] + [0] * 4)[:4]
             if self.profile.autopilot == "ardupilot":
                 cls = (ardupilotmega.MAVLink_esc_telemetry_1_to_4_message,
                        ardupilotmega.MAVLink_esc_telemetry_5_to_8_message,

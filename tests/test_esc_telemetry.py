@@ -163,3 +163,39 @@ def test_calibrate_finds_the_rotors_thrust_coefficient(calibration_with_esc_tele
     assert loaded.motors.thrust_coeff_n_s2 == pytest.approx(airframe.motors.thrust_coeff_n_s2, rel=1e-5)
     assert loaded.motors.thrust_max_n == sc.airframe.motors.thrust_max_n  # the outputs' model is kept
     assert "thrust_coeff_n_s2" in text and "ESC telemetry" in text
+
+
+def test_px4_before_v1_16_repeats_escs_1_to_4_as_5_to_8_and_the_set_is_not_read():
+    """Issue 25, point 9: streams/ESC_STATUS.hpp before PR #23596 copied ESCs 1-4 into every batch. A set whose
+    second message repeats the first (the same report time, the same non-zero speeds) is refused, counted,
+    and after ESC_REPEATS_TO_TELL sets said once (the service then reads the outputs)."""
+    from companion.link.ingest import ESC_REPEATS_TO_TELL, VehicleEvent
+
+    mm = MotorModel(thrust_coeff_n_s2=K, **symmetric_frame(6, 0.25, 0.0135, 30.0))
+    ing = ingest_for(mm)
+    said = []
+    for k in range(ESC_REPEATS_TO_TELL + 3):
+        t_us = 1_000_000 + 20_000 * k
+        rpm = [5000 + k, 5100, 5200, 5300]
+        assert motors_of(ing.handle(frames(EscStatusMessage(0, t_us, rpm, 15.0))[0])) == []
+        out = ing.handle(frames(EscStatusMessage(4, t_us, rpm, 15.0))[0])
+        assert motors_of(out) == []
+        said += [e for e in out if isinstance(e, VehicleEvent)]
+    assert ing.rejections["esc_batch_repeated"] == ESC_REPEATS_TO_TELL + 3
+    assert [e.kind for e in said] == ["esc_unusable"] and "PR #23596" in said[0].text
+    # disarmed ESCs all read 0 in both messages: not a repeat
+    ing = ingest_for(mm)
+    ing.handle(frames(EscStatusMessage(0, 5_000_000, [0, 0, 0, 0], 15.0))[0])
+    assert len(motors_of(ing.handle(frames(EscStatusMessage(4, 5_000_000, [0, 0, 0, 0], 15.0))[0]))) == 1
+
+
+def test_px4_before_v1_17_orders_esc_status_by_output_channel():
+    """Issue 25, point 9: before PR #25849 ESC_STATUS came in actuator (output) order: with motor 1 on output 3,
+    its speed is the third ESC's; from v1.17 the message is in motor order."""
+    ing = ingest_for(outputs=(3, 4, 1, 2))
+    rpm = [5000, 5100, 5200, 5300]
+    (m,) = motors_of(ing.handle(frames(EscStatusMessage(0, 2_000_000, rpm, 15.0))[0]))
+    np.testing.assert_array_equal(m.rotor_rpm, rpm)  # motor order (the default, PX4 v1.17 on)
+    ing.set_esc_status_order("actuator")
+    (m,) = motors_of(ing.handle(frames(EscStatusMessage(0, 2_020_000, rpm, 15.0))[0]))
+    np.testing.assert_array_equal(m.rotor_rpm, [5200, 5300, 5000, 5100])

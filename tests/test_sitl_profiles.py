@@ -292,3 +292,26 @@ def test_ardupilot_on_a_200_hz_loop_refuses_a_200_hz_imu_and_the_service_asks_sl
     assert 120 < health["rate_hz"] < 150
     assert any("asked at 140 Hz" in e for e in svc.events)
     assert start_s is not None and n > 0
+
+
+@pytest.mark.parametrize("firmware, order, message", [("1.14", "actuator", "SERVO_OUTPUT_RAW"),
+                                                      ("main", "motor", "ESC_STATUS")])
+def test_px4_esc_status_of_a_hexacopter_by_firmware_version(tmp_path, firmware, order, message):
+    """Issue 25, point 9: the service asks PX4 for AUTOPILOT_VERSION and reads ESC_STATUS in output order before
+    v1.17, motor order since; PX4 1.14's ESCs 5-6 repeat 1-4 (before v1.16), so its hexacopter's thrust comes
+    from the outputs, said; PX4 main's from the ESCs."""
+    sitl = replace(SITL_PROFILES[("px4", firmware)], esc_telemetry=True, motor_encoding="dshot")
+    SITL_PROFILES[("px4", f"{firmware}-esc")] = sitl
+    try:
+        svc, first_fix_s, start_s, rmse, n = fly(tmp_path, "px4", f"{firmware}-esc", 6, thrust_source="esc_rpm",
+                                                 motor_encoding="dshot", thrust_coeff_n_s2=SITL_ROTOR_K)
+    finally:
+        del SITL_PROFILES[("px4", f"{firmware}-esc")]
+    _, _, _, ideal_rmse, _ = ideal(tmp_path, 6)
+    health = svc.supervisor.health()["motors"]
+    print(f"\nPX4 {firmware} hexacopter with ESC telemetry: ESC_STATUS in {svc.ingest.esc_status_order} order, "
+          f"motors from {health['message']}, RMSE {np.round(rmse, 3)} against {np.round(ideal_rmse, 3)}")
+    assert svc.ingest.esc_status_order == order and health["message"] == message and health["state"] == "ok"
+    assert any(e.startswith("PX4 ") and "ESC_STATUS read in" in e for e in svc.events), svc.events
+    assert (svc.ingest.rejections["esc_batch_repeated"] > 0) == (firmware == "1.14")
+    assert n > 0 and np.all(rmse <= 1.3 * ideal_rmse + 1e-3)

@@ -60,6 +60,13 @@ DRONECAN_DISARMED = 65535
 IMU_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 MOTOR_MESSAGES = ("SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS", "ESC_STATUS") + ESC_TELEMETRY_MESSAGES
 ESC_GROUP = 4  # ESCs a telemetry message carries
+# PX4 before PR #23596 (2024-08-22; releases before v1.16) sent ESCs 1-4 again in every ESC_STATUS batch
+# (streams/ESC_STATUS.hpp copied esc[0..3]): after this many sets with the batches the same, the ESCs past
+# the fourth are not known, said once
+ESC_REPEATS_TO_TELL = 5
+# PX4 sent ESC_STATUS in the order of its outputs (actuators) before PR #25849 (2025-10-31, in v1.17), in motor
+# order since
+PX4_ESC_MOTOR_ORDER_SINCE = (1, 17)
 RPM_LIMIT = 100_000.0  # a rotor's speed beyond this is not a reading
 G_MPS2 = 9.80665  # ArduPilot's GRAVITY_MSS: its mG are of this g
 ACCEL_LIMIT_MPS2 = 160.0  # 16 g
@@ -74,6 +81,8 @@ VELOCITY_LIMIT_MPS = 100.0
 _U32 = 1 << 32
 # A GPS_RAW_INT time_usec above this is UTC (2001-09-09), below it boot time (31 years of uptime).
 UTC_THRESHOLD_US = 1_000_000_000_000_000
+# AUTOPILOT_VERSION's flight_sw_version, its last byte (FIRMWARE_VERSION_TYPE)
+FIRMWARE_TYPES = {0: " dev", 64: " alpha", 128: " beta", 192: " rc", 255: ""}
 SYSTEM_TIME_SLACK_S = 0.05  # SYSTEM_TIME may put a fix this much before its arrival (time_boot_ms truncation)
 GPS_LATENCY_MAX_S = 0.5  # a fix older than this at its arrival: SYSTEM_TIME's clock is not the GPS's
 UTC_RETRUST_FIXES = 5  # fixes heard at their arrival before a refused SYSTEM_TIME is taken back
@@ -84,7 +93,7 @@ UTC_ARRIVAL_FIXES = 20
 
 @dataclass(frozen=True)
 class VehicleEvent:
-    kind: str  # "sysid", "reboot", "origin"
+    kind: str  # "sysid", "reboot", "origin", "version", "esc_unusable", ...
     text: str
 
 
@@ -130,6 +139,7 @@ class Ingest:
         ``gps_delay_s``: how old a fix is at its boot-time stamp (PX4's publish time, ArduPilot's arrival:
         the receiver's latency), taken out of its time; a fix in UTC carries the receiver's time of fix."""
         self.motors = motors
+        self.esc_status_order = "motor"  # PX4's ESC_STATUS: set_esc_status_order
         self.set_motor_reading(motor_port, motor_outputs, motor_encoding, dshot_min, motor_range)
         # the messages that carry the IMU and the motors (the stream negotiation may fall back to others);
         # frames of the others are not ours
@@ -140,6 +150,10 @@ class Ingest:
         self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
         self.set_imu_filters(imu_filter_hz, gyro_filter_hz)
         self.gps_delay_s = gps_delay_s
+        self.firmware_version: tuple[int, int, int, int] | None = None  # AUTOPILOT_VERSION: major, minor, patch, type
+        self._esc_batch0: tuple[int, tuple] | None = None  # the newest ESC_STATUS of ESCs 1-4: (time, rpm)
+        self._esc_repeats = 0  # sets in a row whose ESCs 5-8 repeated 1-4
+        self.esc_batches_repeat = False
         # the vehicle's parameters are being read (service.vehicle_parameters): its measurements wait, counted,
         # rather than be read with settings the parameters are about to change
         self.awaiting_parameters = False
@@ -178,6 +192,7 @@ class Ingest:
         # ESC_TELEMETRY by output channel, AP_ESC_Telem), the newest speed of each ESC, and the group (of four)
         # whose arrival completes a set of the motors' speeds
         self._esc_of_rotor = {"ESC_STATUS": tuple(range(motors.rotor_count)), "ESC_TELEMETRY": self._motor_index}
+        self.set_esc_status_order(self.esc_status_order)
         self._esc_rpm = np.full(max(motors.rotor_count, max(self._motor_index) + 1), np.nan)
         self.motor_encoding = motor_encoding
         self.dshot_min = dshot_min
@@ -190,6 +205,13 @@ class Ingest:
             self._motor_code = (0.0, 0.0, DRONECAN_MAX)
         else:  # "range"
             self._motor_code = (motor_range[0], motor_range[0], motor_range[1])
+
+    def set_esc_status_order(self, order: str) -> None:
+        """How PX4's ESC_STATUS orders its ESCs: "motor" (ESC n is motor n: PX4 v1.17 on) or "actuator" (ESC n is
+        output channel n, as ArduPilot's ESC_TELEMETRY: before PX4 PR #25849)."""
+        self.esc_status_order = order
+        self._esc_of_rotor["ESC_STATUS"] = tuple(range(self.motors.rotor_count)) if order == "motor" \
+            else self._motor_index
 
     def set_imu_filters(self, imu_filter_hz: float, gyro_filter_hz: float = -1.0) -> None:
         """The autopilot's low-pass on its IMU and on its gyro (the constructor's arguments of the same names)."""
@@ -251,6 +273,17 @@ class Ingest:
                     if self.gps_time_base == "utc":
                         out.append(VehicleEvent("gps_time", "GPS fixes in UTC now mapped onto the vehicle clock "
                                                             "by SYSTEM_TIME"))
+            return out
+        if kind == "AUTOPILOT_VERSION":
+            if src_sys != self.sysid or src_comp != self.compid or self.sysid == 0:
+                return self.reject("wrong_source")
+            self.accepted[kind] += 1
+            v = int(msg.flight_sw_version)
+            version = (v >> 24 & 0xFF, v >> 16 & 0xFF, v >> 8 & 0xFF, v & 0xFF)
+            if version != self.firmware_version:
+                self.firmware_version = version
+                out.append(VehicleEvent("version", f"firmware {version[0]}.{version[1]}.{version[2]}"
+                                                   f"{FIRMWARE_TYPES.get(version[3], '')}"))
             return out
         if kind in IMU_MESSAGES:
             if kind != self.imu_message:
@@ -494,7 +527,23 @@ class Ingest:
             if self._utc_offset_us is None:
                 return self.reject("esc_utc_unmapped")
             time_us -= int(self._utc_offset_us)
-        return self._esc_group(int(m.index) // ESC_GROUP, m.rpm, time_us * 1e-6, "ESC_STATUS", "ESC_STATUS")
+        group = int(m.index) // ESC_GROUP
+        if self.motors.rotor_count > ESC_GROUP:
+            rpm = tuple(int(v) for v in m.rpm)
+            if group == 0:
+                self._esc_batch0 = (time_us, rpm)
+            elif group == 1:
+                repeated = self._esc_batch0 == (time_us, rpm) and any(rpm)
+                self._esc_repeats = self._esc_repeats + 1 if repeated else 0
+                if repeated:  # ESCs 5-8 are not known: the set is not read, and the stream is said unusable once
+                    self._esc_rpm[:] = np.nan
+                    self.reject("esc_batch_repeated")
+                    if self._esc_repeats == ESC_REPEATS_TO_TELL and not self.esc_batches_repeat:
+                        self.esc_batches_repeat = True
+                        return [VehicleEvent("esc_unusable", "ESC_STATUS repeats ESCs 1-4 as 5-8 (PX4 before v1.16, "
+                                                             "PR #23596): the ESCs past the fourth are not known")]
+                    return []
+        return self._esc_group(group, m.rpm, time_us * 1e-6, "ESC_STATUS", "ESC_STATUS")
 
     def _esc_telemetry(self, m) -> list:
         """ArduPilot's ESC_TELEMETRY_1_TO_4, _5_TO_8, ... (AP_ESC_Telem): the motors' mechanical rpm (SERVO_BLH_POLES

@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion import __version__  # noqa: E402
 from companion.estimation.ukf_kernel_api import KERNEL  # noqa: E402
-from companion.link.ingest import FrameParser, Ingest, VehicleEvent  # noqa: E402
+from companion.link.ingest import PX4_ESC_MOTOR_ORDER_SINCE, FrameParser, Ingest, VehicleEvent  # noqa: E402
 from companion.link.profiles import profile_for  # noqa: E402
 from companion.link.signing import SignatureVerifier, enable_outgoing, load_key  # noqa: E402
 from companion.link.transport import Link  # noqa: E402
@@ -204,7 +204,15 @@ class WindService:
                 self.outputs.heartbeat(self.flight.update_status())  # listens learns its peer from this frame)
             self.event(f"{ev.text} ({profile.name} profile)", mavlink.MAV_SEVERITY_INFO)
             self._read_parameters(profile)
+            if profile.name == "px4":  # its version says how ESC_STATUS is ordered
+                self.outputs.send(self.outputs.mav.command_long_encode(
+                    self.ingest.sysid, self.ingest.compid, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                    0, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
             self.supervisor.request_streams(self.ingest.sysid)
+        elif ev.kind == "version":
+            self._firmware_version(ev.text)
+        elif ev.kind == "esc_unusable":
+            self.supervisor.abandon("motors", ev.text)
         elif ev.kind == "reboot":
             self.reorder.clear()
             self.flight.on_reboot()
@@ -212,6 +220,17 @@ class WindService:
             self.supervisor.request_streams(self.ingest.sysid)  # a rebooted vehicle forgets what it was asked
         else:
             self.event(ev.text, mavlink.MAV_SEVERITY_INFO)
+
+    def _firmware_version(self, text: str) -> None:
+        """PX4's version says its ESC_STATUS order (link.ingest.PX4_ESC_MOTOR_ORDER_SINCE)."""
+        if self.supervisor.profile.name != "px4":
+            self.event(text, mavlink.MAV_SEVERITY_INFO)
+            return
+        motor_order = self.ingest.firmware_version[:2] >= PX4_ESC_MOTOR_ORDER_SINCE
+        self.ingest.set_esc_status_order("motor" if motor_order else "actuator")
+        self.event(f"PX4 {text.removeprefix('firmware ')}: ESC_STATUS read in "
+                   + ("motor order" if motor_order else "output order (PX4 before v1.17, PR #25849)"),
+                   mavlink.MAV_SEVERITY_INFO)
 
     # ------------------------------------------------------------------ the vehicle's parameters
     def _read_parameters(self, profile) -> None:

@@ -253,6 +253,19 @@ class StreamSupervisor:
             self._queue.append(name)
         self._send_next()
 
+    def abandon(self, name: str, why: str) -> None:
+        """The vehicle streams ``name``'s message, but it cannot be read (``why``): the next candidate from now on
+        (ESC telemetry: the outputs), said; with none left, said only."""
+        s = self.streams[name]
+        if s.choice + 1 >= len(s.candidates):
+            self._event(f"{why}; no other message carries {name}", mavlink.MAV_SEVERITY_ERROR)
+            return
+        self._use(name, s.choice + 1)
+        s.attempts = s.failures = 0
+        self._event(f"{why}: {name} from {s.message} instead", mavlink.MAV_SEVERITY_WARNING)
+        self._queue.appendleft(name)
+        self._send_next()
+
     def _use(self, name: str, choice: int) -> None:
         """Read stream ``name`` from its candidate ``choice`` from now on, and tell the link."""
         s = self.streams[name]
