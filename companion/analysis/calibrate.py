@@ -62,16 +62,22 @@ def logged_measurements(paths: list[str], motors: MotorModel, link: LinkConfig, 
         yield from ingest.handle(m)
 
 
-def esc_rotor_rpm(paths: list[str], motors: MotorModel, link: LinkConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    """(vehicle time s, (K, rotors) rpm) of the ESC telemetry the log holds raw (PX4's ESC_STATUS, ArduPilot's
-    ESC_TELEMETRY_*), read as the service reads it; None when the log has none. Logged whether or not the
-    service used it for the thrust."""
-    t, rpm = [], []
-    for item in logged_measurements(paths, motors, link):
+def raw_measurements(paths: list[str], motors: MotorModel, link: LinkConfig):
+    """One pass over the log's raw frames, read as the service reads them: ((vehicle time s, (K, rotors) rpm) of
+    the ESC telemetry, None where the log has none: logged whether or not the service used it for the thrust),
+    and (stamp s, (K, 3) NED m) of the GPS fixes at their stamps (no delay taken out: analysis.gps_lag)."""
+    from companion.model.measurements import GpsMeasurement
+
+    esc_t, rpm, gps_t, gps_ned = [], [], [], []
+    for item in logged_measurements(paths, motors, replace(link, gps_delay_s=0.0)):
         if isinstance(item, MotorMeasurement):
-            t.append(item.t_s)
+            esc_t.append(item.t_s)
             rpm.append(item.rotor_rpm)
-    return (np.array(t), np.array(rpm)) if len(t) >= 10 else None
+        elif isinstance(item, GpsMeasurement) and (not gps_t or item.t_s > gps_t[-1]):
+            gps_t.append(item.t_s)
+            gps_ned.append(item.pos_ned_m)
+    esc = (np.array(esc_t), np.array(rpm)) if len(esc_t) >= 10 else None
+    return esc, (np.array(gps_t), np.array(gps_ned).reshape(-1, 3))
 
 
 def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | None = None
@@ -107,7 +113,7 @@ def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | N
                          "were not written): run `companion replay LOG --config ... --out REPLAYED.mcap` first, "
                          "then calibrate REPLAYED.mcap")
     mot = prior.motors
-    esc = esc_rotor_rpm(paths, mot, link) if link is not None else None  # a pass over the raw frames
+    esc, raw_gps = raw_measurements(paths, mot, link) if link is not None else (None, None)
     motor_reports = len(mot_t) if len(mot_t) else (len(esc[0]) if esc is not None else 0)
     if len(imu_t) < 1000 or motor_reports < 10 or len(gps_t) < 10 or first_state is None:
         raise ValueError(f"{', '.join(map(str, paths))}: too little to calibrate from ({len(imu_t)} IMU samples, "
@@ -169,6 +175,7 @@ def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | N
     moment = np.column_stack([np.interp(imu_t[sl], mot_t, m_all[:, i]) for i in range(3)])
     data = FlightData(imu_t[sl], np.array(accel)[sl], np.array(gyro)[sl], thrust, moment, gps_t, gps_ned)
     data.warnings = warnings
+    data.raw_gps = raw_gps
     data.rpm_k0_n_s2 = k0
     data.rotor_u = np.column_stack([np.interp(imu_t[sl], mot_t, u_all[:, i]) for i in range(u_all.shape[1])])
     # in the air: where the estimator ran (the service runs it from take-off to landing), 50 Hz records
@@ -236,7 +243,7 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
         else:
             data.warnings.append("the log does not cover the flight with ATTITUDE_QUATERNION at 5 Hz or more: "
                                  "the INS's attitude was used, which can bias Delta1 by a few percent")
-    data.gps_lag = gps_lag_of_flight(paths, prior, link or LinkConfig(), data, rot)
+    data.gps_lag = gps_lag_of_flight(data, rot, prior.gravity_mps2)
     k0 = data.rpm_k0_n_s2
     if method == "still-air":
         result = identify_airframe(data, vel, rot, prior)
@@ -256,22 +263,14 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
     return result, airframe, data
 
 
-def gps_lag_of_flight(paths: list[str], prior: Airframe, link: LinkConfig, data: FlightData, rot: np.ndarray):
-    """The GpsLagFit of the log's raw fixes at their stamps (read as the service reads them, with no delay taken
-    out) against its IMU in the air (analysis.gps_lag); None without fixes."""
+def gps_lag_of_flight(data: FlightData, rot: np.ndarray, gravity_mps2: float):
+    """The GpsLagFit of the log's raw fixes at their stamps against its IMU in the air (analysis.gps_lag); None
+    without them (a calibration given no link settings reads no raw frames)."""
     from companion.analysis.gps_lag import fit_gps_lag
-    from companion.model.measurements import GpsMeasurement
 
-    ingest_link = replace(link, gps_delay_s=0.0)
-    t, ned = [], []
-    for item in logged_measurements(paths, prior.motors, ingest_link):
-        if isinstance(item, GpsMeasurement) and (not t or item.t_s > t[-1]):
-            t.append(item.t_s)
-            ned.append(item.pos_ned_m)
-    if len(t) <= 20:
+    if data.raw_gps is None or len(data.raw_gps[0]) <= 20:
         return None
-    return fit_gps_lag(data.t_s, data.accel_body_mps2, rot, prior.gravity_mps2, np.array(t), np.array(ned),
-                       data.airborne)
+    return fit_gps_lag(data.t_s, data.accel_body_mps2, rot, gravity_mps2, *data.raw_gps, data.airborne)
 
 
 def gps_lag_lines(fit, link: LinkConfig | None) -> list[str]:
