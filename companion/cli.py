@@ -133,7 +133,7 @@ def _load_service_config(args):
     from companion.service.config import load_service_config
 
     return load_service_config(args.config, connect=args.connect, airframe=getattr(args, "airframe", None),
-                               estimator=getattr(args, "estimator", None))
+                               estimator=getattr(args, "estimator", None), foxglove=getattr(args, "foxglove", None))
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -195,7 +195,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     cfg, text = _load_service_config(args)
     try:
-        res = replay(args.log, args.out, cfg, text, smooth=args.smooth)
+        res = replay(args.log, args.out, cfg, text, smooth=args.smooth, foxglove=args.foxglove or "",
+                     speed=args.speed)
     except (OSError, LogError) as exc:
         print(f"companion replay: {exc}", file=sys.stderr)
         return 2
@@ -212,6 +213,12 @@ def _cmd_review(args: argparse.Namespace) -> int:
     from companion.analysis.review import review
     from companion.logs.reader import LogError
 
+    if args.foxglove:
+        return _stream_review(args)
+    if not args.out:
+        print("companion review: give --out DIR (the report), or --foxglove HOST:PORT (a live debrief)",
+              file=sys.stderr)
+        return 2
     try:
         s = review(args.logs, args.out, args.truth)
     except (ValueError, OSError, LogError) as exc:
@@ -224,6 +231,29 @@ def _cmd_review(args: argparse.Namespace) -> int:
     if "truth" in s:
         print("  RMSE of the streamed WIND_COV, N E D: "
               + " ".join(f"{x:.3f}" for x in s["truth"]["streamed_wind_cov"]["rmse"]) + " m/s")
+    return 0
+
+
+def _stream_review(args: argparse.Namespace) -> int:
+    """``companion review --foxglove``: the log's records to Foxglove's panels at the log's pace."""
+    from companion.logs.live import LiveView, parse_listen, stream_log, wait_for_client
+
+    try:
+        host, port = parse_listen(args.foxglove)
+        for path in args.logs:
+            Path(path).stat()
+    except (ValueError, OSError) as exc:
+        print(f"companion review: {exc}", file=sys.stderr)
+        return 2
+    view = LiveView(host, port)
+    try:
+        wait_for_client(view, say=lambda text: print(f"companion review: {text}", file=sys.stderr))
+        sent = stream_log(args.logs, view, args.speed)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        view.close()
+    print(f"companion review: {sent} records streamed")
     return 0
 
 
@@ -419,6 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "the config's [airframe]")
     run.add_argument("--out", action="append", default=[], metavar="URL",
                      help="also send everything the service sends here (a ground station); repeatable")
+    run.add_argument("--foxglove", metavar="HOST:PORT", help="serve the log's channels live over the Foxglove "
+                     "WebSocket (overrides [foxglove] listen; 127.0.0.1:8765 for this machine only)")
     run.set_defaults(func=_cmd_run)
 
     stp = sub.add_parser("setup", help="write the link and motor settings from the autopilot's parameters "
@@ -458,12 +490,20 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", required=True, metavar="NEW.mcap")
     rep.add_argument("--smooth", action="store_true",
                      help="add the fixed-interval smoothed wind (ukf-smoothed) on /wind/smoothed")
+    rep.add_argument("--foxglove", metavar="HOST:PORT", help="serve the replay live over the Foxglove WebSocket, "
+                     "from the first client on, at the log's pace (--speed)")
+    rep.add_argument("--speed", type=float, default=1.0, help="with --foxglove: times the log's pace (0: as fast "
+                     "as it goes; default 1)")
     rep.set_defaults(func=_cmd_replay, connect=None)
 
     rev = sub.add_parser("review", help="write an HTML report and summary.json from a service log")
     rev.add_argument("logs", nargs="+", metavar="LOG.mcap", help="one flight's log file(s), in order")
     rev.add_argument("--truth", metavar="TRUTH.mcap", help="a SITL truth file: adds errors, RMSE and NEES")
-    rev.add_argument("--out", required=True, metavar="DIR")
+    rev.add_argument("--out", metavar="DIR", help="where the report goes (required unless --foxglove)")
+    rev.add_argument("--foxglove", metavar="HOST:PORT", help="stream the log to Foxglove's panels instead, over its "
+                     "WebSocket, from the first client on, at the log's pace (--speed)")
+    rev.add_argument("--speed", type=float, default=1.0, help="with --foxglove: times the log's pace (0: as fast "
+                     "as it goes; default 1)")
     rev.set_defaults(func=_cmd_review)
 
     cal = sub.add_parser("calibrate", help="identify the drag, the thrust curve and scale and the accelerometer offset "

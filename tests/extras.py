@@ -23,6 +23,11 @@ def have_foxglove_reader() -> bool:
     return shutil.which("node") is not None and os.path.isdir(os.path.join(_READER, "node_modules", "@mcap", "core"))
 
 
+def have_foxglove_client() -> bool:
+    return shutil.which("node") is not None and \
+        os.path.isdir(os.path.join(_READER, "node_modules", "@foxglove", "ws-protocol"))
+
+
 def have_systemd_analyze() -> bool:
     return shutil.which("systemd-analyze") is not None
 
@@ -32,6 +37,8 @@ EXTRAS = {
     "MAVProxy": (have_mavproxy, "pip, no deps", "the MAVProxy router tests (test_service, test_sitl_link)"),
     "chromium": (have_chromium, "Debian's package", "the review report in a real browser (test_review)"),
     "@mcap/core": (have_foxglove_reader, "npm, tests/foxglove_reader", "Foxglove's own reader (test_foxglove_reader)"),
+    "@foxglove/ws-protocol": (have_foxglove_client, "npm, tests/foxglove_reader",
+                              "Foxglove's own WebSocket client (test_live_view)"),
     "systemd-analyze": (have_systemd_analyze, "Debian's systemd", "the unit's security check (test_systemd_unit)"),
 }
 

@@ -32,17 +32,28 @@ SMOOTH_LAG_S = 10.0  # of future data behind the last step of each window, at le
 
 
 def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str = "", progress=True,
-           smooth: bool = False, smooth_window_s: float = SMOOTH_WINDOW_S, smooth_lag_s: float = SMOOTH_LAG_S) -> dict:
+           smooth: bool = False, smooth_window_s: float = SMOOTH_WINDOW_S, smooth_lag_s: float = SMOOTH_LAG_S,
+           foxglove: str = "", speed: float = 1.0) -> dict:
     """Replay ``log_path`` into ``out_path``. A log its writer never finished (SIGKILL, power loss) is
-    replayed up to its last complete record, and ``truncated`` in the result says where it stopped."""
+    replayed up to its last complete record, and ``truncated`` in the result says where it stopped.
+    ``foxglove``: HOST:PORT to serve the replay's channels live on (companion.logs.live), from the first
+    client's subscription, at ``speed`` x the log's pace (0: as fast as it goes); a config's own [foxglove]
+    listen is not opened by a replay."""
     total = summary_message_count(log_path, "/mavlink/in") if progress else 0
     if config.link.from_parameters and not _read_vehicle_parameters(log_path):
         # its service did not read the vehicle's parameters: neither does the replay (the frames would wait
         # for answers that are not in the log)
         config = replace(config, link=replace(config.link, from_parameters=frozenset()))
+    config = replace(config, foxglove=replace(config.foxglove, listen=foxglove))
     clock = [0]
     service = WindService(config, config_text=config_text, log_file=out_path, clock_ns=lambda: clock[0],
                           record_history=smooth)
+    pacer = None
+    if service.live is not None:
+        from companion.logs.live import Pacer, wait_for_client
+
+        wait_for_client(service.live, say=lambda text: print(f"companion replay: {text}", file=sys.stderr))
+        pacer = Pacer(speed)
     period = 1.0 / config.output.wind_cov_rate_hz
     next_out = None
     n = 0
@@ -52,6 +63,8 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
     last_print = t0
     try:
         for log_time, data in topic_messages(log_path, "/mavlink/in"):
+            if pacer is not None:
+                pacer.wait(log_time)
             clock[0] = log_time
             service.on_bytes(data)
             n += 1
@@ -73,6 +86,7 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
         truncated = str(exc)
     except BaseException:
         service.log.close()  # what was replayed so far stays readable
+        service.close_live()
         raise
     smoothed = smoother.finish() if smoother is not None else 0
     carried = 0
@@ -81,6 +95,7 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
             service.put("/autopilot/wind", int(log_ns), payload)
             carried += 1
     service.log.close()
+    service.close_live()
     elapsed = time.monotonic() - t0
     if progress:
         print(f"\rreplay: {n} frames in {elapsed:.1f} s", file=sys.stderr)

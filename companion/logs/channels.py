@@ -52,7 +52,7 @@ CHANNELS: dict[str, tuple[str, dict | None]] = {
         streams={"type": "object"}, gps_time_base={"type": "string"}, repeated={"type": "object"},
         rejections={"type": "object"}, estimator={"type": "object"}, validity={"type": "object"},
         link={"type": "object"},
-        log_dropped={"type": "integer"})),
+        log_dropped={"type": "integer"}, foxglove={"type": "object"})),
     # the autopilot's own wind estimate (an imported log's PX4 wind topic or ArduPilot NKF2/XKF2), to compare with
     "/autopilot/wind": ("companion.AutopilotWind", _schema(
         "companion.AutopilotWind", wind_ned_mps=_ARR, sigma_ned_mps=_ARR, source={"type": "string"})),

@@ -28,10 +28,12 @@ class Logbook:
     def __init__(self, directory: str | Path, channels: dict[str, tuple[str, dict | None]],
                  metadata: dict[str, dict[str, str]], rotate_bytes: float = 512e6, rotate_s: float = 3600.0,
                  queue_size: int = 20000, flush_interval_s: float = 1.0, file_path: str | Path | None = None,
-                 synchronous: bool = False):
+                 synchronous: bool = False, live=None):
         """``file_path``: write exactly this file (replay), with no rotation. ``synchronous``: write in the
         caller's thread, with no queue (replay: nothing is live, every record is kept, and handing records
-        to a thread costs more than writing them)."""
+        to a thread costs more than writing them). ``live``: a companion.logs.live.LiveView that gets each
+        JSON record its clients subscribe to, with the bytes written to the file."""
+        self.live = live
         self.file_path = Path(file_path) if file_path else None
         if self.file_path:
             directory = self.file_path.parent
@@ -109,7 +111,10 @@ class Logbook:
         if isinstance(payload, (bytes, bytearray)):
             self._writer.write_bytes(topic, t_ns, bytes(payload))
         else:
-            self._writer.write(topic, t_ns, payload)
+            data = self._writer.write(topic, t_ns, payload)
+            live = self.live
+            if live is not None and live.wanted(topic):
+                live.send(topic, t_ns, data)
         self.written += 1
 
     # -------------------------------------------------------------- writer thread

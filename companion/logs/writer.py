@@ -63,14 +63,15 @@ class JsonMcapWriter:
         self._seq[topic] = 0
         return cid
 
-    def write(self, topic: str, log_time_ns: int, obj: Any, publish_time_ns: int | None = None) -> None:
-        """``obj`` as JSON. NaN and infinities are written as null: JSON has no NaN, and a reader such as
-        Foxglove's (JSON.parse) refuses a message that has one."""
+    def write(self, topic: str, log_time_ns: int, obj: Any, publish_time_ns: int | None = None) -> bytes:
+        """``obj`` as JSON (returned, as written). NaN and infinities are written as null: JSON has no NaN, and
+        a reader such as Foxglove's (JSON.parse) refuses a message that has one."""
         try:
             data = orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)  # NaN and infinities as null
         except orjson.JSONEncodeError:  # what orjson does not take (an integer beyond 64 bits): the stdlib's
             data = _ENCODER.encode(_finite_or_null(obj)).encode()
         self.write_bytes(topic, log_time_ns, data, publish_time_ns)
+        return data
 
     def write_bytes(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
         seq = self._seq[topic]

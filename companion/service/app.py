@@ -64,11 +64,17 @@ class WindService:
         self.events: list[str] = []
         self._replay = clock_ns is not None
         self._clock_ns = clock_ns or time.time_ns
+        self.live = None
+        if config.foxglove.listen:  # the log's channels live (companion.logs.live): foxglove-sdk only then
+            from companion.logs.live import LiveView, parse_listen
+
+            host, port = parse_listen(config.foxglove.listen)
+            self.live = LiveView(host, port, backlog=config.foxglove.backlog_messages)
         self.log = Logbook(log_dir or config.logging.dir, CHANNELS, {
             "software": {"name": "companion-wind", "version": __version__},
             "config": {"source": config.source, "toml": config_text or "(defaults)"},
         }, rotate_bytes=config.logging.rotate_mb * 1e6, rotate_s=config.logging.rotate_s,
-            queue_size=config.logging.queue_size, file_path=log_file, synchronous=self._replay)
+            queue_size=config.logging.queue_size, file_path=log_file, synchronous=self._replay, live=self.live)
         self.outputs = Outputs(config.output, config.link.vehicle_sysid, self.put, self._clock_ns)
         self.supervisor = StreamSupervisor(config.link, self.outputs.send, self.outputs.mav, self.event,
                                            AIDING_VELOCITY_RATE_HZ if config.estimator.autopilot_velocity_noise_mps > 0
@@ -300,6 +306,9 @@ class WindService:
         for link in links:
             await link.start()
         self.event(f"companion {__version__} started on {self.cfg.link.connect}", mavlink.MAV_SEVERITY_INFO)
+        if self.live is not None:
+            self.event(f"Foxglove WebSocket on ws://{self.live.host}:{self.live.port} (no client publishing, "
+                       "parameters or services)", mavlink.MAV_SEVERITY_INFO)
         sd_notify("READY=1")
         if self.cfg.estimator.kernel == "compiled":  # the JIT in a thread: neither the link nor start-up waits
             loop = asyncio.get_running_loop()
@@ -317,6 +326,11 @@ class WindService:
             for link in links:
                 await link.close()
             self.log.close()
+            self.close_live()
+
+    def close_live(self) -> None:
+        if self.live is not None:
+            self.live.close()
 
     @property
     def links(self) -> list:
@@ -377,4 +391,5 @@ class WindService:
             "repeated": dict(self.ingest.repeated),
             "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
             "validity": self.flight.judge.health() if est and self.flight.judge else {},
-            "link": {link.url: asdict(link.stats) for link in self.links}, "log_dropped": self.log.dropped})
+            "link": {link.url: asdict(link.stats) for link in self.links}, "log_dropped": self.log.dropped,
+            **({"foxglove": self.live.health()} if self.live is not None else {})})

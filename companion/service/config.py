@@ -84,6 +84,11 @@ wind_cov_rate_hz = 10.0
 gustiness_window_s = 10.0
 wind_message = "auto"              # ArduPilot's WIND (168) beside WIND_COV (Mission Planner): auto, on, off
 
+[foxglove]
+listen = ""                        # HOST:PORT: the log's channels live over the Foxglove WebSocket (Foxglove's
+                                   # "Open connection", ws://HOST:PORT); "": off. 127.0.0.1 unless you open it
+backlog_messages = 1024            # per client: a client that falls behind loses its oldest messages
+
 [logging]
 dir = "logs"
 rotate_mb = 512.0
@@ -224,6 +229,12 @@ class OutputConfig:
 
 
 @dataclass(frozen=True)
+class FoxgloveConfig:
+    listen: str = ""  # HOST:PORT of the live WebSocket (companion.logs.live); "": off
+    backlog_messages: int = 1024
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     dir: str = "logs"
     rotate_mb: float = 512.0
@@ -238,6 +249,7 @@ class ServiceConfig:
     output: OutputConfig = field(default_factory=OutputConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     airframe: Airframe = field(default_factory=Airframe)
+    foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
     source: str = "<defaults>"
 
 
@@ -282,7 +294,7 @@ def _motor_outputs(table: Mapping[str, Any], rotors: int) -> tuple[int, ...]:
 
 def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> ServiceConfig:
     try:
-        ct.reject_unknown(data, ("link", "estimator", "output", "logging", "airframe"), "")
+        ct.reject_unknown(data, ("link", "estimator", "output", "logging", "airframe", "foxglove"), "")
         link = _section(data, "link", LinkConfig, {
             "connect": ("str",), "vehicle_sysid": ("int", 0, 255), "vehicle_compid": ("int", 0, 255),
             "imu_rate_hz": POS, "gps_rate_hz": POS, "motor_rate_hz": POS, "attitude_rate_hz": POS,
@@ -330,9 +342,18 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             raise ct.ConfigError(f"output.wind_cov_rate_hz: at most 200 Hz, got {out.wind_cov_rate_hz}")
         log = _section(data, "logging", LoggingConfig, {"dir": ("str",), "rotate_mb": POS, "rotate_s": POS,
                                                          "queue_size": ("int", 100, 10_000_000)})
+        fox = _section(data, "foxglove", FoxgloveConfig, {"listen": ("str",),
+                                                           "backlog_messages": ("int", 1, 1_000_000)})
+        if fox.listen:
+            from companion.logs.live import parse_listen
+
+            try:
+                parse_listen(fox.listen)
+            except ValueError as exc:
+                raise ct.ConfigError(f"foxglove.listen: {exc}") from None
     except ct.ConfigError as exc:
         raise ct.ConfigError(f"{source}: {exc}") from exc
-    return ServiceConfig(link, est, out, log, airframe, source)
+    return ServiceConfig(link, est, out, log, airframe, source=source, foxglove=fox)
 
 
 def load_config(path: str | Path | None) -> ServiceConfig:
@@ -344,7 +365,7 @@ def load_config(path: str | Path | None) -> ServiceConfig:
 
 
 def load_service_config(path: str | None, connect: str | None = None, airframe: str | None = None,
-                        estimator: str | None = None) -> tuple[ServiceConfig, str]:
+                        estimator: str | None = None, foxglove: str | None = None) -> tuple[ServiceConfig, str]:
     """The config of ``path`` (defaults without one) with the command line's overrides, and the file's
     text (logged with every flight): ``connect`` a link URL, ``airframe`` an airframe TOML file (from
     ``companion calibrate``), ``estimator`` the estimator's name (the service runs "ukf")."""
@@ -363,6 +384,14 @@ def load_service_config(path: str | None, connect: str | None = None, airframe: 
         cfg = replace(cfg, airframe=load_airframe(airframe))
     if estimator and estimator != "ukf":
         raise ct.ConfigError(f"--estimator: the service runs 'ukf', got {estimator!r}")
+    if foxglove:
+        from companion.logs.live import parse_listen
+
+        try:
+            parse_listen(foxglove)
+        except ValueError as exc:
+            raise ct.ConfigError(f"--foxglove: {exc}") from None
+        cfg = replace(cfg, foxglove=replace(cfg.foxglove, listen=foxglove))
     return cfg, text
 
 

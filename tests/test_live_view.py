@@ -1,0 +1,182 @@
+"""Issue 26: the service's channels live over the Foxglove WebSocket, checked with Foxglove's own client
+(@foxglove/ws-protocol, run by Node: tests/foxglove_reader/ws_client.mjs) against the log of the same run:
+every record of the subscribed window, in order, the same bytes; nothing a client may do but subscribe; a
+client that stops reading loses its own messages, never the service's."""
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from _peer import free_port, wait_udp_bound
+from extras import INSTALL_COMMAND, have_foxglove_client
+
+from companion.config_tables import ConfigError
+from companion.logs.live import parse_listen
+from companion.logs.reader import read_messages
+from companion.service.config import config_from_table
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CLIENT = os.path.join(ROOT, "tests", "foxglove_reader", "ws_client.mjs")
+ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
+TOPICS = ("/wind", "/gps", "/health")
+needs_node = pytest.mark.skipif(not have_foxglove_client(), reason=f"Node's Foxglove client ({INSTALL_COMMAND})")
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def live_flight(tmp_path, client_s: float, stall=None, flight_s: float = 16.0):
+    """The service with --foxglove and the SITL over UDP at 2x, a Node client subscribed from 2 s into it;
+    (the client's lines, the log's files, the service's stderr, the SITL's)."""
+    port, ws_port = free_port(), free_tcp_port()
+    service = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
+                                "--log-dir", str(tmp_path / "logs"), "--foxglove", f"127.0.0.1:{ws_port}"],
+                               env=ENV, stderr=subprocess.PIPE, text=True)
+    wait_udp_bound(port, service)
+    sitl = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}", "--scenario",
+                             "case3", "--duration", str(flight_s), "--speed", "2", "--seed", "3"], env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.0)
+    client = subprocess.run(["node", CLIENT, f"ws://127.0.0.1:{ws_port}", ",".join(TOPICS), str(client_s)]
+                            + ([str(s) for s in stall] if stall else []), capture_output=True, text=True,
+                            timeout=client_s + 60)
+    _, sitl_err = sitl.communicate(timeout=120)
+    assert sitl.returncode == 0, sitl_err[-2000:]
+    service.send_signal(signal.SIGTERM)
+    _, err = service.communicate(timeout=30)
+    assert service.returncode == 0 and "Traceback" not in err, err[-3000:]
+    assert client.returncode == 0, client.stderr[-2000:]
+    lines = [json.loads(line) for line in client.stdout.splitlines()]
+    return lines, sorted((tmp_path / "logs").glob("*.mcap")), err, sitl_err
+
+
+def logged_bytes(logs, topic):
+    """(log time ns, the record's bytes as text) of every record on ``topic``, in the file's order."""
+    from mcap.reader import make_reader
+
+    out = []
+    for path in logs:
+        with open(path, "rb") as fh:
+            for _, _, message in make_reader(fh).iter_messages(topics=[topic], log_time_order=False):
+                out.append((message.log_time, message.data.decode()))
+    return out
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """A live flight with a client subscribed for 5 s: (the client's lines, the log's files)."""
+    lines, logs, _, _ = live_flight(tmp_path_factory.mktemp("live"), client_s=5.0)
+    return lines, logs
+
+
+@needs_node
+def test_a_foxglove_client_gets_every_record_of_its_window_as_the_log_has_it(live):
+    lines, logs = live
+    info = next(x["serverInfo"] for x in lines if "serverInfo" in x)
+    assert info["capabilities"] == []  # no client publishing, parameters, services or connection graph
+    channels = {x["channel"]["topic"]: x["channel"] for x in lines if "channel" in x}
+    assert channels["/gps"]["schemaName"] == "foxglove.LocationFix" and channels["/wind"]["encoding"] == "json"
+    for topic in TOPICS:
+        got = [(int(x["logTimeNs"]), x["data"]) for x in lines if x.get("topic") == topic]
+        logged = logged_bytes(logs, topic)
+        assert got, topic
+        first = next(i for i, (t, _) in enumerate(logged) if t == got[0][0])
+        window = logged[first:first + len(got)]
+        print(f"\n{topic}: {len(got)} records live, the same {len(window)} in the log")
+        assert got == window, topic  # every record from the first the client got, in order, the same bytes
+    stamps = [json.loads(x["data"])["timestamp"] for x in lines if x.get("topic") == "/wind"]
+    span_s = (stamps[-1]["sec"] + stamps[-1]["nsec"] * 1e-9) - (stamps[0]["sec"] + stamps[0]["nsec"] * 1e-9)
+    assert span_s > 2.0 and len(stamps) > 190 * span_s  # every 200 Hz estimate of seconds of flight
+
+
+@needs_node
+def test_a_client_that_stops_reading_costs_the_service_nothing(tmp_path):
+    """Stalled 6 s of a 10 s subscription: the log keeps every record (none dropped, every IMU sample the
+    vehicle sent read and estimated on, none lost in the kernel)."""
+    lines, logs, err, sitl_err = live_flight(tmp_path, client_s=10.0, stall=(2.0, 6.0), flight_s=20.0)
+    health = [p for path in logs for _, _, p in read_messages(str(path), ("/health",))]
+    assert all(h["log_dropped"] == 0 for h in health)
+    assert all(link["kernel_drops"] == 0 for h in health for link in h["link"].values())
+    assert "0 dropped" in err.splitlines()[-1]
+    sent = int(re.search(r"HIGHRES_IMU (\d+)", sitl_err).group(1))
+    imu = sum(1 for path in logs for _ in read_messages(str(path), ("/imu",)))
+    rates = [h["streams"]["imu"]["rate_hz"] for h in health[3:-2]]
+    print(f"\nIMU at 2x through the stall: {imu} of the {sent} samples sent logged; rate (1 Hz records) {rates}")
+    assert imu >= sent - 100  # the vehicle's first frames: before its HEARTBEAT, while its parameters come
+    got = [int(x["logTimeNs"]) for x in lines if x.get("topic") == "/wind"]
+    logged = [t for t, _ in logged_bytes(logs, "/wind") if got[0] <= t <= got[-1]]
+    # 6 s of /wind fit in the loopback's socket buffers: the SDK's queue for the client fills only on longer
+    # stalls (bench/bench_live.py stalls one for 60 s)
+    print(f"the stalled client: {len(got)} of the {len(logged)} /wind records of its span")
+    wind = sum(1 for path in logs for _ in read_messages(str(path), ("/wind",)))
+    assert wind > 0.95 * imu - 2 * 200 * 2  # every IMU step estimated once the estimator ran (2 s to start)
+    assert health[-2]["foxglove"]["sent"]["/wind"] > 0
+
+
+@needs_node
+@pytest.mark.parametrize("command", ["review", "replay"])
+def test_a_log_streamed_to_foxglove_for_a_debrief(live, tmp_path, command):
+    """``companion review --foxglove`` streams the log's records, ``companion replay --foxglove`` the replay's, at
+    4x the log's pace once a client subscribes: every record, in order, the bytes of the file."""
+    _, logs = live
+    ws_port = free_tcp_port()
+    out = tmp_path / "replayed.mcap"
+    args = [str(logs[0]), "--foxglove", f"127.0.0.1:{ws_port}", "--speed", "4"] + \
+        (["--out", str(out)] if command == "replay" else [])
+    proc = subprocess.Popen([sys.executable, "-m", "companion", command] + args, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    for _ in range(200):  # its server up
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", ws_port)) == 0:
+                break
+        time.sleep(0.05)
+    client = subprocess.run(["node", CLIENT, f"ws://127.0.0.1:{ws_port}", ",".join(TOPICS), "8"], capture_output=True,
+                            text=True, timeout=60)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and client.returncode == 0, (err[-2000:], client.stderr[-2000:])
+    lines = [json.loads(line) for line in client.stdout.splitlines()]
+    source = [out] if command == "replay" else logs[:1]
+    for topic in TOPICS:
+        got = [(int(x["logTimeNs"]), x["data"]) for x in lines if x.get("topic") == topic]
+        logged = logged_bytes(source, topic)
+        if command == "replay" and topic == "/health":
+            assert got == logged == []  # /health is the live service's own (1 Hz, wall clock): not replayed
+            continue
+        print(f"\ncompanion {command} --foxglove, {topic}: {len(got)} records streamed of the {len(logged)} logged")
+        assert got == sorted(logged, key=lambda r: r[0]) and got, topic
+
+
+def test_the_live_view_is_off_by_default_and_on_loopback_unless_told():
+    assert config_from_table({}).foxglove.listen == ""
+    assert parse_listen("8765") == ("127.0.0.1", 8765)
+    assert parse_listen("0.0.0.0:9000") == ("0.0.0.0", 9000)
+    for bad in ("host:", "host:70000", "x"):
+        with pytest.raises(ValueError):
+            parse_listen(bad)
+    with pytest.raises(ConfigError):
+        config_from_table({"foxglove": {"listen": "nowhere"}})
+
+
+def test_no_record_is_handed_to_the_sdk_without_a_subscriber(tmp_path):
+    from companion.logs.channels import CHANNELS
+    from companion.logs.live import LiveView
+    from companion.logs.logbook import Logbook
+
+    view = LiveView("127.0.0.1", 0)
+    try:
+        book = Logbook(tmp_path, CHANNELS, {}, file_path=tmp_path / "x.mcap", synchronous=True, live=view)
+        for k in range(100):
+            book.put("/wind", k, {"timestamp": {"sec": 0, "nsec": k}, "valid": True})
+        book.close()
+        assert view.health()["sent"] == {} and view.health()["clients"] == 0
+    finally:
+        view.close()
