@@ -6,7 +6,12 @@ over UDP loopback, with logging on. The service's CPU share is its process CPU t
 holding an IMU frame to the end of the estimator step on it (p99 over all samples). Frames lost are the
 SITL's sent count minus the service's received count. Both processes print their counts when they stop.
 
-    python bench/bench_service.py [--minutes 10]
+With ``--foxglove`` the live view is on (issue 26): with no client, or ``--client`` one Foxglove client
+(@foxglove/ws-protocol under Node: tests/foxglove_reader/ws_client.mjs) subscribed to the wind, the
+location, the estimator, the health and the events for the whole flight; ``--stall S`` has it stop reading
+for S seconds from 10 s in (the service must keep its rates and lose no log record).
+
+    python bench/bench_service.py [--minutes 10] [--foxglove [--client [--stall 60]]]
 """
 
 from __future__ import annotations
@@ -31,6 +36,12 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def frame_counts(sitl_stderr: str, service_stderr: str) -> tuple[int, int, str]:
     """(frames the SITL sent, command acks included; frames the service received; its stop line)."""
     summary = [line for line in service_stderr.splitlines() if "stopped" in line]
@@ -43,18 +54,33 @@ def frame_counts(sitl_stderr: str, service_stderr: str) -> tuple[int, int, str]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--foxglove", action="store_true", help="the live view on (127.0.0.1, a free port)")
+    parser.add_argument("--client", action="store_true", help="with --foxglove: one Foxglove client subscribed")
+    parser.add_argument("--stall", type=float, default=0.0, help="with --client: it stops reading this long")
     args = parser.parse_args(argv)
     env = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
     port = free_udp_port()
     logs = tempfile.mkdtemp(prefix="bench-service-")
     t0 = time.monotonic()
+    ws_port = free_tcp_port()
+    live = ["--foxglove", f"127.0.0.1:{ws_port}"] if args.foxglove else []
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
-                            "--log-dir", logs], env=env, stderr=subprocess.PIPE, text=True)
+                            "--log-dir", logs] + live, env=env, stderr=subprocess.PIPE, text=True)
     time.sleep(1.5)
     seconds = args.minutes * 60.0
+    client = None
+    if args.client:
+        client = subprocess.Popen(["node", os.path.join(ROOT, "tests", "foxglove_reader", "ws_client.mjs"),
+                                   f"ws://127.0.0.1:{ws_port}", "/wind,/gps,/estimator,/health,/events",
+                                   str(seconds)] + (["10", str(args.stall)] if args.stall else []),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sitl = subprocess.run([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}", "--scenario",
                            "gusty-figure8", "--duration", str(seconds), "--speed", "1"], env=env,
                           stderr=subprocess.PIPE, text=True)
+    received_live = None
+    if client is not None:
+        out, _ = client.communicate(timeout=seconds + 60)
+        received_live = sum(1 for line in out.splitlines() if line.startswith('{"topic"'))
     time.sleep(1.0)
     svc.send_signal(signal.SIGTERM)
     _, status, usage = os.wait4(svc.pid, 0)
@@ -64,9 +90,15 @@ def main(argv=None) -> int:
     lat = re.search(r"to estimate median \d+ us p99 (\d+) us", summary)
     step = re.search(r"estimator step median (\d+) us(?: p99 (\d+) us)?", summary)
     cpu = usage.ru_utime + usage.ru_stime
-    print(f"command: python bench/bench_service.py --minutes {args.minutes:g}")
+    flags = (" --foxglove" if args.foxglove else "") + (" --client" if args.client else "") + \
+        (f" --stall {args.stall:g}" if args.stall else "")
+    print(f"command: python bench/bench_service.py --minutes {args.minutes:g}{flags}")
+    live_said = ("; live view on, " + ("one client" if args.client else "no client")) if args.foxglove else ""
     print(f"service CPU {cpu:.1f} s over {wall:.1f} s wall = {100 * cpu / wall:.1f}% of one core "
-          "(IMU 200 Hz, motors 50 Hz, GPS 10 Hz, attitude 50 Hz, logging on)")
+          f"(IMU 200 Hz, motors 50 Hz, GPS 10 Hz, attitude 50 Hz, logging on{live_said})")
+    if received_live is not None:
+        print(f"the Foxglove client received {received_live} messages"
+              + (f" (it stopped reading for {args.stall:g} s)" if args.stall else ""))
     print(f"IMU arrival to estimate p99: {lat.group(1) if lat else '?'} us (target 1000)")
     if step:
         print(f"the filter's step in the service: median {step.group(1)} us (target 40), "

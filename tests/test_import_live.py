@@ -45,8 +45,10 @@ def live_against_replay(mcap: Path, tmp: Path, speed: float) -> tuple[list, list
     meta = read_metadata(str(mcap))["import"]
     cfg = tmp / "svc.toml"
     outputs = meta.get("motor_outputs") or "[1, 2, 3, 4]"
+    # the frames are played one way: nothing answers the service's parameter requests, so it is told not to ask
+    # (a vehicle that never answers is held for 3 s, then read with the defaults: tests/test_vehicle_parameters.py)
     cfg.write_text(f"[link]\nvehicle_sysid = 0\nmotor_port = {meta.get('motor_port') or 0}\n"
-                   f"motor_outputs = {outputs}\n[estimator]\nfusion_horizon_s = 0.15\n")
+                   f"motor_outputs = {outputs}\nread_parameters = \"off\"\n[estimator]\nfusion_horizon_s = 0.15\n")
     port = free_port()
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
                             f"udpin:127.0.0.1:{port}", "--log-dir", str(tmp / "live")], env=ENV,

@@ -112,7 +112,7 @@ FIRMWARE_GPS_LATENCY_S = {"px4": 0.11, "ardupilot": 0.1}
     ("ardupilot", "4.6", 8, None, "imu_filter_hz = 20.0"),
 ])
 def test_the_service_against_a_profile_over_udp(tmp_path_factory, autopilot, firmware, rotors, outputs, link):
-    """Each profile with its receiver's default latency, three flights side by side (issue 25's acceptance):
+    """Each profile with its receiver's default latency, three flights (issue 25's acceptance):
     - fixes stamped at their sample time (the contract): against PX4 1.14 with PWM, as issue 15 asked;
     - stamped as the firmware stamps them (PX4: the publish time, PX4 main: the receiver's UTC of the fix,
       ArduPilot: the arrival) with no [link] settings at all: the service reads them, the GPS delay included,
@@ -126,12 +126,13 @@ def test_the_service_against_a_profile_over_udp(tmp_path_factory, autopilot, fir
         a, f, o = vehicle
         return Flight(tmp_path_factory.mktemp(f"{a}-{f}-{rotors}-{name}"), a, f, lines, rotors, o, lag, stamp)
 
-    flights = {"sample": start("sample", "sample", f"{link}\ngps_delay_s = 0.0"),
-               "aware": start("aware", "firmware", ""),
+    # the contract's flight alone (its streams' rates are measured on the wall clock), the others side by side
+    runs = {"sample": start("sample", "sample", f"{link}\ngps_delay_s = 0.0").finish()}
+    flights = {"aware": start("aware", "firmware", ""),
                "blind": start("blind", "firmware", f"{link}\ngps_delay_s = 0.0")}
     if rotors not in IDEAL and not contract:
         flights["ideal"] = start("ideal", "sample", "gps_delay_s = 0.0", ("px4", "1.14", None))
-    runs = {name: flight.finish() for name, flight in flights.items()}
+    runs.update({name: flight.finish() for name, flight in flights.items()})
     if "ideal" in runs or contract:
         IDEAL[rotors] = runs["ideal" if "ideal" in runs else "sample"][0]
     rmse, events, health, err = runs["sample"]

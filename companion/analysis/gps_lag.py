@@ -73,10 +73,16 @@ def fit_gps_lag(imu_t_s: np.ndarray, accel_body_mps2: np.ndarray, rot_body_to_ne
         basis = np.column_stack([np.ones_like(tk), tk, tk * tk])
         q, _ = np.linalg.qr(basis)  # the drift's span; the residual is what is outside it
         dof += 3 * (len(k) - 3)
-        for i, tau in enumerate(LAGS_S):
-            d = gps_ned_m[k] - np.column_stack([np.interp(gps_t_s[k] - tau, imu_t_s, p_imu[:, a]) for a in range(3)])
-            d -= q @ (q.T @ d)
-            residual[i] += float(np.sum(d * d))
+        # the IMU over the window's span and every lag, interpolated at once: (lags, fixes) per axis
+        lo_i = max(int(np.searchsorted(imu_t_s, gps_t_s[k[0]] - LAGS_S[-1])) - 1, 0)
+        hi_i = int(np.searchsorted(imu_t_s, gps_t_s[k[-1]] - LAGS_S[0])) + 1
+        t_w = imu_t_s[lo_i:hi_i]
+        at = (gps_t_s[k][None, :] - LAGS_S[:, None]).ravel()
+        shifted = np.stack([np.interp(at, t_w, p_imu[lo_i:hi_i, a]).reshape(len(LAGS_S), len(k))
+                            for a in range(3)], axis=-1)  # (lags, fixes, 3)
+        d = gps_ned_m[k][None, :, :] - shifted
+        d -= np.einsum("ij,ljk->lik", q, np.einsum("ji,ljk->lik", q, d))
+        residual += np.einsum("lik,lik->l", d, d)
     i = int(np.argmin(residual))
     fit = GpsLagFit(np.nan, np.nan, fixes, False, lags_s=LAGS_S.copy(), residual_m2=residual)
     if i in (0, len(LAGS_S) - 1):

@@ -30,22 +30,22 @@ motor_rate_hz = 50.0
 attitude_rate_hz = 50.0
 stream_timeout_s = 2.0             # a stream quiet this long is requested again, and flagged
 signing_key_file = ""              # MAVLink 2 signing: a 32-byte key, mode 0600; unsigned frames are then refused
-motor_port = 0                     # the SERVO_OUTPUT_RAW port of the motors (PX4: 1 for AUX on a board with IO)
-motor_outputs = [1, 2, 3, 4]       # the output channel of motor 1..n (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn = 101..)
-motor_encoding = "pwm"             # pwm (us), dshot (PX4: 0 stop, dshot_min x 1999..1999), dronecan (0..8191), range
+# motor_port = 0                   # the SERVO_OUTPUT_RAW port of the motors (PX4: 1 for AUX on a board with IO)
+# motor_outputs = [1, 2, 3, 4]     # the output channel of motor 1..n (PX4: PWM_MAIN_FUNCn / PWM_AUX_FUNCn = 101..)
+# motor_encoding = "pwm"           # pwm (us), dshot (PX4: 0 stop, dshot_min x 1999..1999), dronecan (0..8191), range
 motor_range = [1000.0, 2000.0]     # for motor_encoding = "range": the output at zero and at full throttle
-dshot_min = 0.055                  # for motor_encoding = "dshot": PX4's DSHOT_MIN (zero throttle at 1999 x it)
+# dshot_min = 0.055                # for motor_encoding = "dshot": PX4's DSHOT_MIN (zero throttle at 1999 x it)
 autopilot = "auto"                 # auto (from the HEARTBEAT), px4, ardupilot, generic: what to ask for, and how
-imu_filter_hz = 0.0                # the autopilot's IMU low-pass (ArduPilot: INS_ACCEL_FILTER, 20); 0: none
-gyro_filter_hz = -1.0              # its gyro's, where it differs (ArduPilot: INS_GYRO_FILTER); -1: imu_filter_hz's
-gps_delay_s = 0.0                  # how old a fix is at its GPS_RAW_INT time (boot-time stamps): PX4 EKF2_GPS_DELAY,
-                                   # ArduPilot GPS_DELAY_MS (companion setup writes it); 0: the stamp is the fix's time
+# imu_filter_hz = 0.0              # the autopilot's IMU low-pass (ArduPilot: INS_ACCEL_FILTER, 20); 0: none
+# gyro_filter_hz = -1.0            # its gyro's, where it differs (ArduPilot: INS_GYRO_FILTER); -1: imu_filter_hz's
+# gps_delay_s = 0.0                # how old a fix is at its GPS_RAW_INT time (boot-time stamps): PX4 EKF2_GPS_DELAY,
+                                   # ArduPilot GPS_DELAY_MS; 0: the stamp is the fix's time
 thrust_source = "outputs"          # outputs (the motor commands), esc_rpm (ESC telemetry: T = k w^2 with
                                    # [airframe.motors] thrust_coeff_n_s2; until that is known, the telemetry
                                    # is logged for companion calibrate and the thrust is the outputs')
 read_parameters = "auto"           # auto: at start, the motor_*, dshot_min, *_filter_hz and gps_delay_s this
-                                   # file leaves out are read from the autopilot's parameters (as companion
-                                   # setup reads them); off: this file's values, or these defaults
+                                   # file leaves out (commented out above: their defaults) are read from the
+                                   # autopilot's parameters, as companion setup reads them; off: these defaults
 
 [estimator]
 name = "ukf"
