@@ -28,12 +28,14 @@ class Logbook:
     def __init__(self, directory: str | Path, channels: dict[str, tuple[str, dict | None]],
                  metadata: dict[str, dict[str, str]], rotate_bytes: float = 512e6, rotate_s: float = 3600.0,
                  queue_size: int = 20000, flush_interval_s: float = 1.0, file_path: str | Path | None = None,
-                 synchronous: bool = False, live=None):
+                 synchronous: bool = False, live=None, writer: str = "mcap"):
         """``file_path``: write exactly this file (replay), with no rotation. ``synchronous``: write in the
         caller's thread, with no queue (replay: nothing is live, every record is kept, and handing records
         to a thread costs more than writing them). ``live``: a companion.logs.live.LiveView that gets each
-        JSON record its clients subscribe to, with the bytes written to the file."""
+        JSON record its clients subscribe to, with the bytes written to the file. ``writer``: "mcap" (ours,
+        companion.logs.writer) or "foxglove-sdk" (companion.logs.sdk_writer)."""
         self.live = live
+        self.writer_kind = writer
         self.file_path = Path(file_path) if file_path else None
         if self.file_path:
             directory = self.file_path.parent
@@ -125,7 +127,12 @@ class Logbook:
         while path.exists() and not self.file_path:
             path = self.dir / f"{name}-{n}.mcap"
             n += 1
-        w = JsonMcapWriter(path, profile="companion-wind")
+        if self.writer_kind == "foxglove-sdk":
+            from companion.logs.sdk_writer import SdkMcapWriter
+
+            w = SdkMcapWriter(path, profile="companion-wind")
+        else:
+            w = JsonMcapWriter(path, profile="companion-wind")
         for topic, (schema_name, schema) in self.channels.items():
             if schema is None:
                 w.add_raw_channel(topic, "mavlink2", schema_name)

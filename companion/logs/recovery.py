@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 from mcap.exceptions import McapError
@@ -40,7 +41,7 @@ def recover(path: str, out: str | None = None) -> dict:
                     writer.add_message(channel_map[record.channel_id], record.log_time, record.data,
                                        record.publish_time, record.sequence)
                     n += 1
-        except (McapError, EOFError, ValueError, OSError) as exc:  # the torn end of the file
+        except (McapError, EOFError, ValueError, OSError, struct.error) as exc:  # the torn end of the file
             stopped = f"{type(exc).__name__}: {exc}"[:200]
         writer.finish()
     return {"path": str(dst), "messages": n, "channels": len(channels), "stopped": stopped}

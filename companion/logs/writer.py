@@ -66,10 +66,7 @@ class JsonMcapWriter:
     def write(self, topic: str, log_time_ns: int, obj: Any, publish_time_ns: int | None = None) -> bytes:
         """``obj`` as JSON (returned, as written). NaN and infinities are written as null: JSON has no NaN, and
         a reader such as Foxglove's (JSON.parse) refuses a message that has one."""
-        try:
-            data = orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)  # NaN and infinities as null
-        except orjson.JSONEncodeError:  # what orjson does not take (an integer beyond 64 bits): the stdlib's
-            data = _ENCODER.encode(_finite_or_null(obj)).encode()
+        data = encode_json(obj)
         self.write_bytes(topic, log_time_ns, data, publish_time_ns)
         return data
 
@@ -226,6 +223,15 @@ def _mcap_version() -> str:
 
 
 _ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False)
+
+
+def encode_json(obj: Any) -> bytes:
+    """A record's JSON: orjson, compact, NaN and infinities as null; the stdlib's for what orjson does not take
+    (an integer beyond 64 bits)."""
+    try:
+        return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+    except orjson.JSONEncodeError:
+        return _ENCODER.encode(_finite_or_null(obj)).encode()
 
 
 def _finite_or_null(obj: Any) -> Any:

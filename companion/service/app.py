@@ -74,7 +74,8 @@ class WindService:
             "software": {"name": "companion-wind", "version": __version__},
             "config": {"source": config.source, "toml": config_text or "(defaults)"},
         }, rotate_bytes=config.logging.rotate_mb * 1e6, rotate_s=config.logging.rotate_s,
-            queue_size=config.logging.queue_size, file_path=log_file, synchronous=self._replay, live=self.live)
+            queue_size=config.logging.queue_size, file_path=log_file, synchronous=self._replay, live=self.live,
+            writer=config.logging.writer)
         self.outputs = Outputs(config.output, config.link.vehicle_sysid, self.put, self._clock_ns)
         self.supervisor = StreamSupervisor(config.link, self.outputs.send, self.outputs.mav, self.event,
                                            AIDING_VELOCITY_RATE_HZ if config.estimator.autopilot_velocity_noise_mps > 0

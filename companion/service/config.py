@@ -94,6 +94,7 @@ dir = "logs"
 rotate_mb = 512.0
 rotate_s = 3600.0
 queue_size = 20000
+writer = "mcap"                    # mcap (ours: the mcap library) or foxglove-sdk (Foxglove's, compiled Rust)
 
 [airframe]
 mass_kg = 2.0
@@ -240,6 +241,7 @@ class LoggingConfig:
     rotate_mb: float = 512.0
     rotate_s: float = 3600.0
     queue_size: int = 20000
+    writer: str = "mcap"  # "mcap" (companion.logs.writer) or "foxglove-sdk" (companion.logs.sdk_writer)
 
 
 @dataclass(frozen=True)
@@ -341,7 +343,8 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
         if out.wind_cov_rate_hz > 200.0:
             raise ct.ConfigError(f"output.wind_cov_rate_hz: at most 200 Hz, got {out.wind_cov_rate_hz}")
         log = _section(data, "logging", LoggingConfig, {"dir": ("str",), "rotate_mb": POS, "rotate_s": POS,
-                                                         "queue_size": ("int", 100, 10_000_000)})
+                                                         "queue_size": ("int", 100, 10_000_000),
+                                                         "writer": ("str", ("mcap", "foxglove-sdk"))})
         fox = _section(data, "foxglove", FoxgloveConfig, {"listen": ("str",),
                                                            "backlog_messages": ("int", 1, 1_000_000)})
         if fox.listen:
