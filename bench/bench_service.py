@@ -11,7 +11,7 @@ With ``--foxglove`` the live view is on (issue 26): with no client, or ``--clien
 location, the estimator, the health and the events for the whole flight; ``--stall S`` has it stop reading
 for S seconds from 10 s in (the service must keep its rates and lose no log record).
 
-    python bench/bench_service.py [--minutes 10] [--foxglove [--client [--stall 60]]]
+    python bench/bench_service.py [--minutes 10] [--foxglove [--client [--stall 60]]] [--writer foxglove-sdk]
 """
 
 from __future__ import annotations
@@ -57,6 +57,8 @@ def main(argv=None) -> int:
     parser.add_argument("--foxglove", action="store_true", help="the live view on (127.0.0.1, a free port)")
     parser.add_argument("--client", action="store_true", help="with --foxglove: one Foxglove client subscribed")
     parser.add_argument("--stall", type=float, default=0.0, help="with --client: it stops reading this long")
+    parser.add_argument("--writer", choices=("mcap", "foxglove-sdk"), default="mcap",
+                        help="the log's MCAP writer ([logging] writer)")
     args = parser.parse_args(argv)
     env = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
     port = free_udp_port()
@@ -64,6 +66,11 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     ws_port = free_tcp_port()
     live = ["--foxglove", f"127.0.0.1:{ws_port}"] if args.foxglove else []
+    if args.writer != "mcap":
+        config = os.path.join(logs, "writer.toml")
+        with open(config, "w") as fh:
+            fh.write(f'[logging]\nwriter = "{args.writer}"\n')
+        live += ["--config", config]
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{port}",
                             "--log-dir", logs] + live, env=env, stderr=subprocess.PIPE, text=True)
     time.sleep(1.5)
@@ -91,9 +98,11 @@ def main(argv=None) -> int:
     step = re.search(r"estimator step median (\d+) us(?: p99 (\d+) us)?", summary)
     cpu = usage.ru_utime + usage.ru_stime
     flags = (" --foxglove" if args.foxglove else "") + (" --client" if args.client else "") + \
-        (f" --stall {args.stall:g}" if args.stall else "")
+        (f" --stall {args.stall:g}" if args.stall else "") + \
+        (f" --writer {args.writer}" if args.writer != "mcap" else "")
     print(f"command: python bench/bench_service.py --minutes {args.minutes:g}{flags}")
     live_said = ("; live view on, " + ("one client" if args.client else "no client")) if args.foxglove else ""
+    live_said += f"; the {args.writer} writer" if args.writer != "mcap" else ""
     print(f"service CPU {cpu:.1f} s over {wall:.1f} s wall = {100 * cpu / wall:.1f}% of one core "
           f"(IMU 200 Hz, motors 50 Hz, GPS 10 Hz, attitude 50 Hz, logging on{live_said})")
     if received_live is not None:
