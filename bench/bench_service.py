@@ -77,17 +77,21 @@ def main(argv=None) -> int:
     seconds = args.minutes * 60.0
     client = None
     if args.client:
+        # its lines to a file: a pipe nobody reads until the end fills, and the client would stall on it
+        client_out = open(os.path.join(logs, "client.jsonl"), "w")
         client = subprocess.Popen(["node", os.path.join(ROOT, "tests", "foxglove_reader", "ws_client.mjs"),
                                    f"ws://127.0.0.1:{ws_port}", "/wind,/gps,/estimator,/health,/events",
                                    str(seconds)] + (["10", str(args.stall)] if args.stall else []),
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                  stdout=client_out, stderr=subprocess.DEVNULL, text=True)
     sitl = subprocess.run([sys.executable, "-m", "sitl_stub", "--connect", f"udpout:127.0.0.1:{port}", "--scenario",
                            "gusty-figure8", "--duration", str(seconds), "--speed", "1"], env=env,
                           stderr=subprocess.PIPE, text=True)
     received_live = None
     if client is not None:
-        out, _ = client.communicate(timeout=seconds + 60)
-        received_live = sum(1 for line in out.splitlines() if line.startswith('{"topic"'))
+        client.wait(timeout=seconds + 60)
+        client_out.close()
+        with open(client_out.name) as fh:
+            received_live = sum(1 for line in fh if line.startswith('{"topic"'))
     time.sleep(1.0)
     svc.send_signal(signal.SIGTERM)
     _, status, usage = os.wait4(svc.pid, 0)

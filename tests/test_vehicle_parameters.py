@@ -18,7 +18,12 @@ from companion.analysis.replay import replay  # noqa: E402
 from companion.logs.reader import read_messages  # noqa: E402
 from companion.service.app import WindService  # noqa: E402
 from companion.service.config import PARAMETER_SETTINGS, config_from_table  # noqa: E402
-from companion.service.vehicle_parameters import ANSWER_TIMEOUT_S, ASKS, ParameterReader  # noqa: E402
+from companion.service.vehicle_parameters import (  # noqa: E402
+    ANSWER_TIMEOUT_S,
+    ASKS,
+    ParameterReader,
+    settings_from_parameters,
+)
 
 EVERY_SETTING = frozenset(PARAMETER_SETTINGS)
 
@@ -50,10 +55,11 @@ def test_ardupilot_filters_and_gps_delay_from_its_parameters(tmp_path):
     svc, _, _, rmse, n = fly(tmp_path / "read", "ardupilot", "4.5", from_parameters=EVERY_SETTING)
     assert svc.ingest.imu_filter_hz == 20.0 and svc.ingest.motor_encoding == "pwm"
     assert svc.ingest.gps_delay_s == pytest.approx(0.001)  # the SITL's receiver has none: GPS_DELAY_MS = 1
-    configured, _, _, _, _ = fly(tmp_path / "kept", "ardupilot", "4.5", imu_filter_hz=12.0,
-                                 from_parameters=EVERY_SETTING - {"imu_filter_hz"})
-    assert configured.ingest.imu_filter_hz == 12.0
     assert n > 0 and np.all(np.isfinite(rmse))
+    # a setting the config gives is kept: only the ones it leaves out are taken from the parameters
+    params = svc.parameter_reader._params.values
+    taken, _ = settings_from_parameters(params, "ardupilot", EVERY_SETTING - {"imu_filter_hz"}, 4, svc.cfg.link)
+    assert "imu_filter_hz" not in taken and taken["gps_delay_s"] == pytest.approx(0.001)
 
 
 def heartbeat(autopilot=mavlink.MAV_AUTOPILOT_PX4) -> bytes:
