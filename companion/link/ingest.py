@@ -188,10 +188,10 @@ class Ingest:
         self.motor_outputs = motor_outputs
         self._motor_fields = tuple(f"servo{c}_raw" for c in motor_outputs)
         self._motor_index = tuple(c - 1 for c in motor_outputs)
-        # ESC telemetry: each rotor's ESC (PX4's ESC_STATUS in motor order, DShot.cpp's esc_status; ArduPilot's
-        # ESC_TELEMETRY by output channel, AP_ESC_Telem), the newest speed of each ESC, and the group (of four)
-        # whose arrival completes a set of the motors' speeds
-        self._esc_of_rotor = {"ESC_STATUS": tuple(range(motors.rotor_count)), "ESC_TELEMETRY": self._motor_index}
+        # ESC telemetry: each rotor's ESC (PX4's ESC_STATUS in motor or output order by its version:
+        # set_esc_status_order; ArduPilot's ESC_TELEMETRY by output channel, AP_ESC_Telem), the newest speed of each
+        # ESC, and the group (of four) whose arrival completes a set of the motors' speeds
+        self._esc_of_rotor = {"ESC_TELEMETRY": self._motor_index}
         self.set_esc_status_order(self.esc_status_order)
         self._esc_rpm = np.full(max(motors.rotor_count, max(self._motor_index) + 1), np.nan)
         self.motor_encoding = motor_encoding
@@ -275,7 +275,7 @@ class Ingest:
                                                             "by SYSTEM_TIME"))
             return out
         if kind == "AUTOPILOT_VERSION":
-            if src_sys != self.sysid or src_comp != self.compid or self.sysid == 0:
+            if src_sys != self.sysid or src_comp != self.compid:
                 return self.reject("wrong_source")
             self.accepted[kind] += 1
             v = int(msg.flight_sw_version)

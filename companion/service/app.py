@@ -107,10 +107,14 @@ class WindService:
         """An event: printed, logged, and sent as STATUSTEXT (first 50 characters)."""
         self.events.append(text)
         print(f"companion: {text}", file=sys.stderr, flush=True)
-        newest = self.reorder.newest_imu_s
-        t = newest if math.isfinite(newest) else 0.0
-        self.put("/events", self._clock_ns(), {"timestamp": timestamp(t), "severity": severity, "text": text})
+        self.put("/events", self._clock_ns(), {"timestamp": timestamp(self._vehicle_time_s()), "severity": severity,
+                                               "text": text})
         self.outputs.statustext(text, severity)
+
+    def _vehicle_time_s(self) -> float:
+        """The vehicle's time of a record that is not a measurement's: its newest IMU sample's (0 before one)."""
+        newest = self.reorder.newest_imu_s
+        return newest if math.isfinite(newest) else 0.0
 
     @property
     def estimator(self):
@@ -265,9 +269,8 @@ class WindService:
             taken, left_out = settings_from_parameters(params, self.supervisor.profile.name, link.from_parameters,
                                                        self.cfg.airframe.motors.rotor_count, link)
             self._apply_link_settings(taken)
-        t = self.reorder.newest_imu_s
         self.put("/vehicle/parameters", self._clock_ns(), {
-            "timestamp": timestamp(t if math.isfinite(t) else 0.0), "parameters": params or {},
+            "timestamp": timestamp(self._vehicle_time_s()), "parameters": params or {},
             "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in taken.items()}, "failure": failure})
         if params is None:
             self.event(f"vehicle parameters not read ({failure}): motor_encoding = {self.ingest.motor_encoding}, "
