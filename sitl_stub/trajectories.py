@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -72,14 +73,22 @@ class Lissajous:
     offset_ned_m: np.ndarray
     yaw_rad: float = 0.0
 
-    def __call__(self, t_s: float) -> FlatReference:
-        a, w = np.asarray(self.amplitude_m), np.asarray(self.angular_rate_rps)
-        arg = w * t_s + np.asarray(self.phase_rad)
+    @cached_property
+    def _coefficients(self) -> np.ndarray:
+        """(5, 3): ``a_i w_i^k`` with the sign of ``sin(x + k pi/2)`` written as +-sin or +-cos."""
+        a, w = np.asarray(self.amplitude_m, float), np.asarray(self.angular_rate_rps, float)
+        return a * w ** np.arange(5)[:, None] * np.array([1.0, 1.0, -1.0, -1.0, 1.0])[:, None]
+
+    def deviation(self, t_s: float) -> np.ndarray:
+        """(5, 3): the derivatives 0..4 of ``x_d(t) - c`` (rows: position, velocity, ..., snap)."""
+        arg = np.asarray(self.angular_rate_rps, float) * t_s + np.asarray(self.phase_rad, float)
         s, c = np.sin(arg), np.cos(arg)
-        return FlatReference(
-            a * s + np.asarray(self.offset_ned_m), a * w * c, -a * w**2 * s, -a * w**3 * c,
-            a * w**4 * s, self.yaw_rad,
-        )
+        return self._coefficients * np.stack((s, c, s, c, s))
+
+    def __call__(self, t_s: float) -> FlatReference:
+        x = self.deviation(t_s)
+        x[0] += np.asarray(self.offset_ned_m, float)
+        return FlatReference(x[0], x[1], x[2], x[3], x[4], self.yaw_rad)
 
 
 def paper_lissajous() -> Lissajous:
@@ -105,10 +114,16 @@ def figure_eight(half_width_m: float, mean_speed_mps: float, altitude_m: float =
                      np.zeros(3), np.array([0.0, 0.0, -altitude_m]), yaw_rad)
 
 
-def _binomial_product(e: tuple[float, ...], p: tuple[np.ndarray, ...]) -> list[np.ndarray]:
-    """Derivatives 0..4 of a product ``e(t) p(t)`` from those of its factors (Leibniz's rule)."""
-    binom = ((1,), (1, 1), (1, 2, 1), (1, 3, 3, 1), (1, 4, 6, 4, 1))
-    return [sum(c * e[j] * p[k - j] for j, c in enumerate(binom[k])) for k in range(5)]
+_LEIBNIZ_K, _LEIBNIZ_M = np.tril_indices(5)  # x^(k) = sum_m C(k, m) e^(k - m) p^(m), m <= k
+_LEIBNIZ_C = np.array([math.comb(k, m) for k, m in zip(_LEIBNIZ_K, _LEIBNIZ_M, strict=True)], float)
+
+
+def _binomial_product(e: tuple[float, ...], p: np.ndarray) -> np.ndarray:
+    """Derivatives 0..4 of a product ``e(t) p(t)`` from those of its factors (Leibniz's rule):
+    ``(e p)^(k) = sum_m C(k, m) e^(k-m) p^(m)``. ``p``: (5, 3), its rows the derivatives 0..4."""
+    L = np.zeros((5, 5))
+    L[_LEIBNIZ_K, _LEIBNIZ_M] = _LEIBNIZ_C * np.asarray(e)[_LEIBNIZ_K - _LEIBNIZ_M]
+    return L @ p
 
 
 @dataclass(frozen=True)
@@ -155,13 +170,8 @@ class Mission:
         fade_in = _septic_smoothstep((t_s - self.takeoff_s - tc) / tb)
         fade_out = _septic_smoothstep((t_s - self.land_s + tb) / tb)
         e = tuple((fade_in[k] - fade_out[k]) / tb**k for k in range(5))
-        ref = self.pattern(t_s)
-        centre = np.asarray(self.pattern.offset_ned_m, float)
-        p = (ref.pos_ned - centre, ref.vel_ned, ref.acc_ned, ref.jerk_ned, ref.snap_ned)
-        x = _binomial_product(e, p)
-        e3 = np.array([0.0, 0.0, 1.0])
-        x[0] = x[0] + np.asarray(self.ground_ned_m, float)
-        for k in range(5):
-            x[k] = x[k] + z[k] * e3
+        x = _binomial_product(e, self.pattern.deviation(t_s))
+        x[0] += np.asarray(self.ground_ned_m, float)
+        x[:, 2] += z
         Y = self.yaw_swing_rad
         return FlatReference(x[0], x[1], x[2], x[3], x[4], self.pattern.yaw_rad + Y * e[0], Y * e[1], Y * e[2])

@@ -177,7 +177,7 @@ class DrydenTurbulence(WindField):
         self._rng = rng
         self._dt = dt_s
         self._t = 0.0
-        self._parts = []
+        parts = []
         for (A, B, C), sigma in zip(self._filters(), self.sigma_uvw, strict=True):
             P = scipy.linalg.solve_continuous_lyapunov(A, -B @ B.T)
             c = C[0] * (sigma / math.sqrt((C @ P @ C.T).item()))  # output variance exactly sigma^2
@@ -185,19 +185,23 @@ class DrydenTurbulence(WindField):
             Qd = P - Ad @ P @ Ad.T
             Lq = np.linalg.cholesky(Qd + 1e-15 * np.eye(len(Qd)))
             x = np.linalg.cholesky(P + 1e-15 * np.eye(len(P))) @ rng.standard_normal(len(P))
-            self._parts.append([Ad, Lq, c, x])
+            parts.append((Ad, Lq, c, x))
+        # The three filters as one block-diagonal system: one draw and two products per step (the draws
+        # are those of the three filters in turn, and the zero blocks add exact zeros).
+        self._Ad = scipy.linalg.block_diag(*(p[0] for p in parts))
+        self._Lq = scipy.linalg.block_diag(*(p[1] for p in parts))
+        self._C = scipy.linalg.block_diag(*(p[2][None, :] for p in parts))
+        self._x = np.concatenate([p[3] for p in parts])
+        self._mean_ned = np.asarray(self.mean_ned_mps, dtype=float)
         self._value = self._output()
 
     def _output(self) -> np.ndarray:
-        uvw = np.array([c @ x for _, _, c, x in self._parts])
-        return np.asarray(self.mean_ned_mps, dtype=float) + self.uvw_to_ned @ uvw
+        return self._mean_ned + self.uvw_to_ned @ (self._C @ self._x)
 
     def sample(self, t_s: float) -> np.ndarray:
         # advance on the grid; between grid points the last value holds
         while self._t + 0.5 * self._dt <= t_s:
-            for part in self._parts:
-                Ad, Lq, _, x = part
-                part[3] = Ad @ x + Lq @ self._rng.standard_normal(len(x))
+            self._x = self._Ad @ self._x + self._Lq @ self._rng.standard_normal(len(self._x))
             self._t += self._dt
             self._value = self._output()
         return self._value

@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from companion.control.geometric import ControllerGains, GeometricController, flat_state
+from companion.control.geometric import (
+    ControllerGains,
+    GeometricController,
+    desired_attitude,
+    flat_state,
+    unit_vector_derivatives,
+)
 from companion.control.reference import FlatReference
 from companion.model import so3
 from companion.model.airframe import Airframe
@@ -67,6 +73,39 @@ def test_feed_forward_rate_matches_attitude_derivative():
         R0, R1 = flat_state(traj(t - h), af).rot_body_to_ned, flat_state(traj(t + h), af).rot_body_to_ned
         W_num = so3.log(R0.T @ R1) / (2.0 * h)
         np.testing.assert_allclose(flat_state(traj(t), af).rate_body, W_num, atol=1e-6)
+
+
+def test_feed_forward_angular_acceleration_matches_the_rates_derivative():
+    """Omega_c' from snap (and the heading's second derivative) equals the numerical derivative of Omega_c
+    along a mission that climbs, turns and swings its heading: the per-component forms of
+    desired_attitude() against a central difference of themselves."""
+    af = Airframe()
+    traj = load_scenario("real-vehicle").trajectory
+    m, g = af.mass_kg, af.gravity_mps2
+    e3 = np.array([0.0, 0.0, 1.0])
+
+    def attitude(t):
+        ref = traj(t)
+        return desired_attitude(m * (ref.acc_ned - g * e3), m * ref.jerk_ned, m * ref.snap_ned, ref)
+
+    h = 1e-4
+    for t in (17.0, 23.3, 37.1, 101.6):  # fading in, flying the pattern, fading out
+        Rc, Wc, Wc_d = attitude(t)
+        assert np.abs(Wc).max() > 0.01  # a turning point of the path, not a hover
+        np.testing.assert_allclose(Rc.T @ Rc, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose((attitude(t + h)[1] - attitude(t - h)[1]) / (2 * h), Wc_d, atol=1e-6)
+
+
+def test_unit_vector_derivatives_match_finite_differences():
+    rng = np.random.default_rng(4)
+    c = rng.normal(size=(3, 3))  # u(t) = c0 + c1 t + c2 t^2 / 2
+    u = lambda t: c[0] + c[1] * t + 0.5 * c[2] * t * t  # noqa: E731
+    h = 1e-4
+    n, dn, ddn = unit_vector_derivatives(u(0.0), c[1], c[2])
+    unit = lambda t: u(t) / np.linalg.norm(u(t))  # noqa: E731
+    np.testing.assert_allclose(n, unit(0.0), atol=1e-15)
+    np.testing.assert_allclose(dn, (unit(h) - unit(-h)) / (2 * h), atol=1e-7)
+    np.testing.assert_allclose(ddn, (unit(h) - 2 * unit(0.0) + unit(-h)) / h**2, atol=1e-5)
 
 
 def test_hover_command_on_target_is_weight_and_no_torque():

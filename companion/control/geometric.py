@@ -36,17 +36,47 @@ from companion.model.state import RigidBodyState
 
 _E3 = np.array([0.0, 0.0, 1.0])
 
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _hat(w: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+# The controller runs once per vehicle step in every SITL flight. Its vectors have three components, where
+# a numpy call costs more than the arithmetic: the math below is on tuples of floats.
 
 
-def _vee(W: np.ndarray) -> np.ndarray:
-    return np.array([W[2, 1], W[0, 2], W[1, 0]])
+def _cross(a, b) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _add(a, b) -> tuple:
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+def _add_2nd(a, b, c) -> tuple:
+    """``a + 2 b + c``: Leibniz's rule for the second derivative of a product."""
+    return (a[0] + 2.0 * b[0] + c[0], a[1] + 2.0 * b[1] + c[1], a[2] + 2.0 * b[2] + c[2])
+
+
+def _mat_vec(M, v) -> tuple:
+    """``M v`` for M as three row tuples."""
+    return (_dot(M[0], v), _dot(M[1], v), _dot(M[2], v))
+
+
+def _unit_vector_derivatives(u, du, ddu):
+    """unit_vector_derivatives() on tuples."""
+    u0, u1, u2 = u
+    d0, d1, d2 = du
+    e0, e1, e2 = ddu
+    nn = u0 * u0 + u1 * u1 + u2 * u2
+    inv = 1.0 / math.sqrt(nn)
+    inv3 = inv / nn
+    udu = u0 * d0 + u1 * d1 + u2 * d2
+    a = udu * inv3
+    c2 = 2.0 * a
+    c1 = (d0 * d0 + d1 * d1 + d2 * d2 + u0 * e0 + u1 * e1 + u2 * e2) * inv3 - 3.0 * udu * udu * inv3 / nn
+    return ((u0 * inv, u1 * inv, u2 * inv),
+            (d0 * inv - u0 * a, d1 * inv - u1 * a, d2 * inv - u2 * a),
+            (e0 * inv - d0 * c2 - u0 * c1, e1 * inv - d1 * c2 - u1 * c1, e2 * inv - d2 * c2 - u2 * c1))
 
 
 def unit_vector_derivatives(u: np.ndarray, du: np.ndarray, ddu: np.ndarray):
@@ -55,13 +85,36 @@ def unit_vector_derivatives(u: np.ndarray, du: np.ndarray, ddu: np.ndarray):
     ``n' = u'/|u| - u (u.u')/|u|^3``,
     ``n'' = u''/|u| - (2 u' (u.u') + u (u'.u' + u.u''))/|u|^3 + 3 u (u.u')^2/|u|^5``.
     """
-    norm = math.sqrt(float(u @ u))
-    udu = float(u @ du)
-    n = u / norm
-    dn = du / norm - u * (udu / norm**3)
-    ddn = (ddu / norm - (2.0 * du * udu + u * (float(du @ du) + float(u @ ddu))) / norm**3
-           + 3.0 * u * (udu * udu) / norm**5)
-    return n, dn, ddn
+    n, dn, ddn = _unit_vector_derivatives(np.asarray(u, float).tolist(), np.asarray(du, float).tolist(),
+                                          np.asarray(ddu, float).tolist())
+    return np.array(n), np.array(dn), np.array(ddn)
+
+
+def _desired_attitude(A, A_dot, A_ddot, yaw_rad: float, yaw_rate_rps: float, yaw_acc_rps2: float):
+    """desired_attitude() on tuples: (R_c as its three columns b1_c, b2_c, b3_c; Omega_c; Omega_c')."""
+    b3c, b3c_d, b3c_dd = _unit_vector_derivatives((-A[0], -A[1], -A[2]), (-A_dot[0], -A_dot[1], -A_dot[2]),
+                                                  (-A_ddot[0], -A_ddot[1], -A_ddot[2]))
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    r, r2 = yaw_rate_rps, yaw_rate_rps * yaw_rate_rps
+    b1d = (cy, sy, 0.0)
+    b1d_d = (-r * sy, r * cy, 0.0)
+    b1d_dd = (-yaw_acc_rps2 * sy - r2 * cy, yaw_acc_rps2 * cy - r2 * sy, 0.0)
+    C = _cross(b3c, b1d)
+    C_d = _add(_cross(b3c_d, b1d), _cross(b3c, b1d_d))
+    C_dd = _add_2nd(_cross(b3c_dd, b1d), _cross(b3c_d, b1d_d), _cross(b3c, b1d_dd))
+    b2c, b2c_d, b2c_dd = _unit_vector_derivatives(C, C_d, C_dd)
+    b1c = _cross(b2c, b3c)
+    b1c_d = _add(_cross(b2c_d, b3c), _cross(b2c, b3c_d))
+    b1c_dd = _add_2nd(_cross(b2c_dd, b3c), _cross(b2c_d, b3c_d), _cross(b2c, b3c_dd))
+    # vee(R_c^T R_c'): element (i, j) of R_c^T X is column i of R_c dotted with column j of X
+    Wc = (_dot(b3c, b2c_d), _dot(b1c, b3c_d), _dot(b2c, b1c_d))
+    # hat(w)^2 = w w^T - |w|^2 I: its off-diagonal elements (2,1), (0,2), (1,0) are w2 w1, w0 w2, w1 w0
+    Wc_d = (_dot(b3c, b2c_dd) - Wc[2] * Wc[1], _dot(b1c, b3c_dd) - Wc[0] * Wc[2], _dot(b2c, b1c_dd) - Wc[1] * Wc[0])
+    return (b1c, b2c, b3c), Wc, Wc_d
+
+
+def _columns_to_matrix(cols) -> np.ndarray:
+    return np.array(cols).T
 
 
 def desired_attitude(A: np.ndarray, A_dot: np.ndarray, A_ddot: np.ndarray, ref: FlatReference):
@@ -70,25 +123,10 @@ def desired_attitude(A: np.ndarray, A_dot: np.ndarray, A_ddot: np.ndarray, ref: 
     ``b3_c = -A/|A|``, ``b2_c = (b3_c x b1_d)/|.|``, ``b1_c = b2_c x b3_c``, differentiated
     analytically twice; ``Omega_c = vee(R_c^T R_c')``, ``Omega_c' = vee(R_c^T R_c'' - hat(Omega_c)^2)``.
     """
-    b3c, b3c_d, b3c_dd = unit_vector_derivatives(-A, -A_dot, -A_ddot)
-    cy, sy = math.cos(ref.yaw_rad), math.sin(ref.yaw_rad)
-    b1d = np.array([cy, sy, 0.0])
-    b1d_d = ref.yaw_rate_rps * np.array([-sy, cy, 0.0])
-    b1d_dd = ref.yaw_acc_rps2 * np.array([-sy, cy, 0.0]) - ref.yaw_rate_rps**2 * b1d
-    C = _cross(b3c, b1d)
-    C_d = _cross(b3c_d, b1d) + _cross(b3c, b1d_d)
-    C_dd = _cross(b3c_dd, b1d) + 2.0 * _cross(b3c_d, b1d_d) + _cross(b3c, b1d_dd)
-    b2c, b2c_d, b2c_dd = unit_vector_derivatives(C, C_d, C_dd)
-    b1c = _cross(b2c, b3c)
-    b1c_d = _cross(b2c_d, b3c) + _cross(b2c, b3c_d)
-    b1c_dd = _cross(b2c_dd, b3c) + 2.0 * _cross(b2c_d, b3c_d) + _cross(b2c, b3c_dd)
-    Rc = np.column_stack([b1c, b2c, b3c])
-    Rc_d = np.column_stack([b1c_d, b2c_d, b3c_d])
-    Rc_dd = np.column_stack([b1c_dd, b2c_dd, b3c_dd])
-    Wc = _vee(Rc.T @ Rc_d)
-    Wc_hat = _hat(Wc)
-    Wc_d = _vee(Rc.T @ Rc_dd - Wc_hat @ Wc_hat)
-    return Rc, Wc, Wc_d
+    cols, Wc, Wc_d = _desired_attitude(np.asarray(A, float).tolist(), np.asarray(A_dot, float).tolist(),
+                                       np.asarray(A_ddot, float).tolist(), ref.yaw_rad, ref.yaw_rate_rps,
+                                       ref.yaw_acc_rps2)
+    return _columns_to_matrix(cols), np.array(Wc), np.array(Wc_d)
 
 
 def flat_state(ref: FlatReference, airframe: Airframe,
@@ -174,61 +212,93 @@ class GeometricController:
         self.m = airframe.mass_kg
         self.g = airframe.gravity_mps2
         self.J = np.array(airframe.inertia_kgm2, dtype=float)
-        self.gains = gains or ControllerGains.from_bandwidth(airframe)
-        self.delta1_hat = np.zeros(3) if force_dist_ned_hat is None else np.asarray(force_dist_ned_hat)
-        self.delta2_hat = np.zeros(3) if torque_dist_body_hat is None else np.asarray(torque_dist_body_hat)
+        self.gains = k = gains or ControllerGains.from_bandwidth(airframe)
+        self._J_rows = tuple(tuple(row) for row in self.J.tolist())
+        self._k = tuple(tuple(np.broadcast_to(np.asarray(g, float), 3).tolist())
+                        for g in (k.k_x, k.k_v, k.k_i, k.k_R, k.k_W, k.k_I))
+        self._int_pos_bound = _contribution_bound(k.k_i, k.integral_force_limit_n)
+        self._int_att_bound = _contribution_bound(k.k_I, k.integral_torque_limit_nm)
+        self.set_disturbance_estimate(np.zeros(3) if force_dist_ned_hat is None else force_dist_ned_hat,
+                                      np.zeros(3) if torque_dist_body_hat is None else torque_dist_body_hat)
         self.reset()
 
     def reset(self) -> None:
-        self.int_pos = np.zeros(3)
-        self.int_att = np.zeros(3)
+        self._int_pos = (0.0, 0.0, 0.0)
+        self._int_att = (0.0, 0.0, 0.0)
+
+    @property
+    def int_pos(self) -> np.ndarray:
+        """The position error's integral, m s."""
+        return np.array(self._int_pos)
+
+    @property
+    def int_att(self) -> np.ndarray:
+        """The attitude error's integral, rad s."""
+        return np.array(self._int_att)
 
     def set_disturbance_estimate(self, force_dist_ned: np.ndarray, torque_dist_body: np.ndarray) -> None:
         """Feed forward known fixed disturbances (Delta1, Delta2), e.g. from identification."""
-        self.delta1_hat = np.asarray(force_dist_ned, dtype=float)
-        self.delta2_hat = np.asarray(torque_dist_body, dtype=float)
+        self.delta1_hat = np.array(force_dist_ned, dtype=float)
+        self.delta2_hat = np.array(torque_dist_body, dtype=float)
+        self._d1 = tuple(self.delta1_hat.tolist())
+        self._d2 = tuple(self.delta2_hat.tolist())
 
     def update(self, state: RigidBodyState, ref: FlatReference, dt: float) -> ControlOutput:
-        """One control step: (f, M) for ``state`` tracking ``ref``; integrals advance by ``dt``."""
-        k = self.gains
+        """One control step: (f, M) for ``state`` tracking ``ref``; integrals advance by ``dt``.
+
+        The equations are the module's (Lee 2010, FDCL form), written per component.
+        """
+        (kx, kv, ki, kR, kW, kI) = self._k
         m, g = self.m, self.g
-        R, W = state.rot_body_to_ned, state.rate_body
+        d1, d2 = self._d1, self._d2
+        R = state.rot_body_to_ned.tolist()  # rows
+        W = state.rate_body.tolist()
+        pos, vel = state.pos_ned.tolist(), state.vel_ned.tolist()
+        p_d, v_d, a_d = ref.pos_ned.tolist(), ref.vel_ned.tolist(), ref.acc_ned.tolist()
+        j_d, s_d = ref.jerk_ned.tolist(), ref.snap_ned.tolist()
+        ip = self._int_pos
 
         # ---- position loop
-        e_x = state.pos_ned - ref.pos_ned
-        e_v = state.vel_ned - ref.vel_ned
-        int_term = k.k_i * self.int_pos
-        A = -k.k_x * e_x - k.k_v * e_v - int_term - m * g * _E3 + m * ref.acc_ned - self.delta1_hat
-        b3 = R[:, 2]
-        f = -float(A @ b3)
-        b3_dot = R @ _cross(W, _E3)
-        acc = g * _E3 - (f / m) * b3 + self.delta1_hat / m
-        e_a = acc - ref.acc_ned
-        A_dot = -k.k_x * e_v - k.k_v * e_a - k.k_i * e_x + m * ref.jerk_ned
-        f_dot = -float(A_dot @ b3) - float(A @ b3_dot)
-        jerk = -(f_dot / m) * b3 - (f / m) * b3_dot
-        e_j = jerk - ref.jerk_ned
-        A_ddot = -k.k_x * e_a - k.k_v * e_j - k.k_i * e_v + m * ref.snap_ned
+        e_x = [pos[i] - p_d[i] for i in range(3)]
+        e_v = [vel[i] - v_d[i] for i in range(3)]
+        A = [-kx[i] * e_x[i] - kv[i] * e_v[i] - ki[i] * ip[i] + m * a_d[i] - d1[i] for i in range(3)]
+        A[2] -= m * g
+        b3 = (R[0][2], R[1][2], R[2][2])
+        f = -_dot(A, b3)
+        b3_dot = _mat_vec(R, (W[1], -W[0], 0.0))  # R (Omega x e3)
+        e_a = [-(f / m) * b3[i] + d1[i] / m - a_d[i] for i in range(3)]
+        e_a[2] += g
+        A_dot = [-kx[i] * e_v[i] - kv[i] * e_a[i] - ki[i] * e_x[i] + m * j_d[i] for i in range(3)]
+        f_dot = -_dot(A_dot, b3) - _dot(A, b3_dot)
+        e_j = [-(f_dot / m) * b3[i] - (f / m) * b3_dot[i] - j_d[i] for i in range(3)]
+        A_ddot = [-kx[i] * e_a[i] - kv[i] * e_j[i] - ki[i] * e_v[i] + m * s_d[i] for i in range(3)]
 
-        Rc, Wc, Wc_d = desired_attitude(A, A_dot, A_ddot, ref)
+        cols, Wc, Wc_d = _desired_attitude(A, A_dot, A_ddot, ref.yaw_rad, ref.yaw_rate_rps, ref.yaw_acc_rps2)
 
-        # ---- attitude loop
-        RtRc = R.T @ Rc
-        e_R = 0.5 * _vee(Rc.T @ R - RtRc)
-        W_c_body = RtRc @ Wc
-        e_W = W - W_c_body
-        JW = self.J @ W
-        M = (-k.k_R * e_R - k.k_W * e_W - k.k_I * self.int_att + _cross(W, JW)
-             - self.J @ (_cross(W, W_c_body) - RtRc @ Wc_d) - self.delta2_hat)
+        # ---- attitude loop; R^T R_c has (i, j) = column i of R . column j of R_c
+        Rcol = ((R[0][0], R[1][0], R[2][0]), (R[0][1], R[1][1], R[2][1]), b3)
+        RtRc = tuple(tuple(_dot(Rcol[i], cols[j]) for j in range(3)) for i in range(3))
+        # e_R = 1/2 vee(R_c^T R - R^T R_c) = 1/2 vee(X^T - X), X = R^T R_c
+        e_R = (0.5 * (RtRc[1][2] - RtRc[2][1]), 0.5 * (RtRc[2][0] - RtRc[0][2]), 0.5 * (RtRc[0][1] - RtRc[1][0]))
+        W_c_body = _mat_vec(RtRc, Wc)
+        JW = _mat_vec(self._J_rows, W)
+        gyro = _cross(W, JW)
+        W_x_Wc = _cross(W, W_c_body)
+        RtRc_Wcd = _mat_vec(RtRc, Wc_d)
+        J_ff = _mat_vec(self._J_rows, (W_x_Wc[0] - RtRc_Wcd[0], W_x_Wc[1] - RtRc_Wcd[1], W_x_Wc[2] - RtRc_Wcd[2]))
+        ia = self._int_att
+        M = [-kR[i] * e_R[i] - kW[i] * (W[i] - W_c_body[i]) - kI[i] * ia[i] + gyro[i] - J_ff[i] - d2[i]
+             for i in range(3)]
 
         # ---- integrals, clamped so that their contribution stays within the limits
-        self.int_pos = _clamp_contribution(self.int_pos + dt * e_x, k.k_i, k.integral_force_limit_n)
-        self.int_att = _clamp_contribution(self.int_att + dt * e_R, k.k_I, k.integral_torque_limit_nm)
+        bp, ba = self._int_pos_bound, self._int_att_bound
+        self._int_pos = tuple(min(max(ip[i] + dt * e_x[i], -bp[i]), bp[i]) for i in range(3))
+        self._int_att = tuple(min(max(ia[i] + dt * e_R[i], -ba[i]), ba[i]) for i in range(3))
 
-        return ControlOutput(max(f, 0.0), M, Rc, Wc, e_x, e_R)
+        return ControlOutput(max(f, 0.0), np.array(M), _columns_to_matrix(cols), np.array(Wc), np.array(e_x),
+                             np.array(e_R))
 
 
-def _clamp_contribution(integral: np.ndarray, gain: np.ndarray, limit: float) -> np.ndarray:
-    """Anti-windup: clip each axis so that |gain * integral| <= limit."""
-    bound = limit / np.maximum(gain, 1e-12)
-    return np.clip(integral, -bound, bound)
+def _contribution_bound(gain: np.ndarray, limit: float) -> tuple:
+    """Anti-windup: the bound on each axis of an integral such that |gain * integral| <= limit."""
+    return tuple((limit / np.maximum(np.broadcast_to(np.asarray(gain, float), 3), 1e-12)).tolist())
