@@ -122,6 +122,7 @@ class Simulation:
         self.delta1 = np.asarray(scenario.force_dist_ned_n, dtype=float)
         self.delta2 = np.asarray(scenario.torque_dist_body_nm, dtype=float)
         self._field = self.model.scalar_field()
+        self._specific_force = self.model.scalar_specific_force()
         self._d1, self._d2 = self.delta1.tolist(), self.delta2.tolist()
         self.k = 0
         self.ground = scenario.ground
@@ -193,7 +194,7 @@ class Simulation:
         new = np.array(out)[None, :]
         # one Newton step of the polar decomposition keeps R on SO(3): R <- R (3 I - R^T R) / 2
         R = new[0, ROT].reshape(3, 3)
-        new[0, ROT] = (R @ (1.5 * np.eye(3) - 0.5 * (R.T @ R))).reshape(9)
+        new[0, ROT] = (1.5 * R - 0.5 * (R @ (R.T @ R))).reshape(9)
         if self.ground is not None:
             self._ground_contact(new)
         self._state = new
@@ -204,7 +205,7 @@ class Simulation:
         if self.on_ground:  # the ground's reaction balances gravity
             sf = new[0, ROT].reshape(3, 3).T @ np.array([0.0, 0.0, -self.airframe.gravity_mps2])
         else:
-            sf = self.model.specific_force_body(new, thrust, self.wind_ned, self.delta1)[0]
+            sf = np.array(self._specific_force(new[0].tolist(), thrust, self.wind_ned.tolist(), self._d1))
         imu = self.scenario.imu
         noise = self.rng_imu.standard_normal(6)
         accel = sf + imu.accel_bias_mps2 + imu.accel_noise_mps2 * noise[:3]

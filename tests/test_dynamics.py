@@ -141,6 +141,19 @@ def test_scalar_field_matches_the_batch_derivative(airframe):
                                    rtol=1e-12, atol=1e-12)
 
 
+def test_scalar_specific_force_matches_the_batch_one(airframe):
+    """The simulator's accelerometer uses the float form; it must be the same model."""
+    rng = np.random.default_rng(9)
+    model = RigidBodyModel(airframe)
+    specific_force = model.scalar_specific_force()
+    s = random_batch(rng, 20)
+    for i in range(20):
+        f, w, d1 = rng.uniform(5, 30), rng.normal(size=3) * 4, rng.normal(size=3)
+        batch = model.specific_force_body(s[i : i + 1], f, w, d1)[0]
+        np.testing.assert_allclose(specific_force(s[i].tolist(), f, w.tolist(), d1.tolist()), batch,
+                                   rtol=1e-12, atol=1e-12)
+
+
 def test_scalar_rk4_matches_the_batch_rk4(airframe):
     from companion.model.integrators import rk4_step_scalar
 

@@ -149,6 +149,31 @@ class RigidBodyModel:
         return self.derivative(state[None, :], thrust_n, moment_body_nm, wind_ned, force_dist_ned,
                                torque_dist_body)[0]
 
+    def scalar_specific_force(self):
+        """specific_force_body() for one state as a list of 18 floats, in plain float arithmetic (the
+        simulator's accelerometer): ``a = (-f e3 + D + R^T Delta1) / m`` (paper-notes item 1), with
+        D the drag of paper eq. 6 and the linear term.
+
+        Returns ``a(s, thrust, wind, Delta1) -> [ax, ay, az]`` with wind and Delta1 3-sequences.
+        """
+        inv_m = self.inv_mass
+        kx, ky, kz = self.half_rho_cd.tolist()
+        lx, ly, lz = np.broadcast_to(self.k_lin, 3).tolist()
+        sqrt = math.sqrt
+
+        def specific_force(s, f, w, d1):
+            ax, ay, az = s[3] - w[0], s[4] - w[1], s[5] - w[2]
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = s[6:15]
+            bx = r00 * ax + r10 * ay + r20 * az  # v_r = R^T (v - v_w)
+            by = r01 * ax + r11 * ay + r21 * az
+            bz = r02 * ax + r12 * ay + r22 * az
+            sp = sqrt(bx * bx + by * by + bz * bz)
+            return [(-(kx * sp + lx) * bx + r00 * d1[0] + r10 * d1[1] + r20 * d1[2]) * inv_m,
+                    (-(ky * sp + ly) * by + r01 * d1[0] + r11 * d1[1] + r21 * d1[2]) * inv_m,
+                    (-(kz * sp + lz) * bz - f + r02 * d1[0] + r12 * d1[1] + r22 * d1[2]) * inv_m]
+
+        return specific_force
+
     def scalar_field(self):
         """The same vector field (paper eqs. 1-5) for one state as a list of 18 floats, in plain float
         arithmetic: a single vehicle (the simulator's plant) pays no per-call array overhead.

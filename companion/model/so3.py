@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 # Below this angle the series forms are used; their truncation error is below 1e-16 there.
 _SMALL_ANGLE_RAD = 1e-4
@@ -142,6 +141,8 @@ def exp_batch(w: np.ndarray) -> np.ndarray:
     ``[cos(t/2), sin(t/2) w/t]``, exact near 0), which costs half as much as Rodrigues in numpy
     on the filter's 31 sigma points.
     """
+    from scipy.spatial.transform import Rotation  # here: its import costs a quarter second at every start
+
     w = np.asarray(w, dtype=float)
     flat = w.reshape(-1, 3)
     return Rotation.from_rotvec(flat).as_matrix().reshape(w.shape[:-1] + (3, 3))
