@@ -139,7 +139,9 @@ def test_a_log_streamed_to_foxglove_for_a_debrief(live, tmp_path, command):
             if s.connect_ex(("127.0.0.1", ws_port)) == 0:
                 break
         time.sleep(0.05)
-    client = subprocess.run(["node", CLIENT, f"ws://127.0.0.1:{ws_port}", ",".join(TOPICS), "8"], capture_output=True,
+    # the client reads until the command's server closes (its last record sent), however long a loaded machine
+    # takes to stream the log
+    client = subprocess.run(["node", CLIENT, f"ws://127.0.0.1:{ws_port}", ",".join(TOPICS), "50"], capture_output=True,
                             text=True, timeout=60)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0 and client.returncode == 0, (err[-2000:], client.stderr[-2000:])

@@ -24,6 +24,7 @@ from companion.logs.channels import CHANNELS
 
 DEFAULT_PORT = 8765  # Foxglove's default connection string (ws://localhost:8765)
 BACKLOG_MESSAGES = 1024  # per client: the SDK's queue; the oldest message is dropped when it is full
+CLOSE_LINGER_S = 1.0  # at close, for the clients' queues to drain (LiveView.close)
 
 
 def parse_listen(text: str) -> tuple[str, int]:
@@ -85,6 +86,10 @@ class LiveView:
             self.wanted_topics = {t: bool(i) for t, i in self._subscribers.items()}
 
     def close(self) -> None:
+        """Stop the server; where a client still subscribes, CLOSE_LINGER_S first: the SDK's stop() drops what
+        its queues have not sent yet (a debrief's last records, seen lost on a loaded machine)."""
+        if any(self.wanted_topics.values()):
+            time.sleep(CLOSE_LINGER_S)
         self.server.stop()
 
 

@@ -1,6 +1,7 @@
 // A Foxglove WebSocket client, Foxglove's own (@foxglove/ws-protocol over the `ws` package), for
 // tests/test_live_view.py and bench/bench_live.py:
 //   node ws_client.mjs ws://HOST:PORT TOPIC[,TOPIC...] SECONDS [STALL_AFTER_S STALL_FOR_S]
+// It ends when the server closes the connection, or after SECONDS.
 // It subscribes to the topics as soon as the server advertises them and prints, one JSON object a line:
 // the server's info ({"serverInfo": ...}), each channel it subscribed to ({"channel": ...}), and every message
 // ({"topic", "logTimeNs", "data"}: the payload as UTF-8 text). With STALL_AFTER_S it stops reading from the
@@ -43,6 +44,7 @@ client.on("open", () => {
     }, Number(stallAfterText) * 1000);
   }
 });
+ws.on("close", () => process.exit(0)); // the server stopped: everything it sent has been read
 setTimeout(() => {
   client.close();
   process.exit(0);
