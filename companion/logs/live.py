@@ -142,16 +142,15 @@ def wait_for_client(view: LiveView, timeout_s: float | None = None, say=print) -
 def stream_log(paths: list[str], view: LiveView, speed: float = 1.0) -> int:
     """A service log's JSON records to the live view at their own pace (``speed`` x; 0: as fast as it goes),
     the bytes the file holds; the records sent."""
-    from mcap.reader import make_reader
+    from companion.logs.reader import iter_records
 
     pacer, sent = Pacer(speed), 0
     for path in paths:
-        with open(path, "rb") as fh:
-            for _, channel, message in make_reader(fh).iter_messages(log_time_order=True):
-                if channel.topic not in view.channels:
-                    continue
-                pacer.wait(message.log_time)
-                if view.wanted(channel.topic):
-                    view.send(channel.topic, message.log_time, bytes(message.data))
-                    sent += 1
+        for channel, log_time, data in iter_records(path):
+            if channel.topic not in view.channels:
+                continue
+            pacer.wait(log_time)
+            if view.wanted(channel.topic):
+                view.send(channel.topic, log_time, bytes(data))
+                sent += 1
     return sent
