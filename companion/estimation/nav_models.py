@@ -110,6 +110,10 @@ class NavNoise:
         return var * max(1.0, age_s / dt_s) if dt_s > 0.0 else var
 
 
+_DIAG3 = (np.arange(3), np.arange(3))  # the diagonal of the first 3x3 block
+_CROSS3 = (np.arange(3, 6), np.arange(3))  # of the block below it
+_CROSS3_T = (np.arange(3), np.arange(3, 6))  # of the block right of it
+
 class NavProcessModel:
     def __init__(self, airframe: Airframe, layout: NavLayout, wind: WindProcess, noise: NavNoise,
                  kinematic: bool = False, specific_force: AccelerometerModel | None = None):
@@ -123,6 +127,13 @@ class NavProcessModel:
         if layout.wind_rate != (wind.kind == "constant_rate"):
             raise ValueError("the layout's wind-rate block must match the wind process model")
         self._cache_dt: float | None = None
+        self._wind_dim = 6 if layout.wind_rate else 3
+        walks = [(layout.tangent_slice(name), q) for carried, name, q in (
+            (layout.force_disturbance, "force_dist", noise.q_force_dist), (layout.accel_bias, "accel_bias",
+             noise.q_accel_bias), (layout.thrust_scale, "thrust_scale", noise.q_thrust_scale)) if carried]
+        self._walks = [(sl.stop - sl.start, q) for sl, q in walks]  # random walks: (their dof, q)
+        diagonal = np.array(list(range(9)) + [i for sl, _ in walks for i in range(sl.start, sl.stop)])
+        self._q_diagonal = (diagonal, diagonal)
         self._pos, self._vel = layout.vector_slice("pos"), layout.vector_slice("vel")
         self._bias = layout.vector_slice("accel_bias") if layout.accel_bias else None
         self._scale = layout.vector_slice("thrust_scale") if layout.thrust_scale else None
@@ -130,36 +141,36 @@ class NavProcessModel:
         self._offset = offset if np.any(offset != 0.0) else None  # the calibrated sensor offset
 
     def _transition(self, dt: float):
+        """(Phi^T, G^T, Q) over ``dt``: the linear part of the model on the Euclidean vector as right-multiplied
+        matrices, ``X+ = X Phi^T + a G^T`` (position by velocity, wind by its rate, the rate by F_w), and the
+        process noise. Q: position and velocity random walks (the kinematic model's accelerometer noise as an
+        input), the mid-point of two white gyro samples plus bias instability, the wind process's block, and
+        the random walks of the carried disturbance, offset and thrust scale."""
         # IMU intervals differ in the last bits; a microsecond is the vehicle clock's resolution
         if self._cache_dt is None or abs(dt - self._cache_dt) > 5e-7:
             Fw, Qw = self.wind.transition(dt)
             L, nz = self.layout, self.noise
-            Q = np.zeros((L.dof, L.dof))
-            Q[0:3, 0:3] = np.eye(3) * nz.q_pos**2 * dt
             q_vel2 = nz.q_vel**2 * dt
             if self.kinematic:  # the accelerometer's white noise enters as an input
                 q_vel2 += 0.5 * (nz.accel_noise_mps2 * dt) ** 2
-            Q[3:6, 3:6] = np.eye(3) * q_vel2
-            # mid-point of two white gyro samples, plus bias instability
-            Q[6:9, 6:9] = np.eye(3) * (0.5 * (nz.gyro_noise_rps * dt) ** 2 + nz.q_att**2 * dt)
-            k = 6 if L.wind_rate else 3
+            q_att2 = 0.5 * (nz.gyro_noise_rps * dt) ** 2 + nz.q_att**2 * dt
+            diagonal = [nz.q_pos**2 * dt] * 3 + [q_vel2] * 3 + [q_att2] * 3
+            for n, q in self._walks:
+                diagonal += [q**2 * dt] * n
+            # filled in place from index arrays made once: this runs at every IMU sample of a real log, whose
+            # intervals jitter by more than the cache's microsecond
+            Q = np.zeros((L.dof, L.dof))
+            Q[self._q_diagonal] = diagonal
+            k = self._wind_dim
             Q[9 : 9 + k, 9 : 9 + k] = Qw
-            for carried, name, q in ((L.force_disturbance, "force_dist", nz.q_force_dist),
-                                     (L.accel_bias, "accel_bias", nz.q_accel_bias),
-                                     (L.thrust_scale, "thrust_scale", nz.q_thrust_scale)):
-                if carried:  # random walks
-                    sl = L.tangent_slice(name)
-                    Q[sl, sl] = np.eye(sl.stop - sl.start) * q**2 * dt
-            # the linear part of the model on the Euclidean vector, as right-multiplied matrices:
-            # X+ = X Phi^T + a G^T (position by velocity, wind by its rate, the rate by F_w)
             m = L.dof - 3
-            Phi = np.eye(m)
-            Phi[0:3, 3:6] = np.eye(3) * dt
-            Phi[6 : 6 + k, 6 : 6 + k] = Fw
-            G = np.zeros((m, 3))
-            G[0:3] = np.eye(3) * (0.5 * dt * dt)
-            G[3:6] = np.eye(3) * dt
-            self._PhiT, self._GT, self._Q = Phi.T.copy(), G.T.copy(), Q
+            PhiT = np.eye(m)
+            PhiT[_CROSS3] = dt
+            PhiT[6 : 6 + k, 6 : 6 + k] = Fw.T
+            GT = np.zeros((3, m))
+            GT[_DIAG3] = 0.5 * dt * dt
+            GT[_CROSS3_T] = dt
+            self._PhiT, self._GT, self._Q = PhiT, GT, Q
             self._cache_dt = dt
         return self._PhiT, self._GT, self._Q
 

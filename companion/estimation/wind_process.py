@@ -30,6 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 VERTICAL_RATE_STD = 1e-3  # m/s^2: the vertical rate's 1-sigma under the vertical prior (module docstring)
+# the diagonals of the 3x3 blocks of a (6, 6) matrix: upper left, upper right, its transpose, lower right
+_DIAG_UPPER = (np.arange(3), np.arange(3))
+_DIAG_CROSS = (np.arange(3), np.arange(3, 6))
+_DIAG_CROSS_T = (np.arange(3, 6), np.arange(3))
+_DIAG_LOWER = (np.arange(3, 6), np.arange(3, 6))
 
 
 @dataclass(frozen=True)
@@ -70,8 +75,8 @@ class WindProcess:
         return F, Q
 
     def _isotropic(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        I3 = np.eye(3)
         if self.kind == "random_walk":
+            I3 = np.eye(3)
             return I3.copy(), I3 * (self.q_wind**2 * dt)
         tau = self.rate_tau_s
         if math.isinf(tau):
@@ -84,8 +89,14 @@ class WindProcess:
             h = tau**2 * (dt - 2.0 * tau * (1.0 - a) + 0.5 * tau * (1.0 - a * a))
             k = tau * (tau * (1.0 - a) - 0.5 * tau * (1.0 - a * a))
             m = 0.5 * tau * (1.0 - a * a)
-        F = np.block([[I3, g * I3], [np.zeros((3, 3)), a * I3]])
         q_r2 = self.q_rate**2
-        Q = np.block([[(q_r2 * h + self.q_wind**2 * dt) * I3, q_r2 * k * I3],
-                      [q_r2 * k * I3, q_r2 * m * I3]])
+        # filled in place (np.block costs more than the rest of a filter step's set-up)
+        F = np.zeros((6, 6))
+        F[_DIAG_UPPER] = 1.0
+        F[_DIAG_CROSS] = g
+        F[_DIAG_LOWER] = a
+        Q = np.zeros((6, 6))
+        Q[_DIAG_UPPER] = q_r2 * h + self.q_wind**2 * dt
+        Q[_DIAG_CROSS] = Q[_DIAG_CROSS_T] = q_r2 * k
+        Q[_DIAG_LOWER] = q_r2 * m
         return F, Q
