@@ -32,6 +32,21 @@ def pytest_collection_finish(session):
     tr.write_line(f"  bring them in with: {INSTALL_COMMAND}", yellow=True)
 
 
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker more than the CPUs this process may use. A third of the suite's time is flights that
+    run on the wall clock (SITL and service processes at real time or 2x, over UDP) and leave a core mostly
+    idle; the extra worker fills it (measured on 2 cores: 88% of the CPU busy with 2 workers, 96% with 3).
+    PYTEST_XDIST_AUTO_NUM_WORKERS, where set, decides instead, as in pytest-xdist."""
+    env = os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS")
+    if env is not None and env.strip().isdigit():
+        return int(env)
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    return cpus + 1
+
+
 @pytest.fixture(scope="session")
 def demo_flight(tmp_path_factory):
     """A 6 s case-3 `companion demo` flight: its printed RMSEs (streamed, logged), its service log, its truth."""
