@@ -127,30 +127,20 @@ def test_rk4_is_fourth_order_on_the_quadrotor_dynamics(airframe):
     assert all(14.0 < r < 18.0 for r in ratios), (errors, ratios)
 
 
-def test_scalar_field_matches_the_batch_derivative(airframe):
-    """The simulator's plant uses the float form; it must be the same vector field."""
+def test_the_float_forms_are_the_batch_model(airframe):
+    """The simulator's plant and accelerometer use the float forms (scalar_field, scalar_specific_force): the same
+    vector field (paper eqs. 1-5) and specific force (paper-notes item 1) as the batch forms."""
     rng = np.random.default_rng(7)
     model = RigidBodyModel(airframe)
-    field = model.scalar_field()
+    field, specific_force = model.scalar_field(), model.scalar_specific_force()
     s = random_batch(rng, 20)
     for i in range(20):
         f, M, w = rng.uniform(5, 30), rng.normal(size=3) * 0.1, rng.normal(size=3) * 4
         d1, d2 = rng.normal(size=3), rng.normal(size=3) * 0.2
-        batch = model.derivative(s[i : i + 1], f, M, w, d1, d2)[0]
-        np.testing.assert_allclose(field(s[i].tolist(), f, M.tolist(), w.tolist(), d1.tolist(), d2.tolist()), batch,
-                                   rtol=1e-12, atol=1e-12)
-
-
-def test_scalar_specific_force_matches_the_batch_one(airframe):
-    """The simulator's accelerometer uses the float form; it must be the same model."""
-    rng = np.random.default_rng(9)
-    model = RigidBodyModel(airframe)
-    specific_force = model.scalar_specific_force()
-    s = random_batch(rng, 20)
-    for i in range(20):
-        f, w, d1 = rng.uniform(5, 30), rng.normal(size=3) * 4, rng.normal(size=3)
-        batch = model.specific_force_body(s[i : i + 1], f, w, d1)[0]
-        np.testing.assert_allclose(specific_force(s[i].tolist(), f, w.tolist(), d1.tolist()), batch,
+        x, args = s[i].tolist(), (w.tolist(), d1.tolist())
+        np.testing.assert_allclose(field(x, f, M.tolist(), *args, d2.tolist()),
+                                   model.derivative(s[i : i + 1], f, M, w, d1, d2)[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(specific_force(x, f, *args), model.specific_force_body(s[i : i + 1], f, w, d1)[0],
                                    rtol=1e-12, atol=1e-12)
 
 
