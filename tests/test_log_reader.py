@@ -53,7 +53,7 @@ def test_overlapping_chunks_come_out_in_the_librarys_order(tmp_path, compression
         summary = make_reader(fh).get_summary()
     starts = [(ci.message_start_time, ci.message_end_time) for ci in summary.chunk_indexes]
     assert len(starts) > 20 and any(a[1] > b[0] for a, b in zip(starts, starts[1:], strict=False))  # overlapping
-    for topics in (None, ("/t1",), ("/t0", "/raw"), ("/absent",)):
+    for topics in (None, (), ("/t1",), ("/t0", "/raw"), ("/absent",)):  # () as None, as the library takes it
         expected = library_order(path, topics)
         assert ours(path, topics) == expected, topics
     assert len(library_order(path)) == 3000

@@ -71,7 +71,7 @@ _ORDER = itemgetter(0, 1, 2)  # log time, chunk offset, record offset in the chu
 def _indexed_records(fh, summary, topics):
     """The messages of the chunks that hold a wanted channel, merged in log-time order: a chunk's messages wait
     until no chunk still to be read can hold an earlier one (the next chunk's start time)."""
-    wanted = {cid: ch for cid, ch in summary.channels.items() if topics is None or ch.topic in topics}
+    wanted = {cid: ch for cid, ch in summary.channels.items() if not topics or ch.topic in topics}  # () as None
     chunks = sorted((ci for ci in summary.chunk_indexes
                      if not ci.message_index_offsets or not wanted.keys().isdisjoint(ci.message_index_offsets)),
                     key=lambda ci: (ci.message_start_time, ci.chunk_start_offset))
