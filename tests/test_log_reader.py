@@ -17,14 +17,23 @@ from companion.logs.sdk_writer import SdkMcapWriter
 from companion.logs.writer import JsonMcapWriter, vector_schema
 
 
-def library_order(path, topics=None):
+def library_records(path, topics=None):
+    """(channel, log time, data) as the mcap library reads them, in its log-time order."""
     with open(path, "rb") as fh:
-        return [(c.topic, m.log_time, bytes(m.data))
-                for _, c, m in make_reader(fh).iter_messages(topics=list(topics) if topics else None)]
+        for _, c, m in make_reader(fh).iter_messages(topics=list(topics) if topics else None):
+            yield c, m.log_time, bytes(m.data)
+
+
+def as_rows(records):
+    return ((c.topic, t, bytes(d)) for c, t, d in records)
+
+
+def library_order(path, topics=None):
+    return list(as_rows(library_records(path, topics)))
 
 
 def ours(path, topics=None):
-    return [(c.topic, t, bytes(d)) for c, t, d in iter_records(str(path), topics)]
+    return list(as_rows(iter_records(str(path), topics)))
 
 
 def write_shuffled(path, compression, seed=0):
@@ -73,20 +82,14 @@ def test_both_writers_logs_and_a_log_cut_short(tmp_path):
         w.close()
         path = tmp_path / name
         assert ours(path) == library_order(path) and len(ours(path)) == 4000, name
-        decoded = [(c.topic, m.log_time, json.loads(m.data) if c.message_encoding == "json" else bytes(m.data))
-                   for _, c, m in make_reader(open(path, "rb")).iter_messages()]
+        decoded = [(c.topic, t, json.loads(d) if c.message_encoding == "json" else d)
+                   for c, t, d in library_records(path)]
         assert list(read_messages(str(path))) == decoded, name
     cut = tmp_path / "cut.mcap"
     data = (tmp_path / "ours.mcap").read_bytes()
     cut.write_bytes(data[: len(data) // 2])  # no summary: the library reads it
-    def library_items():
-        with open(cut, "rb") as fh:
-            for _, c, m in make_reader(fh).iter_messages():
-                yield c.topic, m.log_time, bytes(m.data)
-
-    ours_cut, library_cut = until_error((c.topic, t, bytes(d)) for c, t, d in iter_records(str(cut))), \
-        until_error(library_items())
-    assert ours_cut == library_cut  # the library reads it as it did before (here: it refuses the torn end)
+    # the library reads it as it did before (here: it refuses the torn end)
+    assert until_error(as_rows(iter_records(str(cut)))) == until_error(as_rows(library_records(cut)))
 
 
 def until_error(items):

@@ -114,6 +114,7 @@ _DIAG3 = (np.arange(3), np.arange(3))  # the diagonal of the first 3x3 block
 _CROSS3 = (np.arange(3, 6), np.arange(3))  # of the block below it
 _CROSS3_T = (np.arange(3), np.arange(3, 6))  # of the block right of it
 
+
 class NavProcessModel:
     def __init__(self, airframe: Airframe, layout: NavLayout, wind: WindProcess, noise: NavNoise,
                  kinematic: bool = False, specific_force: AccelerometerModel | None = None):
