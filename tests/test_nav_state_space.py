@@ -57,6 +57,12 @@ def test_the_retraction_is_the_states_and_plus_minus_round_trips(layout):
     z = x.plus(space.to_tangent(dx_filter))
     assert np.allclose(y.vector(), z.vector()) and np.allclose(y.rot_body_to_ned, z.rot_body_to_ned)
     assert np.allclose(y.minus(x), space.to_tangent(dx_filter), atol=1e-12)  # x.plus(dx).minus(x) == dx
+    # the flat form of minus (the smoother's): the same deviation in filter order, and retract undoes it
+    local = space.local(vec, rot, *space.flatten(x))
+    assert np.allclose(local, dx_filter, rtol=0, atol=1e-12)
+    assert np.allclose(space.to_tangent(local), y.minus(x), rtol=0, atol=1e-14)
+    back_vec, back_rot = space.retract(*space.flatten(x), local)
+    assert np.allclose(back_vec, vec, rtol=0, atol=1e-14) and np.allclose(back_rot, rot, rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("layout", LAYOUTS, ids=str)

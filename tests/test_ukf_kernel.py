@@ -120,6 +120,57 @@ def test_a_fixed_noise_and_no_thrust_error_agree(flight):
     _fly_both(_pair(sc, rec, noise=noise), rec)
 
 
+def test_the_kinematic_model_and_its_smoother_agree_with_the_numpy_steps(flight, monkeypatch):
+    """The identification's INS (``UkfConfig(kinematic=True)``, record_history) compiled against the numpy
+    steps: after every sample, and the smoothed states and covariances at the end. The flight has a lost
+    stretch that a fix splits, a covariance that is not positive definite at an interval's start (its
+    factor repaired) and a prediction that is not (its gain solved by the caller, then repaired)."""
+    sc, rec = flight
+    x0 = RigidBodyState.from_array(rec.state[0])
+    filters = [WindUKF(sc.airframe, x0, UkfConfig(compiled=compiled, kinematic=True), record_history=True)
+               for compiled in (True, False)]
+    assert [f.kernel for f in filters] == ["compiled", "numpy"]
+    indefinite_at = 900  # this interval's process noise takes a velocity variance below zero
+    for f in filters:
+        noise_of = f._process_noise
+
+        def bent(dt, f=f, noise_of=noise_of):
+            Q = noise_of(dt)
+            if f._bend:
+                Q = Q.copy()
+                Q[6, 6] -= 1.0
+            return Q
+
+        f._bend = False
+        monkeypatch.setattr(f, "_process_noise", bent)
+    gps = {int(round(t / rec.dt_s)): i for i, t in enumerate(rec.gps_t_arrival_s) if i % 20 == 0}
+    for k in range(len(rec.imu_accel)):
+        for f in filters:
+            if k == 700:
+                f._P = f._P.copy()
+                f._P[3, 3] = -1e-3
+                f._factor_of = None
+            f._bend = k == indefinite_at
+            f.hold_thrust(rec.thrust_n[k - k % 4])
+            if not 300 <= k < 330:
+                f.update(ImuMeasurement(rec.t_s[k + 1], rec.imu_accel[k], rec.imu_gyro[k]))
+        if k + 1 in gps:
+            i = gps[k + 1]
+            for f in filters:
+                f.update(GpsMeasurement(rec.gps_t_sample_s[i], rec.gps_pos_ned[i], rec.gps_vel_ned[i]))
+        _agree(*filters, f"sample {k}")
+    for f in filters:
+        f.flush()
+    assert filters[0].counters == filters[1].counters
+    assert filters[0].counters["covariance_repair"] >= 2 and filters[0].counters["imu_interval_split"] >= 1
+    smoothed = [f.smooth() for f in filters]
+    assert len(smoothed[0]) == len(smoothed[1]) > 1000
+    for (t_a, x_a, P_a), (t_b, x_b, P_b) in zip(*smoothed, strict=True):
+        assert t_a == t_b
+        d = x_a.minus(x_b)
+        assert np.abs(d).max() <= TOL and (np.abs(P_a - P_b) / np.maximum(1.0, np.abs(P_b))).max() <= TOL, t_a
+
+
 def _replay_records(tmp_path, kernel: str, **estimator):
     from mcap.reader import make_reader
 

@@ -234,6 +234,15 @@ class NavStateSpace:
         """``x (+) dx`` of a flat mean, dx in filter order."""
         return vec + dx[3:], rot @ so3.exp(dx[0:3])
 
+    @staticmethod
+    def local(vec: np.ndarray, rot: np.ndarray, vec0: np.ndarray, rot0: np.ndarray) -> np.ndarray:
+        """``x (-) x0`` of two flat means, in filter order: ``[log(R0^T R), vec - vec0]``, so that
+        ``retract(vec0, rot0, local(vec, rot, vec0, rot0))`` is x again (NavState.minus, reordered)."""
+        out = np.empty(vec.shape[0] + 3)
+        out[0:3] = so3.minus(rot, rot0)
+        np.subtract(vec, vec0, out=out[3:])
+        return out
+
     def sigma_points(self, vec: np.ndarray, rot: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``X_0 = x``, ``X_i = x (+) S_i``, ``X_n+i = x (+) -S_i`` for the columns S_i of S, a scaled lower
         Cholesky factor of the covariance in filter order: (deviations (2n+1, n) [dtheta | Euclidean

@@ -120,13 +120,16 @@ class _Event:
 
 @dataclass
 class StepRecord:
-    """What the smoother needs from one interval k -> k+1."""
+    """What the smoother needs from one interval k -> k+1, as the filter keeps its mean (the Euclidean parts
+    and the rotation) and its matrices (filter order, NavStateSpace)."""
 
     t_s: float  # time of x_k|k
-    mean: NavState
-    cov: np.ndarray
-    mean_pred: NavState
-    cov_pred: np.ndarray
+    vec: np.ndarray  # x_k|k
+    rot: np.ndarray
+    cov: np.ndarray  # P_k|k
+    vec_pred: np.ndarray  # x_k+1|k
+    rot_pred: np.ndarray
+    cov_pred: np.ndarray  # P_k+1|k
     gain: np.ndarray  # G_k = Cov(x_k, x_k+1) P_k+1|k^-1
 
 
@@ -176,7 +179,7 @@ class WindUKF(WindEstimator):
         self._factor: np.ndarray | None = None
         self._accel_var = c.noise.accel_noise_mps2**2
         nz = c.noise
-        if nz.accel_noise_max_mps2 is None:
+        if nz.accel_noise_max_mps2 is None or c.kinematic:  # the kinematic model's input noise is fixed (in Q)
             self.accel_noise = None
         elif nz.accel_noise_source == "vibration":
             self.accel_noise = VibrationNoise(nz.accel_noise_mps2, nz.accel_noise_max_mps2, nz.accel_noise_tau_s,
@@ -192,6 +195,9 @@ class WindUKF(WindEstimator):
         self._kernel = None
         if self._wants_kernel:
             self._adopt_kernel(KERNEL.function if KERNEL.pending else KERNEL.load())
+        # the kinematic model's own (an offline INS: it waits for the kernel where it is being loaded)
+        self._kinematic_kernel = KERNEL.load() and KERNEL.kinematic if c.compiled and c.kinematic else None
+        self._kernel_weights = (np.ascontiguousarray(self.weights.mean), np.ascontiguousarray(self.weights.cov))
         self.last_nis: dict[str, float] = {}
         self._last_velocity_t_s = -math.inf  # the autopilot velocity's last sample (its correlation)
         self.last_accel_innovation = np.zeros(3)  # measured minus predicted specific force, m/s^2
@@ -508,7 +514,7 @@ class WindUKF(WindEstimator):
     @property
     def kernel(self) -> str:
         """Which runs the IMU interval: "compiled" (ukf_kernel) or "numpy" (the reference steps)."""
-        return "compiled" if self._kernel is not None else "numpy"
+        return "compiled" if self._kernel is not None or self._kinematic_kernel is not None else "numpy"
 
     def _adopt_kernel(self, function) -> None:
         if function is not None:
@@ -535,6 +541,9 @@ class WindUKF(WindEstimator):
         return model, layout, np.ascontiguousarray(self.weights.mean), np.ascontiguousarray(self.weights.cov)
 
     def _imu_step(self, ev: _Event, dt: float) -> None:
+        if self._kinematic_kernel is not None:
+            self._imu_step_kinematic(ev, dt)
+            return
         if self._kernel is not None:
             self._imu_step_compiled(ev, dt)
             return
@@ -597,6 +606,38 @@ class WindUKF(WindEstimator):
             self._factor_of, self._factor = P_new, factor
         self._set_mean_flat(vec, rot)
         self._P = P_new
+
+    def _imu_step_kinematic(self, ev: _Event, dt: float) -> None:
+        """``_imu_step_numpy`` of the kinematic model in one compiled call (ukf_kernel.kinematic_interval),
+        the smoother's gain with it; the lower factor of P- it returns draws the next interval's points."""
+        t_k = self.t_s
+        accel_k, _, _, gyro_mid = self._interval_inputs(ev)
+        accel_in = 0.5 * (ev.accel + accel_k)
+        offset = self.process._offset
+        if offset is not None:
+            accel_in -= offset
+        P_k = self._P
+        have_factor = P_k is self._factor_of
+        phi_t, g_t, _ = self.process._transition(dt)
+        c = np.ascontiguousarray
+        vec0, rot0, P_k = c(self._vec), c(self._rot), c(P_k)
+        inputs = (self.weights.scale, *self._kernel_weights, accel_in, np.array(gyro_mid), dt, phi_t, g_t,
+                  self._process_noise(dt), self.process.g, self.record_history)
+        out = self._kinematic_kernel(vec0, rot0, P_k, c(self._factor) if have_factor else P_k, have_factor,
+                                     *inputs)
+        if out[0] == kslots.NEEDS_REPAIR:  # as _sqrt_cov: the sigma points from a repaired factor, counted
+            self.counters["covariance_repair"] += 1
+            out = self._kinematic_kernel(vec0, rot0, P_k, c(robust_cholesky(P_k)), True, *inputs)
+        status, vec, rot, P_pred, factor, gain = out
+        self.t_s = ev.t_s
+        if status == kslots.UNSOLVED:  # P- not positive definite: the gain from a general solve (as _record)
+            gain = np.linalg.solve(P_pred.T, gain.T).T
+        elif self.record_history:
+            self._factor_of, self._factor = P_pred, factor
+        if self.record_history:
+            self.history.append(StepRecord(t_k, vec0, rot0, P_k, vec, rot, P_pred, gain))
+        self._set_mean_flat(vec, rot)
+        self._P = P_pred
 
     def _imu_step_numpy(self, ev: _Event, dt: float) -> None:
         """One IMU interval t_k -> t_k+1, fusing the accelerometer sample of t_k.
@@ -809,7 +850,7 @@ class WindUKF(WindEstimator):
         cross = (dx.T * w.cov) @ Z
         C = cross[:, :n]
         P_filt = P_k.copy()  # P_k is the interval's prior, not modified since
-        corr = np.zeros(n)
+        corr = np.zeros(n)  # filter order
         if update is not None:
             Pyy_inv, nu, Pxy = update
             K_y = cross[:, n:] @ Pyy_inv
@@ -817,10 +858,8 @@ class WindUKF(WindEstimator):
             P_filt -= K_y @ cross[:, n:].T
             C = C - K_y @ Pxy.T
         G = np.linalg.solve(P_next.T, C.T).T
-        filtered = self.mean.plus(space.to_tangent(corr))
-        predicted = space.unflatten(vec.copy(), rot.copy(), self._template)
-        self.history.append(StepRecord(t_k, filtered, space.cov_to_tangent(P_filt), predicted,
-                                       space.cov_to_tangent(P_next), space.cov_to_tangent(G)))
+        vec_f, rot_f = space.retract(self._vec, self._rot, corr)
+        self.history.append(StepRecord(t_k, vec_f, rot_f, P_filt, vec.copy(), rot.copy(), P_next, G))
 
     def _gps_update(self, fix: GpsMeasurement) -> None:
         self._last_gps = fix
@@ -949,10 +988,11 @@ class WindUKF(WindEstimator):
         """(record, smoothed state, smoothed covariance) from the newest record back (RTS, as in smooth)."""
         if not self.record_history:
             raise RuntimeError("smoothing needs a filter built with record_history=True")
-        xs, Ps = self.mean, self.cov
-        for rec in reversed(self.history):
-            delta = xs.minus(rec.mean_pred)
-            xs = rec.mean.plus(rec.gain @ delta)
+        space, template = self.space, self._template
+        vec, rot, Ps = self._vec, self._rot, self._P
+        for rec in reversed(self.history):  # in filter order, on the flat means (NavStateSpace)
+            delta = space.local(vec, rot, rec.vec_pred, rec.rot_pred)
+            vec, rot = space.retract(rec.vec, rec.rot, rec.gain @ delta)
             Ps = rec.cov + rec.gain @ (Ps - rec.cov_pred) @ rec.gain.T
             Ps = 0.5 * (Ps + Ps.T)
-            yield rec, xs, Ps
+            yield rec, space.unflatten(vec, rot, template), space.cov_to_tangent(Ps)

@@ -22,6 +22,10 @@ the interval t_k -> t_k+1 (WindUKF._imu_step, nav_models, nav_state):
   item 4, WindUKF._condition): the Cholesky factor of ``[[Pyy + R, Pxy^T], [Pxy, P-]]`` gives the gain
   and ``P+ = L22 L22^T``, and the correction is retracted onto the mean.
 
+``kinematic_interval`` is the same for the kinematic model (the accelerometer as the input: the INS whose
+smoothed states the identification regresses on), with the smoother's gain of the interval
+(docs/performance.md "The test suite").
+
 The caller (WindUKF) keeps everything that is not arithmetic: counters, resets, the queues, the smoother's
 records. The service runs this compiled ahead of time (``python -m companion.estimation.ukf_kernel --aot``,
 which ukf_kernel_api runs once per machine), so that its process never imports numba.
@@ -39,6 +43,7 @@ from numba import njit
 from companion.estimation.ukf_kernel_slots import (
     FUSED,
     GATED,
+    KINEMATIC_SIGNATURE,
     L_BIAS,
     L_DIST,
     L_POS,
@@ -58,6 +63,7 @@ from companion.estimation.ukf_kernel_slots import (
     PROPAGATED,
     SIGNATURE,
     SINGULAR,
+    UNSOLVED,
 )
 from companion.model import so3
 
@@ -105,6 +111,78 @@ def cholesky_lower(A, out):
     return True
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _sigma_points(vec, rot, P, factor, have_factor, scale, S, X, R):
+    """The scaled lower factor ``S = scale chol(P)`` (``scale factor`` where ``have_factor``) into S, and
+    the sigma points ``X_0 = x``, ``X_i = x (+) S_i``, ``X_n+i = x (+) -S_i`` into X (rows [dtheta | the
+    Euclidean parts]) and R (their rotations ``R exp(hat(dtheta))``): NavStateSpace.sigma_points
+    (paper-notes items 3, 5). False, the arrays unfinished, where P is not positive definite."""
+    n = S.shape[0]
+    m = n - 3
+    if have_factor:
+        for i in range(n):
+            for j in range(n):
+                S[i, j] = factor[i, j]
+    elif not cholesky_lower(P, S):
+        return False
+    for i in range(n):
+        for j in range(i + 1):
+            S[i, j] *= scale
+    for j in range(3):
+        X[0, j] = 0.0
+    for j in range(m):
+        X[0, 3 + j] = vec[j]
+    for i in range(n):
+        for j in range(n):
+            X[1 + i, j] = X[0, j] + S[j, i]
+            X[1 + n + i, j] = X[0, j] - S[j, i]
+    # only the first three columns of S carry attitude: the other points keep the mean's rotation
+    for p in range(X.shape[0]):
+        for a in range(3):
+            for b in range(3):
+                R[p, a, b] = rot[a, b]
+    E_p = np.empty((3, 3))
+    for i in range(1, 4):
+        _rodrigues(X[i, 0], X[i, 1], X[i, 2], E_p)
+        _matmul33(rot, E_p, R[i])
+        _matmul33(rot, E_p.T, R[n + i])  # exp(-hat(w)) = exp(hat(w))^T
+    return True
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _deviations(Z, X, E, w_mean):
+    """The weighted mean of Z's columns after the attitude's three (``sum W_i Z_i``), taken out of every
+    row, and the attitude deviations of the points after every rotation is right-multiplied by E, exactly
+    ``E^T dtheta`` (NavStateSpace.rotated_deviations), into the first three. Returns the means."""
+    npts, width = Z.shape
+    means = np.zeros(width - 3)
+    for p in range(npts):
+        w = w_mean[p]
+        for j in range(width - 3):
+            means[j] += w * Z[p, 3 + j]
+    for p in range(npts):
+        for j in range(width - 3):
+            Z[p, 3 + j] -= means[j]
+        for k in range(3):
+            Z[p, k] = X[p, 0] * E[0, k] + X[p, 1] * E[1, k] + X[p, 2] * E[2, k]
+    return means
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lower_gram(Z, w_cov):
+    """The lower triangle of ``sum W_i Z_i Z_i^T``, the upper one zero (the caller mirrors it)."""
+    npts, width = Z.shape
+    C = np.zeros((width, width))
+    for p in range(npts):
+        w = w_cov[p]
+        zp = Z[p]
+        for a in range(width):
+            wa = w * zp[a]
+            for b in range(a + 1):
+                C[a, b] += wa * zp[b]
+    return C
+
+
 @njit(cache=True, error_model="numpy")
 def imu_interval(vec, rot, P, factor, have_factor, measured, scale, w_mean, w_cov, accel_k, gyro_mid,
                  thrust_k, thrust_next, thrust_sd, dt, phi_t, g_t, q_filter, model, layout, gate,
@@ -123,35 +201,11 @@ def imu_interval(vec, rot, P, factor, have_factor, measured, scale, w_mean, w_co
 
     # -- the scaled factor and the sigma points [dtheta | the Euclidean parts]
     S = np.empty((n, n))
-    if have_factor:
-        for i in range(n):
-            for j in range(n):
-                S[i, j] = factor[i, j]
-    elif not cholesky_lower(P, S):
-        return NEEDS_REPAIR, math.nan, vec, rot, P, empty2, nu
-    for i in range(n):
-        for j in range(i + 1):
-            S[i, j] *= scale
     X = np.empty((npts, n))
-    for j in range(3):
-        X[0, j] = 0.0
-    for j in range(m):
-        X[0, 3 + j] = vec[j]
-    for i in range(n):
-        for j in range(n):
-            X[1 + i, j] = X[0, j] + S[j, i]
-            X[1 + n + i, j] = X[0, j] - S[j, i]
-    # only the first three columns of S carry attitude: the other points keep the mean's rotation
     R = np.empty((npts, 3, 3))
-    for p in range(npts):
-        for a in range(3):
-            for b in range(3):
-                R[p, a, b] = rot[a, b]
+    if not _sigma_points(vec, rot, P, factor, have_factor, scale, S, X, R):
+        return NEEDS_REPAIR, math.nan, vec, rot, P, empty2, nu
     E_p = np.empty((3, 3))
-    for i in range(1, 4):
-        _rodrigues(X[i, 0], X[i, 1], X[i, 2], E_p)
-        _matmul33(rot, E_p, R[i])
-        _matmul33(rot, E_p.T, R[n + i])  # exp(-hat(w)) = exp(hat(w))^T
 
     # -- every point's specific force (y) and propagation, into Z = [dtheta+ | X+ | y]
     inv_mass, g = model[M_INV_MASS], model[M_G]
@@ -214,26 +268,10 @@ def imu_interval(vec, rot, P, factor, have_factor, measured, scale, w_mean, w_co
     _matmul33(E_half, E_half, E)
 
     # -- the weighted means and the deviations; the attitude's are exactly E^T dtheta
-    means = np.zeros(m + 3)
-    for p in range(npts):
-        w = w_mean[p]
-        for j in range(m + 3):
-            means[j] += w * Z[p, 3 + j]
-    for p in range(npts):
-        for j in range(m + 3):
-            Z[p, 3 + j] -= means[j]
-        for k in range(3):
-            Z[p, k] = X[p, 0] * E[0, k] + X[p, 1] * E[1, k] + X[p, 2] * E[2, k]
+    means = _deviations(Z, X, E, w_mean)
 
     # -- the joint covariance of (x_k+1, y_k), exactly symmetric
-    C = np.zeros((nz, nz))
-    for p in range(npts):
-        w = w_cov[p]
-        zp = Z[p]
-        for a in range(nz):
-            wa = w * zp[a]
-            for b in range(a + 1):
-                C[a, b] += wa * zp[b]
+    C = _lower_gram(Z, w_cov)
     if thrust_sd > 0.0:
         col = np.zeros(nz)
         s = -inv_mass * thrust_sd
@@ -337,8 +375,102 @@ def imu_interval(vec, rot, P, factor, have_factor, measured, scale, w_mean, w_co
     return FUSED, nis, vec_mean, rot_new, P_post, L22, nu
 
 
+@njit(cache=True, error_model="numpy")
+def kinematic_interval(vec, rot, P, factor, have_factor, scale, w_mean, w_cov, accel_in, gyro_mid, dt, phi_t, g_t,
+                       q_filter, g, want_gain):
+    """One IMU interval of the kinematic model (an INS: the accelerometer is the input; the identification's
+    smoother), ``WindUKF._imu_step_numpy`` with ``UkfConfig(kinematic=True)``: the sigma points of x_k,
+    ``a = R E_half a_in + g e3`` with ``a_in`` the interval's mean sample less the calibrated offset
+    (NavProcessModel.propagate), ``X+ = X Phi^T + a G^T`` (paper eqs. 1, 3, 5), every rotation right-
+    multiplied by ``E = exp(hat(omega dt))``, and ``P- = sum W_i Z_i Z_i^T + Q``.
+
+    With ``want_gain``, the smoother's gain of the interval as WindUKF._record forms it: with dx_i the
+    sigma deviations of x_k (the columns of S, plus and minus), ``Cov(x_k, x_k+1) = sum W_i dx_i Z_i^T``
+    and ``G = Cov(x_k, x_k+1) P-^-1``, solved with the lower factor L of P-, which is returned for the
+    next interval's sigma points. Returns (status, vec+, rot+, P-, L, G): PROPAGATED; NEEDS_REPAIR (P
+    not positive definite: the caller repairs its factor and calls again); or UNSOLVED (P- not positive
+    definite: no L, and Cov(x_k, x_k+1) in G's place, for the caller to solve)."""
+    n = P.shape[0]
+    m = n - 3
+    npts = 2 * n + 1
+    empty2 = np.empty((0, 0))
+    S = np.empty((n, n))
+    X = np.empty((npts, n))
+    R = np.empty((npts, 3, 3))
+    if not _sigma_points(vec, rot, P, factor, have_factor, scale, S, X, R):
+        return NEEDS_REPAIR, vec, rot, P, empty2, empty2
+
+    E_half = np.empty((3, 3))
+    h = 0.5 * dt
+    _rodrigues(h * gyro_mid[0], h * gyro_mid[1], h * gyro_mid[2], E_half)
+    a_mid = np.empty(3)  # the sample turned to the interval's middle, in the body frame of its start
+    for k in range(3):
+        a_mid[k] = E_half[k, 0] * accel_in[0] + E_half[k, 1] * accel_in[1] + E_half[k, 2] * accel_in[2]
+    Z = np.empty((npts, n))
+    acc = np.empty(3)
+    for p in range(npts):
+        x = X[p, 3:]
+        Rp = R[p]
+        for k in range(3):
+            acc[k] = Rp[k, 0] * a_mid[0] + Rp[k, 1] * a_mid[1] + Rp[k, 2] * a_mid[2]
+        acc[2] += g
+        for j in range(m):
+            v = 0.0
+            for k in range(m):
+                c = phi_t[k, j]
+                if c != 0.0:
+                    v += x[k] * c
+            for k in range(3):
+                c = g_t[k, j]
+                if c != 0.0:
+                    v += acc[k] * c
+            Z[p, 3 + j] = v
+    E = np.empty((3, 3))
+    _matmul33(E_half, E_half, E)
+    means = _deviations(Z, X, E, w_mean)
+    C = _lower_gram(Z, w_cov)
+    P_pred = np.empty((n, n))
+    for a in range(n):
+        for b in range(a + 1):
+            P_pred[a, b] = C[a, b] + q_filter[a, b]
+            P_pred[b, a] = C[a, b] + q_filter[b, a]
+    vec_mean = means.copy()
+    rot_mean = np.empty((3, 3))
+    _matmul33(rot, E, rot_mean)
+    if not want_gain:
+        return PROPAGATED, vec_mean, rot_mean, P_pred, empty2, empty2
+
+    # Cov(x_k, x_k+1): dx_0 = 0, and the point pairs +-S_i share their weight
+    cross = np.zeros((n, n))
+    for i in range(n):
+        w = w_cov[1 + i]
+        wn = w_cov[1 + n + i]
+        for b in range(n):
+            zi, zn = w * Z[1 + i, b], wn * Z[1 + n + i, b]
+            for a in range(i, n):  # S is lower triangular
+                cross[a, b] += S[a, i] * (zi - zn)
+    L = np.empty((n, n))
+    if not cholesky_lower(P_pred, L):
+        return UNSOLVED, vec_mean, rot_mean, P_pred, empty2, cross
+    # G^T = P-^-1 Cov^T: L Y = Cov^T, then L^T G^T = Y
+    Gt = np.empty((n, n))
+    for col in range(n):
+        for a in range(n):
+            v = cross[col, a]
+            for k in range(a):
+                v -= L[a, k] * Gt[k, col]
+            Gt[a, col] = v / L[a, a]
+        for a in range(n - 1, -1, -1):
+            v = Gt[a, col]
+            for k in range(a + 1, n):
+                v -= L[k, a] * Gt[k, col]
+            Gt[a, col] = v / L[a, a]
+    return PROPAGATED, vec_mean, rot_mean, P_pred, L, Gt.T.copy()
+
+
 def warm_up(dof: int = 15) -> None:
-    """Compile ``imu_interval`` just in time (or load it from numba's cache) by running it once."""
+    """Compile ``imu_interval`` just in time (or load it from numba's cache) by running it once (the service's;
+    ``kinematic_interval`` compiles at its first call)."""
     n, m = dof, dof - 3
     npts = 2 * n + 1
     layout = np.array([0, 3, 6, -1, -1, -1], dtype=np.int64)
@@ -363,6 +495,7 @@ def build_ahead_of_time(directory: str, name: str) -> None:
         cc.output_dir = scratch
         cc.verbose = False
         cc.export("imu_interval", SIGNATURE)(imu_interval.py_func)
+        cc.export("kinematic_interval", KINEMATIC_SIGNATURE)(kinematic_interval.py_func)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # numba's notice that pycc will be replaced
             cc.compile()

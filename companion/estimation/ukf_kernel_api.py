@@ -97,13 +97,15 @@ def build(directory: Path, name: str) -> Path:
 class KernelLoader:
     """The compiled IMU interval, found or built once per process: on first use, or in a background
     thread (the service: neither start-up nor the link waits for it). ``function`` is the kernel, or None
-    (the numpy steps run); ``how``: "loaded" (the cached module), "built" (compiled now, ahead of time),
-    "jit" (numba in the process), or None; ``error``: why not ahead of time, or why not at all."""
+    (the numpy steps run), and ``kinematic`` the kinematic model's; ``how``: "loaded" (the cached
+    module), "built" (compiled now, ahead of time), "jit" (numba in the process), or None; ``error``: why
+    not ahead of time, or why not at all."""
 
     def __init__(self, aot: bool = True, directory: Path | None = None):
         self.aot = aot
         self.directory = directory
         self.function = None
+        self.kinematic = None  # the kinematic model's interval (the identification's INS), from the same module
         self.how: str | None = None
         self.path: Path | None = None
         self.error: str | None = None
@@ -146,7 +148,9 @@ class KernelLoader:
                     except RuntimeError as exc:
                         failed.write_text(f"{exc}\n")
                         raise
-                self.function, self.how, self.path = _import(path, name).imu_interval, how, path
+                module = _import(path, name)
+                self.function, self.kinematic, self.how, self.path = (module.imu_interval,
+                                                                      module.kinematic_interval, how, path)
                 return
             except Exception as exc:  # noqa: BLE001 - any failure leaves the fallbacks
                 self.error = f"{type(exc).__name__}: {exc}"
@@ -154,7 +158,7 @@ class KernelLoader:
             from companion.estimation import ukf_kernel
 
             ukf_kernel.warm_up()
-            self.function, self.how = ukf_kernel.imu_interval, "jit"
+            self.function, self.kinematic, self.how = ukf_kernel.imu_interval, ukf_kernel.kinematic_interval, "jit"
         except Exception as exc:  # noqa: BLE001 - numba not installed, or its JIT refused (W^X)
             self.error = "; ".join(filter(None, [self.error, f"{type(exc).__name__}: {exc}"]))
 

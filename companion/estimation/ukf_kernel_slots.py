@@ -12,6 +12,7 @@ NOT_PD = 3  # the joint covariance not positive definite: the sample refused
 SINGULAR = 4  # Pyy + R not positive definite: the filter resets
 NONFINITE = 5  # a non-finite correction or posterior: the filter resets
 NEEDS_REPAIR = 6  # P not positive definite: the caller repairs its factor and calls again
+UNSOLVED = 7  # the kinematic interval: P- not positive definite, so the smoother's gain is left to the caller
 
 # model[...]: the airframe's constants, fixed for a filter
 M_INV_MASS, M_G, M_NEG_HALF_RHO_CD, M_K_LIN, M_OFFSET, M_FORCE_DIST = 0, 1, 2, 5, 8, 11
@@ -26,3 +27,9 @@ SIGNATURE = (
     "float64[::1], float64[:,::1], float64[:,::1], float64[:,::1], boolean, boolean, float64, float64[::1], "
     "float64[::1], float64[::1], float64[::1], float64, float64, float64, float64, float64[:,::1], "
     "float64[:,::1], float64[:,::1], float64[::1], int64[::1], float64, float64[::1], float64, float64, float64)")
+
+# kinematic_interval's (the identification's INS)
+KINEMATIC_SIGNATURE = (
+    "Tuple((int64, float64[::1], float64[:,::1], float64[:,::1], float64[:,::1], float64[:,::1]))("
+    "float64[::1], float64[:,::1], float64[:,::1], float64[:,::1], boolean, float64, float64[::1], float64[::1], "
+    "float64[::1], float64[::1], float64, float64[:,::1], float64[:,::1], float64[:,::1], float64, boolean)")
