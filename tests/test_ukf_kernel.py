@@ -169,6 +169,11 @@ def test_the_kinematic_model_and_its_smoother_agree_with_the_numpy_steps(flight,
         assert t_a == t_b
         d = x_a.minus(x_b)
         assert np.abs(d).max() <= TOL and (np.abs(P_a - P_b) / np.maximum(1.0, np.abs(P_b))).max() <= TOL, t_a
+    # the means alone (the identification's): the same recursion without the covariances
+    times, vecs, rots = filters[0].smoothed_means()
+    assert np.array_equal(times, [t for t, _, _ in smoothed[0]])
+    assert np.array_equal(vecs, [x.vector() for _, x, _ in smoothed[0]])
+    assert np.array_equal(rots, [x.rot_body_to_ned for _, x, _ in smoothed[0]])
 
 
 def _replay_records(tmp_path, kernel: str, **estimator):

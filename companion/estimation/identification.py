@@ -93,10 +93,8 @@ def states_for_identification(data: FlightData, airframe: Airframe, initial: Rig
             est.update(GpsMeasurement(data.gps_t_s[g], data.gps_pos_ned_m[g]))
             g += 1
     est.flush()
-    smoothed = est.smooth()
-    times = np.array([s[0] for s in smoothed])
-    vel = np.array([s[1].vel_ned for s in smoothed])
-    rot = np.array([s[1].rot_body_to_ned for s in smoothed])
+    times, vecs, rot = est.smoothed_means()
+    vel = vecs[:, est.layout.vector_slice("vel")]
     idx = np.clip(np.searchsorted(times, data.t_s - 1e-9), 0, len(times) - 1)
     return vel[idx], rot[idx]
 

@@ -113,6 +113,7 @@ class NavNoise:
 _DIAG3 = (np.arange(3), np.arange(3))  # the diagonal of the first 3x3 block
 _CROSS3 = (np.arange(3, 6), np.arange(3))  # of the block below it
 _CROSS3_T = (np.arange(3), np.arange(3, 6))  # of the block right of it
+TRANSITION_CACHE_SIZE = 64  # intervals (us) whose transition is kept
 
 
 class NavProcessModel:
@@ -127,7 +128,7 @@ class NavProcessModel:
         self.g = airframe.gravity_mps2
         if layout.wind_rate != (wind.kind == "constant_rate"):
             raise ValueError("the layout's wind-rate block must match the wind process model")
-        self._cache_dt: float | None = None
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # (Phi^T, G^T, Q) per us of dt
         self._wind_dim = 6 if layout.wind_rate else 3
         walks = [(layout.tangent_slice(name), q) for carried, name, q in (
             (layout.force_disturbance, "force_dist", noise.q_force_dist), (layout.accel_bias, "accel_bias",
@@ -147,33 +148,37 @@ class NavProcessModel:
         process noise. Q: position and velocity random walks (the kinematic model's accelerometer noise as an
         input), the mid-point of two white gyro samples plus bias instability, the wind process's block, and
         the random walks of the carried disturbance, offset and thrust scale."""
-        # IMU intervals differ in the last bits; a microsecond is the vehicle clock's resolution
-        if self._cache_dt is None or abs(dt - self._cache_dt) > 5e-7:
-            Fw, Qw = self.wind.transition(dt)
-            L, nz = self.layout, self.noise
-            q_vel2 = nz.q_vel**2 * dt
-            if self.kinematic:  # the accelerometer's white noise enters as an input
-                q_vel2 += 0.5 * (nz.accel_noise_mps2 * dt) ** 2
-            q_att2 = 0.5 * (nz.gyro_noise_rps * dt) ** 2 + nz.q_att**2 * dt
-            diagonal = [nz.q_pos**2 * dt] * 3 + [q_vel2] * 3 + [q_att2] * 3
-            for n, q in self._walks:
-                diagonal += [q**2 * dt] * n
-            # filled in place from index arrays made once: this runs at every IMU sample of a real log, whose
-            # intervals jitter by more than the cache's microsecond
-            Q = np.zeros((L.dof, L.dof))
-            Q[self._q_diagonal] = diagonal
-            k = self._wind_dim
-            Q[9 : 9 + k, 9 : 9 + k] = Qw
-            m = L.dof - 3
-            PhiT = np.eye(m)
-            PhiT[_CROSS3] = dt
-            PhiT[6 : 6 + k, 6 : 6 + k] = Fw.T
-            GT = np.zeros((3, m))
-            GT[_DIAG3] = 0.5 * dt * dt
-            GT[_CROSS3_T] = dt
-            self._PhiT, self._GT, self._Q = PhiT, GT, Q
-            self._cache_dt = dt
-        return self._PhiT, self._GT, self._Q
+        # kept per microsecond of the interval (the vehicle clock's resolution): a real log's intervals jitter over
+        # a few dozen values, a simulated one's differ in the last bits
+        key = round(dt * 1e6)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        Fw, Qw = self.wind.transition(dt)
+        L, nz = self.layout, self.noise
+        q_vel2 = nz.q_vel**2 * dt
+        if self.kinematic:  # the accelerometer's white noise enters as an input
+            q_vel2 += 0.5 * (nz.accel_noise_mps2 * dt) ** 2
+        q_att2 = 0.5 * (nz.gyro_noise_rps * dt) ** 2 + nz.q_att**2 * dt
+        diagonal = [nz.q_pos**2 * dt] * 3 + [q_vel2] * 3 + [q_att2] * 3
+        for n, q in self._walks:
+            diagonal += [q**2 * dt] * n
+        # filled from index arrays made once: this runs at every new interval
+        Q = np.zeros((L.dof, L.dof))
+        Q[self._q_diagonal] = diagonal
+        k = self._wind_dim
+        Q[9 : 9 + k, 9 : 9 + k] = Qw
+        m = L.dof - 3
+        PhiT = np.eye(m)
+        PhiT[_CROSS3] = dt
+        PhiT[6 : 6 + k, 6 : 6 + k] = Fw.T
+        GT = np.zeros((3, m))
+        GT[_DIAG3] = 0.5 * dt * dt
+        GT[_CROSS3_T] = dt
+        if len(self._cache) >= TRANSITION_CACHE_SIZE:
+            self._cache.clear()
+        self._cache[key] = hit = (PhiT, GT, Q)
+        return hit
 
     def noise_covariance(self, dt: float) -> np.ndarray:
         return self._transition(dt)[2]

@@ -970,29 +970,47 @@ class WindUKF(WindEstimator):
         ``x_s,k = x_k|k (+) G_k (x_s,k+1 (-) x_k+1|k)``, ``P_s,k = P_k|k + G_k (P_s,k+1 - P_k+1|k) G_k^T``.
         """
         out = [(self.t_s, self.mean.copy(), self.cov.copy())]
-        out.extend((rec.t_s, xs, Ps) for rec, xs, Ps in self._backward())
+        out.extend((rec.t_s, *self._as_state(vec, rot, Ps)) for rec, vec, rot, Ps in self._backward())
         out.reverse()
         return out
+
+    def smoothed_means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The smoothed means of ``smooth`` without their covariances (the mean's recursion does not need them),
+        oldest first, the present last: times (K,), the Euclidean parts (K, dof - 3) in NavState.vector()
+        order, and the rotations (K, 3, 3)."""
+        k = len(self.history)
+        times, vecs, rots = np.empty(k + 1), np.empty((k + 1, self._vec.shape[0])), np.empty((k + 1, 3, 3))
+        times[k], vecs[k], rots[k] = self.t_s, self._vec, self._rot
+        for rec, vec, rot, _ in self._backward(with_cov=False):
+            k -= 1
+            times[k], vecs[k], rots[k] = rec.t_s, vec, rot
+        return times, vecs, rots
 
     def smooth_until(self, t_cut_s: float) -> list[tuple[float, NavState, np.ndarray]]:
         """The smoothed estimates of the recorded steps before ``t_cut_s``, from a backward pass that
         starts at the filter's present; those steps' records are then dropped. Called every window on a
         long log, it bounds the history kept, and every step it returns had at least ``t_s - t_cut_s`` of
         future data in it (the fixed-interval smoother over a window and a lag, docs/review.md)."""
-        out = [(rec.t_s, xs, Ps) for rec, xs, Ps in self._backward() if rec.t_s < t_cut_s]
+        out = [(rec.t_s, *self._as_state(vec, rot, Ps)) for rec, vec, rot, Ps in self._backward()
+               if rec.t_s < t_cut_s]
         out.reverse()
         self.history = [rec for rec in self.history if rec.t_s >= t_cut_s]
         return out
 
-    def _backward(self):
-        """(record, smoothed state, smoothed covariance) from the newest record back (RTS, as in smooth)."""
+    def _as_state(self, vec: np.ndarray, rot: np.ndarray, P: np.ndarray) -> tuple[NavState, np.ndarray]:
+        return self.space.unflatten(vec, rot, self._template), self.space.cov_to_tangent(P)
+
+    def _backward(self, with_cov: bool = True):
+        """(record, smoothed mean's Euclidean parts and rotation, smoothed covariance in filter order or None)
+        from the newest record back (RTS, as in smooth), on the flat means (NavStateSpace)."""
         if not self.record_history:
             raise RuntimeError("smoothing needs a filter built with record_history=True")
-        space, template = self.space, self._template
+        space = self.space
         vec, rot, Ps = self._vec, self._rot, self._P
-        for rec in reversed(self.history):  # in filter order, on the flat means (NavStateSpace)
+        for rec in reversed(self.history):
             delta = space.local(vec, rot, rec.vec_pred, rec.rot_pred)
             vec, rot = space.retract(rec.vec, rec.rot, rec.gain @ delta)
-            Ps = rec.cov + rec.gain @ (Ps - rec.cov_pred) @ rec.gain.T
-            Ps = 0.5 * (Ps + Ps.T)
-            yield rec, space.unflatten(vec, rot, template), space.cov_to_tangent(Ps)
+            if with_cov:
+                Ps = rec.cov + rec.gain @ (Ps - rec.cov_pred) @ rec.gain.T
+                Ps = 0.5 * (Ps + Ps.T)
+            yield rec, vec, rot, Ps if with_cov else None
