@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.estimation.postfilter import butterworth_sos
+
 
 @dataclass(frozen=True)
 class ImuSpec:
@@ -148,10 +150,8 @@ class LowPass2:
     Started at the first sample's value (no start-up transient)."""
 
     def __init__(self, cutoff_hz: float, rate_hz: float, channels: int):
-        from scipy.signal import butter
-
-        b, a = butter(2, cutoff_hz / (0.5 * rate_hz))
-        self.b, self.a = b, a
+        sos = butterworth_sos(cutoff_hz, rate_hz)[0]  # scipy.signal.butter's, without its 1.2 s import
+        self.b, self.a = sos[:3], sos[3:]
         self._z: np.ndarray | None = None
         self._channels = channels
 

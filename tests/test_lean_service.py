@@ -1,6 +1,7 @@
 """What the service's start leaves out (issue 16): scipy.stats, scipy.signal and scipy.optimize are not
-imported by `companion run` (0.4 s of its start), and what replaced them computes the same: the gates'
-chi-square quantiles and the output's Butterworth low-pass."""
+imported by `companion run` (0.4 s of its start), nor scipy.stats and scipy.signal by the review and the SITL
+vehicle; and what replaced them computes the same: the gates' chi-square quantiles and the Butterworth
+low-pass."""
 
 import os
 import subprocess
@@ -23,6 +24,24 @@ def test_the_service_does_not_import_the_heavy_scipy_parts():
     out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
                          text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_the_review_and_the_sitl_vehicle_leave_out_scipy_stats_and_signal():
+    """Every fleet row, review and ArduPilot-profile SITL paid their 1.2 s imports each (session 15's profile of
+    the test suite: imports were a seventh of its CPU): the same chi-square quantiles and Butterworth now."""
+    code = ("import sys, companion.analysis.review, sitl_stub.mavlink_vehicle; from sitl_stub.sensors import LowPass2; "
+            "LowPass2(20.0, 400.0, 6); "
+            "print(sorted(m for m in ('scipy.stats', 'scipy.signal') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
+                         text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+    from sitl_stub.sensors import LowPass2
+
+    for fc, fs in ((20.0, 400.0), (80.0, 1000.0)):
+        lp = LowPass2(fc, fs, 3)
+        b, a = signal.butter(2, fc / (0.5 * fs))
+        np.testing.assert_allclose(lp.b, b, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(lp.a, a, rtol=0, atol=1e-15)
 
 
 @pytest.mark.parametrize("dof", [1, 2, 3])

@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import chi2
 
 from companion import __version__
 from companion.analysis.scoring import score, truth_wind
 from companion.analysis.svgplot import PALETTE, bar_chart, data_uri, line_chart, track_chart
+from companion.estimation.chi2 import chi2_quantile
 from companion.logs.info import GAP_FACTOR, interval_stats
 from companion.logs.reader import read_messages, read_metadata, stamp_s
 from companion.model.geo import wind_from_direction_deg
@@ -133,7 +133,7 @@ def truth_figures(log: FlightLog, truth: dict, skip_s: float = 1.0) -> dict:
     nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(cov), err)
     return {"samples": int(keep.sum()), "rmse": np.sqrt(np.mean(err**2, axis=0)).tolist(),
             "mean_error": err.mean(axis=0).tolist(), "nees_mean": float(nees.mean()),
-            "nees_band_95": [float(chi2.ppf(0.025, 3)), float(chi2.ppf(0.975, 3))],
+            "nees_band_95": [chi2_quantile(0.025, 3), chi2_quantile(0.975, 3)],
             "coverage_2sigma": np.mean(np.abs(err) <= 2 * sd, axis=0).tolist(),
             "_t": log.wind_t[keep], "_err": err, "_sd": sd, "_truth_wind": truth["wind"][idx[keep]]}
 
@@ -162,7 +162,7 @@ def summarise(log: FlightLog, truth_path: str | None = None) -> dict:
                      # the gustiness: the spread of the valid horizontal speed over the flight
                      "gust_std_horizontal_mps": float(np.std(horiz[valid])) if valid.any() else math.nan,
                      "final_sigma_ned_mps": np.sqrt(np.diag(log.wind_cov[-1])).tolist()}
-    nis_bound = float(chi2.ppf(NIS_PROBABILITY, 3))
+    nis_bound = chi2_quantile(NIS_PROBABILITY, 3)
     s["nis"] = {"bound_95": nis_bound}
     for name, v in (("accel", log.nis_accel), ("gps", log.gps_nis)):
         v = v[np.isfinite(v)]
