@@ -202,6 +202,9 @@ class SitlVehicle:
         self.rng = np.random.default_rng([seed, 0xFA17])
         self.nav_rng = np.random.default_rng([seed, 0x5A7E])
         self.nav_err = np.zeros(9)
+        e = scenario.nav_error  # the errors' first-order Gauss-Markov step over the vehicle's dt
+        phi = math.exp(-self.sim.dt / e.tau_s)
+        self._nav_gm = (phi, np.repeat([e.pos_m, e.vel_mps, e.att_rad], 3) * math.sqrt(1 - phi * phi))
         self.stats = LinkStats()
         self.boot_origin_s = 0.0
         self._held: bytes | None = None
@@ -304,13 +307,11 @@ class SitlVehicle:
 
     def _nav_state(self) -> RigidBodyState:
         """Truth plus first-order Gauss-Markov errors: what the vehicle's own EKF would give."""
-        e = self.scenario.nav_error
-        phi = math.exp(-self.sim.dt / e.tau_s)
-        sig = np.repeat([e.pos_m, e.vel_mps, e.att_rad], 3)
-        self.nav_err = phi * self.nav_err + sig * math.sqrt(1 - phi * phi) * self.nav_rng.standard_normal(9)
-        x = self.sim.truth()
-        return RigidBodyState(x.pos_ned + self.nav_err[0:3], x.vel_ned + self.nav_err[3:6],
-                              x.rot_body_to_ned @ so3.exp(self.nav_err[6:9]), x.rate_body)
+        phi, gain = self._nav_gm
+        err = self.nav_err = phi * self.nav_err + gain * self.nav_rng.standard_normal(9)
+        x = self.sim.state
+        return RigidBodyState(x[0:3] + err[0:3], x[3:6] + err[3:6], x[6:15].reshape(3, 3) @ so3.exp(err[6:9]),
+                              x[15:18])
 
     def step(self) -> None:
         """One step of vehicle time: control, plant, sensors, and every stream that is due."""
