@@ -36,6 +36,11 @@ _ROTOR_AZIMUTH_RAD = np.deg2rad([45.0, 225.0, 315.0, 135.0])
 ROTOR_SPIN = np.array([1.0, 1.0, -1.0, -1.0])
 
 
+def _clamp(x, lo: float, hi: float) -> np.ndarray:
+    """``np.clip(x, lo, hi)`` (NaN kept), at half its cost on a few rotors."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 @dataclass(frozen=True)
 class MotorModel:
     """Quadratic-thrust motor model with PWM endpoints (vehicle-interface.md defaults)."""
@@ -86,8 +91,12 @@ class MotorModel:
     def wrench_to_rotor_thrust(self, thrust_n, moment_body_nm) -> np.ndarray:
         """Rotor thrusts T = A^-1 [f, M] (unclamped; may be negative or above T_max)."""
         moment = np.asarray(moment_body_nm, dtype=float)
-        thrust = np.broadcast_to(np.asarray(thrust_n, dtype=float), moment.shape[:-1])
-        wrench = np.concatenate([thrust[..., None], moment], axis=-1)
+        if moment.ndim == 1:  # one (f, M): the same product, without the batch form's broadcasting
+            wrench = np.empty(4)
+            wrench[0], wrench[1:] = thrust_n, moment
+        else:
+            thrust = np.broadcast_to(np.asarray(thrust_n, dtype=float), moment.shape[:-1])
+            wrench = np.concatenate([thrust[..., None], moment], axis=-1)
         return wrench @ self.allocation_inv.T
 
     def mix(self, thrust_n: float, moment_body_nm) -> np.ndarray:
@@ -120,22 +129,21 @@ class MotorModel:
 
     def clamp_thrust(self, rotor_thrust_n: np.ndarray) -> np.ndarray:
         """What the rotors can realise: each T_i clamped to [0, T_max]."""
-        return np.clip(rotor_thrust_n, 0.0, self.thrust_max_n)
+        return _clamp(rotor_thrust_n, 0.0, self.thrust_max_n)
 
     def thrust_to_pwm(self, rotor_thrust_n: np.ndarray, quantize: bool = True) -> np.ndarray:
         """PWM for each rotor thrust, inverting the thrust curve (command_of); clamped to the PWM range.
 
         With ``quantize`` the result is rounded to whole microseconds, as an ESC receives it.
         """
-        u = self.command_of(np.clip(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
+        u = self.command_of(_clamp(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
         pwm = self.pwm_min_us + (self.pwm_max_us - self.pwm_min_us) * u
         return np.rint(pwm) if quantize else pwm
 
     # -- PWM -> (f, M) -----------------------------------------------------------------------
     def pwm_to_rotor_thrust(self, pwm_us: np.ndarray) -> np.ndarray:
         """T = T_max (a u^2 + (1 - a) u) with u = clamp((pwm - pwm_min) / (pwm_max - pwm_min), 0, 1)."""
-        u = np.clip((np.asarray(pwm_us, dtype=float) - self.pwm_min_us)
-                    / (self.pwm_max_us - self.pwm_min_us), 0.0, 1.0)
+        u = _clamp((np.asarray(pwm_us, dtype=float) - self.pwm_min_us) / (self.pwm_max_us - self.pwm_min_us), 0.0, 1.0)
         a = self.thrust_curve_fac
         if a == 1.0:
             return self.thrust_max_n * u * u
@@ -172,7 +180,7 @@ class MotorModel:
 
         ``dT = T_max (a ((u + h)^2 - u^2) + (1 - a) h)`` with ``h = 0.5 / (pwm_max - pwm_min)``.
         """
-        u = self.command_of(np.clip(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
+        u = self.command_of(_clamp(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
         h = 0.5 / (self.pwm_max_us - self.pwm_min_us)
         a = self.thrust_curve_fac
         return self.thrust_max_n * (a * ((u + h) ** 2 - u * u) + (1.0 - a) * h)
