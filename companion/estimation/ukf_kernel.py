@@ -150,6 +150,24 @@ def _sigma_points(vec, rot, P, factor, have_factor, scale, S, X, R):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _linear_step(x, acc, phi_t, g_t, z):
+    """One point's propagated Euclidean parts, ``z[3:] = x Phi^T + a G^T`` (paper eqs. 1, 3, 5, with the
+    right-multiplied matrices of NavProcessModel._transition), their zeros skipped."""
+    m = x.shape[0]
+    for j in range(m):
+        v = 0.0
+        for k in range(m):
+            c = phi_t[k, j]
+            if c != 0.0:
+                v += x[k] * c
+        for k in range(3):
+            c = g_t[k, j]
+            if c != 0.0:
+                v += acc[k] * c
+        z[3 + j] = v
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _deviations(Z, X, E, w_mean):
     """The weighted mean of Z's columns after the attitude's three (``sum W_i Z_i``), taken out of every
     row, and the attitude deviations of the points after every rotation is right-multiplied by E, exactly
@@ -253,17 +271,7 @@ def imu_interval(vec, rot, P, factor, have_factor, measured, scale, w_mean, w_co
         for k in range(3):
             acc[k] = Rp[k, 0] * body[0] + Rp[k, 1] * body[1] + Rp[k, 2] * body[2]
         acc[2] += g
-        for j in range(m):
-            v = 0.0
-            for k in range(m):
-                c = phi_t[k, j]
-                if c != 0.0:
-                    v += x[k] * c
-            for k in range(3):
-                c = g_t[k, j]
-                if c != 0.0:
-                    v += acc[k] * c
-            Z[p, 3 + j] = v
+        _linear_step(x, acc, phi_t, g_t, Z[p])
     E = np.empty((3, 3))
     _matmul33(E_half, E_half, E)
 
@@ -391,7 +399,6 @@ def kinematic_interval(vec, rot, P, factor, have_factor, scale, w_mean, w_cov, a
     not positive definite: the caller repairs its factor and calls again); or UNSOLVED (P- not positive
     definite: no L, and Cov(x_k, x_k+1) in G's place, for the caller to solve)."""
     n = P.shape[0]
-    m = n - 3
     npts = 2 * n + 1
     empty2 = np.empty((0, 0))
     S = np.empty((n, n))
@@ -414,17 +421,7 @@ def kinematic_interval(vec, rot, P, factor, have_factor, scale, w_mean, w_cov, a
         for k in range(3):
             acc[k] = Rp[k, 0] * a_mid[0] + Rp[k, 1] * a_mid[1] + Rp[k, 2] * a_mid[2]
         acc[2] += g
-        for j in range(m):
-            v = 0.0
-            for k in range(m):
-                c = phi_t[k, j]
-                if c != 0.0:
-                    v += x[k] * c
-            for k in range(3):
-                c = g_t[k, j]
-                if c != 0.0:
-                    v += acc[k] * c
-            Z[p, 3 + j] = v
+        _linear_step(x, acc, phi_t, g_t, Z[p])
     E = np.empty((3, 3))
     _matmul33(E_half, E_half, E)
     means = _deviations(Z, X, E, w_mean)
