@@ -150,9 +150,13 @@ def _sigma_points(vec, rot, P, factor, have_factor, scale, S, X, R):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _linear_step(x, acc, phi_t, g_t, z):
-    """One point's propagated Euclidean parts, ``z[3:] = x Phi^T + a G^T`` (paper eqs. 1, 3, 5, with the
-    right-multiplied matrices of NavProcessModel._transition), their zeros skipped."""
+def _linear_step(x, rot, body, g, acc, phi_t, g_t, z):
+    """One point's propagated Euclidean parts, ``z[3:] = x Phi^T + a G^T`` with ``a = R s + g e3`` (into acc)
+    for the body specific force s (paper eqs. 1, 3, 5, with the right-multiplied matrices of
+    NavProcessModel._transition), their zeros skipped."""
+    for k in range(3):
+        acc[k] = rot[k, 0] * body[0] + rot[k, 1] * body[1] + rot[k, 2] * body[2]
+    acc[2] += g
     m = x.shape[0]
     for j in range(m):
         v = 0.0
@@ -199,6 +203,16 @@ def _lower_gram(Z, w_cov):
             for b in range(a + 1):
                 C[a, b] += wa * zp[b]
     return C
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _moments(Z, X, E_half, w_mean, w_cov):
+    """``E = E_half^2`` (the interval's rotation), the weighted means with Z made deviations (_deviations),
+    and the lower triangle of their weighted covariance (_lower_gram)."""
+    E = np.empty((3, 3))
+    _matmul33(E_half, E_half, E)
+    means = _deviations(Z, X, E, w_mean)
+    return E, means, _lower_gram(Z, w_cov)
 
 
 @njit(cache=True, error_model="numpy")
@@ -268,18 +282,11 @@ def imu_interval(vec, rot, P, factor, have_factor, measured, scale, w_mean, w_co
                 s -= x[i_bias + k]
             s -= model[M_OFFSET + k]
             body[k] = s
-        for k in range(3):
-            acc[k] = Rp[k, 0] * body[0] + Rp[k, 1] * body[1] + Rp[k, 2] * body[2]
-        acc[2] += g
-        _linear_step(x, acc, phi_t, g_t, Z[p])
-    E = np.empty((3, 3))
-    _matmul33(E_half, E_half, E)
+        _linear_step(x, Rp, body, g, acc, phi_t, g_t, Z[p])
 
-    # -- the weighted means and the deviations; the attitude's are exactly E^T dtheta
-    means = _deviations(Z, X, E, w_mean)
-
-    # -- the joint covariance of (x_k+1, y_k), exactly symmetric
-    C = _lower_gram(Z, w_cov)
+    # -- the weighted means and the deviations (the attitude's exactly E^T dtheta); the joint covariance of
+    # (x_k+1, y_k), exactly symmetric
+    E, means, C = _moments(Z, X, E_half, w_mean, w_cov)
     if thrust_sd > 0.0:
         col = np.zeros(nz)
         s = -inv_mass * thrust_sd
@@ -416,16 +423,8 @@ def kinematic_interval(vec, rot, P, factor, have_factor, scale, w_mean, w_cov, a
     Z = np.empty((npts, n))
     acc = np.empty(3)
     for p in range(npts):
-        x = X[p, 3:]
-        Rp = R[p]
-        for k in range(3):
-            acc[k] = Rp[k, 0] * a_mid[0] + Rp[k, 1] * a_mid[1] + Rp[k, 2] * a_mid[2]
-        acc[2] += g
-        _linear_step(x, acc, phi_t, g_t, Z[p])
-    E = np.empty((3, 3))
-    _matmul33(E_half, E_half, E)
-    means = _deviations(Z, X, E, w_mean)
-    C = _lower_gram(Z, w_cov)
+        _linear_step(X[p, 3:], R[p], a_mid, g, acc, phi_t, g_t, Z[p])
+    E, means, C = _moments(Z, X, E_half, w_mean, w_cov)
     P_pred = np.empty((n, n))
     for a in range(n):
         for b in range(a + 1):
