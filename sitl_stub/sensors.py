@@ -11,8 +11,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.estimation.postfilter import butterworth_sos
-
 
 @dataclass(frozen=True)
 class ImuSpec:
@@ -150,8 +148,13 @@ class LowPass2:
     Started at the first sample's value (no start-up transient)."""
 
     def __init__(self, cutoff_hz: float, rate_hz: float, channels: int):
-        sos = butterworth_sos(cutoff_hz, rate_hz)[0]  # scipy.signal.butter's, without its 1.2 s import
-        self.b, self.a = sos[:3], sos[3:]
+        # the coefficients as the firmware computes them (LowPassFilter2p, ohm = tan(pi f_c / f_s)): the bilinear
+        # transform's Butterworth, scipy.signal.butter(2, ...)'s, without that module's 1.2 s import
+        ohm = math.tan(math.pi * cutoff_hz / rate_hz)
+        c = 1.0 + math.sqrt(2.0) * ohm + ohm * ohm
+        b0 = ohm * ohm / c
+        self.b = np.array([b0, 2.0 * b0, b0])
+        self.a = np.array([1.0, 2.0 * (ohm * ohm - 1.0) / c, (1.0 - math.sqrt(2.0) * ohm + ohm * ohm) / c])
         self._z: np.ndarray | None = None
         self._channels = channels
 
