@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.estimation.nav_state import NavLayout
-from companion.estimation.wind_process import WindProcess
+from companion.estimation.wind_process import DIAG_CROSS, DIAG_CROSS_T, DIAG_UPPER, WindProcess
 from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.dynamics import RigidBodyModel
@@ -110,9 +110,6 @@ class NavNoise:
         return var * max(1.0, age_s / dt_s) if dt_s > 0.0 else var
 
 
-_DIAG3 = (np.arange(3), np.arange(3))  # the diagonal of the first 3x3 block
-_CROSS3 = (np.arange(3, 6), np.arange(3))  # of the block below it
-_CROSS3_T = (np.arange(3), np.arange(3, 6))  # of the block right of it
 TRANSITION_CACHE_SIZE = 64  # intervals (us) whose transition is kept
 
 
@@ -170,11 +167,11 @@ class NavProcessModel:
         Q[9 : 9 + k, 9 : 9 + k] = Qw
         m = L.dof - 3
         PhiT = np.eye(m)
-        PhiT[_CROSS3] = dt
+        PhiT[DIAG_CROSS_T] = dt  # position by velocity
         PhiT[6 : 6 + k, 6 : 6 + k] = Fw.T
         GT = np.zeros((3, m))
-        GT[_DIAG3] = 0.5 * dt * dt
-        GT[_CROSS3_T] = dt
+        GT[DIAG_UPPER] = 0.5 * dt * dt
+        GT[DIAG_CROSS] = dt
         if len(self._cache) >= TRANSITION_CACHE_SIZE:
             self._cache.clear()
         self._cache[key] = hit = (PhiT, GT, Q)

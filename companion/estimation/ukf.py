@@ -192,12 +192,13 @@ class WindUKF(WindEstimator):
         self.counters: Counter[str] = Counter()
         # the compiled interval where it may run (not for the smoother's records or the kinematic model)
         self._wants_kernel = c.compiled and not c.kinematic and not record_history
+        # the weights as the compiled intervals read them (C-ordered)
+        self._kernel_weights = (np.ascontiguousarray(self.weights.mean), np.ascontiguousarray(self.weights.cov))
         self._kernel = None
         if self._wants_kernel:
             self._adopt_kernel(KERNEL.function if KERNEL.pending else KERNEL.load())
         # the kinematic model's own (an offline INS: it waits for the kernel where it is being loaded)
         self._kinematic_kernel = KERNEL.load() and KERNEL.kinematic if c.compiled and c.kinematic else None
-        self._kernel_weights = (np.ascontiguousarray(self.weights.mean), np.ascontiguousarray(self.weights.cov))
         self.last_nis: dict[str, float] = {}
         self._last_velocity_t_s = -math.inf  # the autopilot velocity's last sample (its correlation)
         self.last_accel_innovation = np.zeros(3)  # measured minus predicted specific force, m/s^2
@@ -538,7 +539,7 @@ class WindUKF(WindEstimator):
         for name, i in (("pos", k.L_POS), ("vel", k.L_VEL), ("wind", k.L_WIND), ("force_dist", k.L_DIST),
                         ("accel_bias", k.L_BIAS), ("thrust_scale", k.L_SCALE)):
             layout[i] = start.get(name, -1)
-        return model, layout, np.ascontiguousarray(self.weights.mean), np.ascontiguousarray(self.weights.cov)
+        return model, layout, *self._kernel_weights
 
     def _imu_step(self, ev: _Event, dt: float) -> None:
         if self._kinematic_kernel is not None:

@@ -30,11 +30,12 @@ from dataclasses import dataclass
 import numpy as np
 
 VERTICAL_RATE_STD = 1e-3  # m/s^2: the vertical rate's 1-sigma under the vertical prior (module docstring)
-# the diagonals of the 3x3 blocks of a (6, 6) matrix: upper left, upper right, its transpose, lower right
-_DIAG_UPPER = (np.arange(3), np.arange(3))
-_DIAG_CROSS = (np.arange(3), np.arange(3, 6))
-_DIAG_CROSS_T = (np.arange(3, 6), np.arange(3))
-_DIAG_LOWER = (np.arange(3, 6), np.arange(3, 6))
+# the diagonals of the 3x3 blocks in a matrix's first six rows and columns (indices for filling in place): upper
+# left, upper right, lower left, lower right (also nav_models' transition)
+DIAG_UPPER = (np.arange(3), np.arange(3))
+DIAG_CROSS = (np.arange(3), np.arange(3, 6))
+DIAG_CROSS_T = (np.arange(3, 6), np.arange(3))
+DIAG_LOWER = (np.arange(3, 6), np.arange(3, 6))
 
 
 @dataclass(frozen=True)
@@ -92,11 +93,11 @@ class WindProcess:
         q_r2 = self.q_rate**2
         # filled in place (np.block costs more than the rest of a filter step's set-up)
         F = np.zeros((6, 6))
-        F[_DIAG_UPPER] = 1.0
-        F[_DIAG_CROSS] = g
-        F[_DIAG_LOWER] = a
+        F[DIAG_UPPER] = 1.0
+        F[DIAG_CROSS] = g
+        F[DIAG_LOWER] = a
         Q = np.zeros((6, 6))
-        Q[_DIAG_UPPER] = q_r2 * h + self.q_wind**2 * dt
-        Q[_DIAG_CROSS] = Q[_DIAG_CROSS_T] = q_r2 * k
-        Q[_DIAG_LOWER] = q_r2 * m
+        Q[DIAG_UPPER] = q_r2 * h + self.q_wind**2 * dt
+        Q[DIAG_CROSS] = Q[DIAG_CROSS_T] = q_r2 * k
+        Q[DIAG_LOWER] = q_r2 * m
         return F, Q
