@@ -51,6 +51,38 @@ def frame_counts(sitl_stderr: str, service_stderr: str) -> tuple[int, int, str]:
     return sent, received, summary[-1] if summary else ""
 
 
+def thread_cpu_s(pid: int) -> list[tuple[str, float]]:
+    """(name, user + system CPU s) of each thread of ``pid``, from /proc (Linux; [] elsewhere): the main thread,
+    then the others by thread id (the logbook's writer, the live view's server, the SDK's and the runtime's)."""
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    out = []
+    try:
+        tids = sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+    except OSError:
+        return []
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out.append(("main" if tid == pid else f"thread {tid}", (int(fields[11]) + int(fields[12])) / tick))
+    return out
+
+
+def last_live_health(log_dir: str) -> dict:
+    """The ``foxglove`` part of the last /health record of the service's log."""
+    if ROOT not in sys.path:
+        sys.path.insert(0, ROOT)
+    from companion.logs.reader import read_messages
+
+    last: dict = {}
+    for path in sorted(p for p in os.listdir(log_dir) if p.endswith(".mcap")):
+        for _, _, payload in read_messages(os.path.join(log_dir, path), ("/health",)):
+            last = payload.get("foxglove") or last
+    return last
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0)
@@ -93,6 +125,7 @@ def main(argv=None) -> int:
         with open(client_out.name) as fh:
             received_live = sum(1 for line in fh if line.startswith('{"topic"'))
     time.sleep(1.0)
+    threads = thread_cpu_s(svc.pid)
     svc.send_signal(signal.SIGTERM)
     _, status, usage = os.wait4(svc.pid, 0)
     wall = time.monotonic() - t0
@@ -117,6 +150,14 @@ def main(argv=None) -> int:
         print(f"the filter's step in the service: median {step.group(1)} us (target 40), "
               f"p99 {step.group(2) or '?'} us (target 150)")
     print(f"frames: SITL sent {sent} (including command acks), service received {received}; lost {sent - received}")
+    if threads:
+        print("the service's threads, CPU s (by thread id; main first): "
+              + ", ".join(f"{name} {t:.2f}" for name, t in threads))
+    if args.foxglove:
+        live_health = last_live_health(logs)
+        if live_health:
+            print(f"/health's live view at the end: {sum(live_health.get('sent', {}).values())} records handed to "
+                  f"it, {sum(live_health.get('dropped', {}).values())} dropped for a slow client")
     print(summary or err[-2000:])
     return 0
 

@@ -1,7 +1,7 @@
 """Issue 26: the service's channels live over the Foxglove WebSocket, checked with Foxglove's own client
 (@foxglove/ws-protocol, run by Node: tests/foxglove_reader/ws_client.mjs) against the log of the same run:
 every record of the subscribed window, in order, the same bytes; nothing a client may do but subscribe; a
-client that stops reading loses its own messages, never the service's."""
+client that stops reading loses its own messages (counted), never the service's."""
 
 import json
 import os
@@ -114,9 +114,11 @@ def test_a_client_that_stops_reading_costs_the_service_nothing(tmp_path):
     assert imu >= sent - 100  # the vehicle's first frames: before its HEARTBEAT, while its parameters come
     got = [int(x["logTimeNs"]) for x in lines if x.get("topic") == "/wind"]
     logged = [t for t, _ in logged_bytes(logs, "/wind") if got[0] <= t <= got[-1]]
-    # 6 s of /wind fit in the loopback's socket buffers: the SDK's queue for the client fills only on longer
-    # stalls (bench/bench_live.py stalls one for 60 s)
-    print(f"the stalled client: {len(got)} of the {len(logged)} /wind records of its span")
+    # 6 s of /wind mostly fit in the loopback's socket buffers: the client's queue fills on longer stalls
+    # (`bench/bench_service.py --foxglove --client --stall 60`); what it lost is counted, exactly
+    lost = health[-1]["foxglove"]["dropped"].get("/wind", 0)
+    print(f"the stalled client: {len(got)} of the {len(logged)} /wind records of its span; {lost} dropped")
+    assert len(logged) - len(got) == lost
     wind = sum(1 for path in logs for _ in read_messages(str(path), ("/wind",)))
     assert wind > 0.95 * imu - 2 * 200 * 2  # every IMU step estimated once the estimator ran (2 s to start)
     assert health[-2]["foxglove"]["sent"]["/wind"] > 0
@@ -168,7 +170,7 @@ def test_the_live_view_is_off_by_default_and_on_loopback_unless_told():
         config_from_table({"foxglove": {"listen": "nowhere"}})
 
 
-def test_no_record_is_handed_to_the_sdk_without_a_subscriber(tmp_path):
+def test_no_record_is_handed_to_the_view_without_a_subscriber(tmp_path):
     from companion.logs.channels import CHANNELS
     from companion.logs.live import LiveView
     from companion.logs.logbook import Logbook
@@ -180,5 +182,152 @@ def test_no_record_is_handed_to_the_sdk_without_a_subscriber(tmp_path):
             book.put("/wind", k, {"timestamp": {"sec": 0, "nsec": k}, "valid": True})
         book.close()
         assert view.health()["sent"] == {} and view.health()["clients"] == 0
+    finally:
+        view.close()
+
+
+class RawClient:
+    """A WebSocket client on a plain socket (no Node): the upgrade, masked frames out, the server's frames in;
+    ``rcvbuf`` small, so that a client that stops reading fills the server's queue soon."""
+
+    def __init__(self, port: int, protocols: str = "foxglove.websocket.v1", rcvbuf: int | None = None):
+        from test_ws_protocol import request
+
+        self.sock = socket.socket()
+        if rcvbuf:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        self.sock.settimeout(10.0)
+        self.sock.connect(("127.0.0.1", port))
+        self.sock.sendall(request(protocols) + b"\r\n\r\n")
+        self.buffer = b""
+        while b"\r\n\r\n" not in self.buffer:
+            chunk = self.sock.recv(4096)
+            if not chunk:
+                break
+            self.buffer += chunk
+        head, _, self.buffer = self.buffer.partition(b"\r\n\r\n")
+        self.status_line = head.split(b"\r\n")[0].decode()
+
+    def send(self, opcode: int, payload: bytes) -> None:
+        from test_ws_protocol import masked
+
+        self.sock.sendall(masked(opcode, payload))
+
+    def request(self, obj: dict) -> None:
+        from companion.logs.ws_protocol import OP_TEXT
+
+        self.send(OP_TEXT, json.dumps(obj).encode())
+
+    def frames(self, until=None):
+        """The server's frames (opcode, payload) as they come, until ``until(opcode, payload)`` or the close."""
+        import struct
+
+        while True:
+            while len(self.buffer) >= 2:
+                n, at = self.buffer[1] & 0x7F, 2
+                if n == 126:
+                    n, at = struct.unpack_from("!H", self.buffer, 2)[0], 4
+                elif n == 127:
+                    n, at = struct.unpack_from("!Q", self.buffer, 2)[0], 10
+                if len(self.buffer) < at + n:
+                    break
+                opcode, payload = self.buffer[0] & 0x0F, self.buffer[at:at + n]
+                self.buffer = self.buffer[at + n:]
+                yield opcode, payload
+                if opcode == 0x8 or (until is not None and until(opcode, payload)):
+                    return
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                return
+            self.buffer += chunk
+
+    def texts(self, count: int) -> list[dict]:
+        got = []
+        for opcode, payload in self.frames(until=lambda op, _: op == 0x1 and len(got) >= count):
+            if opcode == 0x1:
+                got.append(json.loads(payload))
+        return got
+
+
+def _subscribed(view, topic: str, timeout_s: float = 10.0) -> None:
+    t0 = time.monotonic()
+    while not view.wanted(topic):
+        assert time.monotonic() - t0 < timeout_s, f"no subscription to {topic}"
+        time.sleep(0.01)
+
+
+def test_a_client_that_falls_behind_loses_its_oldest_messages_counted_in_health():
+    """A client stops reading: its queue holds ``backlog`` whole messages, the oldest beyond go, each counted
+    (per topic, per client, and in the view's total); when it reads again it gets every message not counted as
+    dropped, in order; the producer never waits."""
+    import struct
+
+    from companion.logs.live import LiveView
+
+    view = LiveView("127.0.0.1", 0, backlog=16)
+    try:
+        client = RawClient(view.port, rcvbuf=4096)
+        info, advert = client.texts(2)
+        wind = next(ch["id"] for ch in advert["channels"] if ch["topic"] == "/wind")
+        client.request({"op": "subscribe", "subscriptions": [{"id": 9, "channelId": wind}]})
+        _subscribed(view, "/wind")
+        payload = b"x" * 2000
+        n = 5000  # 10 MB: more than the kernel's buffers hold for a socket nobody reads
+        t0 = time.monotonic()
+        for k in range(n):
+            view.send("/wind", k, payload)
+        view.flush()
+        producer_s = time.monotonic() - t0
+        health = view.health()
+        me = health["client_list"][0]
+        assert health["sent"]["/wind"] == n and health["dropped"]["/wind"] == me["dropped"] > 0
+        # every message handed over is written (to the kernel), dropped or waiting; never more than 16 waiting
+        assert me["delivered"] + me["dropped"] + me["queued"] == n and me["queued"] <= 16
+        got = []
+        for opcode, data in client.frames(until=lambda op, d: op == 0x2 and struct.unpack_from("<Q", d, 5)[0] == n - 1):
+            if opcode == 0x2:
+                op, sid, t = struct.unpack_from("<BIQ", data)
+                assert (op, sid, data[13:]) == (1, 9, payload)
+                got.append(t)
+            if len(got) % 50 == 0:
+                view.flush()  # the producer's next batches: the client reads again
+        dropped = view.health()["dropped"]["/wind"]
+        print(f"\n{n} messages sent, {len(got)} read, {dropped} dropped and counted; producer {producer_s:.2f} s")
+        assert got == sorted(got) and len(got) == n - dropped and got[-1] == n - 1  # the newest kept, in order
+    finally:
+        view.close()
+
+
+def test_a_client_may_only_subscribe():
+    """Nothing is served but subscriptions: a request of anything else, a client's message, a bad subscription
+    each get an error status and change nothing; a request without a Foxglove subprotocol is refused."""
+    from companion.logs.live import LiveView
+
+    view = LiveView("127.0.0.1", 0)
+    try:
+        refused = RawClient(view.port, protocols="chat")
+        assert refused.status_line.startswith("HTTP/1.1 400") and b"no Foxglove subprotocol" in refused.buffer
+        client = RawClient(view.port, protocols="foxglove.sdk.v1, foxglove.websocket.v1")
+        assert client.status_line.startswith("HTTP/1.1 101")
+        info, advert = client.texts(2)
+        assert info["capabilities"] == [] and {ch["topic"] for ch in advert["channels"]} == set(view.channels)
+        assert "/mavlink/in" not in view.channels  # raw frames: no panel reads them
+        client.request({"op": "getParameters", "parameterNames": []})
+        client.request({"op": "advertise", "channels": [{"id": 1, "topic": "/cmd", "encoding": "json"}]})
+        client.send(0x2, b"\x01\x01\x00\x00\x00{}")  # client message data
+        client.request({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": 999}]})
+        client.send(0x1, b"not json")
+        statuses = client.texts(5)
+        assert [s["level"] for s in statuses] == [2] * 5, statuses
+        assert "not served" in statuses[0]["message"] and "no such channel" in statuses[3]["message"]
+        assert view.wanted_topics == {} and view.health()["clients"] == 1
+        client.send(0x9, b"ping")  # a ping is answered with its payload
+        assert next(p for op, p in client.frames() if op == 0xA) == b"ping"
+        client.send(0x8, b"\x03\xe8")
+        assert next(op for op, _ in client.frames()) == 0x8  # the close is answered
+        t0 = time.monotonic()
+        while view.health()["clients"] and time.monotonic() - t0 < 5:
+            time.sleep(0.02)
+        assert view.health()["clients"] == 0
     finally:
         view.close()

@@ -4,6 +4,7 @@ the metadata, the profile, rotation, and a file cut short (SIGKILL) recovered up
 
 import time
 
+import pytest
 from mcap.reader import make_reader
 
 from companion.logs.channels import CHANNELS
@@ -78,3 +79,16 @@ def test_recover_takes_a_file_cut_anywhere_from_either_writer(tmp_path):
             (tmp_path / "cut.mcap").write_bytes(data[:cut])
             res = recover(str(tmp_path / "cut.mcap"), str(tmp_path / "recovered.mcap"))
             assert res["messages"] == sum(1 for _ in read_messages(str(tmp_path / "recovered.mcap")))
+
+
+def test_the_sdk_writer_without_the_sdk_is_a_config_error_that_says_what_to_install(monkeypatch):
+    import importlib.util
+
+    from companion.config_tables import ConfigError
+    from companion.service.config import config_from_table
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "foxglove" else real(name, *a))
+    with pytest.raises(ConfigError, match=r"pip install 'companion-wind\[foxglove-sdk\]'"):
+        config_from_table({"logging": {"writer": "foxglove-sdk"}})
+    assert config_from_table({"logging": {"writer": "mcap"}}).logging.writer == "mcap"

@@ -53,7 +53,7 @@ def replay(log_path: str, out_path: str, config: ServiceConfig, config_text: str
         from companion.logs.live import Pacer, wait_for_client
 
         wait_for_client(service.live, say=lambda text: print(f"companion replay: {text}", file=sys.stderr))
-        pacer = Pacer(speed)
+        pacer = Pacer(speed, service.live.flush)
     period = 1.0 / config.output.wind_cov_rate_hz
     next_out = None
     n = 0

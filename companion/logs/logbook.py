@@ -158,6 +158,8 @@ class Logbook:
                     self._write(*q.popleft())
                 while stopping and q:
                     self._write(*q.popleft())
+                if self.live is not None:
+                    self.live.flush()  # the batch's live records in one send per client
                 w = self._writer
                 now = time.monotonic()
                 if now - last_flush >= self.flush_interval_s:

@@ -65,7 +65,7 @@ class WindService:
         self._replay = clock_ns is not None
         self._clock_ns = clock_ns or time.time_ns
         self.live = None
-        if config.foxglove.listen:  # the log's channels live (companion.logs.live): foxglove-sdk only then
+        if config.foxglove.listen:  # the log's channels live (companion.logs.live)
             from companion.logs.live import LiveView, parse_listen
 
             host, port = parse_listen(config.foxglove.listen)

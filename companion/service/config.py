@@ -6,6 +6,7 @@ Sections: [airframe] (companion.model.airframe, motors included), [link], [estim
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -94,7 +95,7 @@ dir = "logs"
 rotate_mb = 512.0
 rotate_s = 3600.0
 queue_size = 20000
-writer = "mcap"                    # mcap (ours: the mcap library) or foxglove-sdk (Foxglove's, compiled Rust)
+writer = "mcap"                    # mcap (ours) or foxglove-sdk (Foxglove's; pip install companion-wind[foxglove-sdk])
 
 [airframe]
 mass_kg = 2.0
@@ -345,6 +346,9 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
         log = _section(data, "logging", LoggingConfig, {"dir": ("str",), "rotate_mb": POS, "rotate_s": POS,
                                                          "queue_size": ("int", 100, 10_000_000),
                                                          "writer": ("str", ("mcap", "foxglove-sdk"))})
+        if log.writer == "foxglove-sdk" and importlib.util.find_spec("foxglove") is None:
+            raise ct.ConfigError("logging.writer = \"foxglove-sdk\" needs Foxglove's SDK: "
+                                 "pip install 'companion-wind[foxglove-sdk]'")
         fox = _section(data, "foxglove", FoxgloveConfig, {"listen": ("str",),
                                                            "backlog_messages": ("int", 1, 1_000_000)})
         if fox.listen:

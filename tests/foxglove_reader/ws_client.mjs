@@ -13,7 +13,7 @@ const { FoxgloveClient } = wsProtocol;
 
 const [url, topicList, secondsText, stallAfterText, stallForText] = process.argv.slice(2);
 const topics = new Set(topicList.split(","));
-// the SDK's server (0.30) speaks "foxglove.sdk.v1", the same messages as the client's "foxglove.websocket.v1"
+// Foxglove SDK servers answer "foxglove.sdk.v1" (the same messages), ours "foxglove.websocket.v1": offer both
 const ws = new WebSocket(url, ["foxglove.sdk.v1", FoxgloveClient.SUPPORTED_SUBPROTOCOL]);
 const client = new FoxgloveClient({ ws });
 const bySubscription = new Map();
