@@ -33,8 +33,11 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     if args.duration is not None and args.duration <= 1.0:
         raise ConfigError("--duration: must exceed the 1 s start of the RMSE window")
     duration = args.duration if args.duration is not None else 15.0
+    if args.real_vehicle_duration is not None and args.real_vehicle_duration < 30.0:
+        raise ConfigError("--real-vehicle-duration: at least 30 s (take-off, then the settling before it is scored)")
     settings = paper.PaperSettings(seeds=seeds, cutoff_hz=args.cutoff, duration_s=duration,
-                                   window_s=(1.0, duration), first_seed=args.first_seed)
+                                   window_s=(1.0, duration), first_seed=args.first_seed,
+                                   real_vehicle_duration_s=args.real_vehicle_duration)
     jobs = args.jobs if args.jobs is not None else paper.default_jobs()
     where = f"the Dask cluster at {args.scheduler}" if args.scheduler else f"{jobs} process(es)"
     print(f"companion paper: {seeds} seeds x ({', '.join(settings.estimators)}); stage 1 identification "
@@ -412,6 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Butterworth post-filter cut-off, Hz (default 1)")
     pap.add_argument("--first-seed", type=int, default=0, help=argparse.SUPPRESS)
     pap.add_argument("--duration", type=float, help=argparse.SUPPRESS)  # shortened flights, for tests
+    pap.add_argument("--real-vehicle-duration", type=float, help=argparse.SUPPRESS)  # the same, the real vehicle's
     pap.set_defaults(func=_cmd_paper)
 
     ben = sub.add_parser("bench", help="time one filter step of each estimator, and filterpy's UKF")

@@ -163,10 +163,14 @@ def test_post_filters():
 
 
 def test_companion_paper_command_writes_the_json(tmp_path, capsys):
+    """Every row of the default command, the real vehicle's too: its airframe calibrated from the calibration
+    flight, then its flight with that airframe through the service (both cut to 45 s here)."""
     out = tmp_path / "paper.json"
-    assert main(["paper", "--seeds", "1", "--duration", "3", "--jobs", "1", "--json", str(out)]) == 0
+    assert main(["paper", "--seeds", "1", "--duration", "3", "--real-vehicle-duration", "45", "--jobs", "1",
+                 "--json", str(out)]) == 0
     text = capsys.readouterr().out
-    for needle in ("Table II", "Table III", "Table IV", "paper UKF (filtered)", "ours oracle realtime"):
+    for needle in ("Table II", "Table III", "Table IV", "paper UKF (filtered)", "ours oracle realtime",
+                   "Real-vehicle block", "calibrate (in wind):"):
         assert needle in text
     res = json.loads(out.read_text())
     assert res["window_s"] == [1.0, 3.0] and res["seeds"] == 1
@@ -179,8 +183,14 @@ def test_companion_paper_command_writes_the_json(tmp_path, capsys):
     assert len(res["identification"]["paper-ukf"]["Delta1"]) == 3
     assert set(res["state_rmse_case3"]["paper-ekf"]) == {"x", "v", "Omega", "R"}
     assert res["step_time_us"]["paper-ukf"]["median"] > 0
+    real = res["real_vehicle"]  # scored where vouched for, after the settling in the air
+    assert real["samples_horizontal"] > 1000 and all(np.isfinite(real["wind_rmse"]))
+    assert all(0.0 <= c <= 1.0 for c in real["coverage_2sigma"]) and 0.0 < real["valid_share"] <= 1.0
+    assert any(line.startswith("calibrate (in wind):") for line in res["real_vehicle_calibration"])
 
 
 def test_paper_command_rejects_bad_arguments(capsys):
     assert main(["paper", "--seeds", "0"]) == 2
     assert "--seeds" in capsys.readouterr().err
+    assert main(["paper", "--real-vehicle-duration", "10"]) == 2  # still on the ground when it would be scored
+    assert "--real-vehicle-duration" in capsys.readouterr().err

@@ -85,6 +85,7 @@ class PaperSettings:
     first_seed: int = 0
     sensitivity_cutoffs_hz: tuple[float, ...] = field(default=SENSITIVITY_CUTOFFS_HZ)
     real_vehicle_airframe: object = None  # the calibrated airframe of the real-vehicle row (run_monte_carlo)
+    real_vehicle_duration_s: float | None = None  # the real-vehicle row's two flights; None: the scenarios' own
 
     @property
     def full_window_s(self) -> tuple[float, float]:
@@ -111,7 +112,7 @@ def run_unit(seed: int, estimator: str, settings: PaperSettings) -> dict:
     if estimator == "real-vehicle":
         from companion.experiments import real_vehicle
 
-        return real_vehicle.run_unit(seed, settings.real_vehicle_airframe)
+        return real_vehicle.run_unit(seed, settings.real_vehicle_airframe, settings.real_vehicle_duration_s)
     if estimator == "oracle":
         for case in CASES:
             run = fly_with_oracle(_scenario(case, settings), seed, oracle_tuning())
@@ -246,7 +247,7 @@ def run_monte_carlo(settings: PaperSettings, jobs: int = 1, progress="stderr", s
         if progress is not None:
             print("  real-vehicle row: calibrating the airframe from one calibration flight in wind", file=progress,
                   flush=True)
-        airframe, calibration = real_vehicle.calibrated_airframe()
+        airframe, calibration = real_vehicle.calibrated_airframe(duration_s=settings.real_vehicle_duration_s)
         settings = replace(settings, real_vehicle_airframe=airframe)
     units = [(s, e) for s in range(settings.first_seed, settings.first_seed + settings.seeds)
              for e in settings.estimators]

@@ -189,25 +189,25 @@ CALIBRATION_SCENARIO = "real-vehicle-calibration"
 CALIBRATION_SEED = 1000  # apart from the Monte Carlo's seeds
 
 
-def calibrated_airframe(seed: int = CALIBRATION_SEED):
+def calibrated_airframe(seed: int = CALIBRATION_SEED, duration_s: float | None = None):
     """What an operator does before trusting the wind: one calibration flight in wind
-    (real-vehicle-calibration) with the PX4 example config, and ``companion calibrate`` (in wind) on its
-    log. Returns (airframe, the calibration's report lines)."""
+    (real-vehicle-calibration; ``duration_s`` cuts it short) with the PX4 example config, and ``companion
+    calibrate`` (in wind) on its log. Returns (airframe, the calibration's report lines)."""
     from companion.analysis.calibrate import calibrate, wind_report_lines
 
     cfg = px4_config()
     with tempfile.TemporaryDirectory() as tmp:
         log = os.path.join(tmp, "calibration.mcap")
-        fly_real_vehicle(seed, load_scenario(CALIBRATION_SCENARIO), cfg, log_path=log)
+        fly_real_vehicle(seed, load_scenario(CALIBRATION_SCENARIO), cfg, duration_s=duration_s, log_path=log)
         result, airframe, data = calibrate([log], cfg.airframe, cfg.estimator.ukf_config().noise)
     return airframe, wind_report_lines(result, data)
 
 
-def run_unit(seed: int, airframe=None) -> dict:
-    """``companion paper``'s unit for the real-vehicle row: one flight, the service configured as the PX4
-    example with ``airframe`` (the calibrated one) in place of its own."""
+def run_unit(seed: int, airframe=None, duration_s: float | None = None) -> dict:
+    """``companion paper``'s unit for the real-vehicle row: one flight (``duration_s``: cut short), the
+    service configured as the PX4 example with ``airframe`` (the calibrated one) in place of its own."""
     cfg = px4_config() if airframe is None else replace(px4_config(), airframe=airframe)
-    run = fly_real_vehicle(seed, config=cfg)
+    run = fly_real_vehicle(seed, config=cfg, duration_s=duration_s)
     return {"seed": seed, "estimator": "real-vehicle", "sums": error_sums(run), "step_us": []}
 
 
