@@ -331,3 +331,18 @@ def test_a_client_may_only_subscribe():
         assert view.health()["clients"] == 0
     finally:
         view.close()
+
+
+def test_connections_beyond_the_limit_are_refused_and_counted(monkeypatch):
+    from companion.logs import live
+
+    monkeypatch.setattr(live, "MAX_CLIENTS", 2)
+    view = live.LiveView("127.0.0.1", 0)
+    try:
+        first, second = RawClient(view.port), RawClient(view.port)
+        third = RawClient(view.port)
+        assert first.status_line.startswith("HTTP/1.1 101") and second.status_line.startswith("HTTP/1.1 101")
+        assert third.status_line.startswith("HTTP/1.1 503") and view.health()["refused"] == 1
+        assert view.health()["clients"] == 2
+    finally:
+        view.close()

@@ -38,6 +38,7 @@ FLUSH_PERIOD_S = 0.02  # a record waits at most about this for its send (where n
 CHUNK_BYTES = 256 * 1024  # what one send() is handed at most
 CONTROL_BACKLOG = 256  # a client that leaves this many answers (pongs, statuses) unread is disconnected
 HANDSHAKE_TIMEOUT_S = 10.0
+MAX_CLIENTS = 16  # connections beyond are refused: each costs the service a copy of every record it subscribes to
 
 
 def parse_listen(text: str) -> tuple[str, int]:
@@ -156,6 +157,7 @@ class LiveView:
         self.sent: dict[str, int] = {}  # records handed to the view, per topic
         self._dropped_gone: dict[str, int] = {}  # the drops of clients that have left
         self._flushed_at = time.monotonic()
+        self.refused = 0  # connections refused: over MAX_CLIENTS
         try:
             family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
                                                                  flags=socket.AI_PASSIVE)[0]
@@ -197,15 +199,18 @@ class LiveView:
         with self._lock:
             clients = [c for c in self._clients.values() if c.open and not c.closed]
             dropped = dict(self._dropped_gone)
+            listed = []
             for c in self._clients.values():
-                for topic, n in c.dropped.items():
+                with c.lock:  # the producer adds to it
+                    mine = dict(c.dropped)
+                for topic, n in mine.items():
                     dropped[topic] = dropped.get(topic, 0) + n
+                if c in clients:
+                    listed.append({"address": c.address, "topics": sorted(set(c.subscriptions.values())),
+                                   "queued": len(c.outbox), "delivered": c.delivered, "dropped": sum(mine.values())})
             return {"listen": f"{self.host}:{self.port}", "clients": len(clients),
                     "subscribed": sorted(t for t, routes in self._routes.items() if routes),
-                    "sent": dict(self.sent), "dropped": dropped,
-                    "client_list": [{"address": c.address, "topics": sorted(set(c.subscriptions.values())),
-                                     "queued": len(c.outbox), "delivered": c.delivered,
-                                     "dropped": sum(c.dropped.values())} for c in clients]}
+                    "sent": dict(self.sent), "dropped": dropped, "client_list": listed, "refused": self.refused}
 
     def close(self) -> None:
         """Stop the server; a client's queue first gets up to CLOSE_LINGER_S to drain (a debrief's last
@@ -259,6 +264,15 @@ class LiveView:
         try:
             sock, address = self._listener.accept()
         except (BlockingIOError, InterruptedError):
+            return
+        if len(self._clients) >= MAX_CLIENTS:
+            self.refused += 1
+            try:
+                sock.send(wire.refusal(f"{MAX_CLIENTS} clients are connected already",
+                                       status="503 Service Unavailable"))
+            except OSError:
+                pass
+            sock.close()
             return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # a flush is whole messages: send it now

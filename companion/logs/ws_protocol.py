@@ -82,9 +82,9 @@ def upgrade_response(key: str, subprotocol: str) -> bytes:
             f"Sec-WebSocket-Accept: {accept_key(key)}\r\nSec-WebSocket-Protocol: {subprotocol}\r\n\r\n").encode()
 
 
-def refusal(reason: str) -> bytes:
+def refusal(reason: str, status: str = "400 Bad Request") -> bytes:
     body = f"{reason}\n".encode()
-    return (f"HTTP/1.1 400 Bad Request\r\nContent-Type: text/plain\r\nContent-Length: {len(body)}\r\n"
+    return (f"HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {len(body)}\r\n"
             f"Connection: close\r\n\r\n").encode() + body
 
 
