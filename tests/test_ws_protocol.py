@@ -1,7 +1,6 @@
 """The live view's wire (companion.logs.ws_protocol): RFC 6455's handshake and framing, Foxglove's messages."""
 
 import json
-import os
 import struct
 
 import pytest
@@ -10,8 +9,9 @@ from companion.logs import ws_protocol as wire
 
 
 def masked(opcode: int, payload: bytes, fin: bool = True, key: bytes | None = None) -> bytes:
-    """A client's frame (RFC 6455 5.2): masked with a 4-byte key, as every client must."""
-    key = key or os.urandom(4)
+    """A client's frame (RFC 6455 5.2): masked with a 4-byte key, as every client must (the RFC's example key
+    unless given: the same bytes in every pytest worker)."""
+    key = key or b"\x37\xfa\x21\x3d"
     n = len(payload)
     head = bytes(((0x80 if fin else 0) | opcode,))
     if n < 126:
@@ -95,7 +95,7 @@ def test_the_reader_unmasks_reassembles_and_passes_control_frames_between_fragme
     (masked(0x3, b"x"), "reserved opcode"),
     (masked(wire.OP_PING, b"x", fin=False), "control frame"),
     (bytes((0xC1,)) + masked(wire.OP_TEXT, b"x")[1:], "reserved bits"),
-])
+], ids=["unmasked", "continuation", "interleaved", "opcode", "control", "rsv"])
 def test_the_reader_refuses_what_breaks_rfc_6455(frames, said):
     with pytest.raises(wire.ProtocolError, match=said):
         wire.FrameReader().feed(frames)
