@@ -38,6 +38,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion.config_tables import ConfigError  # noqa: E402
 from companion.link.dialect import ESC_TELEMETRY_MESSAGES  # noqa: E402  (registers the ESC messages)
+from companion.link.framing import FrameParser  # noqa: E402,F401  (the service and the analyses take it from here)
 from companion.model.geo import GeoReference  # noqa: E402
 from companion.model.measurements import (  # noqa: E402
     AttitudeMeasurement,
@@ -95,21 +96,6 @@ UTC_ARRIVAL_FIXES = 20
 class VehicleEvent:
     kind: str  # "sysid", "reboot", "origin", "version", "esc_unusable", ...
     text: str
-
-
-class FrameParser:
-    """MAVLink 2 (and 1) framing; one datagram may hold several frames, a frame may span reads."""
-
-    def __init__(self):
-        self.mav = mavlink.MAVLink(None)
-        self.mav.robust_parsing = True
-
-    def feed(self, data: bytes) -> list:
-        try:
-            return self.mav.parse_buffer(data) or []
-        except Exception as exc:  # pymavlink raises plain exceptions on some malformed input
-            bad = mavlink.MAVLink_bad_data(bytearray(data), f"parser: {exc}")
-            return [bad]
 
 
 def _lowpass_lag_s(cutoff_hz: float) -> float:
