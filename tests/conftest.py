@@ -13,31 +13,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
 
 
-# The modules that take longest (session 16's --durations, beside the real flights), longest first. With -n,
-# pytest-xdist hands out whole modules (--dist loadscope) in collection order (--no-loadscope-reorder, in
-# pyproject.toml: its own reorder, by the number of tests a module has, sent the few long flights of
-# test_batch, the profiles and the calibrations last, where one of them held the last worker while the others
-# sat idle). Longest first is the classic way to shorten that tail; a module not listed keeps its place after
-# these.
-LONGEST_FIRST = ("test_profiles_udp.py", "test_sitl_profiles.py", "test_batch.py", "faults/test_faults.py",
-                 "test_paper_estimators.py", "test_calibrate_fleet.py", "test_import_live.py",
-                 "test_vehicle_parameters.py", "test_mast_flight.py", "test_calibrate_wind.py",
-                 "test_esc_telemetry.py", "test_calibrate.py", "test_real_vehicle_sitl.py")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    """The modules of LONGEST_FIRST first, in that order; every module's own tests in their order."""
-    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
-    tests_dir = os.path.dirname(os.path.abspath(__file__))
-
-    def key(indexed):
-        position, item = indexed
-        module = os.path.relpath(str(item.path), tests_dir).replace(os.sep, "/")
-        return rank.get(module, len(rank)), position
-
-    items[:] = [item for _, item in sorted(enumerate(items), key=key)]
-
-
 def pytest_collection_finish(session):
     """Before the run (even with -q): the tests that will be skipped for want of a tool, and the command
     that brings the tools in."""
