@@ -8,6 +8,7 @@ import os
 import re
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -15,6 +16,7 @@ import time
 import pytest
 from _peer import free_port, wait_udp_bound
 from extras import INSTALL_COMMAND, have_foxglove_client
+from test_ws_protocol import masked, request
 
 from companion.config_tables import ConfigError
 from companion.logs.live import parse_listen
@@ -191,8 +193,6 @@ class RawClient:
     ``rcvbuf`` small, so that a client that stops reading fills the server's queue soon."""
 
     def __init__(self, port: int, protocols: str = "foxglove.websocket.v1", rcvbuf: int | None = None):
-        from test_ws_protocol import request
-
         self.sock = socket.socket()
         if rcvbuf:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
@@ -209,8 +209,6 @@ class RawClient:
         self.status_line = head.split(b"\r\n")[0].decode()
 
     def send(self, opcode: int, payload: bytes) -> None:
-        from test_ws_protocol import masked
-
         self.sock.sendall(masked(opcode, payload))
 
     def request(self, obj: dict) -> None:
@@ -220,8 +218,6 @@ class RawClient:
 
     def frames(self, until=None):
         """The server's frames (opcode, payload) as they come, until ``until(opcode, payload)`` or the close."""
-        import struct
-
         while True:
             while len(self.buffer) >= 2:
                 n, at = self.buffer[1] & 0x7F, 2
@@ -260,8 +256,6 @@ def test_a_client_that_falls_behind_loses_its_oldest_messages_counted_in_health(
     """A client stops reading: its queue holds ``backlog`` whole messages, the oldest beyond go, each counted
     (per topic, per client, and in the view's total); when it reads again it gets every message not counted as
     dropped, in order; the producer never waits."""
-    import struct
-
     from companion.logs.live import LiveView
 
     view = LiveView("127.0.0.1", 0, backlog=16)

@@ -33,6 +33,7 @@ _HEADER_V2 = 10
 _SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN  # 13
 _HEADER = struct.Struct("<BBBBBBBHB")  # pymavlink's mav20_unpacker: magic .. msgid low 16 bits, high 8 bits
 _CRC = struct.Struct("<H")
+_NOT_SEEN = object()  # a message id not looked up yet (None: looked up, not in the dialect)
 
 
 def _crc16(buf, crc_extra: int) -> int:
@@ -110,8 +111,8 @@ class FrameParser:
             return None, at
         _, _, _, compat, seq, src_system, src_component, id_low, id_high = _HEADER.unpack_from(data, at)
         msg_id = id_low | (id_high << 16)
-        spec = self._specs.get(msg_id, 0)
-        if spec == 0:
+        spec = self._specs.get(msg_id, _NOT_SEEN)
+        if spec is _NOT_SEEN:
             msgtype = mavlink.mavlink_map.get(msg_id)
             spec = self._specs[msg_id] = _Spec(msgtype) if msgtype is not None else None
         if spec is None:

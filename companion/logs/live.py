@@ -197,7 +197,6 @@ class LiveView:
 
     def health(self) -> dict:
         with self._lock:
-            clients = [c for c in self._clients.values() if c.open and not c.closed]
             dropped = dict(self._dropped_gone)
             listed = []
             for c in self._clients.values():
@@ -205,10 +204,10 @@ class LiveView:
                     mine = dict(c.dropped)
                 for topic, n in mine.items():
                     dropped[topic] = dropped.get(topic, 0) + n
-                if c in clients:
+                if c.open and not c.closed:
                     listed.append({"address": c.address, "topics": sorted(set(c.subscriptions.values())),
                                    "queued": len(c.outbox), "delivered": c.delivered, "dropped": sum(mine.values())})
-            return {"listen": f"{self.host}:{self.port}", "clients": len(clients),
+            return {"listen": f"{self.host}:{self.port}", "clients": len(listed),
                     "subscribed": sorted(t for t, routes in self._routes.items() if routes),
                     "sent": dict(self.sent), "dropped": dropped, "client_list": listed, "refused": self.refused}
 
