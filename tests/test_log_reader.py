@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from companion.logs.reader import LogError, iter_records, read_messages
+from companion.logs.reader import LogError, decode_json, iter_records, read_messages
 from companion.logs.sdk_writer import SdkMcapWriter
 from companion.logs.writer import JsonMcapWriter, vector_schema
 
@@ -114,3 +114,24 @@ def test_a_damaged_chunk_is_a_log_error_naming_its_place(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(LogError, match=f"chunk at byte {index.chunk_start_offset}"):
         ours(path)
+
+
+def test_records_decode_as_the_stdlib_decodes_them():
+    """orjson where it takes the record, the stdlib where it does not: the same values either way, floats to the
+    bit, and the stdlib's error for what is no JSON."""
+    rng = random.Random(7)
+    floats = [rng.uniform(-1e3, 1e3) for _ in range(200)] + [1e-320, 5e-324, 1.7976931348623157e308, -0.0,
+                                                               0.1 + 0.2, 2.0**53 + 1.0]
+    texts = [json.dumps({"v": floats, "timestamp": {"sec": 12, "nsec": 500000000}}).encode(),
+             b'{"x": NaN, "y": [Infinity, -Infinity]}',  # the stdlib writer's non-finite floats
+             b'{"big": 123456789012345678901234567890}',  # integers beyond 64 bits, and at their edges
+             b'[-9223372036854775809, -9223372036854775808, 18446744073709551615, 18446744073709551616]',
+             b'{"s": "\\ud800"}', b'{"a": 1, "a": 2}',
+             b'[1e400, -1e400]', b'{"t": "caf\xc3\xa9"}']
+    for text in texts:
+        ours_, std = decode_json(text), json.loads(text)
+        assert json.dumps(ours_) == json.dumps(std) and repr(ours_) == repr(std), text
+    assert [v.hex() for v in decode_json(texts[0])["v"]] == [v.hex() for v in floats]
+    for bad in (b"", b"{", b'{"x": 1,}', b"\xff\xfe"):
+        with pytest.raises(json.JSONDecodeError):
+            decode_json(bad)

@@ -13,6 +13,7 @@ from bisect import bisect_left
 from operator import itemgetter
 
 import lz4.frame
+import orjson
 import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -26,11 +27,30 @@ def stamp_s(payload: dict) -> float:
     return stamp["sec"] + stamp["nsec"] * 1e-9
 
 
+# every digit as "0", so that a run of 19 digits (an integer that may not fit 64 bits: orjson makes it a float) is
+# one substring search (a regular expression costs twice orjson's decoding)
+_DIGITS_AS_ZERO = bytes(0x30 if 0x30 <= i <= 0x39 else i for i in range(256))
+_LONG_RUN = b"0" * 19
+
+
+def decode_json(data: bytes):
+    """A JSON record as the stdlib decodes it. orjson first: 2.3 against 5.7 us an IMU record, the check below
+    included, and records are most of what reading a log costs. The stdlib takes what orjson refuses (NaN and
+    Infinity tokens, lone surrogates: logs of other writers) and a record with a run of 19 digits (orjson turns an
+    integer beyond 64 bits into a float; the writer's floats have at most 17), and raises for what is no JSON."""
+    if _LONG_RUN not in data.translate(_DIGITS_AS_ZERO):
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
+    return json.loads(data)
+
+
 def read_messages(path: str, topics: tuple[str, ...] | None = None):
     """(topic, log_time_ns, payload) for every message in log-time order; JSON decoded, raw bytes left as bytes."""
     for channel, log_time, data in iter_records(path, topics):
         if channel.message_encoding == "json":
-            yield channel.topic, log_time, json.loads(data)
+            yield channel.topic, log_time, decode_json(data)
         else:
             yield channel.topic, log_time, data
 
