@@ -119,3 +119,26 @@ def test_a_real_vehicles_frames_decode_as_pymavlink_decodes_them():
         import_log(str(REAL / "ardupilot-copter" / "log171.bin"), str(out))
         raw = [bytes(d) for _, _, d in read_messages(str(out), ("/mavlink/in",))]
     assert compare(raw[:40000]) > 10000
+
+
+def test_a_reader_that_wants_some_messages_gets_them_as_feed_gives_them():
+    """feed_only: the messages feed gives, less the unwanted ids, on whole frames (one and several a datagram,
+    MAVLink 1 among them) and on a damaged stream cut anywhere (a frame pending across reads is decoded)."""
+    rng = random.Random(3)
+    singles = frames(rng, 3000)
+    stream = bytearray(b"".join(singles))
+    for _ in range(100):
+        at = rng.randrange(len(stream))
+        stream[at] ^= 1 << rng.randrange(8)
+    cuts = sorted(rng.sample(range(1, len(stream)), 900))
+    damaged = [bytes(stream[a:b]) for a, b in zip([0] + cuts, cuts + [len(stream)], strict=True)]
+    batches = [b"".join(singles[k:k + rng.randrange(1, 4)]) for k in range(0, 3000, 3)]
+    wanted_sets = (frozenset({mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}),
+                   frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW}), frozenset())
+    for datagrams in (singles, batches, damaged):
+        for wanted in wanted_sets:
+            every, only = FrameParser(), FrameParser()
+            want = [described(m) for d in datagrams for m in every.feed(d) if m.get_msgId() in wanted]
+            got = [described(m) for d in datagrams for m in only.feed_only(d, wanted)]
+            assert got == want
+            assert len(got) > 100 or not wanted

@@ -31,7 +31,7 @@ from companion.estimation.identification import (
 )
 from companion.estimation.identification_wind import WindFitData, WindFitResult, fit_airframe_with_wind, runs
 from companion.estimation.nav_models import NavNoise
-from companion.link.dialect import ESC_TELEMETRY_MESSAGES
+from companion.link.dialect import ESC_TELEMETRY_MESSAGES, message_id
 from companion.link.ingest import IMU_MESSAGES, Ingest
 from companion.logs.reader import read_messages, stamp_s
 from companion.model import so3
@@ -192,15 +192,16 @@ def flight_data_from_log(paths: list[str], prior: Airframe, link: LinkConfig | N
     return data, initial
 
 
+_ATTITUDE_ONLY = frozenset({message_id("ATTITUDE_QUATERNION")})
+
+
 def autopilot_attitude(paths: list[str], t_s: np.ndarray) -> np.ndarray | None:
     """The autopilot's attitude (ATTITUDE_QUATERNION from the raw frames) at each time, by spherical
     interpolation; None when the log does not cover the flight with it (at least 5 Hz throughout)."""
     from scipy.spatial.transform import Rotation, Slerp
 
     times, quats = [], []
-    for _, m in logged_frames(paths):
-        if m.get_type() != "ATTITUDE_QUATERNION":
-            continue
+    for _, m in logged_frames(paths, message_ids=_ATTITUDE_ONLY):
         q = np.array([m.q2, m.q3, m.q4, m.q1], float)  # scipy's order: x, y, z, w
         t = m.time_boot_ms * 1e-3
         if np.all(np.isfinite(q)) and abs(q @ q - 1.0) < 0.1 and (not times or t > times[-1]):

@@ -30,6 +30,8 @@ import companion.link.dialect  # noqa: E402,F401  (registers the ESC messages be
 
 _MAGIC_V2 = 0xFD
 _HEADER_V2 = 10
+_MAGIC_V1 = 0xFE
+_HEADER_V1 = 6
 _SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN  # 13
 _HEADER = struct.Struct("<BBBBBBBHB")  # pymavlink's mav20_unpacker: magic .. msgid low 16 bits, high 8 bits
 _CRC = struct.Struct("<H")
@@ -90,6 +92,22 @@ class FrameParser:
         if at < n:
             out += self._pymavlink(data[at:] if at else data)
         return out
+
+    def feed_only(self, data: bytes, message_ids: frozenset) -> list:
+        """``feed`` for a reader that wants some messages only (an analysis pass over a log). A datagram that is
+        exactly one frame of another id, with no frame pending from an earlier read, is not decoded (most of a
+        log's frames: the IMU's); the rest is fed, and what it gives is kept where its id is wanted. The
+        messages are feed's, less the unwanted ones (BAD_DATA among them)."""
+        n = len(data)
+        if n >= 8 and not self.mav.buf_len():
+            magic = data[0]
+            if magic == _MAGIC_V2 and n >= _HEADER_V2:
+                whole = n == _HEADER_V2 + data[1] + 2 + (_SIGNATURE if data[2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+                if whole and (data[7] | data[8] << 8 | data[9] << 16) not in message_ids:
+                    return []
+            elif magic == _MAGIC_V1 and n == _HEADER_V1 + data[1] + 2 and data[5] not in message_ids:
+                return []
+        return [m for m in self.feed(data) if m.get_msgId() in message_ids]
 
     def _pymavlink(self, data: bytes) -> list:
         try:
