@@ -3,6 +3,8 @@
 import json
 import os
 import re
+import socket
+import struct
 import subprocess
 import sys
 import time
@@ -16,6 +18,7 @@ from _peer import free_port, udp_drops, udp_listener, wait_forwarding  # noqa: E
 from mcap.reader import make_reader  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
+from companion.link.framing import FrameParser  # noqa: E402
 from companion.model.geo import GeoReference  # noqa: E402
 from sitl_stub.scenario import DEFAULT_HOME  # noqa: E402
 
@@ -42,6 +45,37 @@ def collect(conn, until_quiet_s=1.5, max_s=60.0, on_message=None, first_within_s
         out.append((time.monotonic(), m))
         if on_message:
             on_message(m)
+    return out
+
+
+SO_TIMESTAMPNS = 35  # Linux's socket option (and its control message's type): the kernel's receive time of a datagram
+
+
+def stamped_listener(port: int) -> socket.socket:
+    """A UDP socket on ``port`` whose datagrams carry the kernel's receive time, with a 4 MB receive buffer."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    sock.bind(("127.0.0.1", port))
+    return sock
+
+
+def collect_stamped(sock, until_quiet_s=1.5, max_s=60.0, first_within_s=30.0):
+    """collect() on a stamped_listener: each message with the time its datagram reached the socket, so that a
+    reader slowed by a loaded machine (the datagrams wait in the buffer) does not stretch the pace it measures."""
+    parser = FrameParser()
+    out = []
+    t_end = time.monotonic() + max_s
+    while time.monotonic() < t_end:
+        sock.settimeout(until_quiet_s if out else first_within_s)
+        try:
+            data, ancillary, _, _ = sock.recvmsg(65535, 64)
+        except TimeoutError:
+            break
+        stamp = next(struct.unpack("qq", d[:16]) for level, kind, d in ancillary
+                     if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS)
+        t = stamp[0] + stamp[1] * 1e-9
+        out += [(t, m) for m in parser.feed(data) if m.get_type() != "BAD_DATA"]
     return out
 
 
@@ -88,12 +122,12 @@ def check_rates(msgs, speed, tol=0.05, max_lag_s=0.0):
 def realtime_flight(tmp_path_factory):
     truth = tmp_path_factory.mktemp("sitl") / "truth.mcap"
     port = free_port()
-    conn = udp_listener(port)
+    sock = stamped_listener(port)
     proc = start_sitl(f"udpout:127.0.0.1:{port}", "--scenario", "case3", "--duration", "10.5", "--speed", "1",
                       "--truth", str(truth), "--seed", "3")
-    msgs = collect(conn)
+    msgs = collect_stamped(sock)
     _, err = proc.communicate(timeout=30)
-    conn.close()
+    sock.close()
     proc.max_lag_s = sitl_max_lag_s(err)
     return msgs, read_truth(truth), proc
 
@@ -106,10 +140,11 @@ def test_rates_at_realtime(realtime_flight):
 
 def test_rates_at_five_times_realtime(tmp_path):
     port = free_port()
-    conn = udp_listener(port)
+    sock = stamped_listener(port)
     proc = start_sitl(f"udpout:127.0.0.1:{port}", "--scenario", "case1", "--duration", "30.5", "--speed", "5")
-    msgs = collect(conn)
+    msgs = collect_stamped(sock)
     _, err = proc.communicate(timeout=30)
+    sock.close()
     check_rates(msgs, 5.0, max_lag_s=sitl_max_lag_s(err))
 
 
