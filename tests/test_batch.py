@@ -148,9 +148,12 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def dask_cluster():
-    """A scheduler and two workers started as separate processes (`dask scheduler`, `dask worker`)."""
+    """A scheduler and two workers started as separate processes (`dask scheduler`, `dask worker`), with the
+    settings companion batch gives its own cluster (engine.run_batch): no statistical profiler in the workers (it
+    takes a replay's GIL every 10 ms) and the admin tick at 500 ms."""
     port = _free_port()
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+           "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False", "DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL": "500ms"}
     sched = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
                               "--port", str(port), "--dashboard-address", ":0"],
                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -214,7 +217,7 @@ def test_the_command_line(fleet, tmp_path):
 
 @pytest.mark.skipif(not REAL.is_dir(), reason=f"the real flights are not here ({REAL}); they are never copied "
                                               "into the project")
-def test_the_real_flights(tmp_path):
+def test_the_real_flights(tmp_path, dask_cluster):
     """Every real log in the table, with the PX4 quad's example config (and the motor outputs each import
     found), as bench/real_flights.py replays them; of the PX4 quad's and the ArduPilot flights: the six PX4
     logs that never leave the ground (the folder's README) without wind, the others with a valid wind
@@ -224,7 +227,8 @@ def test_the_real_flights(tmp_path):
     # the folders this config is for (px4-recent's and the mast's vehicles have configs of their own: the mast
     # flight is tests/test_mast_flight.py's, px4-recent's imports tests/test_importers.py's)
     folders = [REAL / "px4-quad", REAL / "ardupilot-copter"]
-    res = run_batch([str(f) for f in folders], str(tmp_path), settings, workers=2)
+    # on the module's cluster (two workers, as separate processes): its workers have imported what a flight needs
+    res = run_batch([str(f) for f in folders], str(tmp_path), settings, scheduler=dask_cluster)
     print(f"{len(res.rows)} real flights in {res.seconds:.0f} s; failed: {res.failed}")
     logs = [p for f in folders for ext in ("*.ulg", "*.bin", "*.tlog") for p in f.rglob(ext)]
     assert not res.failed and len(res.rows) == len(logs)
