@@ -11,6 +11,13 @@ INSTALL_COMMAND = "sh tests/install-extras.sh"
 _READER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "foxglove_reader")
 
 
+# MAVProxy as a router: no console, no waiting for a heartbeat, and none of its ground-station modules (waypoints,
+# fences, parameters, terrain, ...), whose handlers each message also passes through. With them, three busy
+# processes beside it left MAVProxy a third of a 200 Hz stream (the kernel dropping the rest at its socket); without
+# them, all of it, in two runs each.
+MAVPROXY_ROUTER = ("--daemon", "--non-interactive", "--nowait", "--dialect", "common", "--default-modules", "output")
+
+
 def have_mavproxy() -> bool:
     return shutil.which("mavproxy.py") is not None
 

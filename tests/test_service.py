@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from extras import INSTALL_COMMAND, have_mavproxy  # noqa: E402
+from extras import INSTALL_COMMAND, MAVPROXY_ROUTER, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from _peer import free_port, udp_listener, wait_forwarding, wait_listening, wait_udp_bound  # noqa: E402
@@ -267,9 +267,8 @@ def test_service_behind_mavproxy_router(tmp_path):
     """sitl-stub -> MAVProxy -> companion run; MAVProxy also carries WIND_COV back out to a listener."""
     a, b, c = free_port(), free_port(), free_port()
     router = subprocess.Popen(["mavproxy.py", "--master", f"udpin:127.0.0.1:{a}", "--out", f"udpout:127.0.0.1:{b}",
-                               "--out", f"udpout:127.0.0.1:{c}", "--daemon", "--non-interactive", "--nowait",
-                               "--dialect", "common"], env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               "--out", f"udpout:127.0.0.1:{c}", *MAVPROXY_ROUTER], env={**ENV, "HOME": str(tmp_path)},
+                              cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     listener = udp_listener(c)
     wait_forwarding(a, listener, router)
     svc, sitl = _sitl_and_service(tmp_path, f"udpin:127.0.0.1:{b}", f"udpout:127.0.0.1:{a}", duration="8",

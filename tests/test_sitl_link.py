@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from extras import INSTALL_COMMAND, have_mavproxy  # noqa: E402
+from extras import INSTALL_COMMAND, MAVPROXY_ROUTER, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from _peer import free_port, udp_drops, udp_listener, wait_forwarding  # noqa: E402
@@ -288,7 +288,7 @@ def test_stream_arrives_intact_through_mavproxy(tmp_path):
     a, b = free_port(), free_port()
     conn = udp_listener(b)
     router = subprocess.Popen(["mavproxy.py", "--master", f"udpin:127.0.0.1:{a}", "--out", f"udpout:127.0.0.1:{b}",
-                               "--daemon", "--non-interactive", "--nowait", "--dialect", "common"],
+                               *MAVPROXY_ROUTER],
                               env={**ENV, "HOME": str(tmp_path)}, cwd=tmp_path, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
     print(f"MAVProxy forwarding after {wait_forwarding(a, conn, router):.1f} s")  # before the SITL sends
