@@ -20,7 +20,7 @@ import pytest
 
 pytest.importorskip("distributed", reason="the fleet extra is not installed (pip install '.[fleet]')")
 
-from companion.fleet.engine import run_batch  # noqa: E402
+from companion.fleet.engine import WORKER_SETTINGS, run_batch  # noqa: E402
 from companion.fleet.flight import BatchSettings, run_flight  # noqa: E402
 from companion.fleet.table import write_report  # noqa: E402
 
@@ -149,11 +149,11 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def dask_cluster():
     """A scheduler and two workers started as separate processes (`dask scheduler`, `dask worker`), with the
-    settings companion batch gives its own cluster (engine.run_batch): no statistical profiler in the workers (it
-    takes a replay's GIL every 10 ms) and the admin tick at 500 ms."""
+    worker settings companion batch gives its own cluster (engine.WORKER_SETTINGS)."""
     port = _free_port()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
-           "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False", "DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL": "500ms"}
+           **{"DASK_" + key.upper().replace(".", "__").replace("-", "_"): str(value)  # dask's names for its settings
+              for key, value in WORKER_SETTINGS.items()}}
     sched = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
                               "--port", str(port), "--dashboard-address", ":0"],
                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -13,7 +13,7 @@ def logged_frames(paths: Iterable, topic: str = "/mavlink/in",
                   message_ids: frozenset | None = None) -> Iterator[tuple[int, object]]:
     """(log ns, pymavlink message) of every frame logged on ``topic`` in one flight's files, in order,
     through one parser (corrupt frames come as BAD_DATA, as they came to the service). ``message_ids``: those
-    messages only, the others' frames left undecoded where they come one a datagram (FrameParser.feed_only)."""
+    messages only, the others' frames left undecoded where they come one to a datagram (FrameParser.feed_only)."""
     parser = FrameParser()
     for path in paths:
         for _, t_ns, raw in read_messages(str(path), (topic,)):

@@ -28,6 +28,9 @@ LOG_SUFFIXES = (".mcap", ".ulg", ".bin", ".tlog")
 # a flight under which this many workers died is reported (KilledWorker), not tried again (LocalCluster;
 # a cluster's own scheduler keeps its distributed.scheduler.allowed-failures)
 ALLOWED_WORKER_DEATHS = 1
+# the workers' statistical profiler samples the task's thread every 10 ms, for the dashboard: a replay is pure
+# Python, so it costs the flight the GIL (measured: bench/bench_batch.py); the admin tick wakes every process
+WORKER_SETTINGS = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "500ms"}
 # failures that say nothing of the flight (a worker killed, out of memory, a lost connection): tried again
 # by the next run, where any other error is remembered (record_failure)
 TRANSIENT = ("KilledWorker", "CommClosedError", "CancelledError", "TimeoutError")
@@ -118,11 +121,8 @@ def run_batch(inputs: list[str], out_dir: str, settings: BatchSettings, *, worke
         if scheduler:
             client = Client(scheduler, timeout="30s")
         else:
-            # the workers' statistical profiler samples the task's thread every 10 ms, for the dashboard: a
-            # replay is pure Python, so it costs the flight the GIL (measured: bench/bench_batch.py)
             with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS,
-                                  "distributed.worker.profile.enabled": False,
-                                  "distributed.admin.tick.interval": "500ms"}):
+                                  **WORKER_SETTINGS}):
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                        dashboard_address=":0", silence_logs=logging.CRITICAL)
             client = Client(cluster)
