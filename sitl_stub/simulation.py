@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.control.geometric import GeometricController, flat_state
+from companion.control.geometric_kernel import fastest_control_law
 from companion.control.reference import FlatReference
 from companion.model import so3
 from companion.model.dynamics import RATE, ROT, RigidBodyModel
@@ -164,8 +165,8 @@ class Simulation:
         return self.scenario.trajectory(self.t_s)
 
     def make_controller(self) -> GeometricController:
-        """The scenario's controller (gains from its [controller] table)."""
-        return GeometricController(self.airframe, self.scenario.controller_gains)
+        """The scenario's controller (gains from its [controller] table), its law compiled where numba runs."""
+        return GeometricController(self.airframe, self.scenario.controller_gains, law=fastest_control_law())
 
     def step(self, thrust_cmd_n: float, moment_cmd_nm: np.ndarray) -> StepSamples:
         """Advance the plant one step under the commanded (f, M); return the new sensor samples."""

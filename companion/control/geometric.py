@@ -26,6 +26,7 @@ The controller flies on whatever state it is handed: truth, or an estimator's ou
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -208,7 +209,9 @@ class GeometricController:
         gains: ControllerGains | None = None,
         force_dist_ned_hat: np.ndarray | None = None,
         torque_dist_body_hat: np.ndarray | None = None,
+        law: Callable | None = None,
     ):
+        """``law`` computes the step: control_law (the default) or its compiled form (geometric_kernel)."""
         self.m = airframe.mass_kg
         self.g = airframe.gravity_mps2
         self.J = np.array(airframe.inertia_kgm2, dtype=float)
@@ -218,6 +221,9 @@ class GeometricController:
                         for g in (k.k_x, k.k_v, k.k_i, k.k_R, k.k_W, k.k_I))
         self._int_pos_bound = _contribution_bound(k.k_i, k.integral_force_limit_n)
         self._int_att_bound = _contribution_bound(k.k_I, k.integral_torque_limit_nm)
+        self._constants = (float(self.m), float(self.g), self._J_rows, self._k, self._int_pos_bound,
+                           self._int_att_bound)
+        self._law = law or control_law
         self.set_disturbance_estimate(np.zeros(3) if force_dist_ned_hat is None else force_dist_ned_hat,
                                       np.zeros(3) if torque_dist_body_hat is None else torque_dist_body_hat)
         self.reset()
@@ -246,57 +252,87 @@ class GeometricController:
     def update(self, state: RigidBodyState, ref: FlatReference, dt: float) -> ControlOutput:
         """One control step: (f, M) for ``state`` tracking ``ref``; integrals advance by ``dt``.
 
-        The equations are the module's (Lee 2010, FDCL form), written per component.
+        The equations are the module's (Lee 2010, FDCL form), in control_law.
         """
-        (kx, kv, ki, kR, kW, kI) = self._k
-        m, g = self.m, self.g
-        d1, d2 = self._d1, self._d2
-        R = state.rot_body_to_ned.tolist()  # rows
-        W = state.rate_body.tolist()
-        pos, vel = state.pos_ned.tolist(), state.vel_ned.tolist()
-        p_d, v_d, a_d = ref.pos_ned.tolist(), ref.vel_ned.tolist(), ref.acc_ned.tolist()
-        j_d, s_d = ref.jerk_ned.tolist(), ref.snap_ned.tolist()
-        ip = self._int_pos
-
-        # ---- position loop
-        e_x = [pos[i] - p_d[i] for i in range(3)]
-        e_v = [vel[i] - v_d[i] for i in range(3)]
-        A = [-kx[i] * e_x[i] - kv[i] * e_v[i] - ki[i] * ip[i] + m * a_d[i] - d1[i] for i in range(3)]
-        A[2] -= m * g
-        b3 = (R[0][2], R[1][2], R[2][2])
-        f = -_dot(A, b3)
-        b3_dot = _mat_vec(R, (W[1], -W[0], 0.0))  # R (Omega x e3)
-        e_a = [-(f / m) * b3[i] + d1[i] / m - a_d[i] for i in range(3)]
-        e_a[2] += g
-        A_dot = [-kx[i] * e_v[i] - kv[i] * e_a[i] - ki[i] * e_x[i] + m * j_d[i] for i in range(3)]
-        f_dot = -_dot(A_dot, b3) - _dot(A, b3_dot)
-        e_j = [-(f_dot / m) * b3[i] - (f / m) * b3_dot[i] - j_d[i] for i in range(3)]
-        A_ddot = [-kx[i] * e_a[i] - kv[i] * e_j[i] - ki[i] * e_v[i] + m * s_d[i] for i in range(3)]
-
-        cols, Wc, Wc_d = _desired_attitude(A, A_dot, A_ddot, ref.yaw_rad, ref.yaw_rate_rps, ref.yaw_acc_rps2)
-
-        # ---- attitude loop; R^T R_c has (i, j) = column i of R . column j of R_c
-        Rcol = ((R[0][0], R[1][0], R[2][0]), (R[0][1], R[1][1], R[2][1]), b3)
-        RtRc = tuple(tuple(_dot(Rcol[i], cols[j]) for j in range(3)) for i in range(3))
-        # e_R = 1/2 vee(R_c^T R - R^T R_c) = 1/2 vee(X^T - X), X = R^T R_c
-        e_R = (0.5 * (RtRc[1][2] - RtRc[2][1]), 0.5 * (RtRc[2][0] - RtRc[0][2]), 0.5 * (RtRc[0][1] - RtRc[1][0]))
-        W_c_body = _mat_vec(RtRc, Wc)
-        JW = _mat_vec(self._J_rows, W)
-        gyro = _cross(W, JW)
-        W_x_Wc = _cross(W, W_c_body)
-        RtRc_Wcd = _mat_vec(RtRc, Wc_d)
-        J_ff = _mat_vec(self._J_rows, (W_x_Wc[0] - RtRc_Wcd[0], W_x_Wc[1] - RtRc_Wcd[1], W_x_Wc[2] - RtRc_Wcd[2]))
-        ia = self._int_att
-        M = [-kR[i] * e_R[i] - kW[i] * (W[i] - W_c_body[i]) - kI[i] * ia[i] + gyro[i] - J_ff[i] - d2[i]
-             for i in range(3)]
-
-        # ---- integrals, clamped so that their contribution stays within the limits
-        bp, ba = self._int_pos_bound, self._int_att_bound
-        self._int_pos = tuple(min(max(ip[i] + dt * e_x[i], -bp[i]), bp[i]) for i in range(3))
-        self._int_att = tuple(min(max(ia[i] + dt * e_R[i], -ba[i]), ba[i]) for i in range(3))
-
+        R = state.rot_body_to_ned.tolist()
+        f, M, cols, Wc, e_x, e_R, self._int_pos, self._int_att = self._law(
+            (tuple(R[0]), tuple(R[1]), tuple(R[2])), tuple(state.rate_body.tolist()), tuple(state.pos_ned.tolist()),
+            tuple(state.vel_ned.tolist()), tuple(ref.pos_ned.tolist()), tuple(ref.vel_ned.tolist()),
+            tuple(ref.acc_ned.tolist()), tuple(ref.jerk_ned.tolist()), tuple(ref.snap_ned.tolist()),
+            (float(ref.yaw_rad), float(ref.yaw_rate_rps), float(ref.yaw_acc_rps2)), self._constants, self._d1,
+            self._d2, self._int_pos, self._int_att, float(dt))
         return ControlOutput(max(f, 0.0), np.array(M), _columns_to_matrix(cols), np.array(Wc), np.array(e_x),
                              np.array(e_R))
+
+
+def _sub(a, b) -> tuple:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _feedback(k_p, e, k_d, e_d, k_i, e_i, m, feed_forward) -> tuple:
+    """``-k_p e - k_d e' - k_i e_i + m ff`` per axis: the position loop's thrust vector and its derivatives."""
+    return (-k_p[0] * e[0] - k_d[0] * e_d[0] - k_i[0] * e_i[0] + m * feed_forward[0],
+            -k_p[1] * e[1] - k_d[1] * e_d[1] - k_i[1] * e_i[1] + m * feed_forward[1],
+            -k_p[2] * e[2] - k_d[2] * e_d[2] - k_i[2] * e_i[2] + m * feed_forward[2])
+
+
+def _integrate_clamped(integral, dt: float, error, bound) -> tuple:
+    """``clamp(i + dt e, -bound, bound)`` per axis (anti-windup)."""
+    return (min(max(integral[0] + dt * error[0], -bound[0]), bound[0]),
+            min(max(integral[1] + dt * error[1], -bound[1]), bound[1]),
+            min(max(integral[2] + dt * error[2], -bound[2]), bound[2]))
+
+
+def control_law(R, W, pos, vel, p_d, v_d, a_d, j_d, s_d, yaw, constants, d1, d2, int_pos, int_att, dt: float):
+    """The module's equations (Lee 2010, FDCL form) for one state, on tuples of floats.
+
+    R: rows of R (body FRD -> NED); W: Omega (body, rad/s); pos, vel: NED; p_d .. s_d: the reference's position
+    and its four derivatives; yaw: (psi, psi', psi''); constants: (m, g, J rows, (k_x, k_v, k_i, k_R, k_W, k_I),
+    integral bounds (position, attitude)); d1, d2: Delta1_hat (NED, N), Delta2_hat (body, N m); int_pos, int_att:
+    the integrals of e_x and e_R before this step.
+
+    Returns (f, M, columns of R_c, Omega_c, e_x, e_R, int_pos, int_att), the integrals advanced by ``dt`` and
+    clamped so that their contribution stays within the gains' limits. ``f`` is unclamped (may be negative).
+    Plain arithmetic on tuples, so that numba compiles this same code (geometric_kernel).
+    """
+    m, g, J, gains, bound_pos, bound_att = constants
+    kx, kv, ki, kR, kW, kI = gains
+
+    # ---- position loop
+    e_x = _sub(pos, p_d)
+    e_v = _sub(vel, v_d)
+    A = _feedback(kx, e_x, kv, e_v, ki, int_pos, m, a_d)
+    A = (A[0] - d1[0], A[1] - d1[1], A[2] - d1[2] - m * g)
+    b3 = (R[0][2], R[1][2], R[2][2])
+    f = -_dot(A, b3)
+    b3_dot = _mat_vec(R, (W[1], -W[0], 0.0))  # R (Omega x e3)
+    e_a = (-(f / m) * b3[0] + d1[0] / m - a_d[0], -(f / m) * b3[1] + d1[1] / m - a_d[1],
+           -(f / m) * b3[2] + d1[2] / m - a_d[2] + g)
+    A_dot = _feedback(kx, e_v, kv, e_a, ki, e_x, m, j_d)
+    f_dot = -_dot(A_dot, b3) - _dot(A, b3_dot)
+    e_j = (-(f_dot / m) * b3[0] - (f / m) * b3_dot[0] - j_d[0], -(f_dot / m) * b3[1] - (f / m) * b3_dot[1] - j_d[1],
+           -(f_dot / m) * b3[2] - (f / m) * b3_dot[2] - j_d[2])
+    A_ddot = _feedback(kx, e_a, kv, e_j, ki, e_v, m, s_d)
+
+    cols, Wc, Wc_d = _desired_attitude(A, A_dot, A_ddot, yaw[0], yaw[1], yaw[2])
+
+    # ---- attitude loop; R^T R_c has (i, j) = column i of R . column j of R_c
+    c0, c1 = (R[0][0], R[1][0], R[2][0]), (R[0][1], R[1][1], R[2][1])
+    X = ((_dot(c0, cols[0]), _dot(c0, cols[1]), _dot(c0, cols[2])),
+         (_dot(c1, cols[0]), _dot(c1, cols[1]), _dot(c1, cols[2])),
+         (_dot(b3, cols[0]), _dot(b3, cols[1]), _dot(b3, cols[2])))
+    # e_R = 1/2 vee(R_c^T R - R^T R_c) = 1/2 vee(X^T - X), X = R^T R_c
+    e_R = (0.5 * (X[1][2] - X[2][1]), 0.5 * (X[2][0] - X[0][2]), 0.5 * (X[0][1] - X[1][0]))
+    W_c_body = _mat_vec(X, Wc)
+    gyro = _cross(W, _mat_vec(J, W))
+    J_ff = _mat_vec(J, _sub(_cross(W, W_c_body), _mat_vec(X, Wc_d)))
+    M = (-kR[0] * e_R[0] - kW[0] * (W[0] - W_c_body[0]) - kI[0] * int_att[0] + gyro[0] - J_ff[0] - d2[0],
+         -kR[1] * e_R[1] - kW[1] * (W[1] - W_c_body[1]) - kI[1] * int_att[1] + gyro[1] - J_ff[1] - d2[1],
+         -kR[2] * e_R[2] - kW[2] * (W[2] - W_c_body[2]) - kI[2] * int_att[2] + gyro[2] - J_ff[2] - d2[2])
+
+    # ---- integrals, clamped so that their contribution stays within the limits
+    return (f, M, cols, Wc, e_x, e_R, _integrate_clamped(int_pos, dt, e_x, bound_pos),
+            _integrate_clamped(int_att, dt, e_R, bound_att))
 
 
 def _contribution_bound(gain: np.ndarray, limit: float) -> tuple:
