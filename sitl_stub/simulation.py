@@ -5,7 +5,8 @@ One step of ``dt``:
      says);
   1. the caller's controller turns a state (truth, or an estimate) and ``reference()`` into (f, M);
   2. ``step(f, M)`` realises them through the motor model (or ideally), integrates the plant by RK4
-     with wind, Delta1 and Delta2 held over the step, and projects R back onto SO(3);
+     with wind, Delta1 and Delta2 held over the step, and projects R back onto SO(3)
+     (dynamics.rigid_body_step);
   3. the sensors sample the new state: the IMU every step (specific force with the thrust that
      acted over the step), GPS and motor outputs on their own schedules.
 
@@ -27,11 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.control.geometric import GeometricController, flat_state
-from companion.control.geometric_kernel import fastest_control_law
 from companion.control.reference import FlatReference
 from companion.model import so3
-from companion.model.dynamics import RATE, ROT, RigidBodyModel
-from companion.model.integrators import rk4_step_scalar
+from companion.model.dynamics import RATE, ROT, RigidBodyModel, rigid_body_step
 from companion.model.state import RigidBodyState
 from sitl_stub.scenario import Scenario
 from sitl_stub.sensors import GpsReceiver, Vibration
@@ -122,7 +121,7 @@ class Simulation:
         self.gps = GpsReceiver(scenario.gps, rng_gps)
         self.delta1 = np.asarray(scenario.force_dist_ned_n, dtype=float)
         self.delta2 = np.asarray(scenario.torque_dist_body_nm, dtype=float)
-        self._field = self.model.scalar_field()
+        self._field_constants = self.model.field_constants
         self._specific_force = self.model.scalar_specific_force()
         self._d1, self._d2 = self.delta1.tolist(), self.delta2.tolist()
         self.k = 0
@@ -165,8 +164,8 @@ class Simulation:
         return self.scenario.trajectory(self.t_s)
 
     def make_controller(self) -> GeometricController:
-        """The scenario's controller (gains from its [controller] table), its law compiled where numba runs."""
-        return GeometricController(self.airframe, self.scenario.controller_gains, law=fastest_control_law())
+        """The scenario's controller (gains from its [controller] table)."""
+        return GeometricController(self.airframe, self.scenario.controller_gains)
 
     def step(self, thrust_cmd_n: float, moment_cmd_nm: np.ndarray) -> StepSamples:
         """Advance the plant one step under the commanded (f, M); return the new sensor samples."""
@@ -190,12 +189,8 @@ class Simulation:
             rotor = rotor_cmd
             thrust, moment = float(thrust_cmd_n), np.asarray(moment_cmd_nm, dtype=float)
 
-        out = rk4_step_scalar(self._field, self._state[0].tolist(), dt, thrust, np.asarray(moment).tolist(),
-                              wind_now.tolist(), self._d1, self._d2)
-        new = np.array(out)[None, :]
-        # one Newton step of the polar decomposition keeps R on SO(3): R <- R (3 I - R^T R) / 2
-        R = new[0, ROT].reshape(3, 3)
-        new[0, ROT] = (1.5 * R - 0.5 * (R @ (R.T @ R))).reshape(9)
+        new = np.array(rigid_body_step(self._state[0].tolist(), dt, thrust, np.asarray(moment).tolist(),
+                                       wind_now.tolist(), self._d1, self._d2, self._field_constants))[None, :]
         if self.ground is not None:
             self._ground_contact(new)
         self._state = new

@@ -10,14 +10,13 @@ from companion.control.geometric import (
     flat_state,
     unit_vector_derivatives,
 )
-from companion.control.geometric_kernel import compiled_control_law
 from companion.control.reference import FlatReference
 from companion.model import so3
 from companion.model.airframe import Airframe
 from companion.model.dynamics import RigidBodyModel
 from companion.model.state import RigidBodyState
 from sitl_stub.scenario import load_scenario
-from sitl_stub.simulation import Simulation, fly
+from sitl_stub.simulation import fly
 from sitl_stub.trajectories import paper_lissajous
 
 
@@ -138,46 +137,3 @@ def test_gains_from_bandwidth_are_stable_third_order_loops():
     # Routh-Hurwitz for I s^3 + k_d s^2 + k s + k_int
     assert np.all(g.k_i < g.k_v * g.k_x / af.mass_kg)
     assert np.all(g.k_I < g.k_W * g.k_R / J)
-
-
-def _random_inputs(rng):
-    state = RigidBodyState(rng.normal(size=3), rng.normal(size=3), so3.exp(rng.normal(size=3)),
-                           rng.normal(size=3))
-    ref = FlatReference(*rng.normal(size=(5, 3)), yaw_rad=rng.normal(), yaw_rate_rps=rng.normal(),
-                        yaw_acc_rps2=rng.normal())
-    return state, ref
-
-
-def test_the_compiled_law_is_the_python_law_to_the_bit():
-    """geometric_kernel compiles control_law's own code: the same (f, M), commanded attitude, rates, errors and
-    integrals to the last bit, on random states and references (integrals carried and clamped over the steps),
-    and over a closed-loop flight of case 3 (the SITL's controller)."""
-    law = compiled_control_law()
-    if law is None:
-        pytest.skip("numba does not run here: the Python law is the only one")
-    af = Airframe()
-    gains = ControllerGains.from_bandwidth(af)
-    d1, d2 = np.array([0.5, -0.2, 0.3]), np.array([0.01, 0.0, -0.02])
-    plain, compiled = (GeometricController(af, gains, d1, d2, law=lw) for lw in (None, law))
-    rng = np.random.default_rng(7)
-    clamped = 0
-    for _ in range(300):
-        state, ref = _random_inputs(rng)
-        a, b = plain.update(state, ref, 0.05), compiled.update(state, ref, 0.05)
-        for name in ("thrust_n", "moment_body_nm", "rot_cmd", "rate_cmd_body", "pos_error_ned", "att_error"):
-            assert np.array_equal(getattr(a, name), getattr(b, name)), name
-        assert np.array_equal(plain.int_pos, compiled.int_pos) and np.array_equal(plain.int_att, compiled.int_att)
-        clamped += bool(np.any(np.abs(plain.int_pos) == np.array(plain._int_pos_bound)))
-    assert clamped > 0  # the anti-windup clamp was exercised too
-
-    sc = load_scenario("case3").copy(duration_s=4.0)
-    assert Simulation(sc).make_controller()._law is law
-    recs = []
-    for lw in (None, law):
-        sim = Simulation(sc, seed=2)
-        ctrl = GeometricController(sc.airframe, sc.controller_gains, law=lw)
-        while not sim.done:
-            out = ctrl.update(sim.truth(), sim.reference(), sim.dt)
-            sim.step(out.thrust_n, out.moment_body_nm)
-        recs.append(sim.record())
-    assert np.array_equal(recs[0].state, recs[1].state) and np.array_equal(recs[0].thrust_cmd_n, recs[1].thrust_cmd_n)

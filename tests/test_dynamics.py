@@ -145,6 +145,9 @@ def test_the_float_forms_are_the_batch_model(airframe):
 
 
 def test_scalar_rk4_matches_the_batch_rk4(airframe):
+    """rk4_step_scalar on the float field, and the simulator's plant step (rigid_body_step: the same RK4, then
+    one Newton step of the polar decomposition), against the batch RK4 and the projection in numpy."""
+    from companion.model.dynamics import rigid_body_step
     from companion.model.integrators import rk4_step_scalar
 
     model = RigidBodyModel(airframe)
@@ -152,5 +155,16 @@ def test_scalar_rk4_matches_the_batch_rk4(airframe):
     args = (19.0, np.array([0.01, -0.02, 0.003]), np.array([4.0, 5.0, 0.0]), np.array([0.5, 0.8, -1.0]),
             np.array([0.2, 1.0, -0.1]))
     batch = rk4_step(model.derivative, s, 0.005, *args)[0]
-    scalar = rk4_step_scalar(model.scalar_field(), s[0].tolist(), 0.005, args[0], *[a.tolist() for a in args[1:]])
+    floats = [a.tolist() for a in args[1:]]
+    scalar = rk4_step_scalar(model.scalar_field(), s[0].tolist(), 0.005, args[0], *floats)
     np.testing.assert_allclose(scalar, batch, rtol=1e-12, atol=1e-13)
+
+    R = batch[ROT].reshape(3, 3) + 1e-3 * np.random.default_rng(9).normal(size=(3, 3))  # off SO(3)
+    s[0, ROT] = R.ravel()
+    stepped = rk4_step(model.derivative, s, 0.005, *args)[0]
+    Rs = stepped[ROT].reshape(3, 3)
+    stepped[ROT] = (1.5 * Rs - 0.5 * Rs @ Rs.T @ Rs).ravel()
+    plant = rigid_body_step(s[0].tolist(), 0.005, args[0], *floats, model.field_constants)
+    np.testing.assert_allclose(plant, stepped, rtol=1e-12, atol=1e-13)
+    Rp = np.reshape(plant[6:15], (3, 3))
+    assert np.abs(Rp.T @ Rp - np.eye(3)).max() < 1e-4 < np.abs(R.T @ R - np.eye(3)).max()

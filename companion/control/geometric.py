@@ -26,7 +26,6 @@ The controller flies on whatever state it is handed: truth, or an estimator's ou
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -209,9 +208,7 @@ class GeometricController:
         gains: ControllerGains | None = None,
         force_dist_ned_hat: np.ndarray | None = None,
         torque_dist_body_hat: np.ndarray | None = None,
-        law: Callable | None = None,
     ):
-        """``law`` computes the step: control_law (the default) or its compiled form (geometric_kernel)."""
         self.m = airframe.mass_kg
         self.g = airframe.gravity_mps2
         self.J = np.array(airframe.inertia_kgm2, dtype=float)
@@ -223,7 +220,6 @@ class GeometricController:
         self._int_att_bound = _contribution_bound(k.k_I, k.integral_torque_limit_nm)
         self._constants = (float(self.m), float(self.g), self._J_rows, self._k, self._int_pos_bound,
                            self._int_att_bound)
-        self._law = law or control_law
         self.set_disturbance_estimate(np.zeros(3) if force_dist_ned_hat is None else force_dist_ned_hat,
                                       np.zeros(3) if torque_dist_body_hat is None else torque_dist_body_hat)
         self.reset()
@@ -255,7 +251,7 @@ class GeometricController:
         The equations are the module's (Lee 2010, FDCL form), in control_law.
         """
         R = state.rot_body_to_ned.tolist()
-        f, M, cols, Wc, e_x, e_R, self._int_pos, self._int_att = self._law(
+        f, M, cols, Wc, e_x, e_R, self._int_pos, self._int_att = control_law(
             (tuple(R[0]), tuple(R[1]), tuple(R[2])), tuple(state.rate_body.tolist()), tuple(state.pos_ned.tolist()),
             tuple(state.vel_ned.tolist()), tuple(ref.pos_ned.tolist()), tuple(ref.vel_ned.tolist()),
             tuple(ref.acc_ned.tolist()), tuple(ref.jerk_ned.tolist()), tuple(ref.snap_ned.tolist()),
@@ -293,7 +289,8 @@ def control_law(R, W, pos, vel, p_d, v_d, a_d, j_d, s_d, yaw, constants, d1, d2,
 
     Returns (f, M, columns of R_c, Omega_c, e_x, e_R, int_pos, int_att), the integrals advanced by ``dt`` and
     clamped so that their contribution stays within the gains' limits. ``f`` is unclamped (may be negative).
-    Plain arithmetic on tuples, so that numba compiles this same code (geometric_kernel).
+    Plain arithmetic on tuples: a SITL vehicle runs this 200 times a simulated second, and on three components a
+    numpy call costs more than the arithmetic.
     """
     m, g, J, gains, bound_pos, bound_att = constants
     kx, kv, ki, kR, kW, kI = gains

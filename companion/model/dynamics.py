@@ -175,44 +175,82 @@ class RigidBodyModel:
         return specific_force
 
     def scalar_field(self):
-        """The same vector field (paper eqs. 1-5) for one state as a list of 18 floats, in plain float
-        arithmetic: a single vehicle (the simulator's plant) pays no per-call array overhead.
+        """rigid_body_field with this airframe's constants: ``f(s, thrust, M, wind, Delta1, Delta2) -> 18 floats``."""
+        c = self.field_constants
+        return lambda s, f, M, w, d1, d2: rigid_body_field(s, f, M, w, d1, d2, c)
 
-        Returns ``f(s, thrust, M, wind, Delta1, Delta2) -> list`` with M, wind, Delta1, Delta2 3-sequences.
-        """
-        inv_m, g = self.inv_mass, self.gravity_mps2
-        (J00, J01, J02), (J10, J11, J12), (J20, J21, J22) = self.inertia.tolist()
-        (I00, I01, I02), (I10, I11, I12), (I20, I21, I22) = self.inertia_inv.tolist()
-        kx, ky, kz = self.half_rho_cd.tolist()
-        lx, ly, lz = np.broadcast_to(self.k_lin, 3).tolist()
-        sqrt = math.sqrt
+    @property
+    def field_constants(self) -> tuple:
+        """What rigid_body_field and rigid_body_step take of the airframe: (1/m, g, J by rows, J^-1 by rows,
+        rho C_d / 2, k_lin), 26 floats."""
+        return (self.inv_mass, self.gravity_mps2, *self.inertia.ravel().tolist(), *self.inertia_inv.ravel().tolist(),
+                *self.half_rho_cd.tolist(), *np.broadcast_to(self.k_lin, 3).tolist())
 
-        def field(s, f, M, w, d1, d2):
-            vx, vy, vz = s[3], s[4], s[5]
-            r00, r01, r02, r10, r11, r12, r20, r21, r22 = s[6:15]
-            p, q, r = s[15], s[16], s[17]
-            ax, ay, az = vx - w[0], vy - w[1], vz - w[2]
-            bx = r00 * ax + r10 * ay + r20 * az  # v_r = R^T (v - v_w)
-            by = r01 * ax + r11 * ay + r21 * az
-            bz = r02 * ax + r12 * ay + r22 * az
-            sp = sqrt(bx * bx + by * by + bz * bz)
-            Dx = -(kx * sp + lx) * bx
-            Dy = -(ky * sp + ly) * by
-            Dz = -(kz * sp + lz) * bz - f  # thrust -f e3 joins the body force
-            acc_x = (r00 * Dx + r01 * Dy + r02 * Dz + d1[0]) * inv_m
-            acc_y = (r10 * Dx + r11 * Dy + r12 * Dz + d1[1]) * inv_m
-            acc_z = (r20 * Dx + r21 * Dy + r22 * Dz + d1[2]) * inv_m + g
-            # R' = R hat(Omega): row i is r_i x Omega
-            Jp = J00 * p + J01 * q + J02 * r
-            Jq = J10 * p + J11 * q + J12 * r
-            Jr = J20 * p + J21 * q + J22 * r
-            tx = Jq * r - Jr * q + M[0] + d2[0]  # -Omega x J Omega + M + Delta2
-            ty = Jr * p - Jp * r + M[1] + d2[1]
-            tz = Jp * q - Jq * p + M[2] + d2[2]
-            return [vx, vy, vz, acc_x, acc_y, acc_z,
-                    r01 * r - r02 * q, r02 * p - r00 * r, r00 * q - r01 * p,
-                    r11 * r - r12 * q, r12 * p - r10 * r, r10 * q - r11 * p,
-                    r21 * r - r22 * q, r22 * p - r20 * r, r20 * q - r21 * p,
-                    I00 * tx + I01 * ty + I02 * tz, I10 * tx + I11 * ty + I12 * tz, I20 * tx + I21 * ty + I22 * tz]
 
-        return field
+def rigid_body_field(s, f, M, w, d1, d2, c) -> tuple:
+    """The vector field of paper eqs. 1-5 (paper-notes "Model") for one state ``s`` (18 floats, the module's
+    layout), in plain float arithmetic: a single vehicle (the simulator's plant) pays no array overhead.
+    M, w (wind), d1, d2 (Delta1, Delta2): 3-sequences; c: the model's field_constants. D is the drag of
+    paper eq. 6 with the linear term, v_r = R^T (v - v_w)."""
+    inv_m, g = c[0], c[1]
+    J00, J01, J02, J10, J11, J12, J20, J21, J22 = c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10]
+    I00, I01, I02, I10, I11, I12, I20, I21, I22 = c[11], c[12], c[13], c[14], c[15], c[16], c[17], c[18], c[19]
+    kx, ky, kz, lx, ly, lz = c[20], c[21], c[22], c[23], c[24], c[25]
+    vx, vy, vz = s[3], s[4], s[5]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = s[6], s[7], s[8], s[9], s[10], s[11], s[12], s[13], s[14]
+    p, q, r = s[15], s[16], s[17]
+    ax, ay, az = vx - w[0], vy - w[1], vz - w[2]
+    bx = r00 * ax + r10 * ay + r20 * az  # v_r = R^T (v - v_w)
+    by = r01 * ax + r11 * ay + r21 * az
+    bz = r02 * ax + r12 * ay + r22 * az
+    sp = math.sqrt(bx * bx + by * by + bz * bz)
+    Dx = -(kx * sp + lx) * bx
+    Dy = -(ky * sp + ly) * by
+    Dz = -(kz * sp + lz) * bz - f  # thrust -f e3 joins the body force
+    acc_x = (r00 * Dx + r01 * Dy + r02 * Dz + d1[0]) * inv_m
+    acc_y = (r10 * Dx + r11 * Dy + r12 * Dz + d1[1]) * inv_m
+    acc_z = (r20 * Dx + r21 * Dy + r22 * Dz + d1[2]) * inv_m + g
+    # R' = R hat(Omega): row i is r_i x Omega
+    Jp = J00 * p + J01 * q + J02 * r
+    Jq = J10 * p + J11 * q + J12 * r
+    Jr = J20 * p + J21 * q + J22 * r
+    tx = Jq * r - Jr * q + M[0] + d2[0]  # -Omega x J Omega + M + Delta2
+    ty = Jr * p - Jp * r + M[1] + d2[1]
+    tz = Jp * q - Jq * p + M[2] + d2[2]
+    return (vx, vy, vz, acc_x, acc_y, acc_z,
+            r01 * r - r02 * q, r02 * p - r00 * r, r00 * q - r01 * p,
+            r11 * r - r12 * q, r12 * p - r10 * r, r10 * q - r11 * p,
+            r21 * r - r22 * q, r22 * p - r20 * r, r20 * q - r21 * p,
+            I00 * tx + I01 * ty + I02 * tz, I10 * tx + I11 * ty + I12 * tz, I20 * tx + I21 * ty + I22 * tz)
+
+
+def rigid_body_step(s, dt: float, f, M, w, d1, d2, c) -> list:
+    """The simulator's plant over one step: RK4 (paper Section II-C, integrators.rk4_step) of rigid_body_field
+    with (f, M, wind, Delta1, Delta2) held, then one Newton step of the polar decomposition,
+    ``R <- R (3 I - R^T R) / 2``, which keeps R on SO(3) (paper-notes item 5). 18 floats in, a list of 18 out.
+    Written out in floats: with numpy's 3x3 products the projection alone cost half the step's 24 us."""
+    half = 0.5 * dt
+    k1 = rigid_body_field(s, f, M, w, d1, d2, c)
+    k2 = rigid_body_field([s[i] + half * k1[i] for i in range(18)], f, M, w, d1, d2, c)
+    k3 = rigid_body_field([s[i] + half * k2[i] for i in range(18)], f, M, w, d1, d2, c)
+    k4 = rigid_body_field([s[i] + dt * k3[i] for i in range(18)], f, M, w, d1, d2, c)
+    sixth = dt / 6.0
+    x = [s[i] + sixth * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]) for i in range(18)]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = x[6], x[7], x[8], x[9], x[10], x[11], x[12], x[13], x[14]
+    # G = R^T R (symmetric); R (3 I - G) / 2 = 1.5 R - 0.5 R G
+    g00 = r00 * r00 + r10 * r10 + r20 * r20
+    g11 = r01 * r01 + r11 * r11 + r21 * r21
+    g22 = r02 * r02 + r12 * r12 + r22 * r22
+    g01 = r00 * r01 + r10 * r11 + r20 * r21
+    g02 = r00 * r02 + r10 * r12 + r20 * r22
+    g12 = r01 * r02 + r11 * r12 + r21 * r22
+    x[6] = 1.5 * r00 - 0.5 * (r00 * g00 + r01 * g01 + r02 * g02)
+    x[7] = 1.5 * r01 - 0.5 * (r00 * g01 + r01 * g11 + r02 * g12)
+    x[8] = 1.5 * r02 - 0.5 * (r00 * g02 + r01 * g12 + r02 * g22)
+    x[9] = 1.5 * r10 - 0.5 * (r10 * g00 + r11 * g01 + r12 * g02)
+    x[10] = 1.5 * r11 - 0.5 * (r10 * g01 + r11 * g11 + r12 * g12)
+    x[11] = 1.5 * r12 - 0.5 * (r10 * g02 + r11 * g12 + r12 * g22)
+    x[12] = 1.5 * r20 - 0.5 * (r20 * g00 + r21 * g01 + r22 * g02)
+    x[13] = 1.5 * r21 - 0.5 * (r20 * g01 + r21 * g11 + r22 * g12)
+    x[14] = 1.5 * r22 - 0.5 * (r20 * g02 + r21 * g12 + r22 * g22)
+    return x
