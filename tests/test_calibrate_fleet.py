@@ -60,3 +60,17 @@ def test_the_fleets_airframe_is_the_vehicles(fleet):
     af, true = load_airframe(fleet["out"]), fleet["sc"].airframe
     assert af.motors.thrust_max_n == pytest.approx(true.motors.thrust_max_n, rel=0.05)
     assert "flight-payload" not in fleet["out"].read_text()
+
+
+def test_the_joint_fit_is_of_every_kept_flight_each_with_its_own_wind(fleet):
+    """The flights share a clock (each starts at 0 s, as a vehicle powered up for each flight does): the joint fit
+    once read them as the files of one flight and kept the first one's samples alone. Now every kept flight's
+    airborne samples are in it, and each flight has its own wind knots on its own clock."""
+    out = fleet["stdout"].splitlines()
+    rows = [line.split() for line in out if line.strip().startswith("flight-")]
+    kept = [int(row[1]) for row in rows if row[-1] == "yes"]
+    joint = next(line for line in out if line.startswith("calibrate (in wind): "))
+    assert f"3 flights, {sum(kept)} airborne IMU samples" in joint, joint
+    winds = [line for line in out if "wind N E (m/s) of flight" in line]
+    assert [w.split(" of flight ")[1].split()[0] for w in winds] == ["1", "2", "3"], winds
+    assert "of flight 3: t=" in fleet["out"].read_text()

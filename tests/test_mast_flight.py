@@ -64,7 +64,7 @@ def test_calibrate_reads_the_esc_speeds_alone_and_a_hover_is_said_not_to_separat
     in wind takes minutes on this flight: `companion calibrate REPLAYED --config ...` shows it.)"""
     import numpy as np
 
-    from companion.analysis.calibrate import _hover_cannot_separate, flight_data_from_log
+    from companion.analysis.calibrate import flight_data_from_log, hover_cannot_separate
     from companion.estimation.identification_wind import WindFitResult
     from companion.service.config import load_config
 
@@ -76,9 +76,7 @@ def test_calibrate_reads_the_esc_speeds_alone_and_a_hover_is_said_not_to_separat
     result = WindFitResult({k: np.full(n, 9.0) for k, n in names.items()}, {k: np.zeros(n) for k, n in names.items()},
                            {k: np.ones(n, bool) for k, n in names.items()}, np.zeros(1), np.zeros((1, 2)),
                            np.zeros((1, 2)), np.zeros(3), np.zeros(3), 1)
-    hover = np.zeros((len(data.t_s), 3))
-    hover[:, 0] = 0.1
-    _hover_cannot_separate(result, hover, np.ones(len(data.t_s), bool), cfg.airframe)
+    hover_cannot_separate(result, np.full(len(data.t_s), 0.1), cfg.airframe)  # ground speed, m/s
     assert not result.identified["drag_linear_kgps"].any() and result.identified["thrust_scale"].all()
     assert "the flight hovered" in result.messages[0]
     assert np.array_equal(result.values["drag_linear_kgps"], cfg.airframe.drag_linear_kgps)

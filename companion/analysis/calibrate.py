@@ -29,7 +29,13 @@ from companion.estimation.identification import (
     identify_airframe,
     states_for_identification,
 )
-from companion.estimation.identification_wind import WindFitData, WindFitResult, fit_airframe_with_wind, runs
+from companion.estimation.identification_wind import (
+    WindFitData,
+    WindFitResult,
+    fit_airframe_with_wind,
+    fit_blocks,
+    runs,
+)
 from companion.estimation.nav_models import NavNoise
 from companion.link.dialect import ESC_TELEMETRY_MESSAGES, message_id
 from companion.link.ingest import IMU_MESSAGES, Ingest
@@ -251,17 +257,25 @@ def calibrate(paths: list[str], prior: Airframe, noise: NavNoise | None = None, 
     else:
         use = _trimmed(data.t_s, data.airborne)
         data.fit_samples, data.fit_mask = int(use.sum()), use
-        result = fit_airframe_with_wind(WindFitData(data.t_s, data.accel_body_mps2, data.rotor_u, vel, rot, use,
-                                                    thrust_curve_fixed=1.0 if k0 > 0 else None),
-                                        prior, knot_s=knot_s)
-        _hover_cannot_separate(result, vel, use, prior)
+        samples = WindFitData(data.t_s, data.accel_body_mps2, data.rotor_u, vel, rot, use,
+                              thrust_curve_fixed=1.0 if k0 > 0 else None)
+        data.wind_blocks = fit_blocks(samples)  # what a fleet's joint fit takes of this flight (calibrate_fleet)
+        result = fit_airframe_with_wind(data.wind_blocks if data.wind_blocks is not None else samples, prior,
+                                        knot_s=knot_s)
+        hover_cannot_separate(result, np.linalg.norm(vel[use][:, :2], axis=1), prior)
+    return result, airframe_of_fit(result, prior, k0), data
+
+
+def airframe_of_fit(result, prior: Airframe, k0: float) -> Airframe:
+    """The prior with the fit's parameters; where the thrust was the ESCs' (``k0``, their thrust coefficient the
+    thrust was computed with), the scale is k's, and the outputs' curve and T_max, not in the fit, the prior's."""
     airframe = result.airframe(prior)
-    if k0 > 0:  # the thrust was the ESCs': the scale is k's; the outputs' curve and T_max were not in the fit
+    if k0 > 0:
         scale = float(result.values["thrust_scale"]) if result.identified["thrust_scale"] else 1.0
         airframe = airframe.with_changes(motors=replace(airframe.motors, thrust_max_n=prior.motors.thrust_max_n,
                                                         thrust_curve_fac=prior.motors.thrust_curve_fac,
                                                         thrust_coeff_n_s2=k0 * scale))
-    return result, airframe, data
+    return airframe
 
 
 def gps_lag_of_flight(data: FlightData, rot: np.ndarray, gravity_mps2: float):
@@ -293,13 +307,12 @@ def gps_lag_lines(fit, link: LinkConfig | None) -> list[str]:
 HOVER_SPEED_MPS = 2.0  # a flight whose ground speed stays under this 95% of the time is a hover here
 
 
-def _hover_cannot_separate(result, vel: np.ndarray, use: np.ndarray, prior: Airframe) -> None:
+def hover_cannot_separate(result, ground_speed_mps: np.ndarray, prior: Airframe) -> None:
     """In a hover the air-relative velocity is minus the wind: the drag and the wind have one signature,
     and a fit "identifies" a drag, an offset and a tilt that are the wind's (on the mast flight's hover:
     a negative drag and an offset of 2.9 m/s^2). Where the flight did not move, those are not identified
     (the prior's are kept) and the report says why, instead of printing a number."""
-    speed = np.linalg.norm(vel[use][:, :2], axis=1) if use.any() else np.zeros(1)
-    p95 = float(np.percentile(speed, 95))
+    p95 = float(np.percentile(ground_speed_mps, 95)) if len(ground_speed_mps) else 0.0
     if p95 >= HOVER_SPEED_MPS:
         return
     priors = {"drag_quadratic_m2": np.array(prior.drag_quadratic_m2, float),
@@ -402,13 +415,26 @@ def airframe_toml(af: Airframe, result: IdentificationResult, source: str) -> st
     return "\n".join(lines)
 
 
+def _wind_knot_texts(result: WindFitResult, form: str) -> list[tuple[str, str]]:
+    """The fitted wind's knots in ``form`` (t, n, e), joined with "; ": ("", all) for one flight, (" of flight i",
+    its knots on its own clock) for each flight of a joint fit."""
+    flights = result.knot_flight if result.knot_flight is not None else np.zeros(len(result.knots_s), int)
+    out = []
+    for f in np.unique(flights):
+        mine = flights == f
+        text = "; ".join(form.format(t=t, n=n, e=e) for t, (n, e) in zip(result.knots_s[mine],
+                                                                          result.wind_knots_ne[mine], strict=True))
+        out.append((f" of flight {f + 1}" if result.knot_flight is not None else "", text))
+    return out
+
+
 def wind_airframe_toml(af: Airframe, result: WindFitResult, source: str, rpm: bool = False) -> str:
     """An [airframe] table from the fit in wind, the 1-sigma of each parameter, what was not identified and
     the fitted wind as comments; ``rpm``: the thrust was from ESC telemetry."""
     v, sd, ok = result.values, result.std, result.identified
     note = _noter(result)
-    wind = "; ".join(f"t={t:.0f} s [{n:+.2f}, {e:+.2f}]" for t, (n, e) in zip(result.knots_s, result.wind_knots_ne,
-                                                                           strict=True))
+    wind = "; ".join(f"{flight.strip()}: {knots}" if flight else knots
+                     for flight, knots in _wind_knot_texts(result, "t={t:.0f} s [{n:+.2f}, {e:+.2f}]"))
     lines = [
         f"# companion calibrate (in wind): from {source}",
         f"# {result.blocks} blocks of the specific force; block residual 1-sigma "
@@ -433,9 +459,12 @@ def wind_airframe_toml(af: Airframe, result: WindFitResult, source: str, rpm: bo
 
 def wind_report_lines(result: WindFitResult, data: FlightData) -> list[str]:
     v, sd, ok = result.values, result.std, result.identified
-    span = data.t_s[-1] - data.t_s[0]
-    out = [f"calibrate (in wind): {getattr(data, 'fit_samples', 0)} airborne IMU samples of {len(data.t_s)} over "
-           f"{span:.1f} s, {len(data.gps_t_s)} GPS fixes, attitude from {getattr(data, 'attitude_source', 'the INS')}; "
+    if hasattr(data, "extent_line"):  # a fleet's (calibrate_fleet.FleetFitData)
+        extent = data.extent_line()
+    else:
+        extent = (f"{getattr(data, 'fit_samples', 0)} airborne IMU samples of {len(data.t_s)} over "
+                  f"{data.t_s[-1] - data.t_s[0]:.1f} s, {len(data.gps_t_s)} GPS fixes")
+    out = [f"calibrate (in wind): {extent}, attitude from {getattr(data, 'attitude_source', 'the INS')}; "
            f"block residual {_vec(result.residual_std_mps2)} m/s^2"]
     labels = {"thrust_scale": ("thrust scale", ""), "thrust_scale_rate_ps": ("thrust scale drift", "1/s"),
               "thrust_curve_fac": ("thrust curve fac", ""), "drag_quadratic_m2": ("drag C_d x y z", "m^2"),
@@ -451,8 +480,8 @@ def wind_report_lines(result: WindFitResult, data: FlightData) -> list[str]:
     if k0 > 0:
         scale = float(v["thrust_scale"]) if ok["thrust_scale"] else 1.0
         out.append(f"  thrust from ESC telemetry, T = k w^2: k = {k0 * scale:.5g} N s^2 ({k0:.5g} x the thrust scale)")
-    knots = zip(result.knots_s, result.wind_knots_ne, strict=True)
-    out.append("  wind N E (m/s) at " + "; ".join(f"{t:.0f} s {n:+.2f} {e:+.2f}" for t, (n, e) in knots))
+    form = "{t:.0f} s {n:+.2f} {e:+.2f}"
+    out += [f"  wind N E (m/s){flight} at {knots}" for flight, knots in _wind_knot_texts(result, form)]
     out += [f"  {m}" for m in result.messages]
     out += [f"  warning: {w}" for w in getattr(data, "warnings", [])]
     return out

@@ -8,13 +8,16 @@ thrust scale it finds, and its horizontal drag force at 5 m/s. A flight is left 
 fails (no airborne part, nothing excited), or where its thrust scale, drag or residual sits more than
 OUTLIER_Z robust standard deviations from the fleet's median (the median absolute deviation times
 1.4826; with fewer than four flights nothing is left out on these grounds, there being no fleet to
-stand out from). The airframe is then the joint fit of the flights kept.
+stand out from). The airframe is then the joint fit of the flights kept (identification_wind on their joined
+blocks: one drag, thrust curve and scale, offset and tilt; each flight its own wind and the origin of its
+thrust drift, on its own clock), from the data each flight's own fit prepared: no log is read twice.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +36,33 @@ class FlightFit:
     drag_n: float = math.nan  # the horizontal drag force at DRAG_SPEED_MPS (x axis), N
     samples: int = 0
     left_out: str = ""  # why the fleet's fit leaves it out ("" where it is kept)
+    blocks: object = None  # what the joint fit takes of it (identification_wind.WindFitBlocks)
+    k0_n_s2: float = 0.0  # the ESC thrust coefficient its thrust was computed with (0: the motor outputs')
+    imu_samples: int = 0
+    span_s: float = 0.0
+    gps_fixes: int = 0
+    gps_lag: object = None
+    attitude_source: str = ""
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class FleetFitData:
+    """What the report of the joint fit says of the flights behind it (calibrate.wind_report_lines)."""
+
+    flights: int
+    fit_samples: int
+    imu_samples: int
+    span_s: float
+    gps_fixes: int
+    attitude_source: str
+    rpm_k0_n_s2: float
+    warnings: list[str]
+    gps_lag: object = None  # the best-determined of the flights' GPS lag fits (the receiver's, whichever flight)
+
+    def extent_line(self) -> str:
+        return (f"{self.flights} flights, {self.fit_samples} airborne IMU samples of {self.imu_samples} over "
+                f"{self.span_s:.1f} s in all, {self.gps_fixes} GPS fixes")
 
 
 @dataclass
@@ -82,13 +112,38 @@ def fit_flight(path: str, prior, noise=None, attitude: str = "autopilot", knot_s
         if np.all(result.identified["thrust_scale"]) else 1.0
     fit.drag_n = _drag_force(airframe, DRAG_SPEED_MPS)
     fit.samples = int(data.fit_samples)
+    fit.blocks, fit.k0_n_s2, fit.gps_lag = data.wind_blocks, data.rpm_k0_n_s2, data.gps_lag
+    fit.imu_samples, fit.span_s, fit.gps_fixes = len(data.t_s), float(data.t_s[-1] - data.t_s[0]), len(data.gps_t_s)
+    fit.attitude_source, fit.warnings = data.attitude_source, list(data.warnings)
     return fit
+
+
+def joint_fit(flights: list[FlightFit], prior, knot_s: float = 30.0):
+    """(result, airframe, FleetFitData) of the flights' joint fit in wind. Where their thrust came from ESC
+    telemetry, each flight's thrust is put on one coefficient (their median) before the fit; flights of both
+    kinds cannot be fitted together."""
+    from companion.analysis.calibrate import airframe_of_fit, hover_cannot_separate
+    from companion.estimation.identification_wind import fit_airframe_with_wind, joined_blocks
+
+    esc = [f.k0_n_s2 > 0 for f in flights]
+    if any(esc) and not all(esc):
+        raise ValueError("the flights' thrust is from ESC telemetry in some and from the motor outputs in others: "
+                         "calibrate each kind on its own")
+    k0 = float(np.median([f.k0_n_s2 for f in flights])) if all(esc) else 0.0
+    blocks = joined_blocks([f.blocks.scale_rotor_thrust(k0 / f.k0_n_s2) if k0 > 0 else f.blocks for f in flights])
+    result = fit_airframe_with_wind(blocks, prior, knot_s=knot_s)
+    hover_cannot_separate(result, np.linalg.norm(blocks.vel_ned_mps[:, :2], axis=1), prior)
+    lags = [f.gps_lag for f in flights if f.gps_lag is not None and f.gps_lag.identifiable]
+    sources = sorted({f.attitude_source for f in flights})
+    data = FleetFitData(len(flights), sum(f.samples for f in flights), sum(f.imu_samples for f in flights),
+                        sum(f.span_s for f in flights), sum(f.gps_fixes for f in flights),
+                        " and ".join(sources), k0, [f"{Path(f.path).name}: {w}" for f in flights for w in f.warnings],
+                        min(lags, key=lambda fit: fit.std_s) if lags else None)
+    return result, airframe_of_fit(result, prior, k0), data
 
 
 def calibrate_fleet(paths: list[str], prior, noise=None, attitude: str = "autopilot", knot_s: float = 30.0,
                     link=None) -> FleetCalibration:
-    from companion.analysis.calibrate import calibrate
-
     fleet = FleetCalibration()
     for path in paths:
         fit = fit_flight(path, prior, noise, attitude, knot_s, link)
@@ -106,12 +161,11 @@ def calibrate_fleet(paths: list[str], prior, noise=None, attitude: str = "autopi
     if not kept:
         raise ValueError("no flight of the fleet could be calibrated: " +
                          "; ".join(f"{f.path}: {f.error}" for f in fleet.flights))
-    fleet.result, fleet.airframe, fleet.data = calibrate(kept, prior, noise, attitude, "wind", knot_s, link)
+    fleet.result, fleet.airframe, fleet.data = joint_fit(fleet.kept, prior, knot_s)
     return fleet
 
 
 def fleet_report_lines(fleet: FleetCalibration) -> list[str]:
-    from pathlib import Path
 
     lines = [f"{len(fleet.flights)} flights, {len(fleet.kept)} kept for the fleet's airframe:",
              f"  {'flight':40s} {'samples':>8s} {'residual m/s^2':>15s} {'thrust scale':>13s} {'drag@5 N':>9s}  kept"]

@@ -67,12 +67,14 @@ class WindFitResult:
     accel_noise_mps2: np.ndarray  # (3,) of the samples about the model, at the IMU rate
     blocks: int
     messages: list[str] = field(default_factory=list)
+    knot_flight: np.ndarray | None = None  # (J,) each knot's flight, in a joint fit of several flights
 
-    def wind_at(self, t_s: np.ndarray) -> np.ndarray:
-        """The fitted wind (NED, vertical zero) at the times."""
+    def wind_at(self, t_s: np.ndarray, flight: int = 0) -> np.ndarray:
+        """The fitted wind (NED, vertical zero) at the times (of ``flight``, in a joint fit of several)."""
+        mine = slice(None) if self.knot_flight is None else self.knot_flight == flight
         w = np.zeros((len(np.atleast_1d(t_s)), 3))
         for i in range(2):
-            w[:, i] = np.interp(t_s, self.knots_s, self.wind_knots_ne[:, i])
+            w[:, i] = np.interp(t_s, self.knots_s[mine], self.wind_knots_ne[mine, i])
         return w
 
     def airframe(self, prior: Airframe) -> Airframe:
@@ -119,8 +121,46 @@ def runs(mask: np.ndarray) -> list[np.ndarray]:
     return [run for run in np.split(idx, np.flatnonzero(np.diff(idx) != 1) + 1) if len(run)]
 
 
-def _blocks(data: WindFitData, block_s: float):
-    """Block means over runs of airborne samples ``block_s`` long (a block never spans unused samples)."""
+@dataclass
+class WindFitBlocks:
+    """A flight reduced to what the fit needs: its specific force and the rest averaged over blocks of ``block_s``
+    (fit_blocks), so that many flights' blocks can be fitted jointly without holding their samples."""
+
+    t_s: np.ndarray  # (N,) the blocks' mean times, on their flight's clock
+    accel_body_mps2: np.ndarray  # (N, 3)
+    vel_ned_mps: np.ndarray  # (N, 3)
+    rot_body_to_ned: np.ndarray  # (N, 3, 3): the rotation nearest to the block's mean attitude
+    sum_u: np.ndarray  # (N,) sum over the rotors of u, the block's mean
+    sum_u2: np.ndarray  # (N,) sum over the rotors of u^2, the block's mean
+    within_sq_mps2: np.ndarray  # (N, 3) sum over the block's samples of (a - the block's mean)^2
+    block_samples: int
+    thrust_curve_fixed: float | None = None
+    flight: np.ndarray | None = None  # (N,) which flight each block is of (joined_blocks); None: one flight
+
+    def scale_rotor_thrust(self, factor: float) -> WindFitBlocks:
+        """The same blocks with every rotor's thrust T_max u^2 times ``factor`` (u times its square root): a
+        flight whose ESC thrust coefficient started elsewhere, put on another's."""
+        from dataclasses import replace
+
+        return replace(self, sum_u=self.sum_u * math.sqrt(factor), sum_u2=self.sum_u2 * factor)
+
+
+def joined_blocks(flights: list[WindFitBlocks]) -> WindFitBlocks:
+    """Several flights' blocks as one set for a joint fit: each keeps its own clock, its own wind and the origin
+    of its thrust drift (``flight``). They must share the block length and the thrust curve's handling."""
+    if len({b.block_samples for b in flights}) > 1 or len({b.thrust_curve_fixed for b in flights}) > 1:
+        raise ValueError("the flights' blocks differ in length or in how their thrust curve is held: "
+                         "they cannot be fitted together")
+    cat = {name: np.concatenate([getattr(b, name) for b in flights]) for name in
+           ("t_s", "accel_body_mps2", "vel_ned_mps", "rot_body_to_ned", "sum_u", "sum_u2", "within_sq_mps2")}
+    flight = np.concatenate([np.full(len(b.t_s), i) for i, b in enumerate(flights)])
+    return WindFitBlocks(**cat, block_samples=flights[0].block_samples,
+                         thrust_curve_fixed=flights[0].thrust_curve_fixed, flight=flight)
+
+
+def fit_blocks(data: WindFitData, block_s: float = 0.1) -> WindFitBlocks | None:
+    """Block means over runs of airborne samples ``block_s`` long (a block never spans unused samples); None
+    where there is no whole block."""
     dt = float(np.median(np.diff(data.t_s)))
     n = max(int(round(block_s / dt)), 1)
     starts = np.array([run[j] for run in runs(data.use) for j in range(0, len(run) - n + 1, n)], int)
@@ -133,31 +173,56 @@ def _blocks(data: WindFitData, block_s: float):
 
     R = mean(data.rot_body_to_ned)
     U, _, Vt = np.linalg.svd(R)  # the nearest rotation to the block's mean attitude
-    R = U @ Vt
     u = data.rotor_u[sel]
-    return {"t": mean(data.t_s), "a": mean(data.accel_body_mps2), "v": mean(data.vel_ned_mps), "R": R,
-            "s1": u.sum(axis=2).mean(axis=1), "s2": (u * u).sum(axis=2).mean(axis=1), "sel": sel}
+    a = mean(data.accel_body_mps2)
+    within = ((data.accel_body_mps2[sel] - a[:, None, :]) ** 2).sum(axis=1)
+    return WindFitBlocks(mean(data.t_s), a, mean(data.vel_ned_mps), U @ Vt, u.sum(axis=2).mean(axis=1),
+                         (u * u).sum(axis=2).mean(axis=1), within, n, data.thrust_curve_fixed)
 
 
-def fit_airframe_with_wind(data: WindFitData, prior: Airframe, knot_s: float = 30.0, block_s: float = 0.1,
-                           wind_step_sigma_mps: float = 2.0) -> WindFitResult:
-    """The joint fit (module docstring); raises ValueError when the flight is too short."""
-    B = _blocks(data, block_s)
-    if B is None or len(B["t"]) < 100:
-        raise ValueError(f"too little airborne flight to calibrate from ({int(np.sum(data.use))} samples); "
-                         "fly at least 20 s")
-    layout, half_rho = _layout(prior, data.thrust_curve_fixed)
+def _wind_knots(B: WindFitBlocks, knot_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(knot times, each knot's flight, phi (N, J)): each flight's knots ``knot_s`` apart or closer over its own
+    blocks, the hat functions of a block those of its flight's knots only."""
+    flight = B.flight if B.flight is not None else np.zeros(len(B.t_s), int)
+    knots, owner = [], []
+    for f in np.unique(flight):
+        t = B.t_s[flight == f]
+        J = max(int(math.ceil((t[-1] - t[0]) / knot_s)) + 1, 2)
+        knots.append(np.linspace(t[0], t[-1], J))
+        owner.append(np.full(J, f))
+    phi = np.zeros((len(B.t_s), sum(len(k) for k in knots)))
+    col = 0
+    for f, k in zip(np.unique(flight), knots, strict=True):
+        rows = flight == f
+        for j in range(len(k)):
+            phi[rows, col + j] = np.interp(B.t_s[rows], k, np.eye(len(k))[j])
+        col += len(k)
+    return np.concatenate(knots), np.concatenate(owner), phi
+
+
+def fit_airframe_with_wind(data: WindFitData | WindFitBlocks, prior: Airframe, knot_s: float = 30.0,
+                           block_s: float = 0.1, wind_step_sigma_mps: float = 2.0) -> WindFitResult:
+    """The joint fit (module docstring) of one flight, or of several flights' joined_blocks (the drag, the thrust
+    curve and scale, the offset and the tilt shared; the wind and the thrust drift's origin each flight's own);
+    raises ValueError when the flight is too short."""
+    B = data if isinstance(data, WindFitBlocks) else fit_blocks(data, block_s)
+    if B is None or len(B.t_s) < 100:
+        samples = int(np.sum(data.use)) if isinstance(data, WindFitData) else len(B.t_s) * B.block_samples
+        raise ValueError(f"too little airborne flight to calibrate from ({samples} samples); fly at least 20 s")
+    layout, half_rho = _layout(prior, B.thrust_curve_fixed)
     sizes = [size for _, size, _, _ in layout]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     n_par = int(offsets[-1])
-    t0, t1 = float(B["t"][0]), float(B["t"][-1])
-    J = max(int(math.ceil((t1 - t0) / knot_s)) + 1, 2)
-    knots = np.linspace(t0, t1, J)
-    phi = np.stack([np.interp(B["t"], knots, np.eye(J)[j]) for j in range(J)], axis=1)  # (N, J)
+    knots, knot_flight, phi = _wind_knots(B, knot_s)
+    J = len(knots)
+    same_flight = knot_flight[1:] == knot_flight[:-1]  # the wind's smoothness prior: knot to knot within a flight
+    flight = B.flight if B.flight is not None else np.zeros(len(B.t_s), int)
+    first = np.searchsorted(flight, flight, side="left")  # (blocks are in flight order)
+    since_start_s = B.t_s - B.t_s[first]  # the thrust drift from each flight's first block
     m = prior.mass_kg
     t_max = prior.motors.thrust_max_n
-    target = m * B["a"]
-    RT = np.transpose(B["R"], (0, 2, 1))
+    target = m * B.accel_body_mps2
+    RT = np.transpose(B.rot_body_to_ned, (0, 2, 1))
 
     def unpack(x):
         return {name: x[offsets[i]:offsets[i + 1]] for i, (name, *_rest) in enumerate(layout)}, \
@@ -165,12 +230,12 @@ def fit_airframe_with_wind(data: WindFitData, prior: Airframe, knot_s: float = 3
 
     def model(x):
         p, w = unpack(x)
-        s = p["thrust_scale"][0] * (1.0 + p["thrust_scale_rate_ps"][0] * (B["t"] - t0))
+        s = p["thrust_scale"][0] * (1.0 + p["thrust_scale_rate_ps"][0] * since_start_s)
         c = p["thrust_curve_fac"][0]
-        f = s * t_max * (c * B["s2"] + (1.0 - c) * B["s1"])
+        f = s * t_max * (c * B.sum_u2 + (1.0 - c) * B.sum_u)
         wind = np.zeros((len(f), 3))
         wind[:, :2] = phi @ w
-        v_r = np.einsum("nij,nj->ni", RT, B["v"] - wind)
+        v_r = np.einsum("nij,nj->ni", RT, B.vel_ned_mps - wind)
         speed = np.linalg.norm(v_r, axis=1, keepdims=True)
         k = half_rho * p["drag_quadratic_m2"]
         F = -k * speed * v_r - p["drag_linear_kgps"] * v_r
@@ -187,14 +252,14 @@ def fit_airframe_with_wind(data: WindFitData, prior: Airframe, knot_s: float = 3
         x[free] = x_free
         r = (target - model(x)) * weights
         w = x[n_par:].reshape(J, 2)
-        return np.concatenate([r.reshape(-1), (np.diff(w, axis=0) * smooth_w).reshape(-1)])
+        return np.concatenate([r.reshape(-1), (np.diff(w, axis=0)[same_flight] * smooth_w).reshape(-1)])
 
     x = np.concatenate([np.concatenate([pv for *_rest, pv in layout]), np.zeros(2 * J)])
     prior_x = x.copy()
     scales = np.concatenate([np.concatenate([sc for _, _, sc, _ in layout]), np.full(2 * J, 1.0)])
     names = [(name, i) for name, size, _, _ in layout for i in range(size)]
     free = np.ones(len(x), bool)
-    if data.thrust_curve_fixed is not None:
+    if B.thrust_curve_fixed is not None:
         free[offsets[[name for name, *_r in layout].index("thrust_curve_fac")]] = False
     messages: list[str] = []
     std = np.zeros(len(x))
@@ -229,9 +294,8 @@ def fit_airframe_with_wind(data: WindFitData, prior: Airframe, knot_s: float = 3
     for name in ("thrust_scale", "thrust_scale_rate_ps", "thrust_curve_fac"):
         values[name], stds[name], ok[name] = float(values[name][0]), float(stds[name][0]), bool(ok[name][0])
     # the accelerometer's own noise: the samples about the fitted model, at the IMU rate
-    sel = B["sel"]
-    per_sample = data.accel_body_mps2[sel] - B["a"][:, None, :]
     resid_blocks = (target - model(x)) / m
-    noise = np.sqrt(np.mean(per_sample.reshape(-1, 3) ** 2, axis=0) + np.mean(resid_blocks**2, axis=0))
+    within = B.within_sq_mps2.sum(axis=0) / (len(B.t_s) * B.block_samples)
+    noise = np.sqrt(within + np.mean(resid_blocks**2, axis=0))
     return WindFitResult(values, stds, ok, knots, w.copy(), std[n_par:].reshape(J, 2), resid_blocks.std(axis=0),
-                         noise, len(B["t"]), messages)
+                         noise, len(B.t_s), messages, knot_flight if B.flight is not None else None)
