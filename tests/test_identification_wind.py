@@ -75,3 +75,26 @@ def test_one_flight_is_fitted_from_its_samples_or_its_blocks_alike():
     for name in a.values:
         np.testing.assert_array_equal(a.values[name], b.values[name])
     np.testing.assert_allclose(a.wind_at(np.array([20.0])), b.wind_at(np.array([20.0])))
+
+
+def test_the_analytic_jacobian_is_the_finite_difference_one():
+    """dF/dx of the force model (thrust scale, drift, curve, drag, offset, tilt, each flight's wind knots) against
+    central differences, at parameters away from the prior (a tilt, an offset, a curve, a wind)."""
+    from companion.estimation.identification_wind import _WindModel, _wind_knots
+
+    blocks = joined_blocks([fit_blocks(synthetic_flight(w, seed, duration_s=40.0)) for seed, w in
+                            enumerate(WINDS_NE[:2])])
+    _, _, phi = _wind_knots(blocks, 15.0)
+    model = _WindModel(blocks, PRIOR, phi)
+    rng = np.random.default_rng(3)
+    x = np.concatenate([[0.93, 2e-3, 0.4], TRUE_CD, TRUE_KLIN, [0.05, -0.08], [0.01, -0.02],
+                        rng.normal(0.0, 3.0, 2 * phi.shape[1])])
+    analytic = model.force_jacobian(x)
+    numeric = np.empty_like(analytic)
+    for j in range(len(x)):
+        h = 1e-6 * max(1.0, abs(x[j]))
+        up, down = x.copy(), x.copy()
+        up[j] += h
+        down[j] -= h
+        numeric[:, :, j] = (model.forces(up) - model.forces(down)) / (2 * h)
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-6, atol=1e-6 * np.abs(numeric).max())

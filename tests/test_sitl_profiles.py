@@ -111,7 +111,8 @@ def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_
         if t > 10.0 and svc.estimator is not None and svc.wind_trusted():
             errors.append(svc.estimator.mean.wind_ned - vehicle.sim.wind_ned)
     svc.log.close()
-    rmse = np.sqrt(np.mean(np.square(errors), axis=0))
+    # no trusted wind at all (a vehicle misread): NaN, and the caller says so by the count
+    rmse = np.sqrt(np.mean(np.square(errors), axis=0)) if errors else np.full(3, np.nan)
     return svc, first_fix_s, start_s, rmse, len(errors)
 
 

@@ -200,6 +200,79 @@ def _wind_knots(B: WindFitBlocks, knot_s: float) -> tuple[np.ndarray, np.ndarray
     return np.concatenate(knots), np.concatenate(owner), phi
 
 
+class _WindModel:
+    """The module docstring's force model on a set of blocks, ``m a = F(x)``, and its Jacobian dF/dx, with x the
+    layout's parameters then the wind knots (J, 2) row by row."""
+
+    def __init__(self, B: WindFitBlocks, prior: Airframe, phi: np.ndarray):
+        self.layout, self.half_rho = _layout(prior, B.thrust_curve_fixed)
+        self.offsets = np.concatenate([[0], np.cumsum([size for _, size, _, _ in self.layout])])
+        self.n_par = int(self.offsets[-1])
+        self.at = {name: int(self.offsets[i]) for i, (name, *_r) in enumerate(self.layout)}
+        self.B, self.phi, self.J = B, phi, phi.shape[1]
+        self.m, self.t_max = prior.mass_kg, prior.motors.thrust_max_n
+        flight = B.flight if B.flight is not None else np.zeros(len(B.t_s), int)
+        first = np.searchsorted(flight, flight, side="left")  # (blocks are in flight order)
+        self.since_start_s = B.t_s - B.t_s[first]  # the thrust drift from each flight's first block
+        self.RT = np.transpose(B.rot_body_to_ned, (0, 2, 1))
+
+    def unpack(self, x):
+        return {name: x[self.offsets[i]:self.offsets[i + 1]] for i, (name, *_rest) in enumerate(self.layout)}, \
+            x[self.n_par:].reshape(self.J, 2)
+
+    def _state(self, x):
+        p, w = self.unpack(x)
+        B = self.B
+        drift = 1.0 + p["thrust_scale_rate_ps"][0] * self.since_start_s
+        c = p["thrust_curve_fac"][0]
+        g = self.t_max * (c * B.sum_u2 + (1.0 - c) * B.sum_u)  # the thrust at scale 1
+        f = p["thrust_scale"][0] * drift * g
+        wind = np.zeros((len(f), 3))
+        wind[:, :2] = self.phi @ w
+        v_r = np.einsum("nij,nj->ni", self.RT, B.vel_ned_mps - wind)
+        speed = np.linalg.norm(v_r, axis=1, keepdims=True)
+        return p, drift, g, f, v_r, speed
+
+    def forces(self, x) -> np.ndarray:
+        """F (N, 3): ``-k (.) |v_r| v_r - l (.) v_r - f (delta_x, delta_y, 1) + m (b_x, b_y, 0)``."""
+        p, _, _, f, v_r, speed = self._state(x)
+        F = -(self.half_rho * p["drag_quadratic_m2"]) * speed * v_r - p["drag_linear_kgps"] * v_r
+        F[:, 2] -= f
+        F[:, 0] += -f * p["thrust_tilt_rad"][0] + self.m * p["accel_offset_body_mps2"][0]
+        F[:, 1] += -f * p["thrust_tilt_rad"][1] + self.m * p["accel_offset_body_mps2"][1]
+        return F
+
+    def force_jacobian(self, x) -> np.ndarray:
+        """dF/dx (N, 3, len(x)), analytic (tests/test_identification_wind.py holds it to finite differences):
+        ``dF/df = -(delta_x, delta_y, 1)`` with f = s (1 + s_1 tau) g and g = T_max (c sum u^2 + (1 - c) sum u);
+        ``dF_i/dk_i = -|v_r| v_r,i``; ``dF_i/dl_i = -v_r,i``; and for the wind, v_r = R^T (v - w):
+        ``dF/dw = -(dF/dv_r) R^T``, ``dF_i/dv_r,j = -k_i (|v_r| delta_ij + v_r,i v_r,j / |v_r|) - l_i delta_ij``."""
+        p, drift, g, f, v_r, speed = self._state(x)
+        at, B = self.at, self.B
+        N = len(f)
+        out = np.zeros((N, 3, len(x)))
+        dF_df = np.empty((N, 3))
+        dF_df[:, 0], dF_df[:, 1], dF_df[:, 2] = -p["thrust_tilt_rad"][0], -p["thrust_tilt_rad"][1], -1.0
+        s0 = p["thrust_scale"][0]
+        out[:, :, at["thrust_scale"]] = dF_df * (drift * g)[:, None]
+        out[:, :, at["thrust_scale_rate_ps"]] = dF_df * (s0 * self.since_start_s * g)[:, None]
+        out[:, :, at["thrust_curve_fac"]] = dF_df * (s0 * drift * self.t_max * (B.sum_u2 - B.sum_u))[:, None]
+        for i in range(3):
+            out[:, i, at["drag_quadratic_m2"] + i] = -self.half_rho * speed[:, 0] * v_r[:, i]
+            out[:, i, at["drag_linear_kgps"] + i] = -v_r[:, i]
+        for i in range(2):
+            out[:, i, at["accel_offset_body_mps2"] + i] = self.m
+            out[:, i, at["thrust_tilt_rad"] + i] = -f
+        k = self.half_rho * p["drag_quadratic_m2"]
+        unit = v_r / np.maximum(speed, 1e-9)
+        dF_dvr = -k[None, :, None] * (speed[:, :, None] * np.eye(3)[None] + v_r[:, :, None] * unit[:, None, :]) \
+            - np.diag(p["drag_linear_kgps"])[None]
+        dF_dwind = -np.einsum("nij,njk->nik", dF_dvr, self.RT)[:, :, :2]  # (N, 3, 2): the N and E wind
+        wind_cols = out[:, :, self.n_par:].reshape(N, 3, self.J, 2)
+        wind_cols[:] = dF_dwind[:, :, None, :] * self.phi[:, None, :, None]
+        return out
+
+
 def fit_airframe_with_wind(data: WindFitData | WindFitBlocks, prior: Airframe, knot_s: float = 30.0,
                            block_s: float = 0.1, wind_step_sigma_mps: float = 2.0) -> WindFitResult:
     """The joint fit (module docstring) of one flight, or of several flights' joined_blocks (the drag, the thrust
@@ -209,50 +282,33 @@ def fit_airframe_with_wind(data: WindFitData | WindFitBlocks, prior: Airframe, k
     if B is None or len(B.t_s) < 100:
         samples = int(np.sum(data.use)) if isinstance(data, WindFitData) else len(B.t_s) * B.block_samples
         raise ValueError(f"too little airborne flight to calibrate from ({samples} samples); fly at least 20 s")
-    layout, half_rho = _layout(prior, B.thrust_curve_fixed)
-    sizes = [size for _, size, _, _ in layout]
-    offsets = np.concatenate([[0], np.cumsum(sizes)])
-    n_par = int(offsets[-1])
+    layout, _ = _layout(prior, B.thrust_curve_fixed)
     knots, knot_flight, phi = _wind_knots(B, knot_s)
-    J = len(knots)
-    same_flight = knot_flight[1:] == knot_flight[:-1]  # the wind's smoothness prior: knot to knot within a flight
-    flight = B.flight if B.flight is not None else np.zeros(len(B.t_s), int)
-    first = np.searchsorted(flight, flight, side="left")  # (blocks are in flight order)
-    since_start_s = B.t_s - B.t_s[first]  # the thrust drift from each flight's first block
+    model = _WindModel(B, prior, phi)
+    offsets, n_par, J = model.offsets, model.n_par, len(knots)
     m = prior.mass_kg
-    t_max = prior.motors.thrust_max_n
     target = m * B.accel_body_mps2
-    RT = np.transpose(B.rot_body_to_ned, (0, 2, 1))
-
-    def unpack(x):
-        return {name: x[offsets[i]:offsets[i + 1]] for i, (name, *_rest) in enumerate(layout)}, \
-            x[n_par:].reshape(J, 2)
-
-    def model(x):
-        p, w = unpack(x)
-        s = p["thrust_scale"][0] * (1.0 + p["thrust_scale_rate_ps"][0] * since_start_s)
-        c = p["thrust_curve_fac"][0]
-        f = s * t_max * (c * B.sum_u2 + (1.0 - c) * B.sum_u)
-        wind = np.zeros((len(f), 3))
-        wind[:, :2] = phi @ w
-        v_r = np.einsum("nij,nj->ni", RT, B.vel_ned_mps - wind)
-        speed = np.linalg.norm(v_r, axis=1, keepdims=True)
-        k = half_rho * p["drag_quadratic_m2"]
-        F = -k * speed * v_r - p["drag_linear_kgps"] * v_r
-        F[:, 2] -= f
-        F[:, 0] += -f * p["thrust_tilt_rad"][0] + m * p["accel_offset_body_mps2"][0]
-        F[:, 1] += -f * p["thrust_tilt_rad"][1] + m * p["accel_offset_body_mps2"][1]
-        return F
-
+    unpack = model.unpack
+    # the wind's smoothness prior, knot to knot within each flight: rows of (w_j+1 - w_j) / sigma per axis
+    pairs = np.flatnonzero(knot_flight[1:] == knot_flight[:-1])
+    smooth = np.zeros((2 * len(pairs), n_par + 2 * J))
+    for row, j in enumerate(pairs):
+        for a in range(2):
+            smooth[2 * row + a, n_par + 2 * (j + 1) + a] = 1.0 / wind_step_sigma_mps
+            smooth[2 * row + a, n_par + 2 * j + a] = -1.0 / wind_step_sigma_mps
     weights = np.ones(3)
-    smooth_w = 1.0 / wind_step_sigma_mps
 
     def residual(x_free, free, x_full):
         x = x_full.copy()
         x[free] = x_free
-        r = (target - model(x)) * weights
-        w = x[n_par:].reshape(J, 2)
-        return np.concatenate([r.reshape(-1), (np.diff(w, axis=0)[same_flight] * smooth_w).reshape(-1)])
+        r = (target - model.forces(x)) * weights
+        return np.concatenate([r.reshape(-1), smooth @ x])
+
+    def jacobian(x_free, free, x_full):
+        x = x_full.copy()
+        x[free] = x_free
+        dF = model.force_jacobian(x)[:, :, free] * -weights[None, :, None]
+        return np.vstack([dF.reshape(-1, int(free.sum())), smooth[:, free]])
 
     x = np.concatenate([np.concatenate([pv for *_rest, pv in layout]), np.zeros(2 * J)])
     prior_x = x.copy()
@@ -265,12 +321,12 @@ def fit_airframe_with_wind(data: WindFitData | WindFitBlocks, prior: Airframe, k
     std = np.zeros(len(x))
     for attempt in range(n_par + 1):
         for _ in range(2):  # weights from the residual of the pass before
-            sol = least_squares(residual, x[free], args=(free, x), x_scale=scales[free], method="trf")
+            sol = least_squares(residual, x[free], jac=jacobian, args=(free, x), x_scale=scales[free], method="trf")
             x[free] = sol.x
-            r = target - model(x)
+            r = target - model.forces(x)
             weights = 1.0 / np.maximum(r.std(axis=0), 1e-6)
         Jm = sol.jac
-        r_w = (target - model(x)) * weights
+        r_w = (target - model.forces(x)) * weights
         sigma2 = float(np.sum(r_w**2)) / max(r_w.size - int(free.sum()), 1)
         cov = sigma2 * np.linalg.pinv(Jm.T @ Jm) * _correlation_inflation(r_w)
         std[:] = 0.0
@@ -294,7 +350,7 @@ def fit_airframe_with_wind(data: WindFitData | WindFitBlocks, prior: Airframe, k
     for name in ("thrust_scale", "thrust_scale_rate_ps", "thrust_curve_fac"):
         values[name], stds[name], ok[name] = float(values[name][0]), float(stds[name][0]), bool(ok[name][0])
     # the accelerometer's own noise: the samples about the fitted model, at the IMU rate
-    resid_blocks = (target - model(x)) / m
+    resid_blocks = (target - model.forces(x)) / m
     within = B.within_sq_mps2.sum(axis=0) / (len(B.t_s) * B.block_samples)
     noise = np.sqrt(within + np.mean(resid_blocks**2, axis=0))
     return WindFitResult(values, stds, ok, knots, w.copy(), std[n_par:].reshape(J, 2), resid_blocks.std(axis=0),
