@@ -4,7 +4,14 @@ import os
 import subprocess
 import sys
 
-import pytest
+# Each test worker is one of several processes on the machine's cores (pytest-xdist's workers, and a flight's SITL
+# and service processes, which inherit this): BLAS threads of their own would only contend with the others (OpenBLAS
+# spins its threads between calls: the calibration's fit in wind took 0.61 CPU s with two, 0.13 with one, and no
+# less wall time). Dask's nanny sets the same for its workers. Set before anything imports numpy.
+for _blas_threads in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_blas_threads, "1")
+
+import pytest  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from extras import INSTALL_COMMAND, missing  # noqa: E402

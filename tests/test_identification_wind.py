@@ -80,7 +80,7 @@ def test_one_flight_is_fitted_from_its_samples_or_its_blocks_alike():
 def test_the_analytic_jacobian_is_the_finite_difference_one():
     """dF/dx of the force model (thrust scale, drift, curve, drag, offset, tilt, each flight's wind knots) against
     central differences, at parameters away from the prior (a tilt, an offset, a curve, a wind)."""
-    from companion.estimation.identification_wind import _WindModel, _wind_knots
+    from companion.estimation.identification_wind import _wind_knots, _WindModel
 
     blocks = joined_blocks([fit_blocks(synthetic_flight(w, seed, duration_s=40.0)) for seed, w in
                             enumerate(WINDS_NE[:2])])
