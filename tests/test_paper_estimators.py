@@ -170,9 +170,11 @@ def test_companion_paper_command_writes_the_json(tmp_path, capsys):
                  "--json", str(out)]) == 0
     text = capsys.readouterr().out
     for needle in ("Table II", "Table III", "Table IV", "paper UKF (filtered)", "ours oracle realtime",
-                   "Real-vehicle block", "calibrate (in wind):"):
+                   "Real-vehicle block", "calibrate (in wind):",
+                   "CUT SHORT: both flights cut to 45 s (--real-vehicle-duration; the scenarios fly"):
         assert needle in text
     res = json.loads(out.read_text())
+    assert res["real_vehicle_duration_s"] == 45.0
     assert res["window_s"] == [1.0, 3.0] and res["seeds"] == 1
     for case in ("case1", "case2", "case3"):
         for est in ("paper-ukf", "paper-ekf", "oracle"):

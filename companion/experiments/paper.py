@@ -303,6 +303,7 @@ def aggregate(results: list[dict], settings: PaperSettings, elapsed_s: float) ->
         "seeds": settings.seeds, "cutoff_hz": settings.cutoff_hz, "duration_s": settings.duration_s,
         "cases": {}, "cases_full_window": {}, "identification": {}, "state_rmse_case3": {},
         "step_time_us": {}, "cutoff_sensitivity": {}, "wall_time_s": elapsed_s,
+        "real_vehicle_duration_s": settings.real_vehicle_duration_s,
     }
     out["realistic"], out["realistic_at_present"], out["sensitivity_realistic_case3"] = {}, {}, {}
     out["nees_band_95"] = list(nees_band(settings.seeds))
@@ -470,7 +471,7 @@ def print_tables(res: dict, out=None) -> None:
     if res.get("real_vehicle"):
         from companion.experiments import real_vehicle
 
-        real_vehicle.print_block(res["real_vehicle"], res["seeds"], p)
+        real_vehicle.print_block(res["real_vehicle"], res["seeds"], p, res.get("real_vehicle_duration_s"))
         for line in res.get("real_vehicle_calibration", []):
             p(f"    {line}")
     if "ukf" in ests:

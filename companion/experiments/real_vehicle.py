@@ -211,13 +211,18 @@ def run_unit(seed: int, airframe=None, duration_s: float | None = None) -> dict:
     return {"seed": seed, "estimator": "real-vehicle", "sums": error_sums(run), "step_us": []}
 
 
-def print_block(pooled: dict, seeds: int, p) -> None:
-    """The real-vehicle row, beside issue 14's targets (acceptance 2)."""
+def print_block(pooled: dict, seeds: int, p, duration_s: float | None = None) -> None:
+    """The real-vehicle row, beside issue 14's targets (acceptance 2); ``duration_s``: the flights were cut to it
+    (``--real-vehicle-duration``), which the block says, as its figures are then not the targets' measure."""
     r = pooled
     rmse, cov = r["wind_rmse"], r["coverage_2sigma"]
     h = math.hypot(rmse[0], rmse[1]) / math.sqrt(2.0)
     p(f"\nReal-vehicle block ({SCENARIO}, {seeds} seed(s)): the SITL's MAVLink vehicle through the live service, "
       "configured as companion/data/px4-quad.toml")
+    if duration_s is not None:
+        own = {name: load_scenario(name).duration_s for name in (CALIBRATION_SCENARIO, SCENARIO)}
+        p(f"  CUT SHORT: both flights cut to {duration_s:g} s (--real-vehicle-duration; the scenarios fly "
+          f"{own[CALIBRATION_SCENARIO]:g} s and {own[SCENARIO]:g} s): these figures are not the targets' measure")
     p(f"with the airframe `companion calibrate` fitted from one {CALIBRATION_SCENARIO} flight in wind; on the "
       "ground from boot, a vibrating IMU,")
     p("battery sag and turbulence; scored where vouched for, against the truth at the estimate's time")
