@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from companion.estimation.ukf_kernel_slots import SIGNATURE
+from companion.os_thread import name_this_thread
 
 # what the compiled module is made of: the kernel, the rotations it calls, and the slot constants it compiles
 # in (issue 25, point 14: a module built before a slot moved read wrong slots)
@@ -169,6 +170,7 @@ class KernelLoader:
                 return
 
             def work():
+                name_this_thread()
                 self.load()
                 if done is not None:
                     done()

@@ -30,6 +30,7 @@ from collections import deque
 
 from companion.logs import ws_protocol as wire
 from companion.logs.channels import CHANNELS
+from companion.os_thread import name_this_thread
 
 DEFAULT_PORT = 8765  # Foxglove's default connection string (ws://localhost:8765)
 BACKLOG_MESSAGES = 1024  # per client: whole messages queued while its socket is full; then the oldest go
@@ -232,6 +233,7 @@ class LiveView:
             pass
 
     def _serve(self) -> None:
+        name_this_thread()
         selector = selectors.DefaultSelector()
         selector.register(self._listener, selectors.EVENT_READ)
         selector.register(self._wake_r, selectors.EVENT_READ)

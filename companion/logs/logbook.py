@@ -20,6 +20,7 @@ from collections import deque
 from pathlib import Path
 
 from companion.logs.writer import JsonMcapWriter
+from companion.os_thread import name_this_thread
 
 WRITER_PERIOD_S = 0.02  # the writer thread drains the queue this often: a record waits at most about this
 
@@ -145,6 +146,7 @@ class Logbook:
         self.files.append(path)
 
     def _run(self) -> None:
+        name_this_thread()
         last_flush = time.monotonic()
         q = self.queue
         try:
