@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # companion's parts, and the modules that belong to none (base: read by every part)
 PARTS = ("model", "control", "estimation", "link", "logs", "importers", "service", "analysis", "experiments",
          "fleet")
-BASE = {"companion", "companion.config_tables", "companion.__main__"}
+BASE = {"companion", "companion.config_tables", "companion.os_thread", "companion.__main__"}
 ANY_PART = set(PARTS) | {"base", "cli", "sitl_stub"}
 
 # what each part may import, of companion's parts and of the third-party libraries that mark a layer
@@ -117,7 +117,7 @@ def test_every_import_follows_the_arrows_of_the_layout():
 
 def test_companion_top_level_holds_only_the_cli_and_the_base():
     top = sorted(p.name for p in (ROOT / "companion").glob("*.py"))
-    assert top == ["__init__.py", "__main__.py", "cli.py", "config_tables.py"]
+    assert top == ["__init__.py", "__main__.py", "cli.py", "config_tables.py", "os_thread.py"]
 
 
 def test_the_check_sees_a_broken_arrow(tmp_path, monkeypatch):
