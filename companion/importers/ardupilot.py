@@ -34,11 +34,18 @@ from companion.importers.sink import U16_MAX, ImportError_, ImportResult, Import
 EV_ARMED, EV_DISARMED, EV_AUTO_ARMED, EV_LAND_COMPLETE, EV_NOT_LANDED = 10, 11, 15, 18, 28  # AP_Logger LogEvent
 
 
+def _columns(m):
+    """The record's field names (its format's): asking DFReader for an absent field raises AttributeError inside
+    it, which costs more than reading a present one, on every record."""
+    return m.fmt.colhash
+
+
 def _boot_us(m) -> int | None:
     """The record's boot time in us: TimeUS, else a GPS's T (ms), else TimeMS (ms; a GPS's TimeMS is
     its week milliseconds, not the boot clock)."""
+    columns = _columns(m)
     for name, scale in (("TimeUS", 1), ("T", 1000), ("TimeMS", 1000)):
-        v = getattr(m, name, None)
+        v = getattr(m, name) if name in columns else None
         if v is not None and not (name == "TimeMS" and m.get_type() == "GPS"):
             return int(v) * scale
     return None
@@ -53,8 +60,10 @@ def _quat_from_euler_deg(roll: float, pitch: float, yaw: float) -> list[float]:
 
 
 def _field(m, *names, default=None):
+    """The first of ``names`` the record has, else ``default``."""
+    columns = _columns(m)
     for n in names:
-        v = getattr(m, n, None)
+        v = getattr(m, n) if n in columns else None
         if v is not None:
             return v
     return default
@@ -156,11 +165,11 @@ def _dataflash_frame(kind: str, m, t_us: int, sink: ImportSink, state: _Dataflas
         return mavlink.MAVLink_battery_status_message(
             0, 0, 0, 32767, volts, int(curr * 100) if curr >= 0 else -1,
             int(float(_field(m, "CurrTot", default=-1))), -1, -1)
-    if kind in ("NKF1", "XKF1", "EKF1") and int(_field(m, "C", "Core", default=0)) == 0 and hasattr(m, "PN"):
+    if kind in ("NKF1", "XKF1", "EKF1") and int(_field(m, "C", "Core", default=0)) == 0 and "PN" in _columns(m):
         return mavlink.MAVLink_local_position_ned_message(t_us // 1000, float(m.PN), float(m.PE), float(m.PD),
                                                           float(m.VN), float(m.VE), float(m.VD))
     if kind in ("NKF2", "XKF2", "EKF2") and int(_field(m, "C", "Core", default=0)) == 0:
-        if hasattr(m, "VWN"):
+        if "VWN" in _columns(m):
             sink.autopilot_wind(t_us, (float(m.VWN), float(m.VWE)), None, f"ArduPilot {kind}")
         return None
     if kind == "EV":
