@@ -128,26 +128,28 @@ def test_rk4_is_fourth_order_on_the_quadrotor_dynamics(airframe):
 
 
 def test_the_float_forms_are_the_batch_model(airframe):
-    """The simulator's plant and accelerometer use the float forms (scalar_field, scalar_specific_force): the same
-    vector field (paper eqs. 1-5) and specific force (paper-notes item 1) as the batch forms."""
+    """The simulator's plant and accelerometer use the float forms (rigid_body_field, scalar_specific_force): the
+    same vector field (paper eqs. 1-5) and specific force (paper-notes item 1) as the batch forms."""
+    from companion.model.dynamics import rigid_body_field
+
     rng = np.random.default_rng(7)
     model = RigidBodyModel(airframe)
-    field, specific_force = model.scalar_field(), model.scalar_specific_force()
+    c, specific_force = model.field_constants, model.scalar_specific_force()
     s = random_batch(rng, 20)
     for i in range(20):
         f, M, w = rng.uniform(5, 30), rng.normal(size=3) * 0.1, rng.normal(size=3) * 4
         d1, d2 = rng.normal(size=3), rng.normal(size=3) * 0.2
         x, args = s[i].tolist(), (w.tolist(), d1.tolist())
-        np.testing.assert_allclose(field(x, f, M.tolist(), *args, d2.tolist()),
+        np.testing.assert_allclose(rigid_body_field(x, f, M.tolist(), *args, d2.tolist(), c),
                                    model.derivative(s[i : i + 1], f, M, w, d1, d2)[0], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(specific_force(x, f, *args), model.specific_force_body(s[i : i + 1], f, w, d1)[0],
                                    rtol=1e-12, atol=1e-12)
 
 
 def test_scalar_rk4_matches_the_batch_rk4(airframe):
-    """rk4_step_scalar on the float field, and the simulator's plant step (rigid_body_step: the same RK4, then
-    one Newton step of the polar decomposition), against the batch RK4 and the projection in numpy."""
-    from companion.model.dynamics import rigid_body_step
+    """rk4_step_scalar on the float field, and the simulator's plant step (rigid_body_step: that RK4, then one
+    Newton step of the polar decomposition), against the batch RK4 and the projection in numpy."""
+    from companion.model.dynamics import rigid_body_field, rigid_body_step
     from companion.model.integrators import rk4_step_scalar
 
     model = RigidBodyModel(airframe)
@@ -156,7 +158,7 @@ def test_scalar_rk4_matches_the_batch_rk4(airframe):
             np.array([0.2, 1.0, -0.1]))
     batch = rk4_step(model.derivative, s, 0.005, *args)[0]
     floats = [a.tolist() for a in args[1:]]
-    scalar = rk4_step_scalar(model.scalar_field(), s[0].tolist(), 0.005, args[0], *floats)
+    scalar = rk4_step_scalar(rigid_body_field, s[0].tolist(), 0.005, args[0], *floats, model.field_constants)
     np.testing.assert_allclose(scalar, batch, rtol=1e-12, atol=1e-13)
 
     R = batch[ROT].reshape(3, 3) + 1e-3 * np.random.default_rng(9).normal(size=(3, 3))  # off SO(3)

@@ -32,6 +32,7 @@ import math
 import numpy as np
 
 from companion.model.airframe import Airframe
+from companion.model.integrators import rk4_step_scalar
 
 STATE_DIM = 18
 POS = slice(0, 3)
@@ -174,11 +175,6 @@ class RigidBodyModel:
 
         return specific_force
 
-    def scalar_field(self):
-        """rigid_body_field with this airframe's constants: ``f(s, thrust, M, wind, Delta1, Delta2) -> 18 floats``."""
-        c = self.field_constants
-        return lambda s, f, M, w, d1, d2: rigid_body_field(s, f, M, w, d1, d2, c)
-
     @property
     def field_constants(self) -> tuple:
         """What rigid_body_field and rigid_body_step take of the airframe: (1/m, g, J by rows, J^-1 by rows,
@@ -225,17 +221,11 @@ def rigid_body_field(s, f, M, w, d1, d2, c) -> tuple:
 
 
 def rigid_body_step(s, dt: float, f, M, w, d1, d2, c) -> list:
-    """The simulator's plant over one step: RK4 (paper Section II-C, integrators.rk4_step) of rigid_body_field
+    """The simulator's plant over one step: RK4 (paper Section II-C, integrators.rk4_step_scalar) of rigid_body_field
     with (f, M, wind, Delta1, Delta2) held, then one Newton step of the polar decomposition,
     ``R <- R (3 I - R^T R) / 2``, which keeps R on SO(3) (paper-notes item 5). 18 floats in, a list of 18 out.
-    Written out in floats: with numpy's 3x3 products the projection alone cost half the step's 24 us."""
-    half = 0.5 * dt
-    k1 = rigid_body_field(s, f, M, w, d1, d2, c)
-    k2 = rigid_body_field([s[i] + half * k1[i] for i in range(18)], f, M, w, d1, d2, c)
-    k3 = rigid_body_field([s[i] + half * k2[i] for i in range(18)], f, M, w, d1, d2, c)
-    k4 = rigid_body_field([s[i] + dt * k3[i] for i in range(18)], f, M, w, d1, d2, c)
-    sixth = dt / 6.0
-    x = [s[i] + sixth * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]) for i in range(18)]
+    The projection in floats: with numpy's 3x3 products it alone cost half the step's 24 us."""
+    x = rk4_step_scalar(rigid_body_field, s, dt, f, M, w, d1, d2, c)
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = x[6], x[7], x[8], x[9], x[10], x[11], x[12], x[13], x[14]
     # G = R^T R (symmetric); R (3 I - G) / 2 = 1.5 R - 0.5 R G
     g00 = r00 * r00 + r10 * r10 + r20 * r20
