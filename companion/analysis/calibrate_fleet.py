@@ -166,7 +166,6 @@ def calibrate_fleet(paths: list[str], prior, noise=None, attitude: str = "autopi
 
 
 def fleet_report_lines(fleet: FleetCalibration) -> list[str]:
-
     lines = [f"{len(fleet.flights)} flights, {len(fleet.kept)} kept for the fleet's airframe:",
              f"  {'flight':40s} {'samples':>8s} {'residual m/s^2':>15s} {'thrust scale':>13s} {'drag@5 N':>9s}  kept"]
     for f in fleet.flights:

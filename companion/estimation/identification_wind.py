@@ -30,7 +30,7 @@ is pinned at the prior and the fit solved again, until every free one is determi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -81,8 +81,6 @@ class WindFitResult:
         """The prior with every identified parameter replaced: the drag, the thrust curve, the thrust
         scale (into T_max, at the flight's start), and the accelerometer offset the thrust tilt makes at
         hover added to the offset (``accel_offset_body_mps2``: the filter subtracts it)."""
-        from dataclasses import replace
-
         v, ok = self.values, self.identified
         cd = np.where(ok["drag_quadratic_m2"], v["drag_quadratic_m2"], prior.drag_quadratic_m2)
         kl = np.where(ok["drag_linear_kgps"], v["drag_linear_kgps"], prior.drag_linear_kgps)
@@ -137,11 +135,14 @@ class WindFitBlocks:
     thrust_curve_fixed: float | None = None
     flight: np.ndarray | None = None  # (N,) which flight each block is of (joined_blocks); None: one flight
 
+    @property
+    def flight_index(self) -> np.ndarray:
+        """(N,) each block's flight: ``flight``, or all 0 for one flight's blocks."""
+        return self.flight if self.flight is not None else np.zeros(len(self.t_s), int)
+
     def scale_rotor_thrust(self, factor: float) -> WindFitBlocks:
         """The same blocks with every rotor's thrust T_max u^2 times ``factor`` (u times its square root): a
         flight whose ESC thrust coefficient started elsewhere, put on another's."""
-        from dataclasses import replace
-
         return replace(self, sum_u=self.sum_u * math.sqrt(factor), sum_u2=self.sum_u2 * factor)
 
 
@@ -183,21 +184,19 @@ def fit_blocks(data: WindFitData, block_s: float = 0.1) -> WindFitBlocks | None:
 def _wind_knots(B: WindFitBlocks, knot_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(knot times, each knot's flight, phi (N, J)): each flight's knots ``knot_s`` apart or closer over its own
     blocks, the hat functions of a block those of its flight's knots only."""
-    flight = B.flight if B.flight is not None else np.zeros(len(B.t_s), int)
-    knots, owner = [], []
+    flight = B.flight_index
+    knots, owner, columns = [], [], []
     for f in np.unique(flight):
-        t = B.t_s[flight == f]
-        J = max(int(math.ceil((t[-1] - t[0]) / knot_s)) + 1, 2)
-        knots.append(np.linspace(t[0], t[-1], J))
-        owner.append(np.full(J, f))
-    phi = np.zeros((len(B.t_s), sum(len(k) for k in knots)))
-    col = 0
-    for f, k in zip(np.unique(flight), knots, strict=True):
         rows = flight == f
-        for j in range(len(k)):
-            phi[rows, col + j] = np.interp(B.t_s[rows], k, np.eye(len(k))[j])
-        col += len(k)
-    return np.concatenate(knots), np.concatenate(owner), phi
+        t = B.t_s[rows]
+        J = max(int(math.ceil((t[-1] - t[0]) / knot_s)) + 1, 2)
+        k = np.linspace(t[0], t[-1], J)
+        col = np.zeros((len(B.t_s), J))
+        col[rows] = np.stack([np.interp(t, k, np.eye(J)[j]) for j in range(J)], axis=1)
+        knots.append(k)
+        owner.append(np.full(J, f))
+        columns.append(col)
+    return np.concatenate(knots), np.concatenate(owner), np.concatenate(columns, axis=1)
 
 
 class _WindModel:
@@ -211,7 +210,7 @@ class _WindModel:
         self.at = {name: int(self.offsets[i]) for i, (name, *_r) in enumerate(self.layout)}
         self.B, self.phi, self.J = B, phi, phi.shape[1]
         self.m, self.t_max = prior.mass_kg, prior.motors.thrust_max_n
-        flight = B.flight if B.flight is not None else np.zeros(len(B.t_s), int)
+        flight = B.flight_index
         first = np.searchsorted(flight, flight, side="left")  # (blocks are in flight order)
         self.since_start_s = B.t_s - B.t_s[first]  # the thrust drift from each flight's first block
         self.RT = np.transpose(B.rot_body_to_ned, (0, 2, 1))
@@ -282,10 +281,9 @@ def fit_airframe_with_wind(data: WindFitData | WindFitBlocks, prior: Airframe, k
     if B is None or len(B.t_s) < 100:
         samples = int(np.sum(data.use)) if isinstance(data, WindFitData) else len(B.t_s) * B.block_samples
         raise ValueError(f"too little airborne flight to calibrate from ({samples} samples); fly at least 20 s")
-    layout, _ = _layout(prior, B.thrust_curve_fixed)
     knots, knot_flight, phi = _wind_knots(B, knot_s)
     model = _WindModel(B, prior, phi)
-    offsets, n_par, J = model.offsets, model.n_par, len(knots)
+    layout, offsets, n_par, J = model.layout, model.offsets, model.n_par, len(knots)
     m = prior.mass_kg
     target = m * B.accel_body_mps2
     unpack = model.unpack
