@@ -11,7 +11,48 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
+
+
+def expm_small(M: np.ndarray) -> np.ndarray:
+    """``expm(M)`` of a small square matrix by scaling and squaring its Taylor series: M / 2^s with
+    ``|M / 2^s|_inf <= 1/4``, the series summed until a term adds nothing, then squared s times (Moler & Van
+    Loan 2003, "Nineteen dubious ways to compute the exponential of a matrix": the Taylor series with scaling and
+    squaring, sound for the well-conditioned 1x1 and 2x2 shaping filters here). Equal to scipy.linalg.expm to
+    rounding (tests/test_wind.py), without scipy.linalg's 0.3 s import in every SITL process."""
+    n = M.shape[0]
+    norm = float(np.abs(M).sum(axis=1).max())
+    s = max(0, math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0
+    X = M / 2.0**s
+    E = np.eye(n)
+    term = np.eye(n)
+    for k in range(1, 30):
+        term = term @ X / k
+        E = E + term
+        if np.abs(term).max() <= 1e-17 * np.abs(E).max():
+            break
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+def lyapunov_small(A: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """The P with ``A P + P A^T + Q = 0`` (A stable: the stationary covariance of ``x' = A x + w``,
+    ``E[w w^T] = Q``), solved as ``(I kron A + A kron I) vec P = -vec Q``: exact for the 1x1 and 2x2 shaping
+    filters (scipy.linalg.solve_continuous_lyapunov(A, -Q) gives the same to rounding)."""
+    n = A.shape[0]
+    eye = np.eye(n)
+    P = np.linalg.solve(np.kron(eye, A) + np.kron(A, eye), -Q.reshape(-1)).reshape(n, n)
+    return 0.5 * (P + P.T)
+
+
+def block_diagonal(*blocks: np.ndarray) -> np.ndarray:
+    """The blocks (2-D) on the diagonal of one matrix, zeros elsewhere (scipy.linalg.block_diag)."""
+    out = np.zeros((sum(b.shape[0] for b in blocks), sum(b.shape[1] for b in blocks)))
+    r = c = 0
+    for b in blocks:
+        out[r:r + b.shape[0], c:c + b.shape[1]] = b
+        r, c = r + b.shape[0], c + b.shape[1]
+    return out
 
 
 class WindField:
@@ -179,18 +220,18 @@ class DrydenTurbulence(WindField):
         self._t = 0.0
         parts = []
         for (A, B, C), sigma in zip(self._filters(), self.sigma_uvw, strict=True):
-            P = scipy.linalg.solve_continuous_lyapunov(A, -B @ B.T)
+            P = lyapunov_small(A, B @ B.T)
             c = C[0] * (sigma / math.sqrt((C @ P @ C.T).item()))  # output variance exactly sigma^2
-            Ad = scipy.linalg.expm(A * dt_s)
+            Ad = expm_small(A * dt_s)
             Qd = P - Ad @ P @ Ad.T
             Lq = np.linalg.cholesky(Qd + 1e-15 * np.eye(len(Qd)))
             x = np.linalg.cholesky(P + 1e-15 * np.eye(len(P))) @ rng.standard_normal(len(P))
             parts.append((Ad, Lq, c, x))
         # The three filters as one block-diagonal system: one draw and two products per step (the draws
         # are those of the three filters in turn, and the zero blocks add exact zeros).
-        self._Ad = scipy.linalg.block_diag(*(p[0] for p in parts))
-        self._Lq = scipy.linalg.block_diag(*(p[1] for p in parts))
-        self._C = scipy.linalg.block_diag(*(p[2][None, :] for p in parts))
+        self._Ad = block_diagonal(*(p[0] for p in parts))
+        self._Lq = block_diagonal(*(p[1] for p in parts))
+        self._C = block_diagonal(*(p[2][None, :] for p in parts))
         self._x = np.concatenate([p[3] for p in parts])
         self._mean_ned = np.asarray(self.mean_ned_mps, dtype=float)
         self._value = self._output()

@@ -1,7 +1,9 @@
-"""What the service's start leaves out (issue 16): scipy.stats, scipy.signal and scipy.optimize are not
-imported by `companion run` (0.4 s of its start), nor scipy.stats and scipy.signal by the review and the SITL
-vehicle; and what replaced them computes the same: the gates' chi-square quantiles and the Butterworth
-low-pass."""
+"""What the service's start leaves out (issue 16): scipy is not imported by `companion run` at all (scipy.stats,
+scipy.signal and scipy.optimize were 0.4 s of its start, scipy.linalg for one LAPACK call 0.3 s), nor by a SITL
+vehicle flying Dryden turbulence over a link (scipy.linalg, 0.3 s of every SITL process), nor scipy.stats and
+scipy.signal by the review; and what replaced them computes the same: the gates' chi-square quantiles, the
+Butterworth low-pass, the covariance's Cholesky factor (tests/test_unscented.py) and the turbulence's
+discretisation (tests/test_wind.py)."""
 
 import os
 import subprocess
@@ -18,12 +20,25 @@ from companion.estimation.postfilter import CausalButterworth, butterworth_sos
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def test_the_service_does_not_import_the_heavy_scipy_parts():
+def test_the_service_does_not_import_scipy():
     code = ("import sys, companion.service.run, companion.service.app; "
-            "print(sorted(m for m in ('scipy.stats', 'scipy.signal', 'scipy.optimize') if m in sys.modules))")
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
     out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
                          text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_a_sitl_vehicle_flying_turbulence_over_a_link_does_not_import_scipy():
+    """`sitl-stub --connect` on the real-vehicle scenario (Dryden turbulence, ArduPilot's IMU low-pass), 0.5 s at
+    4x towards a port nobody reads; the modules it loaded are printed as it exits."""
+    code = ("import atexit, runpy, sys; "
+            "atexit.register(lambda: print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))); "
+            "sys.argv = ['sitl-stub', '--scenario', 'real-vehicle', '--duration', '0.5', '--speed', '4', "
+            "'--connect', 'udpout:127.0.0.1:9', '--autopilot', 'ardupilot', '--firmware', '4.6']; "
+            "runpy.run_module('sitl_stub', run_name='__main__')")
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
+                         text=True, check=True, timeout=60)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
 
 
 def test_the_review_and_the_sitl_vehicle_leave_out_scipy_stats_and_signal():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from companion.estimation.unscented import UnscentedWeights, VectorUKF, robust_cholesky
+from companion.estimation.unscented import UnscentedWeights, VectorUKF, cholesky_lower, robust_cholesky
 
 
 def test_standard_weights_for_the_papers_parameters():
@@ -61,3 +61,25 @@ def test_cholesky_inverse3_matches_numpy_and_refuses_indefinite():
     assert cholesky_inverse3(np.zeros((3, 3))) is None
     assert cholesky_inverse3(np.diag([1.0, -1.0, 1.0])) is None
     assert cholesky_inverse3(np.full((3, 3), np.nan)) is None
+
+
+def test_cholesky_lower_is_lapacks_dpotrf_to_the_bit():
+    """The filter's factor (numpy's potrf) against scipy's dpotrf, which it replaced: the same bits from the lower
+    triangle alone (the joint matrix's upper triangle is stale), None where dpotrf's info says a pivot failed."""
+    from scipy.linalg.lapack import dpotrf
+
+    rng = np.random.default_rng(7)
+    for n in (3, 21, 24, 27):
+        for _ in range(50):
+            A = rng.standard_normal((n, n)) * rng.uniform(1e-3, 1e3, n)
+            P = A @ A.T + 1e-9 * np.eye(n)
+            stale = P.copy()
+            stale[np.triu_indices(n, 1)] = rng.standard_normal(n * (n - 1) // 2)
+            expected, info = dpotrf(P, lower=1, clean=1)
+            assert info == 0
+            factor = cholesky_lower(stale)
+            assert np.array_equal(factor, expected) and factor.flags.f_contiguous  # layout too: products round alike
+        indefinite = P.copy()
+        indefinite[n // 2, n // 2] = -1.0
+        assert dpotrf(indefinite, lower=1, clean=1)[1] != 0
+        assert cholesky_lower(indefinite) is None

@@ -10,6 +10,8 @@ from sitl_stub.wind import (
     OneCosineGust,
     SumWind,
     dryden_low_altitude_scales,
+    expm_small,
+    lyapunov_small,
     paper_sinusoidal_wind,
 )
 
@@ -87,3 +89,28 @@ def test_sum_of_fields():
     s = SumWind([OneCosineGust(np.array([1.0, 0, 0]), 0.0, 1.0, math.inf), paper_sinusoidal_wind()])
     s.reset(np.random.default_rng(0), 0.005)
     np.testing.assert_allclose(s.sample(5.0), np.array([1.0, 0, 0]) + paper_sinusoidal_wind().sample(5.0))
+
+
+def test_the_turbulence_discretisation_equals_scipys():
+    """expm_small and lyapunov_small (numpy only, so no SITL process imports scipy.linalg) against scipy's expm
+    and solve_continuous_lyapunov: on the shaping filters at every altitude and step the SITL uses, to rounding,
+    and on random stable matrices up to 3x3."""
+    import scipy.linalg
+
+    for altitude, speed in ((2.0, 1.0), (10.0, 5.0), (50.0, 12.0), (300.0, 20.0)):
+        field = DrydenTurbulence(np.array([speed, 0.0, 0.0]), 1.0, altitude_m=altitude)
+        for A, B, _ in field._filters():
+            P = scipy.linalg.solve_continuous_lyapunov(A, -B @ B.T)
+            np.testing.assert_allclose(lyapunov_small(A, B @ B.T), P, rtol=0, atol=1e-13 * np.abs(P).max())
+            for dt in (0.0025, 0.005, 0.02, 1.0):
+                np.testing.assert_allclose(expm_small(A * dt), scipy.linalg.expm(A * dt), rtol=0, atol=1e-15)
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        n = int(rng.integers(1, 4))
+        M = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-3, 0.5)
+        E = scipy.linalg.expm(M)
+        np.testing.assert_allclose(expm_small(M), E, rtol=0, atol=1e-12 * np.abs(E).max())
+        A = M - (np.abs(np.linalg.eigvals(M).real).max() + 0.1) * np.eye(n)
+        B = rng.standard_normal((n, 1))
+        P = scipy.linalg.solve_continuous_lyapunov(A, -B @ B.T)
+        np.testing.assert_allclose(lyapunov_small(A, B @ B.T), P, rtol=0, atol=1e-11 * np.abs(P).max())

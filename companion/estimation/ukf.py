@@ -35,7 +35,6 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf
 
 from companion.estimation import ukf_kernel_slots as kslots
 from companion.estimation.chi2 import chi2_quantile
@@ -49,7 +48,7 @@ from companion.estimation.nav_models import (
 )
 from companion.estimation.nav_state import NavLayout, NavState, NavStateSpace
 from companion.estimation.ukf_kernel_api import KERNEL
-from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, robust_cholesky
+from companion.estimation.unscented import UnscentedWeights, cholesky_inverse3, cholesky_lower, robust_cholesky
 from companion.estimation.wind_process import VERTICAL_RATE_STD, WindProcess
 from companion.model import so3
 from companion.model.airframe import Airframe
@@ -692,8 +691,8 @@ class WindUKF(WindEstimator):
         numerically positive definite)."""
         if P is self._factor_of:  # the accelerometer update left it (_condition)
             return self._factor * self.weights.scale
-        S, info = dpotrf(P, lower=1, clean=1)
-        if info != 0:
+        S = cholesky_lower(P)
+        if S is None:
             self.counters["covariance_repair"] += 1
             S = robust_cholesky(P)
         S *= self.weights.scale
@@ -803,8 +802,8 @@ class WindUKF(WindEstimator):
         J[2, 2] += r_diag[2]
         J[3:, :3] = Pxy
         J[3:, 3:] = P_pred
-        L, info = dpotrf(J, lower=1, clean=1, overwrite_a=1)
-        if info != 0:
+        L = cholesky_lower(J)
+        if L is None:
             return None, None
         L22 = np.array(L[3:, 3:])  # contiguous: L22 @ L22.T is then one exactly symmetric product
         P_post = L22 @ L22.T

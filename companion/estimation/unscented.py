@@ -38,6 +38,16 @@ class UnscentedWeights:
         return cls(n, float(np.sqrt(c)), wm, wc)
 
 
+def cholesky_lower(P: np.ndarray) -> np.ndarray | None:
+    """The lower Cholesky factor L of a symmetric P, ``L L^T = P``, from P's lower triangle (LAPACK's potrf
+    through numpy: the same factor to the bit as scipy's dpotrf, without scipy.linalg's 0.3 s import in every
+    service start); None where a pivot is not positive, as where dpotrf's info is not 0."""
+    try:
+        return np.asfortranarray(np.linalg.cholesky(P))  # dpotrf's layout: products with it round as before
+    except np.linalg.LinAlgError:
+        return None
+
+
 def robust_cholesky(P: np.ndarray, jitter: float = 1e-12) -> np.ndarray:
     """Lower Cholesky factor of a symmetric P; if P is not numerically positive definite, the factor
     of its nearest PSD matrix (eigenvalues clipped at ``jitter`` times its scale)."""
