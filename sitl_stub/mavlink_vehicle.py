@@ -45,6 +45,7 @@ STREAMS = (MSG_HEARTBEAT, MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW
 # The most the loop catches up in one go after falling behind its schedule (a loaded machine); beyond it
 # the schedule moves on, see run().
 MAX_CATCH_UP_S = 0.02
+NAV_DRAWS_PER_BLOCK = 200  # the navigation errors' normal draws, drawn a second ahead (1 s at 200 Hz)
 NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW_INT: "GPS_RAW_INT",
          MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",
          MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE", MSG_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
@@ -201,10 +202,12 @@ class SitlVehicle:
         self.faults = tuple(scenario.faults) + tuple(extra_faults)
         self.rng = np.random.default_rng([seed, 0xFA17])
         self.nav_rng = np.random.default_rng([seed, 0x5A7E])
-        self.nav_err = np.zeros(9)
+        self.nav_err = [0.0] * 9
         e = scenario.nav_error  # the errors' first-order Gauss-Markov step over the vehicle's dt
         phi = math.exp(-self.sim.dt / e.tau_s)
-        self._nav_gm = (phi, np.repeat([e.pos_m, e.vel_mps, e.att_rad], 3) * math.sqrt(1 - phi * phi))
+        self._nav_gm = (phi, tuple((np.repeat([e.pos_m, e.vel_mps, e.att_rad], 3) * math.sqrt(1 - phi * phi)).tolist()))
+        # the errors' draws, a block at a time: the same numbers, in the same order, as a draw of 9 a step
+        self._nav_draws: list[list[float]] = []
         self.stats = LinkStats()
         self.boot_origin_s = 0.0
         self._held: bytes | None = None
@@ -306,12 +309,24 @@ class SitlVehicle:
         return self.stats
 
     def _nav_state(self) -> RigidBodyState:
-        """Truth plus first-order Gauss-Markov errors: what the vehicle's own EKF would give."""
+        """Truth plus first-order Gauss-Markov errors, ``e+ = phi e + sqrt(1 - phi^2) sigma n``, with the
+        attitude's on the right, ``R exp(hat(e_att))``: what the vehicle's own EKF would give (in floats: a
+        handful of numpy calls on 3-vectors cost more than the arithmetic)."""
         phi, gain = self._nav_gm
-        err = self.nav_err = phi * self.nav_err + gain * self.nav_rng.standard_normal(9)
-        x = self.sim.state
-        return RigidBodyState(x[0:3] + err[0:3], x[3:6] + err[3:6], x[6:15].reshape(3, 3) @ so3.exp(err[6:9]),
-                              x[15:18])
+        if not self._nav_draws:
+            self._nav_draws = self.nav_rng.standard_normal((NAV_DRAWS_PER_BLOCK, 9)).tolist()[::-1]
+        draw = self._nav_draws.pop()
+        e = self.nav_err = [phi * a + g * n for a, g, n in zip(self.nav_err, gain, draw, strict=True)]
+        x = self.sim.state_list()
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = x[6:15]
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = so3.exp_entries(e[6], e[7], e[8])
+        rot = np.array([r00 * e00 + r01 * e10 + r02 * e20, r00 * e01 + r01 * e11 + r02 * e21,
+                        r00 * e02 + r01 * e12 + r02 * e22, r10 * e00 + r11 * e10 + r12 * e20,
+                        r10 * e01 + r11 * e11 + r12 * e21, r10 * e02 + r11 * e12 + r12 * e22,
+                        r20 * e00 + r21 * e10 + r22 * e20, r20 * e01 + r21 * e11 + r22 * e21,
+                        r20 * e02 + r21 * e12 + r22 * e22]).reshape(3, 3)
+        return RigidBodyState(np.array([x[0] + e[0], x[1] + e[1], x[2] + e[2]]),
+                              np.array([x[3] + e[3], x[4] + e[4], x[5] + e[5]]), rot, np.array(x[15:18]))
 
     def step(self) -> None:
         """One step of vehicle time: control, plant, sensors, and every stream that is due."""
@@ -465,8 +480,8 @@ class SitlVehicle:
         if self._last_imu is None:
             return
         boot, a, g = self._last_imu
-        mg = [int(np.clip(round(v / 9.80665e-3), -32768, 32767)) for v in a]
-        mrad = [int(np.clip(round(v * 1e3), -32768, 32767)) for v in g]
+        mg = [min(max(round(v / 9.80665e-3), -32768), 32767) for v in a]
+        mrad = [min(max(round(v * 1e3), -32768), 32767) for v in g]
         self._send(self.mav.raw_imu_encode(boot, *mg, *mrad, 0, 0, 0), MSG_RAW_IMU)
 
     def _send_servo(self) -> None:

@@ -307,6 +307,10 @@ class Simulation:
         """The current true state, (18,) in the companion.model.dynamics layout (a copy)."""
         return self._state[0].copy()
 
+    def state_list(self) -> list[float]:
+        """The current true state as 18 floats, in the companion.model.dynamics layout."""
+        return self._state[0].tolist()
+
     def record(self) -> FlightRecord:
         """The run so far as arrays (call once done)."""
         k = self.k

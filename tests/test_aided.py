@@ -149,3 +149,28 @@ def test_a_correlated_autopilot_velocity_fused_as_white_is_overconfident_and_its
     assert white.mean() > 10.0 and white.max() > 30.0, white  # measured 4.3, 12.5, 50.5
     assert np.all(modelled < 2.0), modelled  # measured 0.44, 0.53, 0.18
     assert modelled_est.counters["velocity_fused"] > 0 and modelled_est.counters["reset"] == 0
+
+
+def test_the_sitl_vehicles_navigation_state_is_the_truth_plus_its_gauss_markov_errors():
+    """What the vehicle flies on (and streams as LOCAL_POSITION_NED): the truth plus first-order Gauss-Markov
+    errors, ``e+ = phi e + sqrt(1 - phi^2) sigma n`` from the vehicle's own generator, the attitude's on the
+    right; held to the numpy form, step by step, over more than one block of draws."""
+    from companion.model import so3
+
+    scenario = load_scenario("case3")
+    vehicle = SitlVehicle(scenario, 4, _Loopback(1))
+    rng = np.random.default_rng([4, 0x5A7E])
+    e = scenario.nav_error
+    phi = np.exp(-vehicle.sim.dt / e.tau_s)
+    gain = np.repeat([e.pos_m, e.vel_mps, e.att_rad], 3) * np.sqrt(1 - phi * phi)
+    err = np.zeros(9)
+    assert np.all(gain > 0)
+    for _ in range(450):
+        truth = vehicle.sim.truth()
+        vehicle.step()
+        err = phi * err + gain * rng.standard_normal(9)
+        nav = vehicle._last_nav
+        np.testing.assert_allclose(nav.pos_ned, truth.pos_ned + err[0:3], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(nav.vel_ned, truth.vel_ned + err[3:6], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(nav.rot_body_to_ned, truth.rot_body_to_ned @ so3.exp(err[6:9]), rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(nav.rate_body, truth.rate_body)

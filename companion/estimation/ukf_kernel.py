@@ -67,12 +67,12 @@ from companion.estimation.ukf_kernel_slots import (
 )
 from companion.model import so3
 
-_rodrigues_entries = njit(cache=True, error_model="numpy", inline="always")(so3._rodrigues)
+_rodrigues_entries = njit(cache=True, error_model="numpy", inline="always")(so3.exp_entries)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _rodrigues(wx, wy, wz, out):
-    """``exp(hat(w))`` into out (3, 3): so3._rodrigues itself, compiled."""
+    """``exp(hat(w))`` into out (3, 3): so3.exp_entries itself, compiled."""
     r = _rodrigues_entries(wx, wy, wz)
     out[0, 0], out[0, 1], out[0, 2] = r[0], r[1], r[2]
     out[1, 0], out[1, 1], out[1, 2] = r[3], r[4], r[5]

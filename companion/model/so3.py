@@ -32,7 +32,7 @@ def vee(W: np.ndarray) -> np.ndarray:
     return np.array([W[2, 1], W[0, 2], W[1, 0]])
 
 
-def _rodrigues(wx: float, wy: float, wz: float) -> tuple[float, ...]:
+def exp_entries(wx: float, wy: float, wz: float) -> tuple[float, ...]:
     """The nine entries, row by row, of ``exp(hat(w)) = I + (sin t / t) hat(w) + ((1 - cos t) / t^2)
     hat(w)^2``, t = |w|, with Taylor series of both coefficients below 1e-4 rad (scalar arithmetic). A
     tuple, so that the compiled filter kernel (estimation.ukf_kernel) runs this same code without
@@ -52,9 +52,9 @@ def _rodrigues(wx: float, wy: float, wz: float) -> tuple[float, ...]:
 
 
 def exp(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix exp(hat(w)) by Rodrigues' formula (``_rodrigues``)."""
+    """Rotation matrix exp(hat(w)) by Rodrigues' formula (``exp_entries``)."""
     wx, wy, wz = w.tolist() if isinstance(w, np.ndarray) else (float(w[0]), float(w[1]), float(w[2]))
-    return np.array(_rodrigues(wx, wy, wz)).reshape(3, 3)
+    return np.array(exp_entries(wx, wy, wz)).reshape(3, 3)
 
 
 _TRANSPOSE9 = (0, 3, 6, 1, 4, 7, 2, 5, 8)
@@ -67,7 +67,7 @@ def exp_few(w: np.ndarray, with_inverses: bool = False) -> np.ndarray:
     out: list[float] = []
     inverses: list[float] = []
     for wx, wy, wz in w.tolist():
-        r = _rodrigues(wx, wy, wz)
+        r = exp_entries(wx, wy, wz)
         out += r
         if with_inverses:
             inverses += [r[i] for i in _TRANSPOSE9]
