@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from companion.model.motors import MotorModel
+from companion.model.motors import MotorModel, symmetric_frame
 
 
 def test_geometry_px4_quad_x():
@@ -122,3 +122,32 @@ def test_a_thrust_curve_factor_outside_0_1_is_refused():
     assert motor_model_from_table({"thrust_curve_fac": 0.0}).thrust_curve_fac == 0.0
     with pytest.raises(ConfigError, match="thrust_curve_fac"):
         motor_model_from_table({"thrust_curve_fac": 1.5})
+
+
+@pytest.mark.parametrize("fac", [1.0, 0.6, 0.0])
+@pytest.mark.parametrize("rotors", [4, 6, 8])
+def test_one_vehicles_float_path_is_the_batch_form(fac, rotors):
+    """One vehicle's values (1-D) go through float arithmetic, a batch (2-D) through numpy: the same equations,
+    so the same numbers, the PWM to the microsecond and NaN kept; thrusts within and beyond the rotors' range."""
+    layout = {} if rotors == 4 else symmetric_frame(rotors, 0.25, 0.0135, 180.0 / rotors)
+    motors = MotorModel(thrust_curve_fac=fac, **layout)
+    rng = np.random.default_rng(rotors)
+    for _ in range(300):
+        f = float(rng.uniform(-5.0, 1.2 * rotors * motors.thrust_max_n))
+        m = rng.normal(0.0, 1.0, 3) * rng.choice([0.01, 0.3, 3.0])
+        rotor = motors.wrench_to_rotor_thrust(f, m)
+        np.testing.assert_allclose(rotor, motors.wrench_to_rotor_thrust(np.array([f]), m[None, :])[0], rtol=0,
+                                   atol=1e-12)
+        np.testing.assert_array_equal(motors.thrust_to_pwm(rotor), motors.thrust_to_pwm(rotor[None, :])[0])
+        np.testing.assert_allclose(motors.thrust_to_pwm(rotor, quantize=False),
+                                   motors.thrust_to_pwm(rotor[None, :], quantize=False)[0], rtol=1e-15, atol=0)
+        pwm = rng.uniform(900.0, 2100.0, rotors)
+        np.testing.assert_allclose(motors.pwm_to_rotor_thrust(pwm), motors.pwm_to_rotor_thrust(pwm[None, :])[0],
+                                   rtol=1e-15, atol=0)
+        thrust, moment = motors.rotor_thrust_to_wrench(rotor)
+        thrust_b, moment_b = motors.rotor_thrust_to_wrench(rotor[None, :])
+        np.testing.assert_allclose([thrust, *moment], [thrust_b[0], *moment_b[0]], rtol=0, atol=1e-12)
+    with_nan = np.full(rotors, 1500.0)
+    with_nan[1] = np.nan
+    assert np.isnan(motors.pwm_to_rotor_thrust(with_nan)[1]) and np.isnan(motors.thrust_to_pwm(with_nan * 0.005)[1])
+    assert np.isnan(motors.rotor_thrust_to_wrench(with_nan)[0])

@@ -18,12 +18,17 @@ position in body FRD, and the yaw moment per thrust, positive for a CCW rotor.
 
 Both directions are provided: (f, M) -> rotor thrust -> PWM (with clamping and 1 us quantisation),
 and PWM -> rotor thrust -> (f, M). All functions accept a trailing axis of the rotors and any
-leading batch shape. With more than four rotors, A^-1 is the pseudo-inverse (PX4's allocation:
-the least-squares rotor thrusts that give the wrench).
+leading batch shape. One vehicle's values (a 1-D array) go through the mixer and the thrust curve in
+floats, the same equations: a dozen numpy calls on four numbers cost more than the arithmetic. The SITL
+vehicle and the service's motor messages take that path (tests/test_motors.py holds it to the batch
+form); the allocation's product stays numpy's, as cheap, and so the service's bits are unchanged. With
+more than four rotors, A^-1 is the pseudo-inverse (PX4's allocation: the least-squares rotor thrusts
+that give the wrench).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,6 +64,7 @@ class MotorModel:
     thrust_coeff_n_s2: float = 0.0
     allocation: np.ndarray = field(init=False, repr=False, compare=False)
     allocation_inv: np.ndarray = field(init=False, repr=False, compare=False)
+    _allocation_inv_rows: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.rotor_px_m:
@@ -66,8 +72,10 @@ class MotorModel:
             A = np.vstack([np.ones(len(r)), -r[:, 1], r[:, 0], np.asarray(self.rotor_km_m, dtype=float)])
         else:
             A = allocation_matrix(self.arm_length_m, self.yaw_moment_coeff_m)
+        A_inv = np.linalg.inv(A) if A.shape[1] == 4 else np.linalg.pinv(A)
         object.__setattr__(self, "allocation", A)
-        object.__setattr__(self, "allocation_inv", np.linalg.inv(A) if A.shape[1] == 4 else np.linalg.pinv(A))
+        object.__setattr__(self, "allocation_inv", A_inv)
+        object.__setattr__(self, "_allocation_inv_rows", tuple(tuple(row) for row in A_inv.tolist()))
 
     @property
     def rotor_count(self) -> int:
@@ -91,12 +99,12 @@ class MotorModel:
     def wrench_to_rotor_thrust(self, thrust_n, moment_body_nm) -> np.ndarray:
         """Rotor thrusts T = A^-1 [f, M] (unclamped; may be negative or above T_max)."""
         moment = np.asarray(moment_body_nm, dtype=float)
-        if moment.ndim == 1:  # one (f, M): the same product, without the batch form's broadcasting
-            wrench = np.empty(4)
-            wrench[0], wrench[1:] = thrust_n, moment
-        else:
-            thrust = np.broadcast_to(np.asarray(thrust_n, dtype=float), moment.shape[:-1])
-            wrench = np.concatenate([thrust[..., None], moment], axis=-1)
+        if moment.ndim == 1:  # one (f, M): the same product in floats
+            f = float(thrust_n)
+            mx, my, mz = moment.tolist()
+            return np.array([a * f + b * mx + c * my + d * mz for a, b, c, d in self._allocation_inv_rows])
+        thrust = np.broadcast_to(np.asarray(thrust_n, dtype=float), moment.shape[:-1])
+        wrench = np.concatenate([thrust[..., None], moment], axis=-1)
         return wrench @ self.allocation_inv.T
 
     def mix(self, thrust_n: float, moment_body_nm) -> np.ndarray:
@@ -109,7 +117,8 @@ class MotorModel:
         """
         t_max = self.thrust_max_n
         full = self.wrench_to_rotor_thrust(thrust_n, moment_body_nm)
-        if full.min() >= 0.0 and full.max() <= t_max:
+        rotors = full.tolist()
+        if math.isfinite(sum(rotors)) and min(rotors) >= 0.0 and max(rotors) <= t_max:
             return full
         m = np.asarray(moment_body_nm, dtype=float)
         rp = self.wrench_to_rotor_thrust(thrust_n, np.array([m[0], m[1], 0.0]))
@@ -136,15 +145,31 @@ class MotorModel:
 
         With ``quantize`` the result is rounded to whole microseconds, as an ESC receives it.
         """
-        u = self.command_of(_clamp(rotor_thrust_n, 0.0, self.thrust_max_n) / self.thrust_max_n)
-        pwm = self.pwm_min_us + (self.pwm_max_us - self.pwm_min_us) * u
+        t_max, lo, span = self.thrust_max_n, self.pwm_min_us, self.pwm_max_us - self.pwm_min_us
+        if isinstance(rotor_thrust_n, np.ndarray) and rotor_thrust_n.ndim == 1:
+            thrusts = rotor_thrust_n.tolist()
+            if math.isfinite(sum(thrusts)):  # one vehicle: in floats (round as np.rint: half to even)
+                if self.thrust_curve_fac == 1.0:
+                    pwm = [lo + span * math.sqrt(min(max(t, 0.0), t_max) / t_max) for t in thrusts]
+                else:
+                    command = self._command_of_float
+                    pwm = [lo + span * command(min(max(t, 0.0), t_max) / t_max) for t in thrusts]
+                return np.array([round(p) for p in pwm] if quantize else pwm, dtype=float)
+        u = self.command_of(_clamp(rotor_thrust_n, 0.0, t_max) / t_max)
+        pwm = lo + span * u
         return np.rint(pwm) if quantize else pwm
 
     # -- PWM -> (f, M) -----------------------------------------------------------------------
     def pwm_to_rotor_thrust(self, pwm_us: np.ndarray) -> np.ndarray:
         """T = T_max (a u^2 + (1 - a) u) with u = clamp((pwm - pwm_min) / (pwm_max - pwm_min), 0, 1)."""
-        u = _clamp((np.asarray(pwm_us, dtype=float) - self.pwm_min_us) / (self.pwm_max_us - self.pwm_min_us), 0.0, 1.0)
         a = self.thrust_curve_fac
+        if isinstance(pwm_us, np.ndarray) and pwm_us.ndim == 1:  # one vehicle: in floats (NaN kept)
+            lo, span, t_max, b = self.pwm_min_us, self.pwm_max_us - self.pwm_min_us, self.thrust_max_n, 1.0 - a
+            u = [min(max((p - lo) / span, 0.0), 1.0) for p in pwm_us.tolist()]
+            if a == 1.0:
+                return np.array([t_max * v * v for v in u], dtype=float)
+            return np.array([t_max * (a * v * v + b * v) for v in u], dtype=float)
+        u = _clamp((np.asarray(pwm_us, dtype=float) - self.pwm_min_us) / (self.pwm_max_us - self.pwm_min_us), 0.0, 1.0)
         if a == 1.0:
             return self.thrust_max_n * u * u
         return self.thrust_max_n * (a * u * u + (1.0 - a) * u)
@@ -165,6 +190,16 @@ class MotorModel:
             return t
         b = 1.0 - a
         return (np.sqrt(b * b + 4.0 * a * t) - b) / (2.0 * a)
+
+    def _command_of_float(self, t: float) -> float:
+        """command_of for one thrust fraction, in floats."""
+        a = self.thrust_curve_fac
+        if a == 1.0:
+            return math.sqrt(t)
+        if a == 0.0:
+            return t
+        b = 1.0 - a
+        return (math.sqrt(b * b + 4.0 * a * t) - b) / (2.0 * a)
 
     def rotor_thrust_to_wrench(self, rotor_thrust_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(f, M) = A T: total thrust (N) and body torque (N m)."""
