@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 from mcap.reader import make_reader
 
 from companion.logs import writer as mcap_json
@@ -102,3 +103,18 @@ def test_nan_and_infinity_are_written_as_null(tmp_path):
     with open(tmp_path / "n.mcap", "rb") as fh:
         (_, _, message), = make_reader(fh).iter_messages()
     assert json.loads(message.data) == {"x": None, "v": [1.0, None]}
+
+
+def test_a_timestamp_whose_fraction_rounds_to_a_second_carries_it():
+    """Vehicle time to the nearest nanosecond: 1.9999999996 s is 2 s 0 ns (it was written 1 s 0 ns, a second
+    early, whenever a record's time fell within half a nanosecond below a whole second)."""
+    from companion.logs.channels import timestamp
+
+    assert timestamp(1.9999999996) == {"sec": 2, "nsec": 0}
+    assert timestamp(1.9999999994) == {"sec": 1, "nsec": 999_999_999}
+    assert timestamp(0.0) == {"sec": 0, "nsec": 0}
+    assert timestamp(12.25) == {"sec": 12, "nsec": 250_000_000}
+    rng = np.random.default_rng(2)
+    for t in np.concatenate([rng.uniform(0.0, 1e5, 2000), np.arange(1, 2000) - rng.uniform(0.0, 5e-10, 1999)]):
+        ts = timestamp(float(t))
+        assert 0 <= ts["nsec"] < 1_000_000_000 and abs(ts["sec"] + ts["nsec"] * 1e-9 - t) <= 1e-9 + 1e-14 * t

@@ -11,9 +11,13 @@ import math
 
 
 def timestamp(t_s: float) -> dict:
-    """A foxglove Timestamp (sec, nsec) of vehicle time ``t_s``."""
+    """A foxglove Timestamp (sec, nsec) of vehicle time ``t_s``, to the nearest nanosecond: a fraction that
+    rounds up to a whole second carries into ``sec`` (1.9999999996 s is 2 s 0 ns, not 1 s 0 ns)."""
     sec = math.floor(t_s)
-    return {"sec": int(sec), "nsec": int(round((t_s - sec) * 1e9)) % 1_000_000_000}
+    nsec = int(round((t_s - sec) * 1e9))
+    if nsec >= 1_000_000_000:
+        return {"sec": int(sec) + 1, "nsec": nsec - 1_000_000_000}
+    return {"sec": int(sec), "nsec": nsec}
 
 
 _TS = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
