@@ -26,7 +26,7 @@ from companion.model import so3  # noqa: E402
 from companion.model.state import RigidBodyState  # noqa: E402
 from sitl_stub.parameters import param_value_message, vehicle_parameters  # noqa: E402
 from sitl_stub.scenario import Fault, Scenario  # noqa: E402
-from sitl_stub.sensors import LowPass2, MotorSpec  # noqa: E402
+from sitl_stub.sensors import LowPass2, MotorSpec, NormalDraws  # noqa: E402
 from sitl_stub.simulation import Simulation  # noqa: E402
 
 mavlink = mavutil.mavlink
@@ -45,7 +45,6 @@ STREAMS = (MSG_HEARTBEAT, MSG_HIGHRES_IMU, MSG_GPS_RAW_INT, MSG_SERVO_OUTPUT_RAW
 # The most the loop catches up in one go after falling behind its schedule (a loaded machine); beyond it
 # the schedule moves on, see run().
 MAX_CATCH_UP_S = 0.02
-NAV_DRAWS_PER_BLOCK = 200  # the navigation errors' normal draws, drawn a second ahead (1 s at 200 Hz)
 NAMES = {MSG_HEARTBEAT: "HEARTBEAT", MSG_HIGHRES_IMU: "HIGHRES_IMU", MSG_GPS_RAW_INT: "GPS_RAW_INT",
          MSG_SERVO_OUTPUT_RAW: "SERVO_OUTPUT_RAW", MSG_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",
          MSG_EXTENDED_SYS_STATE: "EXTENDED_SYS_STATE", MSG_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
@@ -206,8 +205,7 @@ class SitlVehicle:
         e = scenario.nav_error  # the errors' first-order Gauss-Markov step over the vehicle's dt
         phi = math.exp(-self.sim.dt / e.tau_s)
         self._nav_gm = (phi, tuple((np.repeat([e.pos_m, e.vel_mps, e.att_rad], 3) * math.sqrt(1 - phi * phi)).tolist()))
-        # the errors' draws, a block at a time: the same numbers, in the same order, as a draw of 9 a step
-        self._nav_draws: list[list[float]] = []
+        self._nav_draws = NormalDraws(self.nav_rng, 9)
         self.stats = LinkStats()
         self.boot_origin_s = 0.0
         self._held: bytes | None = None
@@ -313,9 +311,7 @@ class SitlVehicle:
         attitude's on the right, ``R exp(hat(e_att))``: what the vehicle's own EKF would give (in floats: a
         handful of numpy calls on 3-vectors cost more than the arithmetic)."""
         phi, gain = self._nav_gm
-        if not self._nav_draws:
-            self._nav_draws = self.nav_rng.standard_normal((NAV_DRAWS_PER_BLOCK, 9)).tolist()[::-1]
-        draw = self._nav_draws.pop()
+        draw = self._nav_draws.next()
         e = self.nav_err = [phi * a + g * n for a, g, n in zip(self.nav_err, gain, draw, strict=True)]
         x = self.sim.state_list()
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = x[6:15]

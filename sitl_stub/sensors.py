@@ -12,6 +12,24 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+class NormalDraws:
+    """``rng.standard_normal(width)`` once a step, as a list of floats, drawn ``block`` steps at a time: the same
+    numbers in the same order (numpy's generator fills an array value by value), for a step that does the rest
+    of its arithmetic in floats. The generator must have no other user."""
+
+    __slots__ = ("_rng", "_shape", "_left")
+
+    def __init__(self, rng: np.random.Generator, width: int, block: int = 200):
+        self._rng = rng
+        self._shape = (block, width)
+        self._left: list[list[float]] = []
+
+    def next(self) -> list[float]:
+        if not self._left:
+            self._left = self._rng.standard_normal(self._shape).tolist()[::-1]
+        return self._left.pop()
+
+
 @dataclass(frozen=True)
 class ImuSpec:
     """IMU at the simulation rate: white noise plus an optional constant bias, body FRD, and the
@@ -53,7 +71,6 @@ class Vibration:
     def __init__(self, spec: ImuSpec, dt_s: float, rng: np.random.Generator):
         if not 0.0 < spec.vibration_hz < 0.5 / dt_s:
             raise ValueError(f"vibration_hz must be inside (0, {0.5 / dt_s:g}) Hz at this sample rate")
-        self.rng = rng
         w = 2.0 * math.pi * spec.vibration_hz * dt_s
         r = math.exp(-math.pi * spec.vibration_bandwidth_hz * dt_s)
         self.a1, self.a2 = 2.0 * r * math.cos(w), -r * r
@@ -62,16 +79,21 @@ class Vibration:
         self.phi = math.exp(-2.0 * math.pi * spec.vibration_low_hz * dt_s)
         self.l_sigma = np.asarray(spec.vibration_low_mps2, float) * math.sqrt(1.0 - self.phi ** 2)
         # start in the stationary state, so that the first seconds are as loud as the rest
-        self.y1 = self.e_sigma * math.sqrt(var_unit) * rng.standard_normal(3)
-        self.y2 = self.y1 * r
-        self.low = np.asarray(spec.vibration_low_mps2, float) * rng.standard_normal(3)
+        y1 = self.e_sigma * math.sqrt(var_unit) * rng.standard_normal(3)
+        self.y1, self.y2 = y1.tolist(), (y1 * r).tolist()
+        self.low = (np.asarray(spec.vibration_low_mps2, float) * rng.standard_normal(3)).tolist()
+        self._draws = NormalDraws(rng, 6)
+        self._e_sigma, self._l_sigma = self.e_sigma.tolist(), self.l_sigma.tolist()
 
-    def sample(self, effort: float) -> np.ndarray:
-        n = self.rng.standard_normal(6)
-        y = self.a1 * self.y1 + self.a2 * self.y2 + self.e_sigma * n[:3]
+    def sample(self, effort: float) -> list[float]:
+        """The three axes' vibration at the rotors' ``effort`` (the equations above, in floats)."""
+        n = self._draws.next()
+        a1, a2, phi = self.a1, self.a2, self.phi
+        e_sigma, l_sigma = self._e_sigma, self._l_sigma
+        y = [a1 * y1 + a2 * y2 + e_sigma[i] * n[i] for i, (y1, y2) in enumerate(zip(self.y1, self.y2, strict=True))]
         self.y2, self.y1 = self.y1, y
-        self.low = self.phi * self.low + self.l_sigma * n[3:]
-        return effort * (y + self.low)
+        low = self.low = [phi * lo + l_sigma[i] * n[3 + i] for i, lo in enumerate(self.low)]
+        return [effort * (y[i] + low[i]) for i in range(3)]
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ from companion.model import so3
 from companion.model.dynamics import RATE, ROT, RigidBodyModel, rigid_body_step
 from companion.model.state import RigidBodyState
 from sitl_stub.scenario import Scenario
-from sitl_stub.sensors import GpsReceiver, Vibration
+from sitl_stub.sensors import GpsReceiver, NormalDraws, Vibration
 
 MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR = 1, 2  # MAVLink MAV_LANDED_STATE
 LANDED_AFTER_S = 0.5  # on the ground this long after the descent began: landed (the land detector)
@@ -115,7 +115,11 @@ class Simulation:
         if record and not math.isfinite(self.n_steps):
             raise ValueError("a recorded simulation needs a finite duration")
         rng_wind, rng_imu, rng_gps = np.random.default_rng(seed).spawn(3)
-        self.rng_imu = rng_imu
+        self._imu_draws = NormalDraws(rng_imu, 6)  # accelerometer, then gyro noise, each step
+        imu = scenario.imu
+        self._imu_floats = (np.asarray(imu.accel_bias_mps2, float).tolist(),
+                            np.asarray(imu.gyro_bias_rps, float).tolist(), float(imu.accel_noise_mps2),
+                            float(imu.gyro_noise_rps))
         self.wind = copy.deepcopy(scenario.wind)  # it holds run state (turbulence)
         self.wind.reset(rng_wind, self.dt)
         self.gps = GpsReceiver(scenario.gps, rng_gps)
@@ -198,16 +202,22 @@ class Simulation:
         t = self.k * dt
         self._record_truth(self.k)
 
-        if self.on_ground:  # the ground's reaction balances gravity
-            sf = new[0, ROT].reshape(3, 3).T @ np.array([0.0, 0.0, -self.airframe.gravity_mps2])
+        x = new[0].tolist()
+        if self.on_ground:  # the ground's reaction balances gravity: R^T [0, 0, -g]
+            g = -self.airframe.gravity_mps2
+            sf_list = [x[12] * g, x[13] * g, x[14] * g]
         else:
-            sf = np.array(self._specific_force(new[0].tolist(), thrust, self.wind_ned.tolist(), self._d1))
-        imu = self.scenario.imu
-        noise = self.rng_imu.standard_normal(6)
-        accel = sf + imu.accel_bias_mps2 + imu.accel_noise_mps2 * noise[:3]
+            sf_list = list(self._specific_force(x, thrust, self.wind_ned.tolist(), self._d1))
+        sf = np.array(sf_list)
+        # the IMU: specific force and rate, plus bias, white noise and the rotors' vibration, in floats
+        accel_bias, gyro_bias, accel_std, gyro_std = self._imu_floats
+        noise = self._imu_draws.next()
+        accel_list = [sf_list[i] + accel_bias[i] + accel_std * noise[i] for i in range(3)]
         if self.vibration is not None:
-            accel = accel + self.vibration.sample(thrust / self.airframe.hover_thrust_n)
-        gyro = new[0, RATE] + imu.gyro_bias_rps + imu.gyro_noise_rps * noise[3:]
+            shake = self.vibration.sample(thrust / self.airframe.hover_thrust_n)
+            accel_list = [accel_list[i] + shake[i] for i in range(3)]
+        accel = np.array(accel_list)
+        gyro = np.array([x[15 + i] + gyro_bias[i] + gyro_std * noise[3 + i] for i in range(3)])
 
         tol = 0.5 * dt
         self.gps.maybe_sample(t, new[0, 0:3], new[0, 3:6], tol)

@@ -6,7 +6,7 @@ import pytest
 from companion.config_tables import ConfigError, parse_toml
 from companion.model.dynamics import RigidBodyModel
 from sitl_stub.scenario import load_scenario, scenario_from_table, shipped_scenarios
-from sitl_stub.sensors import GpsSpec, MotorSpec
+from sitl_stub.sensors import GpsSpec, MotorSpec, NormalDraws
 from sitl_stub.simulation import Simulation, fly
 
 
@@ -155,3 +155,13 @@ def test_figure_eight_mean_speed():
     speed = np.array([np.linalg.norm(sc.trajectory(ti).vel_ned) for ti in t])
     assert speed.mean() == pytest.approx(3.0, rel=0.02)
     assert sc.trajectory(1.0).pos_ned[2] == -10.0
+
+
+def test_normal_draws_a_block_at_a_time_are_the_generators_draws_one_at_a_time():
+    """The SITL's per-step noise (IMU, vibration, navigation errors) is drawn in blocks: the same numbers, in the
+    same order, as a draw per step, across blocks and whatever the block's size."""
+    for width, block in ((6, 200), (9, 7), (3, 1)):
+        one_at_a_time = np.random.default_rng([5, width])
+        draws = NormalDraws(np.random.default_rng([5, width]), width, block)
+        for _ in range(450):
+            assert draws.next() == one_at_a_time.standard_normal(width).tolist()
