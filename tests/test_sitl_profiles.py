@@ -66,7 +66,14 @@ def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_
     the service's airframe); ``estimator``: [estimator] settings changed; ``log_file``: the service's log,
     written whole; ``calibrated``: an ArduPilot vehicle's accelerometer offset (what its calibration left,
     the SITL's ARDUPILOT_ACCEL_BIAS_MPS2) given to the service, as companion calibrate would; ``gps_latency_s``:
-    the GPS receiver's latency."""
+    the GPS receiver's latency. A flight with the same settings as one flown before in this module (and no log
+    file asked for) is that flight's result: the SITL and the service run on the vehicle's clock, so it would
+    be the same to the bit."""
+    key = None if log_file else repr((autopilot, firmware, rotors, outputs, params, gps_rate_hz, auto_bias,
+                                      thrust_loss_per_s, thrust_coeff_n_s2, estimator, calibrated, gps_latency_s,
+                                      sorted(link.items())))
+    if key in FLOWN:
+        return FLOWN[key]
     sc = scenario(rotors, thrust_loss_per_s, thrust_coeff_n_s2)
     if gps_rate_hz:
         sc = sc.copy(gps=replace(sc.gps, rate_hz=gps_rate_hz))
@@ -113,17 +120,18 @@ def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_
     svc.log.close()
     # no trusted wind at all (a vehicle misread): NaN, and the caller says so by the count
     rmse = np.sqrt(np.mean(np.square(errors), axis=0)) if errors else np.full(3, np.nan)
-    return svc, first_fix_s, start_s, rmse, len(errors)
+    result = svc, first_fix_s, start_s, rmse, len(errors)
+    if key is not None:
+        FLOWN[key] = result
+    return result
 
 
-IDEAL: dict = {}
+FLOWN: dict = {}  # fly's results by their settings
 
 
 def ideal(tmp_path, rotors):
     """PX4 1.14 with PWM outputs (the contract) on the same airframe, flight and seed."""
-    if rotors not in IDEAL:
-        IDEAL[rotors] = fly(tmp_path, "px4", "1.14", rotors)
-    return IDEAL[rotors]
+    return fly(tmp_path, "px4", "1.14", rotors)
 
 
 @pytest.mark.parametrize("autopilot, firmware, rotors, outputs, link", [
