@@ -11,8 +11,6 @@ import sys
 
 import numpy as np
 import pytest
-from scipy import signal
-from scipy.stats import chi2
 
 from companion.estimation.chi2 import chi2_quantile, chi2_survival
 from companion.estimation.postfilter import CausalButterworth, butterworth_sos
@@ -50,6 +48,8 @@ def test_the_review_and_the_sitl_vehicle_leave_out_scipy_stats_and_signal():
     out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
                          text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+    from scipy import signal  # here, not at the module's top: every test worker would import it to collect
+
     from sitl_stub.sensors import LowPass2
 
     for fc, fs in ((20.0, 400.0), (80.0, 1000.0)):
@@ -61,6 +61,8 @@ def test_the_review_and_the_sitl_vehicle_leave_out_scipy_stats_and_signal():
 
 @pytest.mark.parametrize("dof", [1, 2, 3])
 def test_chi2_quantiles_equal_scipys(dof):
+    from scipy.stats import chi2
+
     for p in (0.01, 0.1, 0.5, 0.9, 0.99, 0.9999, 0.99999, 1 - 1e-9):
         assert chi2_quantile(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-13)
     for x in (0.0, 0.1, 1.0, 7.8, 25.9, 60.0):
@@ -70,6 +72,8 @@ def test_chi2_quantiles_equal_scipys(dof):
 
 
 def test_the_butterworth_equals_scipys_design_and_filter():
+    from scipy import signal
+
     for fc, fs in ((1.0, 200.0), (1.0, 50.0), (5.0, 20.0), (0.3, 10.0)):
         np.testing.assert_allclose(butterworth_sos(fc, fs), signal.butter(2, fc, btype="low", fs=fs, output="sos"),
                                    rtol=0, atol=1e-15)
