@@ -46,6 +46,18 @@ def _clamp(x, lo: float, hi: float) -> np.ndarray:
     return np.minimum(np.maximum(x, lo), hi)
 
 
+def _command(t, a: float, sqrt):
+    """The root u in [0, 1] of ``a u^2 + (1 - a) u = t``, a thrust fraction's normalised command: ``sqrt(t)``
+    for a = 1, ``t`` for a = 0, else ``(sqrt(b^2 + 4 a t) - b) / (2 a)`` with b = 1 - a. ``sqrt``: numpy's for
+    arrays, math's for a float (the same arithmetic)."""
+    if a == 1.0:
+        return sqrt(t)
+    if a == 0.0:
+        return t
+    b = 1.0 - a
+    return (sqrt(b * b + 4.0 * a * t) - b) / (2.0 * a)
+
+
 @dataclass(frozen=True)
 class MotorModel:
     """Quadratic-thrust motor model with PWM endpoints (vehicle-interface.md defaults)."""
@@ -180,26 +192,12 @@ class MotorModel:
         return self.thrust_coeff_n_s2 * signed_speed_squared(rpm)
 
     def command_of(self, thrust_fraction) -> np.ndarray:
-        """The normalised command u of a thrust fraction t = T / T_max: the root in [0, 1] of
-        ``a u^2 + (1 - a) u = t`` (``sqrt(t)`` for a = 1, ``t`` for a = 0)."""
-        t = np.asarray(thrust_fraction, dtype=float)
-        a = self.thrust_curve_fac
-        if a == 1.0:
-            return np.sqrt(t)
-        if a == 0.0:
-            return t
-        b = 1.0 - a
-        return (np.sqrt(b * b + 4.0 * a * t) - b) / (2.0 * a)
+        """The normalised command u of a thrust fraction t = T / T_max (``_command``)."""
+        return _command(np.asarray(thrust_fraction, dtype=float), self.thrust_curve_fac, np.sqrt)
 
     def _command_of_float(self, t: float) -> float:
         """command_of for one thrust fraction, in floats."""
-        a = self.thrust_curve_fac
-        if a == 1.0:
-            return math.sqrt(t)
-        if a == 0.0:
-            return t
-        b = 1.0 - a
-        return (math.sqrt(b * b + 4.0 * a * t) - b) / (2.0 * a)
+        return _command(t, self.thrust_curve_fac, math.sqrt)
 
     def rotor_thrust_to_wrench(self, rotor_thrust_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(f, M) = A T: total thrust (N) and body torque (N m)."""
