@@ -74,3 +74,19 @@ def test_the_joint_fit_is_of_every_kept_flight_each_with_its_own_wind(fleet):
     winds = [line for line in out if "wind N E (m/s) of flight" in line]
     assert [w.split(" of flight ")[1].split()[0] for w in winds] == ["1", "2", "3"], winds
     assert "of flight 3: t=" in fleet["out"].read_text()
+
+
+def test_a_warning_of_several_flights_is_printed_once_with_the_flights_it_came_from():
+    """The fleet report said each flight's warnings in turn (the motor-rate one three times for three flights)."""
+    from companion.analysis.calibrate_fleet import FlightFit, fleet_warnings
+
+    def flight(name, *warnings):
+        return FlightFit(f"/logs/{name}", warnings=list(warnings))
+
+    rate = "motor outputs at 50 Hz against IMU at 200 Hz"
+    three = [flight("a.mcap", rate), flight("b.mcap", rate, "no ESC telemetry"), flight("c.mcap", rate)]
+    assert fleet_warnings(three) == [f"the 3 flights: {rate}", "b.mcap: no ESC telemetry"]
+    assert fleet_warnings(three[:1] + [flight("d.mcap")]) == [f"a.mcap: {rate}"]
+    assert fleet_warnings([flight("e.mcap", rate)]) == [f"e.mcap: {rate}"]
+    assert fleet_warnings(three[1:2] + [flight("f.mcap", "no ESC telemetry")]) == [
+        f"b.mcap: {rate}", "the 2 flights: no ESC telemetry"]

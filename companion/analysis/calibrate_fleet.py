@@ -137,9 +137,21 @@ def joint_fit(flights: list[FlightFit], prior, knot_s: float = 30.0):
     sources = sorted({f.attitude_source for f in flights})
     data = FleetFitData(len(flights), sum(f.samples for f in flights), sum(f.imu_samples for f in flights),
                         sum(f.span_s for f in flights), sum(f.gps_fixes for f in flights),
-                        " and ".join(sources), k0, [f"{Path(f.path).name}: {w}" for f in flights for w in f.warnings],
+                        " and ".join(sources), k0, fleet_warnings(flights),
                         min(lags, key=lambda fit: fit.std_s) if lags else None)
     return result, airframe_of_fit(result, prior, k0), data
+
+
+def fleet_warnings(flights: list[FlightFit]) -> list[str]:
+    """Each flight's calibration warnings, a text once with the flights it came from ("the 3 flights" where it
+    is all of those fitted), in the order they first came."""
+    by_text: dict[str, list[FlightFit]] = {}
+    for f in flights:
+        for w in dict.fromkeys(f.warnings):
+            by_text.setdefault(w, []).append(f)
+    everyone = f"the {len(flights)} flights"
+    return [f"{everyone if len(them) == len(flights) > 1 else ', '.join(Path(f.path).name for f in them)}: {w}"
+            for w, them in by_text.items()]
 
 
 def calibrate_fleet(paths: list[str], prior, noise=None, attitude: str = "autopilot", knot_s: float = 30.0,
