@@ -64,8 +64,9 @@ def test_cholesky_inverse3_matches_numpy_and_refuses_indefinite():
 
 
 def test_cholesky_lower_is_lapacks_dpotrf_to_the_bit():
-    """The filter's factor (numpy's potrf) against scipy's dpotrf, which it replaced: the same bits from the lower
-    triangle alone (the joint matrix's upper triangle is stale), None where dpotrf's info says a pivot failed."""
+    """The filter's factor (numpy's potrf) against scipy's dpotrf, which it replaced, from the lower triangle alone
+    (the joint matrix's upper triangle is stale), in dpotrf's layout, None where dpotrf's info says a pivot
+    failed. The two libraries bring their own OpenBLAS builds: the same bits here, 1e-13 wherever they differ."""
     from scipy.linalg.lapack import dpotrf
 
     rng = np.random.default_rng(7)
@@ -78,7 +79,8 @@ def test_cholesky_lower_is_lapacks_dpotrf_to_the_bit():
             expected, info = dpotrf(P, lower=1, clean=1)
             assert info == 0
             factor = cholesky_lower(stale)
-            assert np.array_equal(factor, expected) and factor.flags.f_contiguous  # layout too: products round alike
+            np.testing.assert_allclose(factor, expected, rtol=1e-13, atol=1e-13 * np.abs(expected).max())
+            assert factor.flags.f_contiguous  # dpotrf's layout: the products with it round as they did
         indefinite = P.copy()
         indefinite[n // 2, n // 2] = -1.0
         assert dpotrf(indefinite, lower=1, clean=1)[1] != 0

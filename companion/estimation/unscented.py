@@ -40,8 +40,9 @@ class UnscentedWeights:
 
 def cholesky_lower(P: np.ndarray) -> np.ndarray | None:
     """The lower Cholesky factor L of a symmetric P, ``L L^T = P``, from P's lower triangle (LAPACK's potrf
-    through numpy: the same factor to the bit as scipy's dpotrf, without scipy.linalg's 0.3 s import in every
-    service start); None where a pivot is not positive, as where dpotrf's info is not 0."""
+    through numpy, without scipy.linalg's 0.3 s import in every service start: the same factor as scipy's
+    dpotrf, to the bit with this machine's wheels, and in its Fortran layout); None where a pivot is not
+    positive, as where dpotrf's info is not 0."""
     try:
         return np.asfortranarray(np.linalg.cholesky(P))  # dpotrf's layout: products with it round as before
     except np.linalg.LinAlgError:
