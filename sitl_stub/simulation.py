@@ -203,9 +203,9 @@ class Simulation:
         self._record_truth(self.k)
 
         x = new[0].tolist()
-        if self.on_ground:  # the ground's reaction balances gravity: R^T [0, 0, -g]
-            g = -self.airframe.gravity_mps2
-            sf_list = [x[12] * g, x[13] * g, x[14] * g]
+        if self.on_ground:  # the ground's reaction balances gravity: R^T [0, 0, -g], R's third row times -g
+            g, rot = -self.airframe.gravity_mps2, x[ROT]
+            sf_list = [rot[6] * g, rot[7] * g, rot[8] * g]
         else:
             sf_list = list(self._specific_force(x, thrust, self.wind_ned.tolist(), self._d1))
         sf = np.array(sf_list)
@@ -217,7 +217,8 @@ class Simulation:
             shake = self.vibration.sample(thrust / self.airframe.hover_thrust_n)
             accel_list = [accel_list[i] + shake[i] for i in range(3)]
         accel = np.array(accel_list)
-        gyro = np.array([x[15 + i] + gyro_bias[i] + gyro_std * noise[3 + i] for i in range(3)])
+        rate = x[RATE]
+        gyro = np.array([rate[i] + gyro_bias[i] + gyro_std * noise[3 + i] for i in range(3)])
 
         tol = 0.5 * dt
         self.gps.maybe_sample(t, new[0, 0:3], new[0, 3:6], tol)
