@@ -5,10 +5,11 @@ A commit (default HEAD) is cloned and ``python -m pytest -q -n auto`` is run in 
 command runs it, with this venv's packages. Each test's CPU time (its worker's and the processes it waited for)
 and wall time are recorded by ``bench/suite_cpu_plugin.py``. Printed: the run's wall time, its CPU time (every
 process of it), pytest's summary line, the modules that took the most CPU, and whether the clone's root is still
-clean. With ``--beside`` the clone is made next to this checkout, so that the tests that read
-``../shared/data/real-flights`` run (as on a developer's machine); without it, in a temporary directory, where
-they skip (as in CI). With ``--ref`` given twice the commits run one after the other, so that the VM's speed
-of the moment falls on both (it has moved by 1.4x within an hour here).
+clean (ignored files included: a test's mav.tlog or .mcap there is not clean; the tools' caches are). With
+``--beside`` the clone is made next to this checkout, so that the tests that read ``../shared/data/real-flights``
+run (as on a developer's machine); without it, in a temporary directory, where they skip (as in CI). With
+``--ref`` given twice the commits run one after the other, so that the VM's speed of the moment falls on both (it
+has moved by 1.4x within an hour here).
 
     python bench/bench_suite.py [--ref REV [--ref REV]] [--beside] [--top 15]
 """
@@ -30,6 +31,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 LIMIT_S = 600.0  # issue 25: the test command in 10 minutes
+CACHES = ("__pycache__", ".pytest_cache", ".ruff_cache", ".hypothesis")  # not what a test wrote
 
 
 def run_suite(ref: str, beside: bool, top: int) -> None:
@@ -54,8 +56,10 @@ def run_suite(ref: str, beside: bool, top: int) -> None:
         lines = done.stdout.strip().splitlines()
         summary = next((ln for ln in reversed(lines) if " in " in ln and ("passed" in ln or "failed" in ln)),
                        lines[-1] if lines else "(no output)")
-        dirty = subprocess.run(["git", "-C", str(clone), "status", "--short"], capture_output=True,
-                               text=True).stdout.strip()
+        # what a test left in the root, ignored files too (a mav.tlog, an .mcap), less the tools' own caches
+        status = subprocess.run(["git", "-C", str(clone), "status", "--short", "--ignored"], capture_output=True,
+                                text=True).stdout.splitlines()
+        dirty = "\n".join(ln for ln in status if not ln[3:].rstrip("/").endswith(CACHES))
         modules: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0.0, 0])
         for part in records.glob("*.json"):
             for nodeid, test_cpu, test_wall in json.loads(part.read_text()):

@@ -21,7 +21,8 @@ and PWM -> rotor thrust -> (f, M). All functions accept a trailing axis of the r
 leading batch shape. One vehicle's values (a 1-D array) go through the mixer and the thrust curve in
 floats, the same equations: a dozen numpy calls on four numbers cost more than the arithmetic. The SITL
 vehicle and the service's motor messages take that path (tests/test_motors.py holds it to the batch
-form); the allocation's product stays numpy's, as cheap, and so the service's bits are unchanged. With
+form); the forward allocation's product (rotor_thrust_to_wrench) stays numpy's, as cheap, and so the
+service's bits are unchanged. With
 more than four rotors, A^-1 is the pseudo-inverse (PX4's allocation: the least-squares rotor thrusts
 that give the wrench).
 """
@@ -111,7 +112,7 @@ class MotorModel:
     def wrench_to_rotor_thrust(self, thrust_n, moment_body_nm) -> np.ndarray:
         """Rotor thrusts T = A^-1 [f, M] (unclamped; may be negative or above T_max)."""
         moment = np.asarray(moment_body_nm, dtype=float)
-        if moment.ndim == 1:  # one (f, M): the same product in floats
+        if moment.ndim == 1:  # one (f, M): the same product, summed in floats (BLAS may round the last bit apart)
             f = float(thrust_n)
             mx, my, mz = moment.tolist()
             return np.array([a * f + b * mx + c * my + d * mz for a, b, c, d in self._allocation_inv_rows])
