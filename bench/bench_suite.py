@@ -31,7 +31,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 LIMIT_S = 600.0  # issue 25: the test command in 10 minutes
-CACHES = ("__pycache__", ".pytest_cache", ".ruff_cache", ".hypothesis")  # not what a test wrote
+CACHES = ("__pycache__", ".pytest_cache", ".ruff_cache")  # pytest's and ruff's own, not what a test wrote
 
 
 def run_suite(ref: str, beside: bool, top: int) -> None:

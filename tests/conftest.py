@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import tempfile
 
 # Each test worker is one of several processes on the machine's cores (pytest-xdist's workers, and a flight's SITL
 # and service processes, which inherit this): BLAS threads of their own would only contend with the others (OpenBLAS
@@ -10,6 +11,9 @@ import sys
 # less wall time). Dask's nanny sets the same for its workers. Set before anything imports numpy.
 for _blas_threads in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_blas_threads, "1")
+# Hypothesis keeps its caches and example database in the working directory's .hypothesis/ unless told otherwise
+# (read at its first use of them): tests write only to temporary directories, the checkout's root stays clean.
+os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY", os.path.join(tempfile.gettempdir(), "companion-wind-hypothesis"))
 
 import pytest  # noqa: E402
 
