@@ -75,21 +75,21 @@ class Vibration:
         r = math.exp(-math.pi * spec.vibration_bandwidth_hz * dt_s)
         self.a1, self.a2 = 2.0 * r * math.cos(w), -r * r
         var_unit = (1.0 + r * r) / ((1.0 - r * r) * ((1.0 + r * r) ** 2 - 4.0 * r * r * math.cos(w) ** 2))
-        self.e_sigma = np.asarray(spec.vibration_mps2, float) / math.sqrt(var_unit)
+        e_sigma = np.asarray(spec.vibration_mps2, float) / math.sqrt(var_unit)
         self.phi = math.exp(-2.0 * math.pi * spec.vibration_low_hz * dt_s)
-        self.l_sigma = np.asarray(spec.vibration_low_mps2, float) * math.sqrt(1.0 - self.phi ** 2)
+        l_sigma = np.asarray(spec.vibration_low_mps2, float) * math.sqrt(1.0 - self.phi ** 2)
+        self.e_sigma, self.l_sigma = e_sigma.tolist(), l_sigma.tolist()
         # start in the stationary state, so that the first seconds are as loud as the rest
-        y1 = self.e_sigma * math.sqrt(var_unit) * rng.standard_normal(3)
+        y1 = e_sigma * math.sqrt(var_unit) * rng.standard_normal(3)
         self.y1, self.y2 = y1.tolist(), (y1 * r).tolist()
         self.low = (np.asarray(spec.vibration_low_mps2, float) * rng.standard_normal(3)).tolist()
         self._draws = NormalDraws(rng, 6)
-        self._e_sigma, self._l_sigma = self.e_sigma.tolist(), self.l_sigma.tolist()
 
     def sample(self, effort: float) -> list[float]:
         """The three axes' vibration at the rotors' ``effort`` (the equations above, in floats)."""
         n = self._draws.next()
         a1, a2, phi = self.a1, self.a2, self.phi
-        e_sigma, l_sigma = self._e_sigma, self._l_sigma
+        e_sigma, l_sigma = self.e_sigma, self.l_sigma
         y = [a1 * y1 + a2 * y2 + e_sigma[i] * n[i] for i, (y1, y2) in enumerate(zip(self.y1, self.y2, strict=True))]
         self.y2, self.y1 = self.y1, y
         low = self.low = [phi * lo + l_sigma[i] * n[3 + i] for i, lo in enumerate(self.low)]

@@ -18,12 +18,17 @@ from companion.estimation.postfilter import CausalButterworth, butterworth_sos
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def _printed(code: str) -> str:
+    """What a fresh interpreter running ``code`` with the project on its path prints."""
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
+                         text=True, check=True, timeout=60)
+    return out.stdout.strip()
+
+
 def test_the_service_does_not_import_scipy():
     code = ("import sys, companion.service.run, companion.service.app; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
-    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
-                         text=True, check=True)
-    assert out.stdout.strip() == "[]", out.stdout
+    assert _printed(code) == "[]"
 
 
 def test_a_sitl_vehicle_flying_turbulence_over_a_link_does_not_import_scipy():
@@ -34,9 +39,7 @@ def test_a_sitl_vehicle_flying_turbulence_over_a_link_does_not_import_scipy():
             "sys.argv = ['sitl-stub', '--scenario', 'real-vehicle', '--duration', '0.5', '--speed', '4', "
             "'--connect', 'udpout:127.0.0.1:9', '--autopilot', 'ardupilot', '--firmware', '4.6']; "
             "runpy.run_module('sitl_stub', run_name='__main__')")
-    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
-                         text=True, check=True, timeout=60)
-    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+    assert _printed(code).splitlines()[-1] == "[]"  # after what the SITL prints of its flight
 
 
 def test_the_review_and_the_sitl_vehicle_leave_out_scipy_stats_and_signal():
@@ -45,9 +48,7 @@ def test_the_review_and_the_sitl_vehicle_leave_out_scipy_stats_and_signal():
     code = ("import sys, companion.analysis.review, sitl_stub.mavlink_vehicle; from sitl_stub.sensors import LowPass2; "
             "LowPass2(20.0, 400.0, 6); "
             "print(sorted(m for m in ('scipy.stats', 'scipy.signal') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": ROOT}, capture_output=True,
-                         text=True, check=True)
-    assert out.stdout.strip() == "[]", out.stdout
+    assert _printed(code) == "[]"
     from scipy import signal  # here, not at the module's top: every test worker would import it to collect
 
     from sitl_stub.sensors import LowPass2

@@ -22,9 +22,8 @@ leading batch shape. One vehicle's values (a 1-D array) go through the mixer and
 floats, the same equations: a dozen numpy calls on four numbers cost more than the arithmetic. The SITL
 vehicle and the service's motor messages take that path (tests/test_motors.py holds it to the batch
 form); the forward allocation's product (rotor_thrust_to_wrench) stays numpy's, as cheap, and so the
-service's bits are unchanged. With
-more than four rotors, A^-1 is the pseudo-inverse (PX4's allocation: the least-squares rotor thrusts
-that give the wrench).
+service's bits are unchanged. With more than four rotors, A^-1 is the pseudo-inverse (PX4's allocation:
+the least-squares rotor thrusts that give the wrench).
 """
 
 from __future__ import annotations
@@ -162,11 +161,8 @@ class MotorModel:
         if isinstance(rotor_thrust_n, np.ndarray) and rotor_thrust_n.ndim == 1:
             thrusts = rotor_thrust_n.tolist()
             if math.isfinite(sum(thrusts)):  # one vehicle: in floats (round as np.rint: half to even)
-                if self.thrust_curve_fac == 1.0:
-                    pwm = [lo + span * math.sqrt(min(max(t, 0.0), t_max) / t_max) for t in thrusts]
-                else:
-                    command = self._command_of_float
-                    pwm = [lo + span * command(min(max(t, 0.0), t_max) / t_max) for t in thrusts]
+                a = self.thrust_curve_fac
+                pwm = [lo + span * _command(min(max(t, 0.0), t_max) / t_max, a, math.sqrt) for t in thrusts]
                 return np.array([round(p) for p in pwm] if quantize else pwm, dtype=float)
         u = self.command_of(_clamp(rotor_thrust_n, 0.0, t_max) / t_max)
         pwm = lo + span * u
@@ -195,10 +191,6 @@ class MotorModel:
     def command_of(self, thrust_fraction) -> np.ndarray:
         """The normalised command u of a thrust fraction t = T / T_max (``_command``)."""
         return _command(np.asarray(thrust_fraction, dtype=float), self.thrust_curve_fac, np.sqrt)
-
-    def _command_of_float(self, t: float) -> float:
-        """command_of for one thrust fraction, in floats."""
-        return _command(t, self.thrust_curve_fac, math.sqrt)
 
     def rotor_thrust_to_wrench(self, rotor_thrust_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(f, M) = A T: total thrust (N) and body torque (N m)."""
