@@ -41,7 +41,7 @@ from companion.link.dialect import ESC_TELEMETRY_MESSAGES, message_id
 from companion.link.ingest import IMU_MESSAGES, Ingest
 from companion.logs.reader import read_messages, stamp_s
 from companion.model import so3
-from companion.model.airframe import Airframe
+from companion.model.airframe import CALIBRATED_PARTS, Airframe
 from companion.model.geo import GeoReference
 from companion.model.measurements import MotorMeasurement
 from companion.model.motors import MotorModel, signed_speed_squared
@@ -396,6 +396,12 @@ def _airframe_tables(af: Airframe, drag_notes: tuple[str, str], curve_note: str 
     ]
     if imu_note is not None:
         lines += ["[airframe.imu]", f"accel_offset_body_mps2 = {_vec(af.accel_offset_body_mps2)}{c(imu_note)}", ""]
+    parts = ", ".join(f'"{p}"' for p in CALIBRATED_PARTS if p in af.identified)
+    lines += ["[airframe.calibration]", f"identified = [{parts}]  # on this vehicle; the rest are priors (the vertical "
+              "wind is claimed only with thrust and drag_z; the wind's sigma carries a prior's uncertainty)"]
+    lines += [f"{k} = {getattr(af, k):.6g}" for k in ("drag_rel_std", "accel_offset_std_mps2")
+              if getattr(af, k) is not None]
+    lines.append("")
     return lines
 
 

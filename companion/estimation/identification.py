@@ -51,6 +51,26 @@ class FlightData:
     gps_pos_ned_m: np.ndarray  # (G, 3)
 
 
+def identified_parts(prior: Airframe, ok: dict) -> frozenset[str]:
+    """The airframe's calibrated parts (model.airframe.CALIBRATED_PARTS) after a fit whose per-parameter
+    identified flags are ``ok``: the prior's, the thrust where its scale was identified, the vertical drag where
+    either vertical drag term was, the horizontal drag where a term was on both x and y, the accelerometer
+    offset where its x and y were (or the thrust axis's tilt, which is the same body-fixed force at hover)."""
+    parts = set(prior.identified)
+    if bool(np.all(ok.get("thrust_scale", False))):
+        parts.add("thrust")
+    drag = [np.atleast_1d(ok[k]).astype(bool) for k in ("drag_linear_kgps", "drag_quadratic_m2")
+            if k in ok and np.size(ok[k]) == 3]
+    if any(d[2] for d in drag):
+        parts.add("drag_z")
+    if any(d[0] and d[1] for d in drag):
+        parts.add("drag_xy")
+    # the thrust axis's tilt is a body-fixed specific force at hover too (folded into the offset: WindFitResult)
+    if any(k in ok and bool(np.all(np.atleast_1d(ok[k])[:2])) for k in ("accel_offset_body_mps2", "thrust_tilt_rad")):
+        parts.add("accel_offset")
+    return frozenset(parts)
+
+
 @dataclass
 class IdentificationResult:
     values: dict[str, np.ndarray | float]
@@ -72,7 +92,8 @@ class IdentificationResult:
         if ok["thrust_scale"]:
             motors = replace(motors, thrust_max_n=motors.thrust_max_n * float(v["thrust_scale"]))
         return prior.with_changes(drag_quadratic_m2=cd, drag_linear_kgps=np.maximum(kl, 0.0), motors=motors,
-                                  disturbance_force_ned_n=d1, disturbance_torque_body_nm=d2)
+                                  disturbance_force_ned_n=d1, disturbance_torque_body_nm=d2,
+                                  identified=identified_parts(prior, ok))
 
 
 def states_for_identification(data: FlightData, airframe: Airframe, initial: RigidBodyState,

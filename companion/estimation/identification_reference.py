@@ -214,7 +214,16 @@ def _fit_at(data: ReferenceFitData, prior: Airframe, block_s: float, fit_quadrat
     motors = prior.motors
     if ident.get("thrust_coeff_n_s2"):
         motors = replace(motors, thrust_coeff_n_s2=c_t)
+    parts = set(prior.identified)
+    if ident.get("thrust_coeff_n_s2") or ident.get("thrust_scale"):
+        parts.add("thrust")
+    if ident.get("vertical_k_lin_kgps"):
+        parts.add("drag_z")
+    if ident.get("k_lin_xy_kgps"):
+        parts.add("drag_xy")
+    if ident.get("offset_x_mps2") and ident.get("offset_y_mps2"):
+        parts.add("accel_offset")
     airframe = prior.with_changes(drag_linear_kgps=lin, drag_quadratic_m2=qd, accel_offset_body_mps2=offset,
-                                  motors=motors)
+                                  motors=motors, identified=frozenset(parts))
     return ReferenceFitResult(airframe, values, std, ident, nb, block_s,
                               np.array([res_h, res_h, res_z]), notes)

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-from companion.estimation.identification import _correlation_inflation
+from companion.estimation.identification import _correlation_inflation, identified_parts
 from companion.model.airframe import Airframe
 
 _E3 = np.array([0.0, 0.0, 1.0])
@@ -94,7 +94,7 @@ class WindFitResult:
         tilt = np.where(ok["thrust_tilt_rad"], v["thrust_tilt_rad"], 0.0)
         offset[:2] = offset[:2] + b - prior.gravity_mps2 * tilt  # -f delta / m at hover, f = m g
         return prior.with_changes(drag_quadratic_m2=cd, drag_linear_kgps=np.maximum(kl, 0.0), motors=motors,
-                                  accel_offset_body_mps2=offset)
+                                  accel_offset_body_mps2=offset, identified=identified_parts(prior, ok))
 
 
 # name, size, scale (for "identified"), prior value from the airframe

@@ -438,6 +438,16 @@ class WindUKF(WindEstimator):
                           and math.sqrt(max(cov[0] + cov[4], 0.0)) <= c.wind_valid_max_std_mps)
         return w, cov, horizontal, horizontal and math.sqrt(max(cov[8], 0.0)) <= c.wind_valid_max_vert_std_mps
 
+    def horizontal_velocity_ned(self) -> tuple[float, float]:
+        """The estimated north and east velocity (m/s), as floats (the judge's airspeed, without building the mean)."""
+        v = self._vec[self._v_vel]
+        return float(v[0]), float(v[1])
+
+    @property
+    def gps_rejections_in_row(self) -> int:
+        """The fixes gated in a row since the last one fused (``divergence_gps_rejections`` of them reset)."""
+        return self._gps_rejections_in_row
+
     @property
     def wind_valid(self) -> bool:
         """The horizontal wind is vouched for: settled since the last reset, a GPS fix fused within the

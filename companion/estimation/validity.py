@@ -8,9 +8,10 @@ as such: a streak of gated accelerometer samples, the filter running on its mode
 
 1. **Accelerometer consistency.** The accelerometer's NIS, averaged over ``nis_window_s``, against the
    chi-square bound of that many independent samples. It is a test only where the noise R it is computed
-   with does not come from the same innovations (``accel_noise_source = "vibration"``, nav_models
-   VibrationNoise; or a fixed R): covariance matching drives the NIS to its dof whatever the model error.
-   With R from the innovations the check is not made, and ``/health`` says so (``nis_test``). Innovations
+   with does not come from the same innovations (nav_models VibrationNoise, the service's only source; or
+   a fixed R): covariance matching drives the NIS to its dof whatever the model error, so the service
+   refuses a config that would adapt R from the innovations. No wind is valid until the window has filled
+   (``nis_window_fill``): a test of two seconds of samples is not the test of ten. Innovations
    are correlated over about ``NIS_CORRELATION_S``, so the window counts ``window / NIS_CORRELATION_S``
    independent samples (project model, docs/estimator.md "Validity"): the bound on the window's mean NIS
    is ``chi2_p(3 n) / n``.
@@ -29,13 +30,20 @@ as such: a streak of gated accelerometer samples, the filter running on its mode
    owner: a calibrated thrust not re-estimated in flight, a vertical drag the specific force depends
    on, no vertical prior standing in for it); otherwise it is NaN with the reason.
 
-4. **The autopilot's velocity rejected** (the aided mode): every one of its samples for
+4. **The GPS rejected.** A fix beyond the filter's gate is a filter that no longer follows the vehicle
+   (its divergence reset comes after ``divergence_gps_rejections`` in a row, about a second later): the
+   wind is not vouched for from the first ``gps_rejections_max`` rejections in a row, not at the reset.
+   After a reset of the filter (``filter_reset``) the judge forgets its windows: they were of another
+   filter's wind.
+
+5. **The autopilot's velocity rejected** (the aided mode): every one of its samples for
    ``aided_rejected_streak_s`` beyond the filter's gate, none fused. The filter and the autopilot
    disagree on how the vehicle moves; whichever is wrong, the wind from that filter is not vouched for
    (PX4 EKF2 resets on a velocity that fails its innovation test for seconds; here the reset is the
    filter's own, and the loss is said).
 
-Every change of validity is an event (``changes``), with its reason, for the owner to announce. A loss
+Every change of validity, the vertical's too, is an event (``changes``), with its reason, for the owner
+to announce. A loss
 is at once; the return only after every check has passed for ``return_after_s`` (a wind on the edge of
 a bound would otherwise come and go every second, and every change is a STATUSTEXT).
 """
@@ -82,15 +90,18 @@ class ValidityConfig:
     nis_window_s: float = 10.0
     nis_probability: float = 0.999
     nis_test: bool = True  # False where R comes from the innovations (the test would prove nothing)
+    nis_window_fill: float = 0.8  # the share of nis_window_s the window must span before any wind is valid
     heading_window_s: float = 60.0
     heading_min_change_rad: float = math.radians(90.0)
     heading_locked_max_mps: float = 0.5
     vertical_observable: bool = True
     vertical_reason: str = ""  # why not, where not
     return_after_s: float = 2.0
+    not_yet_after_s: float = 20.0  # a wind never valid this long after the start is said, with its reason, once
     accel_gate: float = math.inf  # the filter's accelerometer gate (NIS): a sample beyond it was not fused
     gated_streak_s: float = 1.0  # this long of samples all gated: the filter is not following the vehicle
     aided_rejected_streak_s: float = 1.0  # this long of the autopilot's velocity all gated (the aided mode)
+    gps_rejections_max: int = 1  # this many fixes in a row beyond the filter's gate take the validity
 
 
 class WindJudge:
@@ -109,6 +120,12 @@ class WindJudge:
         self.heading_locked_mps = math.nan  # |b| of the last window whose heading changed enough
         self.heading_tested = False
         self.accel_consistent = True
+        self.nis_window_full = False  # the NIS window has spanned nis_window_fill of its length
+        self.gps_rejected = False
+        self._gps_rejections = 0
+        self._filter_why = ""
+        self._first_t: float | None = None
+        self._said_not_yet = False
         self.heading_ok = True
         self.valid = False
         self.vertical_valid = False
@@ -136,8 +153,8 @@ class WindJudge:
             self.nis_mean = math.nan
             return
         self.nis_mean = self._nis_sum / len(q)
-        full = q[-1][0] - q[0][0] >= 0.8 * c.nis_window_s
-        if c.nis_test and full:
+        self.nis_window_full = self.nis_window_full or q[-1][0] - q[0][0] >= c.nis_window_fill * c.nis_window_s
+        if c.nis_test and self.nis_window_full:
             self.accel_consistent = self.nis_mean <= self.nis_bound
 
     def _gate_check(self, t_s: float, nis: float) -> None:
@@ -210,18 +227,35 @@ class WindJudge:
         self.heading_ok = not (size > c.heading_locked_max_mps and size > 2.0 * sd)
 
     # ------------------------------------------------------------------ the decision
+    def filter_reset(self) -> None:
+        """The filter was reset: its wind starts again from nothing, and the windows of the wind before (the
+        NIS's, the heading's) are of another filter. The decision itself is kept until the next step."""
+        self._nis.clear()
+        self._nis_sum = 0.0
+        self.nis_window_full = False
+        self.accel_consistent = True
+        self._heading.clear()
+        self._next_heading_t = -math.inf
+        self._gps_rejections = 0
+        self.gps_rejected = False
+
     def step(self, t_s: float, wind_ned, nis_accel: float, yaw_rad: float, filter_valid: bool,
-             filter_vertical_valid: bool, aided_counts: tuple[int, int] | None = None) -> tuple[bool, bool]:
-        """One filter step: its time, wind (NED), accelerometer NIS, heading and its own flags, and in the
-        aided mode its counts of the autopilot's velocities (fused, gated). Returns (horizontal valid,
+             filter_vertical_valid: bool, aided_counts: tuple[int, int] | None = None,
+             gps_rejections_in_row: int = 0, filter_why: str = "") -> tuple[bool, bool]:
+        """One filter step: its time, wind (NED), accelerometer NIS, heading and its own flags, in the
+        aided mode its counts of the autopilot's velocities (fused, gated), the fixes it has gated in a
+        row, and where the owner knows it, why ``filter_valid`` is false. Returns (horizontal valid,
         vertical valid)."""
+        self._filter_why = filter_why
         self._nis_check(t_s, nis_accel)
         self._gate_check(t_s, nis_accel)
         self._heading_check(t_s, yaw_rad, float(wind_ned[0]), float(wind_ned[1]))
         if aided_counts is not None:
             self._aided_check(t_s, aided_counts)
-        passing = bool(filter_valid and self.accel_consistent and self.heading_ok and not self.gated_streak
-                       and not self.aided_rejected)
+        self._gps_rejections = gps_rejections_in_row
+        self.gps_rejected = gps_rejections_in_row >= self.cfg.gps_rejections_max
+        passing = bool(filter_valid and self.nis_window_full and self.accel_consistent and self.heading_ok
+                       and not self.gated_streak and not self.aided_rejected and not self.gps_rejected)
         if not passing:
             self._passing_since = None
         elif self._passing_since is None:
@@ -231,27 +265,54 @@ class WindJudge:
         valid = passing and (not self._ever_valid or self.valid
                              or t_s - self._passing_since >= self.cfg.return_after_s)
         self._ever_valid = self._ever_valid or valid
+        if self._first_t is None:
+            self._first_t = t_s
+        if not self._ever_valid and not self._said_not_yet and t_s - self._first_t >= self.cfg.not_yet_after_s:
+            self._said_not_yet = True  # a wind that never becomes valid is said too, not only a loss
+            self.changes.append((t_s, f"the wind is not valid yet: {self.reason(filter_valid)}", True))
         vertical = bool(valid and filter_vertical_valid and self.cfg.vertical_observable)
         if valid != self.valid:
             reason = self.reason(filter_valid)
             self.changes.append((t_s, "the horizontal wind is valid" if valid else
                                  f"the wind is not valid: {reason}", not valid))
             self._reason = reason
+        if vertical != self.vertical_valid and (vertical or valid):  # (a loss with the horizontal's is said by it)
+            why = "" if vertical else self.vertical_reason(valid, filter_vertical_valid)
+            self.changes.append((t_s, "the vertical wind is valid" if vertical else
+                                 f"the vertical wind is not valid: {why}", not vertical))
         self.valid = valid
         self.vertical_valid = vertical
         return valid, vertical
+
+    def vertical_reason(self, valid: bool | None = None, filter_vertical_valid: bool | None = None) -> str:
+        """Why the vertical wind is not valid (at a loss: the step's flags; else now; "" where it is)."""
+        if valid is None and self.vertical_valid:
+            return ""
+        if not self.cfg.vertical_observable:
+            return f"not observable: {self.cfg.vertical_reason}"
+        if not (self.valid if valid is None else valid):
+            return "the horizontal is not valid"
+        if filter_vertical_valid is False:
+            return "the filter's vertical 1-sigma is over its limit"
+        return "the filter's vertical is not settled"
+
 
     def reason(self, filter_valid: bool | None = None) -> str:
         """Why the horizontal wind is not valid now ("" where it is)."""
         out = []
         if filter_valid is False:
-            out.append("the filter is settling or its wind is too uncertain")
+            out.append(self._filter_why or "the filter is settling or its wind is too uncertain")
         if not self.accel_consistent:
             out.append(f"the accelerometer disagrees with the model (mean NIS {self.nis_mean:.1f} over "
                        f"{self.cfg.nis_window_s:.0f} s, bound {self.nis_bound:.1f})")
         if self.gated_streak:
             out.append(f"every accelerometer sample gated for {self.cfg.gated_streak_s:g} s or more: the filter "
                        "runs on its model alone")
+        if not self.nis_window_full and filter_valid is not False:
+            out.append(f"the accelerometer's {self.cfg.nis_window_s:g} s test window has not filled")
+        if self.gps_rejected:
+            out.append(f"{self._gps_rejections} GPS fix(es) in a row beyond the filter's gate: the filter no longer "
+                       "follows the vehicle")
         if self.aided_rejected:
             out.append(f"the autopilot's velocity rejected for {self.cfg.aided_rejected_streak_s:g} s or more: "
                        "the filter and the autopilot disagree on the vehicle's motion")
@@ -265,12 +326,14 @@ class WindJudge:
         c = self.cfg
         return {"valid": self.valid, "vertical_valid": self.vertical_valid,
                 "accel_nis_mean": self.nis_mean, "accel_nis_bound": self.nis_bound if c.nis_test else None,
-                "nis_test": "made" if c.nis_test else "not made: the accelerometer noise is adapted from the "
-                                                      "innovations (accel_noise_source = \"vibration\" makes it)",
+                "nis_test": ("made" if self.nis_window_full else "window filling") if c.nis_test else
+                            "not made: the accelerometer noise is adapted from the innovations",
                 "accel_consistent": self.accel_consistent, "accel_gated_streak": self.gated_streak,
+                "gps_rejected": self.gps_rejected,
                 "aided_velocity_rejected": self.aided_rejected,
                 "heading_locked_mps": self.heading_locked_mps if self.heading_tested else None,
                 "heading_test": "made" if self.heading_tested else "not made: the heading has not changed by "
                                 f"{math.degrees(c.heading_min_change_rad):.0f} deg within {c.heading_window_s:.0f} s",
                 "vertical": "observable" if c.vertical_observable else f"not observable: {c.vertical_reason}",
+                "vertical_reason": self.vertical_reason(),
                 "reason": self.reason() if not self.valid else ""}

@@ -96,8 +96,9 @@ def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: Se
     autopilot profile (default PX4 1.14); its streams stay at their defaults (nothing is asked for)."""
     sc = scenario or load_scenario(SCENARIO)
     cfg = config or px4_config()
-    link = _Loopback(cfg.link.vehicle_sysid)
-    vehicle = SitlVehicle(sc, seed, link, sysid=cfg.link.vehicle_sysid, profile=profile or AutopilotProfile())
+    sysid = cfg.link.vehicle_sysid or 1  # 0: the service learns it, and the vehicle is system 1
+    link = _Loopback(sysid)
+    vehicle = SitlVehicle(sc, seed, link, sysid=sysid, profile=profile or AutopilotProfile())
     sim = vehicle.sim
     dt = sim.dt
     n_steps = int(round((duration_s or sc.duration_s) / dt))

@@ -104,6 +104,33 @@ def _lowpass_lag_s(cutoff_hz: float) -> float:
     return math.sqrt(2.0) / (2.0 * math.pi * cutoff_hz) if cutoff_hz > 0 else 0.0
 
 
+# The GPS stamp's convention, measured (issue 37, point 5): how far behind the newest IMU sample a boot-time fix's
+# stamp is when it arrives. A stamp at the fix's publication (PX4) or arrival (ArduPilot) arrives within a few
+# milliseconds of the IMU of that moment; one that arrives later than STAMP_AT_FIX_MIN_LAG_S after it is the
+# fix's own time (the contract's convention, vehicle-interface.md), its receiver latency already in it, so a
+# gps_delay_s taken out of it again would make every fix that much older than it is.
+GPS_LAG_FIXES = 10  # fixes the first measurement takes (1-2 s at 5-10 Hz)
+STAMP_AT_FIX_MIN_LAG_S = 0.03
+
+
+class GpsArrivalLag:
+    """The lag of boot-time fixes' stamps behind the newest IMU sample at their arrival: its median over the
+    last GPS_LAG_FIXES fixes, kept up to date (``lag_s``, NaN until there are that many)."""
+
+    def __init__(self):
+        self._recent: deque[float] = deque(maxlen=GPS_LAG_FIXES)
+        self.lag_s = math.nan
+
+    def add(self, lag_s: float) -> None:
+        self._recent.append(lag_s)
+        if len(self._recent) == GPS_LAG_FIXES:
+            self.lag_s = float(np.median(self._recent))
+
+    def clear(self) -> None:
+        self._recent.clear()
+        self.lag_s = math.nan
+
+
 class Ingest:
     def __init__(self, motors: MotorModel, vehicle_sysid: int = 0, vehicle_compid: int = 1, motor_port: int = 0,
                  motor_outputs: tuple[int, ...] = (), reorder_window_s: float = 0.0,
@@ -136,6 +163,8 @@ class Ingest:
         self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
         self.set_imu_filters(imu_filter_hz, gyro_filter_hz)
         self.gps_delay_s = gps_delay_s
+        self.gps_arrival_lag = GpsArrivalLag()
+        self.gps_stamp_convention = ""  # "fix" (the stamp is the fix's time) or "late" (publication, arrival), measured
         self.firmware_version: tuple[int, int, int, int] | None = None  # AUTOPILOT_VERSION: major, minor, patch, type
         self._esc_batch0: tuple[int, tuple] | None = None  # the newest ESC_STATUS of ESCs 1-4: (time, rpm)
         self._esc_repeats = 0  # sets in a row whose ESCs 5-8 repeated 1-4
@@ -412,6 +441,33 @@ class Ingest:
             return gyro  # a gap: nothing to interpolate over
         return g0 + (g1 - g0) * ((t_s - t0) / (t1 - t0))
 
+    def _gps_stamp_lag(self, lag_s: float) -> list:
+        """One boot-time fix's stamp lag behind the IMU at its arrival (GpsArrivalLag). Once measured, and
+        whenever the convention it shows changes: a lag beyond STAMP_AT_FIX_MIN_LAG_S is a stamp at the fix's
+        time, and a gps_delay_s (the config's, the parameters' or the profile's: a prior, not a gate) is not
+        taken out of it again; the event names the measured lag (kind "gps_lag": the owner sees that the
+        fusion horizon covers it)."""
+        tracker = self.gps_arrival_lag
+        tracker.add(lag_s)
+        lag = tracker.lag_s
+        if not math.isfinite(lag):
+            return []
+        convention = "fix" if lag > STAMP_AT_FIX_MIN_LAG_S else "late"
+        if convention == self.gps_stamp_convention:
+            return []
+        self.gps_stamp_convention = convention
+        if convention == "fix":
+            text = (f"GPS_RAW_INT arrives {lag * 1e3:.0f} ms after its stamp (median of {GPS_LAG_FIXES} fixes): "
+                    "the stamp is the fix's own time")
+            if self.gps_delay_s > 0.0:
+                text += f", so gps_delay_s {self.gps_delay_s:g} s is not taken out of it again (now 0)"
+                self.gps_delay_s = 0.0
+        else:
+            text = (f"GPS_RAW_INT arrives {lag * 1e3:.0f} ms after its stamp (median of {GPS_LAG_FIXES} fixes): "
+                    f"stamped at its publication or arrival, the receiver's latency taken as gps_delay_s = "
+                    f"{self.gps_delay_s:g} s")
+        return [VehicleEvent("gps_lag", text)]
+
     def _gps_raw_int(self, m) -> list:
         if m.fix_type < mavlink.GPS_FIX_TYPE_3D_FIX:
             return self.reject("gps_no_fix")
@@ -450,7 +506,11 @@ class Ingest:
             if self.gps_time_base != "boot":
                 self.gps_time_base = "boot"
                 events.append(VehicleEvent("gps_time", "GPS fixes stamped in boot time again"))
-            return time_us * 1e-6 - self.gps_delay_s, events
+            stamp_s = time_us * 1e-6
+            imu_t = self._last_t.get("imu")
+            if imu_t is not None and abs(imu_t - stamp_s) < 5.0:  # (a clock jump is the time checks')
+                events += self._gps_stamp_lag(imu_t - stamp_s)
+            return stamp_s - self.gps_delay_s, events
         if self.gps_time_base != "utc":
             self.gps_time_base = "utc"
             events.append(VehicleEvent("gps_time", "GPS fixes stamped in UTC: mapped onto the vehicle clock by "

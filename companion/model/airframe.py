@@ -24,6 +24,10 @@ TOML shape (every key optional)::
     torque_body_nm = [0.0, 0.0, 0.0]
     [imu]                                       # as calibrated (companion calibrate; default none)
     accel_offset_body_mps2 = [0.0, 0.0, 0.0]    # what the accelerometer reads beyond the model, body FRD
+    [calibration]                               # what a calibration identified (companion calibrate writes it)
+    identified = ["thrust", "drag_z", "drag_xy", "accel_offset"]  # of CALIBRATED_PARTS; the rest are priors
+    drag_rel_std = 0.2                          # the drag law's relative 1-sigma (default: estimation.model_error)
+    accel_offset_std_mps2 = 0.05                # the offset's 1-sigma (default: estimation.model_error)
 """
 
 from __future__ import annotations
@@ -40,6 +44,12 @@ from companion.model.motors import MotorModel
 
 PAPER_INERTIA_KGM2 = np.diag([0.02, 0.02, 0.04])
 PAPER_DRAG_QUADRATIC_M2 = np.array([3.265, 3.265, 1.633]) * 1e-2
+# what a calibration can vouch for (``[airframe.calibration] identified``): "thrust", the motor model's thrust
+# (its scale, or the ESC speeds' coefficient) fitted on this vehicle; "drag_z" and "drag_xy", its vertical and
+# horizontal drag; "accel_offset", the accelerometer's offset (x, y). A value a calibration did not identify is a
+# prior (a default, or another airframe's): the judge does not lean on it, and the wind's sigma carries its
+# uncertainty (estimation.model_error)
+CALIBRATED_PARTS = ("thrust", "drag_z", "drag_xy", "accel_offset")
 
 
 @dataclass(frozen=True)
@@ -58,6 +68,12 @@ class Airframe:
     # the accelerometer's offset beyond the model (its bias after the autopilot's correction, and the
     # thrust axis's tilt at hover), body FRD: the wind filter subtracts it (nav_models)
     accel_offset_body_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # the parts of this airframe a calibration identified on the vehicle (CALIBRATED_PARTS); the rest are priors
+    identified: frozenset[str] = frozenset()
+    # the drag law's relative 1-sigma and the accelerometer offset's 1-sigma (m/s^2) on this vehicle, where a
+    # calibration measured them; None: estimation.model_error's defaults for a prior or a calibrated part
+    drag_rel_std: float | None = None
+    accel_offset_std_mps2: float | None = None
 
     @property
     def inertia_inv(self) -> np.ndarray:
@@ -73,7 +89,7 @@ class Airframe:
 
 
 _TOP_KEYS = ("mass_kg", "inertia_kgm2", "gravity_mps2", "air_density_kgm3", "drag", "motors",
-             "disturbance", "imu")
+             "disturbance", "imu", "calibration")
 
 
 def airframe_from_table(table: Mapping[str, Any], section: str = "airframe") -> Airframe:
@@ -112,12 +128,23 @@ def airframe_from_table(table: Mapping[str, Any], section: str = "airframe") -> 
     if np.any(np.abs(offset) > 3.0):
         raise ct.ConfigError(f"{imu_section}.accel_offset_body_mps2: at most 3 m/s^2 per axis, got {offset.tolist()}")
 
+    cal_section = f"{section}.calibration"
+    cal = ct.subtable(table, "calibration", section)
+    ct.reject_unknown(cal, ("identified", "drag_rel_std", "accel_offset_std_mps2"), cal_section)
+    identified = cal.get("identified", [])
+    if not isinstance(identified, list) or any(x not in CALIBRATED_PARTS for x in identified):
+        raise ct.ConfigError(f"{cal_section}.identified: a list of {', '.join(map(repr, CALIBRATED_PARTS))} "
+                             f"(what companion calibrate identified), got {identified!r}")
+    stds = {key: ct.number(cal, key, cal_section, None, minimum=0.0) if key in cal else None
+            for key in ("drag_rel_std", "accel_offset_std_mps2")}
+
     if motors.thrust_max_n * motors.rotor_count <= mass * gravity:
         raise ct.ConfigError(
             f"{section}.motors.thrust_max_n: {motors.rotor_count} rotors at {motors.thrust_max_n} N cannot lift "
             f"{mass} kg"
         )
-    return Airframe(mass, inertia, gravity, rho, cd, k_lin, motors, delta1, delta2, offset)
+    return Airframe(mass, inertia, gravity, rho, cd, k_lin, motors, delta1, delta2, offset, frozenset(identified),
+                    stds["drag_rel_std"], stds["accel_offset_std_mps2"])
 
 
 def motor_model_from_table(table: Mapping[str, Any], section: str = "motors") -> MotorModel:

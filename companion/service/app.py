@@ -161,7 +161,8 @@ class WindService:
         origin = self.ingest.origin
         return self.outputs.wind_cov_message(self.flight.estimator, self.flight.wind_trusted(),
                                              self.reorder.newest_imu_s, origin.alt_m if origin else None,
-                                             self.flight.vertical_trusted() if self.flight.estimator else None)
+                                             self.flight.vertical_trusted() if self.flight.estimator else None,
+                                             self.flight.reported_wind_cov)
 
     # ------------------------------------------------------------------ incoming
     def on_bytes(self, data: bytes) -> None:
@@ -224,6 +225,9 @@ class WindService:
             self._firmware_version(ev.text)
         elif ev.kind == "esc_unusable":
             self.supervisor.abandon("motors", ev.text)
+        elif ev.kind == "gps_lag":
+            self.event(ev.text, mavlink.MAV_SEVERITY_INFO)
+            self._cover_gps_age()
         elif ev.kind == "reboot":
             self.reorder.clear()
             self.flight.on_reboot()
@@ -295,12 +299,23 @@ class WindService:
                                 taken.get("gyro_filter_hz", ing.gyro_filter_hz))
         if "gps_delay_s" in taken:
             ing.gps_delay_s = taken["gps_delay_s"]
-            horizon = self.cfg.estimator.fusion_horizon_s
-            if ing.gps_delay_s + 0.02 > horizon:  # a fix older than the horizon could not be fused
-                self.flight.cfg = replace(self.flight.cfg, estimator=replace(
-                    self.flight.cfg.estimator, fusion_horizon_s=round(ing.gps_delay_s + 0.02, 3)))
-                self.event(f"fusion horizon {horizon:g} s raised to {ing.gps_delay_s + 0.02:.3f} s for the GPS "
-                           "delay", mavlink.MAV_SEVERITY_INFO)
+            if ing.gps_stamp_convention == "fix":  # measured: the stamp is the fix's time (link.ingest)
+                ing.gps_delay_s = 0.0
+            self._cover_gps_age()
+
+    def _cover_gps_age(self) -> None:
+        """A fix is this old when it arrives: the measured lag of its stamp (link.ingest.GpsArrivalLag, 0 until
+        measured) plus the delay taken out of its stamp. The fusion horizon covers that with 20 ms to spare,
+        or every fix would be stale; a raise is said (it applies from the estimator's next start)."""
+        ing = self.ingest
+        lag = ing.gps_arrival_lag.lag_s
+        age = (max(lag, 0.0) if math.isfinite(lag) else 0.0) + ing.gps_delay_s
+        est = self.flight.cfg.estimator
+        needed = round(age + 0.02, 3)
+        if age + 0.01 > est.fusion_horizon_s:
+            self.flight.cfg = replace(self.flight.cfg, estimator=replace(est, fusion_horizon_s=needed))
+            self.event(f"fusion horizon {est.fusion_horizon_s:g} s raised to {needed:.3f} s: a fix is {age:.3f} s "
+                       "old when it arrives", mavlink.MAV_SEVERITY_INFO)
 
     # ------------------------------------------------------------------ live: links and timers
     async def run(self, stop: asyncio.Event) -> None:

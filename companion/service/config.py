@@ -61,8 +61,8 @@ vertical_wind_prior_tau_s = 10.0   # about 0 with this 1-sigma and time constant
 accel_noise_mps2 = 0.097            # 1-sigma per sample: the floor of the noise measured from the innovations
 accel_noise_max_mps2 = 6.0         # its ceiling (a real quad vibrates 1-3 m/s^2); = the floor: a fixed noise
 accel_noise_tau_s = 5.0            # how fast the measured noise follows the vibration
-accel_noise_source = "innovations" # measured from: "innovations" (covariance matching) or "vibration" (the
-                                   # samples' content above the band a wind can move: the NIS stays a test)
+accel_noise_source = "vibration"   # the samples' content above the band a wind can move, so that the NIS
+                                   # tests the model (the only source: R from the innovations is refused)
 vibration_window_s = 0.5
 autopilot_velocity_noise_mps = 0.0 # > 0: the aided mode, the autopilot's own velocity (LOCAL_POSITION_NED) fused
 autopilot_velocity_correlation_s = 0.0 # its error's correlation time: each sample weighed as dt / (2 tau) of one
@@ -176,7 +176,7 @@ class EstimatorConfig:
     accel_noise_mps2: float = 0.097  # the floor of the adapted noise
     accel_noise_max_mps2: float = 6.0  # its ceiling; equal to the floor: fixed
     accel_noise_tau_s: float = 5.0
-    accel_noise_source: str = "innovations"
+    accel_noise_source: str = "vibration"
     vibration_window_s: float = 0.5
     gyro_noise_rps: float = 0.009
     gps_pos_noise_m: float = 0.3
@@ -328,13 +328,19 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "fusion_horizon_s": NONNEG, "reorder_window_s": NONNEG, "q_wind": NONNEG,
             "q_wind_rate": POS, "vertical_wind_prior_std_mps": NONNEG, "vertical_wind_prior_tau_s": POS,
             "accel_noise_mps2": POS, "accel_noise_max_mps2": POS, "accel_noise_tau_s": POS,
-            "accel_noise_source": ("str", ("innovations", "vibration")), "vibration_window_s": POS,
+            "accel_noise_source": ("custom",), "vibration_window_s": POS,
             "gyro_noise_rps": POS, "gps_pos_noise_m": POS,
             "gps_alt_noise_m": POS, "estimate_force_disturbance": ("bool",),
             "estimate_accel_bias": ("custom",), "estimate_thrust_scale": ("bool",), "thrust_hold_q_n2ps": NONNEG,
             "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG,
             "autopilot_velocity_correlation_s": NONNEG,
             "autopilot_attitude_noise_rad": NONNEG, "gps_vel_noise_mps": NONNEG})
+        source = ct.subtable(data, "estimator", "").get("accel_noise_source", "vibration")
+        if source != "vibration":
+            raise ct.ConfigError(
+                f"estimator.accel_noise_source: only \"vibration\" (got {source!r}): with the noise adapted from "
+                "the innovations (covariance matching) the accelerometer's NIS is driven to its dof whatever the "
+                "model's error, and the judge's test of the wind would prove nothing (estimation.validity)")
         bias = ct.subtable(data, "estimator", "").get("estimate_accel_bias", False)
         if not (isinstance(bias, bool) or bias == "auto"):
             raise ct.ConfigError(f"estimator.estimate_accel_bias: true, false or \"auto\", got {bias!r}")
@@ -402,11 +408,17 @@ def load_service_config(path: str | None, connect: str | None = None, airframe: 
     return cfg, text
 
 
-def vertical_observability(cfg: ServiceConfig) -> tuple[bool, str]:
+def vertical_observability(cfg: ServiceConfig, accel_bias_estimated: bool | None = None) -> tuple[bool, str]:
     """Whether the vertical wind can be told from the thrust with this configuration, and why not (the
-    judge's ``vertical_observable``, companion.estimation.validity): in a hover the thrust scale, the z
-    accelerometer offset and the vertical wind have one signature, so the vertical is observable only
-    where the thrust is known independently of the vertical wind and the specific force depends on it."""
+    judge's ``vertical_observable``, companion.estimation.validity). In a hover the thrust's error, the z
+    accelerometer offset, a vertical force disturbance and the vertical wind have one signature (the z row of
+    the specific force, paper eq. 2 with paper-notes' drag form): the vertical is observable only where the
+    thrust is known independently of the vertical wind (from the ESC speeds, T = k w^2: a thrust from the
+    outputs drifts with the battery, issue 37: 3.2 m/s of vertical error over a 2-minute flight), the specific force depends on the vertical wind through
+    a drag this vehicle was calibrated for, and no free state absorbs it. So a calibration must have identified
+    both ([airframe.calibration] identified, written by companion calibrate): a default or another airframe's
+    value is a prior, not evidence. ``accel_bias_estimated``: the filter estimates the accelerometer's offset
+    (None: from the config alone, as if the IMU were bias-corrected)."""
     est, af = cfg.estimator, cfg.airframe
     if est.vertical_wind_prior_std_mps > 0.0:
         return False, ("the vertical wind is held to its prior (estimator.vertical_wind_prior_std_mps): "
@@ -414,8 +426,25 @@ def vertical_observability(cfg: ServiceConfig) -> tuple[bool, str]:
     if est.estimate_thrust_scale:
         return False, ("the thrust scale is estimated in flight (estimator.estimate_thrust_scale), and it "
                        "absorbs a vertical wind: calibrate the thrust (companion calibrate) and fly without it")
-    if cfg.link.thrust_source == "esc_rpm" and not af.motors.thrust_coeff_n_s2 > 0.0:
+    bias = est.estimate_accel_bias is True if accel_bias_estimated is None else accel_bias_estimated
+    if bias:
+        return False, ("the accelerometer's offset is estimated in flight (estimator.estimate_accel_bias): its z "
+                       "part absorbs a vertical wind")
+    if est.estimate_force_disturbance:
+        return False, ("a force disturbance is estimated in flight (estimator.estimate_force_disturbance): its "
+                       "vertical part absorbs a vertical wind")
+    if cfg.link.thrust_source != "esc_rpm":
+        return False, ("the thrust comes from the motor outputs through a model that the battery's sag and the "
+                       "propellers' wear move in flight; the ESC speeds give it apart from them ([link] "
+                       "thrust_source = \"esc_rpm\" with a calibrated thrust_coeff_n_s2)")
+    if not af.motors.thrust_coeff_n_s2 > 0.0:
         return False, "no calibrated thrust coefficient for the ESC speeds ([airframe.motors] thrust_coeff_n_s2)"
+    if "thrust" not in af.identified:
+        return False, ("the motor model's thrust is not calibrated on this vehicle (companion calibrate, then its "
+                       "[airframe] with [airframe.calibration] identified = [\"thrust\", ...])")
     if not (af.drag_linear_kgps[2] > 0.0 or af.drag_quadratic_m2[2] > 0.0):
         return False, "the airframe has no vertical drag ([airframe.drag] z): the specific force does not see it"
+    if "drag_z" not in af.identified:
+        return False, ("the vertical drag is a prior, not identified on this vehicle (companion calibrate on a "
+                       "flight that climbs and descends)")
     return True, ""

@@ -16,6 +16,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.estimation.model_error import ModelErrorSigma  # noqa: E402
 from companion.estimation.ukf import WindUKF, fix_slope  # noqa: E402
 from companion.estimation.validity import ValidityConfig, WindJudge  # noqa: E402
 from companion.model import so3  # noqa: E402
@@ -75,6 +76,8 @@ class FlightEstimator:
         self.record_history = record_history
         self.estimator: WindUKF | None = None
         self.judge: WindJudge | None = None  # the validity of the running estimator's wind (estimation.validity)
+        self.model_error: ModelErrorSigma | None = None  # what the filter's covariance leaves out (model_error)
+        self.reported_wind_cov: list[float] | None = None  # the running estimator's, as reported (row-major)
         self.finished_estimators: list[WindUKF] = []  # replaced after a gap or a vehicle reboot
         self.status = mavlink.MAV_STATE_STANDBY
         self.step_us: deque[float] = deque(maxlen=20000)
@@ -168,12 +171,21 @@ class FlightEstimator:
         self.step_us.append(step_us)
         self.latency_us.append((t1 - arrival_ns) / 1e3)
         self._say_resets(est)
-        now = est.wind_now()
+        wind, cov, filter_valid, filter_vertical = est.wind_now()
+        # the drag law's and the accelerometer offset's uncertainty, which the filter's covariance leaves out
+        vn, ve = est.horizontal_velocity_ned()
+        cov = self.model_error.widen(cov, vn - wind[0], ve - wind[1])
+        sd_h = math.sqrt(max(cov[0] + cov[4], 0.0))
+        too_wide = filter_valid and sd_h > est.config.wind_valid_max_std_mps
+        now = (wind, cov, filter_valid and not too_wide, filter_vertical)
+        self.reported_wind_cov = cov
         judge = self.judge
         aided = (est.counters.get("velocity_fused", 0), est.counters.get("velocity_gate", 0)) \
             if self.cfg.estimator.autopilot_velocity_noise_mps > 0.0 else None
-        valid, vertical = judge.step(est.t_s, now[0], est.last_nis.get("accel", math.nan), est.heading_rad(),
-                                     now[2], now[3], aided)
+        why = (f"the drag law's and the accelerometer offset's uncertainty make the wind's 1-sigma {sd_h:.1f} m/s "
+               f"(limit {est.config.wind_valid_max_std_mps:g}): {self._model_error_advice()}") if too_wide else ""
+        valid, vertical = judge.step(est.t_s, wind, est.last_nis.get("accel", math.nan), est.heading_rad(),
+                                     now[2], filter_vertical, aided, est.gps_rejections_in_row, why)
         if judge.changes:
             self._say_validity(judge)
         trusted = valid and self._inputs_fresh(est)
@@ -185,10 +197,20 @@ class FlightEstimator:
             self._event(f"{text} at t={t_s:.2f} s", mavlink.MAV_SEVERITY_WARNING if loss else mavlink.MAV_SEVERITY_INFO)
         judge.changes.clear()
 
+    def _model_error_advice(self) -> str:
+        """What would narrow the model's error: the calibration of what is a prior."""
+        cal = self.cfg.airframe.identified
+        missing = [name for part, name in (("drag_xy", "the horizontal drag"), ("accel_offset", "the accelerometer "
+                                           "offset")) if part not in cal]
+        if missing:
+            return f"{' and '.join(missing)} not calibrated on this vehicle (companion calibrate)"
+        return "at this airspeed even the calibrated drag law leaves that much"
+
     def _validity_config(self) -> ValidityConfig:
-        observable, why = vertical_observability(self.cfg)
+        observable, why = vertical_observability(self.cfg, self.estimator.config.estimate_accel_bias)
         est = self.cfg.estimator
-        # the NIS tests the model only where R does not come from the innovations (estimation.validity)
+        # the NIS tests the model only where R does not come from the innovations (estimation.validity); the
+        # config refuses the innovations as R's source, so this holds for every config the service runs
         nis_test = est.accel_noise_source == "vibration" or est.accel_noise_max_mps2 <= est.accel_noise_mps2
         return ValidityConfig(nis_test=nis_test, vertical_observable=observable, vertical_reason=why,
                               accel_gate=self.estimator.gate_accel)
@@ -200,6 +222,8 @@ class FlightEstimator:
         if n == self._resets_said:
             return
         self._resets_said = n
+        if self.judge is not None:
+            self.judge.filter_reset()
         counts = {k: v for k, v in est.counters.items() if k.startswith("reset_")}
         why = sorted(k[len("reset_"):] for k, v in counts.items() if v > self._reset_reasons.get(k, 0))
         self._reset_reasons = counts
@@ -226,12 +250,16 @@ class FlightEstimator:
                                  accel_noise_var0=self._vibration_now())
         self.estimator.reset_hint = self._reset_hint
         self.judge = WindJudge(self._validity_config())
+        self.model_error = ModelErrorSigma.of_airframe(self.cfg.airframe, ukf_config.estimate_accel_bias)
         self._resets_said, self._reset_reasons = 0, {}
         self.status = mavlink.MAV_STATE_ACTIVE
         how = "autopilot attitude" if self._attitude is not None else "LEVEL attitude (no ATTITUDE_QUATERNION yet)"
         bias = "; the accelerometer offset estimated (the IMU is not bias-corrected)" \
             if ukf_config.estimate_accel_bias and self.cfg.estimator.estimate_accel_bias == "auto" else ""
         self._event(f"estimator started at t={t_s:.2f} s from the GPS fix and {how}{bias}", mavlink.MAV_SEVERITY_INFO)
+        if not self.judge.cfg.vertical_observable:
+            self._event(f"the vertical wind will not be claimed: {self.judge.cfg.vertical_reason}",
+                        mavlink.MAV_SEVERITY_INFO)
 
     def _thrust_scale_now(self) -> float:
         """The thrust scale the last THRUST_SCALE_SAMPLES samples imply, ``k = m mean(-a_z) / mean(f)``
@@ -272,6 +300,7 @@ class FlightEstimator:
     def _stop(self) -> None:
         self.finished_estimators.append(self.estimator)
         self.estimator = None
+        self.reported_wind_cov = None
 
     def on_reboot(self) -> None:
         """The vehicle rebooted: the estimator stops (it restarts at the next fix of the new boot), and

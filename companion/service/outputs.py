@@ -88,17 +88,19 @@ class Outputs:
         return ardupilotmega.MAVLink_wind_message(math.degrees(math.atan2(-w_e, -w_n)), math.hypot(w_n, w_e), w_d)
 
     def wind_cov_message(self, estimator, trusted: bool, newest_imu_s: float, origin_alt_m: float | None,
-                         vertical_trusted: bool | None = None):
+                         vertical_trusted: bool | None = None, wind_cov9: list[float] | None = None):
         """WIND_COV as the contract fills it: NaN wind and zero accuracies while not ``trusted``; wind_z
         and var_vert NaN and vert_accuracy 0 while the horizontal is trusted and the vertical not
-        (``vertical_trusted``, default: as ``trusted``). The gustiness starts again with every estimator."""
+        (``vertical_trusted``, default: as ``trusted``). The gustiness starts again with every estimator.
+        ``wind_cov9``: the wind's covariance as reported (row-major; service.flight: the filter's with the
+        model's error added), else the filter's own."""
         nan = float("nan")
         enc = self.mav.wind_cov_encode
         if estimator is None:
             t_us = int(max(newest_imu_s, 0.0) * 1e6)
             return enc(t_us, nan, nan, nan, nan, nan, nan, 0.0, 0.0)
         t_us = int(round(estimator.t_s * 1e6))
-        m, P = estimator.mean, estimator.wind_cov
+        m, P = estimator.mean, (np.asarray(wind_cov9).reshape(3, 3) if wind_cov9 is not None else estimator.wind_cov)
         alt = origin_alt_m - m.pos_ned[2] if origin_alt_m is not None else nan
         if not trusted:
             return enc(t_us, nan, nan, nan, nan, nan, alt, 0.0, 0.0)
