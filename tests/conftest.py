@@ -66,9 +66,9 @@ def demo_flight(tmp_path_factory):
                            "--duration", "6", "--out", str(out)], env=ENV, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
-    line = next(ln for ln in done.stdout.splitlines() if ln.strip().startswith("RMSE, m/s"))
-    rmse = [float(x) for x in line.split()[-3:]]
-    logged = next(ln for ln in done.stdout.splitlines() if ln.strip().startswith("logged estimate RMSE"))
+    line = next(ln for ln in done.stdout.splitlines() if ln.strip().startswith("RMSE where claimed"))
+    rmse = [float(x) for x in line.split("(")[0].split()[-3:]]
+    logged = next(ln for ln in done.stdout.splitlines() if ln.strip().startswith("logged, every step"))
     logged_rmse = [float(x) for x in logged.split("(")[0].split()[-3:]]
     return {"rmse": rmse, "logged_rmse": logged_rmse, "logs": sorted((out / "logs").glob("*.mcap")),
             "truth": out / "truth.mcap", "dir": out}

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _peer import free_port, wait_udp_bound
+from _truth import EXACT_CALIBRATION_TOML
 
-from companion.analysis.scoring import score
+from companion.analysis.review import FlightLog, truth_figures, truth_series
 from companion.model.airframe import load_airframe
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -82,7 +83,7 @@ def test_calibrate_recovers_delta1_drag_and_thrust_scale_within_10_percent(calib
 
 def test_service_with_the_calibrated_airframe_is_within_10_percent_of_the_true_one_on_case3(calibrated):
     tmp = calibrated["tmp"]
-    true_cfg = SENSORS + "[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n"
+    true_cfg = SENSORS + "[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + EXACT_CALIBRATION_TOML
     logs, truth = fly(tmp, "case3", true_cfg, speed=2.0)
     (tmp / "true.toml").write_text(true_cfg)
     (tmp / "sensors.toml").write_text(SENSORS)
@@ -93,7 +94,10 @@ def test_service_with_the_calibrated_airframe_is_within_10_percent_of_the_true_o
         done = subprocess.run([sys.executable, "-m", "companion", "replay", str(logs[0]), *extra, "--out", str(out)],
                               env=ENV, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-2000:]
-        rmse[name] = np.array(score([out], truth)["rmse"])
+        # every estimator step, valid or not: the still-air calibration does not identify the accelerometer's
+        # offset (no yaw to separate it), so the calibrated wind's sigma carries the offset's prior and it is
+        # not vouched for where the true airframe's is (estimation.model_error); the estimate itself is compared
+        rmse[name] = np.array(truth_figures(FlightLog.read([str(out)]), truth_series(str(truth)))["rmse"])
     print(rmse)
     assert np.all(rmse["calibrated"] <= 1.10 * rmse["true"])
 

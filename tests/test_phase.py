@@ -164,6 +164,7 @@ def test_a_touchdown_is_the_rotors_no_longer_carrying_the_weight():
     from companion.service.phase import UNLOADED_FRACTION, UNLOADED_S
 
     p = FlightPhase(weight_n=20.0)
+    p.report(armed=False, landed_state=ON_GROUND)  # the service saw the ground
     p.report(armed=True, landed_state=IN_AIR)
     _fixes(p, 0.0)
     assert _fixes(p, -1.5) == FlightPhase.IN_AIR
@@ -176,6 +177,7 @@ def test_a_touchdown_is_the_rotors_no_longer_carrying_the_weight():
     assert p.thrust(22.0, t + 0.21 + UNLOADED_S, scale=0.5) == FlightPhase.ON_GROUND
     # high up, a long low-thrust descent is not a touchdown
     q = FlightPhase(weight_n=20.0)
+    q.report(armed=False, landed_state=ON_GROUND)
     q.report(armed=True, landed_state=IN_AIR)
     _fixes(q, 0.0)
     assert _fixes(q, -10.0) == FlightPhase.IN_AIR
@@ -303,3 +305,40 @@ def test_the_ground_reaction_is_a_touchdown_while_the_rotors_still_carry_most_of
     assert j.thrust(25.0, _clock[0]) == FlightPhase.IN_AIR and not j.ground_seen
     assert _airborne(j, 3.0, -10.0, 25.0) is None
     assert _airborne(j, 0.5, -10.0, 12.0) is None and j.in_air
+
+
+def test_a_thrust_dip_in_the_air_is_not_a_touchdown_without_a_ground_seen_nor_in_a_fast_descent():
+    """Issue 37: a service that joined in flight took its first height for the ground, and a descent at 3 m/s
+    with the thrust at 58% of the weight for half a second, 8 m under that height, ended the estimate. Without
+    a ground seen the rotors' load is no touchdown; near a ground seen, nor is it while the fixes sink fast."""
+    low = 0.58 * 20.0
+    joined = FlightPhase(weight_n=20.0)
+    joined.report(armed=True, landed_state=None)  # its first HEARTBEAT armed: joined in flight
+    _fixes(joined, -30.0)
+    for k in range(20):
+        joined.thrust(25.0, _clock[0] + 0.05 * k)  # airborne from the rotors' load
+    assert joined.in_air and not joined.ground_seen
+    for k in range(50):  # 5 s of descent at 3 m/s, from 30 m over the first fix to 15 m under it
+        _clock[0] += 0.1
+        joined.gps(down_m=-30.0 + 3.0 * 0.1 * k * 3, t_s=_clock[0])
+        assert joined.thrust(low, _clock[0]) is None
+    assert joined.in_air
+    seen = FlightPhase(weight_n=20.0)
+    seen.report(armed=False, landed_state=ON_GROUND)
+    seen.report(armed=True, landed_state=IN_AIR)
+    _fixes(seen, 0.0)
+    assert _fixes(seen, -6.0) == FlightPhase.IN_AIR
+    for k in range(18):  # sinking at 3 m/s from 6 m to 0.9 m over the ground, the thrust dipping under 2 m
+        _clock[0] += 0.1
+        height = 6.0 - 0.3 * k
+        assert seen.gps(down_m=-height, t_s=_clock[0]) is None
+        thrust = low if height < 2.0 else 21.0
+        assert seen.thrust(thrust, _clock[0]) is None and seen.thrust(thrust, _clock[0] + 0.05) is None
+    assert seen.sink_rate_mps() > 2.5 and seen.in_air
+    for _ in range(3):  # the ground stops it: the same dip is now a touchdown
+        _clock[0] += 0.1
+        seen.gps(down_m=-0.6, t_s=_clock[0])
+    _clock[0] += 0.5
+    changes = [seen.gps(down_m=-0.6, t_s=_clock[0]), seen.thrust(low, _clock[0]),
+               seen.thrust(low, _clock[0] + 0.15)]
+    assert FlightPhase.ON_GROUND in changes and seen.touchdown

@@ -18,6 +18,7 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _peer import free_port, wait_udp_bound  # noqa: E402
+from _truth import EXACT_CALIBRATION_TOML  # noqa: E402
 
 from companion.analysis.review import FlightLog, truth_figures, truth_series  # noqa: E402
 from companion.logs.reader import read_messages, stamp_s  # noqa: E402
@@ -54,6 +55,7 @@ class Flight:
         horizon = max(0.02, gps_latency_s + 0.02)  # at least the receiver's latency
         cfg.write_text(f"[link]\n{link}\n[estimator]\ngps_pos_noise_m = 0.1\ngps_alt_noise_m = 0.1\n"
                        f"fusion_horizon_s = {horizon}\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n"
+                       + EXACT_CALIBRATION_TOML
                        + layout + offset)
         # case 3 at the rates the service asks for (GPS 10 Hz, motors 50 Hz): a request then changes no rate,
         # and the flight does not depend on when it lands (the load)

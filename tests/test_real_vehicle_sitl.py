@@ -169,10 +169,11 @@ def service_run():
 def test_the_real_vehicle_flight_through_the_service(service_run):
     """The whole flight through the live service: no wind before take-off, the estimator started once,
     after the take-off, ended at the touchdown (no valid sample while the ground holds the vehicle); no
-    reset; the accelerometer NIS honest. With the example config's own airframe the SITL's uncalibrated
-    accelerometer offset (0.3 m/s^2 in body y, 2 m/s of wind at its drag) turns with the vehicle: the judge
-    finds it when the heading turns and does not vouch for the wind (issue 24; calibrated, companion
-    paper's real-vehicle row: valid 97% of the time)."""
+    reset; the accelerometer NIS honest. With the example config's own airframe (a prior: nothing of it
+    calibrated on this vehicle) the wind's sigma carries the drag law's and the accelerometer offset's
+    uncertainty (estimation.model_error; the SITL's uncalibrated offset is 0.3 m/s^2 in body y, 2 m/s of wind
+    at its drag), and the judge does not vouch for the wind, saying why (issues 24 and 37; calibrated,
+    companion paper's real-vehicle row: valid 92-94% of the time)."""
     run = service_run
     sc = load_scenario("real-vehicle")
     assert run.valid_on_ground_steps == 0
@@ -180,8 +181,8 @@ def test_the_real_vehicle_flight_through_the_service(service_run):
     assert run.t_s[0] > sc.trajectory.takeoff_s and run.t_s[-1] < sc.trajectory.landed_s + 2.0
     assert 0.5 <= run.accel_nis_mean <= 2.0
     sums = error_sums(run)
-    assert any("turns with the vehicle" in e for e in run.events), run.events
-    assert sums["settled_valid"] < 0.5 * sums["settled"]
+    assert any("not valid yet" in e and "not calibrated on this vehicle" in e for e in run.events), run.events
+    assert sums["settled_valid"] < 0.05 * sums["settled"]
     assert any("take-off" in e for e in run.events) and any("on ground" in e for e in run.events)
     assert not any("reset" in e for e in run.events)
 

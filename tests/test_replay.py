@@ -7,6 +7,7 @@ import sys
 import time
 
 from _peer import free_port, wait_udp_bound
+from _truth import EXACT_CALIBRATION_TOML
 
 from companion.logs.reader import read_messages
 
@@ -17,7 +18,8 @@ ENV = {**os.environ, "PYTHONPATH": ROOT, "MAVLINK20": "1"}
 def test_replay_reproduces_the_live_wind_estimates_exactly(tmp_path):
     port = free_port()
     cfg = tmp_path / "svc.toml"
-    cfg.write_text("[estimator]\nfusion_horizon_s = 0.12\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n")
+    cfg.write_text("[estimator]\nfusion_horizon_s = 0.12\n[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n"
+                   + EXACT_CALIBRATION_TOML)
     svc = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
                             f"udpin:127.0.0.1:{port}", "--log-dir", str(tmp_path / "live")], env=ENV,
                            stderr=subprocess.PIPE, text=True)

@@ -33,13 +33,14 @@ def test_review_rmse_table_matches_what_the_demo_printed(demo_flight, report):
     flight = demo_flight
     s = json.loads((report / "summary.json").read_text())
     streamed = s["truth"]["streamed_wind_cov"]["rmse"]
-    assert [f"{x:.3f}" for x in streamed] == [f"{x:.3f}" for x in flight["rmse"]]
+    # (the summary writes a figure there is none of, the vertical where it was never claimed, as null)
+    assert ["nan" if x is None else f"{x:.3f}" for x in streamed] == [f"{x:.3f}" for x in flight["rmse"]]
     logged = s["truth"]["logged_wind"]["rmse"]  # the demo prints the every-step figure too
     assert [f"{x:.3f}" for x in logged] == [f"{x:.3f}" for x in flight["logged_rmse"]]
     html = (report / "report.html").read_text()
     row = re.search(r"RMSE, streamed WIND_COV, m/s</td>((?:<td>[^<]*</td>){3})", html)
     assert row is not None
-    assert re.findall(r"<td>([^<]*)</td>", row.group(1)) == [f"{x:.3f}" for x in flight["rmse"]]
+    assert re.findall(r"<td>([^<]*)</td>", row.group(1)) == ["n/a" if x != x else f"{x:.3f}" for x in flight["rmse"]]
     # the figures a reader checks first are there, as numbers
     assert s["sensors"]["/imu"]["rate_hz"] == pytest.approx(200.0, rel=0.02)
     assert s["sensors"]["/gps"]["gaps"] == 0

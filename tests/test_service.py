@@ -15,11 +15,14 @@ from extras import INSTALL_COMMAND, MAVPROXY_ROUTER, have_mavproxy  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from _peer import free_port, udp_listener, wait_forwarding, wait_listening, wait_udp_bound  # noqa: E402
+from _truth import EXACT_CALIBRATION_TOML  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.analysis.review import FlightLog, truth_figures, truth_series  # noqa: E402
 from companion.analysis.scoring import score  # noqa: E402
 from companion.config_tables import ConfigError, parse_toml  # noqa: E402
+from companion.estimation.validity import ValidityConfig  # noqa: E402
 from companion.logs.reader import read_messages  # noqa: E402
 from companion.logs.recovery import recover  # noqa: E402
 from companion.service.app import WindService  # noqa: E402
@@ -59,8 +62,9 @@ def frame(msg, sysid=1, compid=1, seq=0):
 
 
 def calibrated_config(**link):
+    """The service told the SITL's own airframe and Delta1, as a perfect calibration gives them."""
     sc = load_scenario("case3")
-    return ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
+    return ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n).exactly_known())
 
 
 def test_bad_frames_are_counted_by_reason_and_the_estimate_carries_on(tmp_path):
@@ -118,21 +122,22 @@ def test_several_frames_in_one_datagram_and_frames_split_across_reads(tmp_path):
 
 def test_wind_cov_is_filled_as_the_contract_says(tmp_path):
     svc = WindService(calibrated_config(), str(tmp_path))
-    data = recorded_datagrams(1.0)
-    for d in data[: len(data) // 4]:
+    data = recorded_datagrams(10.0)
+    for d in data[: len(data) // 40]:
         svc.on_bytes(d)
     m = svc.wind_cov_message()  # still settling: NaN wind, zero accuracies
     assert math.isnan(m.wind_x) and math.isnan(m.var_horiz) and m.horiz_accuracy == 0.0
-    svc.estimator.t_reset_s = -10.0  # as if settled long ago (the judge reads it at the samples that follow)
-    for d in data[len(data) // 4 :]:
+    for d in data[len(data) // 40 :]:  # the judge's NIS window fills
         svc.on_bytes(d)
     m = svc.wind_cov_message()
     est = svc.estimator
-    assert m.time_usec == round(est.t_s * 1e6)
-    np.testing.assert_allclose([m.wind_x, m.wind_y, m.wind_z], est.mean.wind_ned, rtol=1e-6)
-    P = est.cov[9:12, 9:12]
+    assert svc.wind_trusted() and m.time_usec == round(est.t_s * 1e6)
+    np.testing.assert_allclose([m.wind_x, m.wind_y], est.mean.wind_ned[:2], rtol=1e-6)
+    P = np.array(svc.flight.reported_wind_cov).reshape(3, 3)  # the filter's, and the model's error (none here)
+    np.testing.assert_allclose(P, est.cov[9:12, 9:12], rtol=1e-12)
     assert m.horiz_accuracy == pytest.approx(math.sqrt(P[0, 0] + P[1, 1]), rel=1e-6)
-    assert m.vert_accuracy == pytest.approx(math.sqrt(P[2, 2]), rel=1e-6)
+    # the thrust from the outputs does not separate the vertical: not claimed (service.config.vertical_observability)
+    assert math.isnan(m.wind_z) and math.isnan(m.var_vert) and m.vert_accuracy == 0.0
     assert m.wind_alt == pytest.approx(svc.ingest.origin.alt_m - est.mean.pos_ned[2], abs=1e-3)
     svc.log.close()
 
@@ -157,7 +162,7 @@ def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
     scenario.write_text(sc_text)
     cfg = tmp_path / "service.toml"
     cfg.write_text('[estimator]\ngps_pos_noise_m = 0.1\ngps_alt_noise_m = 0.1\nfusion_horizon_s = 0.02\n'
-                   '[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n')
+                   '[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n' + EXACT_CALIBRATION_TOML)
     p_vehicle, p_ground = free_port(), free_port()
     listener = udp_listener(p_ground)
     service = subprocess.Popen([sys.executable, "-m", "companion", "run", "--config", str(cfg), "--connect",
@@ -186,13 +191,23 @@ def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
     mid = (t > t[0] + 1.0) & (t < t[-1] - 1.0)
     rate = (mid.sum() - 1) / (t[mid][-1] - t[mid][0])
     assert rate == pytest.approx(10.0, rel=0.05)
+    # nothing valid before the judge's NIS window has filled; a second after that, all of it
+    fill_s = ValidityConfig().nis_window_fill * ValidityConfig().nis_window_s
     valid = [m for _, m in got if math.isfinite(m.wind_x)]
-    assert len(valid) > 0.8 * len(got)
-    for m in valid:
-        assert m.horiz_accuracy > 0 and m.vert_accuracy > 0 and 400 < m.wind_alt < 600
+    assert valid and min(m.time_usec for m in valid) >= (fill_s - 0.1) * 1e6
+    late = [m for _, m in got if m.time_usec > (fill_s + 1.5) * 1e6]
+    assert sum(math.isfinite(m.wind_x) for m in late) >= 0.95 * len(late)
+    for m in valid:  # the vertical is not claimed: the thrust from the outputs does not separate it
+        assert m.horiz_accuracy > 0 and m.vert_accuracy == 0 and math.isnan(m.wind_z) and 400 < m.wind_alt < 600
     logs = sorted((tmp_path / "logs").glob("*.mcap"))
     res = score(logs, truth)
-    assert np.all(np.array(res["rmse"]) <= PAPER_UKF_CASE3), res
+    # absolute bounds, measured x 1.25: 0.254 / 0.268 m/s where claimed (companion demo --scenario case3
+    # --speed 2, this session; sessions before 0.257-0.269 / 0.313-0.323 over all three axes)
+    assert np.all(np.array(res["rmse"][:2]) <= [0.34, 0.40]), res
+    assert res["valid_vertical"] == 0, res
+    logged = truth_figures(FlightLog.read([str(p) for p in logs]), truth_series(str(truth)))
+    assert logged["rmse"][2] <= 0.71, logged["rmse"]  # the vertical, every step (measured 0.52-0.57)
+    assert np.all(np.array(res["rmse"][:2]) <= PAPER_UKF_CASE3[:2]), res
 
     # after SIGTERM the MCAP is complete: every frame the SITL sent was received and logged
     sent = sum(int(n) for n in __import__("re").findall(r"(?:HIGHRES_IMU|GPS_RAW_INT|SERVO_OUTPUT_RAW|"
@@ -307,7 +322,10 @@ def test_service_over_a_pty_serial_link(tmp_path):
 
     th = threading.Thread(target=relay, daemon=True)
     th.start()
-    svc, sitl = _sitl_and_service(tmp_path, f"{os.ttyname(s2)}:921600", f"{os.ttyname(s1)}:921600", duration="6")
+    cfg = tmp_path / "service.toml"  # the SITL's own airframe, as a perfect calibration gives it
+    cfg.write_text("[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + EXACT_CALIBRATION_TOML)
+    svc, sitl = _sitl_and_service(tmp_path, f"{os.ttyname(s2)}:921600", f"{os.ttyname(s1)}:921600", duration="6",
+                                  extra=("--config", str(cfg)))
     sitl.wait(timeout=40)
     time.sleep(0.5)
     svc.send_signal(signal.SIGTERM)
@@ -343,18 +361,18 @@ def test_with_the_motor_stream_gone_the_held_thrust_ages_and_the_vertical_wind_i
     svc = WindService(calibrated_config(), str(tmp_path))
     imu_frames = 0
     sigma_d = {}
-    for d in recorded_datagrams(7.0):
+    for d in recorded_datagrams(13.0):
         msgid = int.from_bytes(d[7:10], "little") if d[0] == 0xFD else -1
         imu_frames += msgid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
         t = imu_frames / 200.0
-        if msgid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW and t > 4.0:
-            continue  # the motor stream is gone after 4 s
+        if msgid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW and t > 10.0:
+            continue  # the motor stream is gone after 10 s (the judge's window has filled by then)
         svc.on_bytes(d)
-        if svc.estimator is not None and msgid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU and imu_frames in (800, 1400):
+        if svc.estimator is not None and msgid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU and imu_frames in (2000, 2600):
             sigma_d[imu_frames] = math.sqrt(svc.estimator.wind_cov[2, 2])
-            if imu_frames == 800:
-                assert svc.wind_trusted() or svc.estimator.t_s - svc.estimator.t_reset_s < 2.0
-    assert sigma_d[1400] > 3.0 * sigma_d[800], sigma_d
+            if imu_frames == 2000:
+                assert svc.wind_trusted()
+    assert sigma_d[2600] > 3.0 * sigma_d[2000], sigma_d
     # the accelerometer is still fused (it carries the velocity); a filter that took the held thrust for
     # a fresh one would find the samples inconsistent with it and gate them out (hundreds here)
     assert svc.estimator.counters["accel_gate"] < 10, dict(svc.estimator.counters)

@@ -79,7 +79,10 @@ def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_
         sc = sc.copy(gps=replace(sc.gps, rate_hz=gps_rate_hz))
     if gps_latency_s:  # the receiver's; the SITL stamps its fixes as the profile's firmware does
         sc = sc.copy(gps=replace(sc.gps, latency_s=gps_latency_s))
-    cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
+    # the plant's own airframe, as a perfect calibration gives it; ArduPilot's residual offset only where calibrated
+    known = sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n).exactly_known(
+        accel_offset_known=autopilot != "ardupilot" or calibrated)
+    cfg = ServiceConfig(airframe=known)
     if autopilot == "ardupilot" and calibrated:
         offset = np.array(ARDUPILOT_ACCEL_BIAS_MPS2)
         cfg = replace(cfg, airframe=cfg.airframe.with_changes(accel_offset_body_mps2=offset))
@@ -194,19 +197,24 @@ def test_auto_estimates_the_accelerometer_offset_only_where_the_imu_is_not_bias_
     IMU with its offset not calibrated, it takes back part of what the offset costs, not all: on this flight
     the heading does not change, and a constant offset in x and y is then the same as a constant wind (and
     in z, as a thrust scale); only a calibration (companion calibrate, flights that turn) tells them apart."""
-    rmse = {}
+    rmse, valid_steps, events = {}, {}, {}
     for autopilot, firmware, auto in (("px4", "1.14", True), ("ardupilot", "4.5", True), ("ardupilot", "4.5", False)):
-        svc, _, _, rmse[autopilot, auto], _ = fly(tmp_path / f"{autopilot}{auto}", autopilot, firmware, auto_bias=auto,
-                                                  calibrated=False, imu_filter_hz=20.0 if autopilot != "px4" else 0.0)
+        svc, _, _, rmse[autopilot, auto], valid_steps[autopilot, auto] = fly(
+            tmp_path / f"{autopilot}{auto}", autopilot, firmware, auto_bias=auto, calibrated=False,
+            imu_filter_hz=20.0 if autopilot != "px4" else 0.0)
+        events[autopilot, auto] = svc.events
         assert svc.estimator.mean.layout.accel_bias == (auto and autopilot == "ardupilot")
         assert any("accelerometer offset estimated" in e for e in svc.events) == (auto and autopilot == "ardupilot")
+    # with the offset neither calibrated nor estimated, the wind's sigma carries the offset's prior
+    # (estimation.model_error) and the wind is never vouched for, the reason said (issue 37)
+    assert valid_steps["ardupilot", False] == 0
+    assert any("not valid yet" in e and "accelerometer offset" in e for e in events["ardupilot", False])
     _, _, _, calibrated, _ = fly(tmp_path / "calibrated", "ardupilot", "4.5", imu_filter_hz=20.0)
     print(f"\nArduPilot 4.5, its offset {ARDUPILOT_ACCEL_BIAS_MPS2} m/s^2 not calibrated: RMSE "
           f"{np.round(rmse['ardupilot', False], 3)}, with estimate_accel_bias = auto "
           f"{np.round(rmse['ardupilot', True], 3)}; "
           f"calibrated {np.round(calibrated, 3)}; PX4 1.14 with auto {np.round(rmse['px4', True], 3)} (case 3, seed 3)")
-    assert np.all(rmse["ardupilot", True] < rmse["ardupilot", False])
-    assert np.all(calibrated < rmse["ardupilot", True])
+    assert valid_steps["ardupilot", True] > 0 and np.all(calibrated < rmse["ardupilot", True])
 
 
 def test_ardupilot_filters_its_imu_and_the_delay_can_be_taken_out(tmp_path):

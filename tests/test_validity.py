@@ -98,18 +98,38 @@ def test_without_a_heading_change_the_test_is_not_made():
     assert not judge.heading_tested and judge.health()["heading_test"].startswith("not made")
 
 
+CALIBRATED_RPM = {"link": {"thrust_source": "esc_rpm"},
+                  "airframe": {"motors": {"thrust_coeff_n_s2": 1.5e-5},
+                               "calibration": {"identified": ["thrust", "drag_z", "drag_xy", "accel_offset"]}}}
+
+
+def _with(base, **sections):
+    out = {k: dict(v) for k, v in base.items()}
+    for name, table in sections.items():
+        out.setdefault(name, {}).update(table)
+    return out
+
+
 @pytest.mark.parametrize("table, observable, why", [
-    ({}, True, ""),
-    ({"estimator": {"estimate_thrust_scale": True}}, False, "thrust scale is estimated"),
-    ({"estimator": {"vertical_wind_prior_std_mps": 0.5}}, False, "held to its prior"),
-    ({"link": {"thrust_source": "esc_rpm"}}, False, "no calibrated thrust coefficient"),
-    ({"airframe": {"drag": {"quadratic_m2": [0.03, 0.03, 0.0], "linear_kgps": [0.3, 0.3, 0.0]}}}, False,
-     "no vertical drag"),
+    (CALIBRATED_RPM, True, ""),
+    ({}, False, "thrust comes from the motor outputs"),  # the defaults: no vertical claimed
+    (_with(CALIBRATED_RPM, estimator={"estimate_thrust_scale": True}), False, "thrust scale is estimated"),
+    (_with(CALIBRATED_RPM, estimator={"vertical_wind_prior_std_mps": 0.5}), False, "held to its prior"),
+    (_with(CALIBRATED_RPM, estimator={"estimate_accel_bias": True}), False, "offset is estimated"),
+    (_with(CALIBRATED_RPM, estimator={"estimate_force_disturbance": True}), False, "force disturbance"),
+    (_with(CALIBRATED_RPM, airframe={"motors": {}}), False, "no calibrated thrust coefficient"),
+    (_with(CALIBRATED_RPM, airframe={"motors": {"thrust_coeff_n_s2": 1.5e-5}, "calibration": {}}), False,
+     "thrust is not calibrated"),
+    (_with(CALIBRATED_RPM, airframe={"motors": {"thrust_coeff_n_s2": 1.5e-5},
+                                     "calibration": {"identified": ["thrust"]}}), False, "vertical drag is a prior"),
+    (_with(CALIBRATED_RPM, airframe={**CALIBRATED_RPM["airframe"], "drag": {"quadratic_m2": [0.03, 0.03, 0.0],
+                                                                              "linear_kgps": [0.3, 0.3, 0.0]}}),
+     False, "no vertical drag"),
 ])
 def test_the_vertical_is_observable_only_where_the_thrust_is_known_apart_from_it(table, observable, why):
     ok, reason = vertical_observability(config_from_table(table))
     assert ok == observable and why in reason
-    judge = WindJudge(ValidityConfig(vertical_observable=ok, vertical_reason=reason))
+    judge = WindJudge(ValidityConfig(vertical_observable=ok, vertical_reason=reason, nis_window_fill=0.0))
     _, vertical = judge.step(0.0, (1.0, 0.0, 0.5), 3.0, 0.0, True, True)
     assert vertical == observable
 
@@ -126,7 +146,7 @@ def test_a_streak_of_gated_accelerometer_samples_takes_the_validity_and_is_said(
 def test_the_autopilots_velocity_rejected_for_a_second_is_a_loss_said_with_its_reason():
     """The aided mode: the autopilot's velocity keeps arriving and every sample is gated for 1 s. Its
     return needs fused samples again; a stream that stops is not a rejection."""
-    judge = WindJudge(ValidityConfig(nis_test=False))
+    judge = WindJudge(ValidityConfig(nis_test=False, nis_window_fill=0.0))  # (the aided check alone)
     t, fused, gated = 0.0, 0, 0
     for _ in range(200):  # 1 s at 200 Hz, a velocity fused every fourth step
         t += 0.005
@@ -144,3 +164,67 @@ def test_the_autopilots_velocity_rejected_for_a_second_is_a_loss_said_with_its_r
         t += 0.005
         judge.step(t, (1.0, 0.0, 0.0), 3.0, 0.0, True, False, (fused, gated))
     assert judge.valid and not judge.aided_rejected
+
+
+def test_no_wind_is_valid_before_the_nis_window_has_filled():
+    """The window must span nis_window_fill of its length before the test counts, and until then the wind is
+    not vouched for, the reason said; a filter reset empties it again."""
+    cfg = ValidityConfig()
+    judge = WindJudge(cfg)
+    out = _feed(judge, lambda t: 3.0, seconds=12.0)
+    first = next(k for k, (v, _) in enumerate(out) if v) / 50.0
+    assert first == pytest.approx(cfg.nis_window_fill * cfg.nis_window_s, abs=0.05)
+    assert "window has not filled" in judge.reason.__func__(WindJudge(ValidityConfig()), True)
+    judge.filter_reset()
+    assert not judge.step(12.1, (1.0, 0.0, 0.0), 3.0, 0.0, True, True)[0]
+    assert judge.health()["nis_test"] == "window filling"
+
+
+def test_the_first_gps_rejection_takes_the_validity_before_the_divergence_reset():
+    judge = WindJudge(ValidityConfig(nis_window_fill=0.0))
+    assert judge.step(1.0, (1.0, 0.0, 0.0), 3.0, 0.0, True, True, None, 0)[0]
+    assert not judge.step(1.1, (1.0, 0.0, 0.0), 3.0, 0.0, True, True, None, 1)[0]
+    assert judge.gps_rejected and "beyond the filter's gate" in judge.changes[-1][1]
+    for k in range(1, 60):  # fused again: back after the return delay (2 s)
+        valid, _ = judge.step(1.1 + 0.05 * k, (1.0, 0.0, 0.0), 3.0, 0.0, True, True, None, 0)
+    assert valid
+
+
+def test_every_change_of_the_vertical_is_said_with_its_reason():
+    judge = WindJudge(ValidityConfig(nis_window_fill=0.0))
+    judge.step(0.0, (1.0, 0.0, 0.5), 3.0, 0.0, True, True)
+    judge.step(0.1, (1.0, 0.0, 0.5), 3.0, 0.0, True, False)  # the filter's vertical 1-sigma over its limit
+    texts = [text for _, text, _ in judge.changes]
+    assert texts[-2:] == ["the vertical wind is valid",
+                          "the vertical wind is not valid: the filter's vertical 1-sigma is over its limit"]
+
+
+def test_a_config_that_would_adapt_the_noise_from_the_innovations_is_refused_saying_why():
+    from companion.config_tables import ConfigError
+
+    with pytest.raises(ConfigError, match="would prove nothing"):
+        config_from_table({"estimator": {"accel_noise_source": "innovations"}})
+    assert config_from_table({}).estimator.accel_noise_source == "vibration"
+
+
+def test_the_heading_tests_advice_follows_what_it_measured():
+    """A body-fixed part along the airspeed at speed is the drag's; one across it, or at rest, an offset."""
+    turn = lambda t: math.pi * min(max((t - 30.0) / 20.0, 0.0), 1.0)  # noqa: E731  a 180 deg turn
+
+    def fly(b_body, speed_body):
+        judge = WindJudge(ValidityConfig(nis_window_fill=0.0))
+        for k in range(int(100 * 50)):
+            t = k / 50.0
+            y = turn(t)
+            c, s = math.cos(y), math.sin(y)
+            w = (2.0 + c * b_body[0] - s * b_body[1], -1.0 + s * b_body[0] + c * b_body[1], 0.0)
+            air = (c * speed_body[0] - s * speed_body[1], s * speed_body[0] + c * speed_body[1])
+            judge.step(t, w, 3.0, y, True, True, vel_ne=(w[0] + air[0], w[1] + air[1]))
+        return judge
+
+    drag = fly((0.9, 0.0), (6.0, 0.0))
+    assert not drag.heading_ok and drag.heading_locked_cause == "drag" and "drag law" in drag.reason()
+    offset = fly((0.0, 0.9), (6.0, 0.0))
+    assert not offset.heading_ok and offset.heading_locked_cause == "offset" and "offset" in offset.reason()
+    hover = fly((0.9, 0.0), (0.5, 0.0))
+    assert not hover.heading_ok and hover.heading_locked_cause == "offset"

@@ -131,7 +131,19 @@ def truth_figures(log: FlightLog, truth: dict, skip_s: float = 1.0) -> dict:
     cov = log.wind_cov[keep]
     sd = np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
     nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(cov), err)
+    # beside the figures over every step, the same where the service vouched for the wind: the horizontal where
+    # valid, the vertical where valid_vertical (issue 37, point 8: a score only where valid flatters)
+    n = len(log.wind_t)
+    h = log.wind_valid[keep] if len(log.wind_valid) == n else np.zeros(int(keep.sum()), bool)
+    v = h & (log.wind_valid_vertical[keep] if len(log.wind_valid_vertical) == n else False)
+    hit = np.abs(err) <= 2 * sd
+    rmse_valid = [float(np.sqrt(np.mean(err[h, i] ** 2))) if h.any() else math.nan for i in (0, 1)]
+    rmse_valid.append(float(np.sqrt(np.mean(err[v, 2] ** 2))) if v.any() else math.nan)
+    cover_valid = [float(hit[h, i].mean()) if h.any() else math.nan for i in (0, 1)]
+    cover_valid.append(float(hit[v, 2].mean()) if v.any() else math.nan)
     return {"samples": int(keep.sum()), "rmse": np.sqrt(np.mean(err**2, axis=0)).tolist(),
+            "valid_share": float(h.mean()), "valid_vertical_share": float(v.mean()),
+            "rmse_valid": rmse_valid, "coverage_2sigma_valid": cover_valid,
             "mean_error": err.mean(axis=0).tolist(), "nees_mean": float(nees.mean()),
             "nees_band_95": [chi2_quantile(0.025, 3), chi2_quantile(0.975, 3)],
             "coverage_2sigma": np.mean(np.abs(err) <= 2 * sd, axis=0).tolist(),

@@ -84,7 +84,8 @@ class ModelErrorSigma:
         s = airspeed_mps
         force = self.k_lin_kgps * s + self.half_rho_cd * s * s
         grow = math.exp(self.drag_rel_std)
-        sd_drag = 0.5 * (abs(s - self._airspeed_of_force(force / grow)) + abs(s - self._airspeed_of_force(force * grow)))
+        sd_drag = 0.5 * (abs(s - self._airspeed_of_force(force / grow))
+                         + abs(s - self._airspeed_of_force(force * grow)))
         dforce = self.mass_kg * self.accel_offset_std_mps2
         sd_offset = 0.5 * (abs(s - self._airspeed_of_force(force - dforce))
                            + abs(s - self._airspeed_of_force(force + dforce)))

@@ -16,14 +16,19 @@ as such: a streak of gated accelerometer samples, the filter running on its mode
    independent samples (project model, docs/estimator.md "Validity"): the bound on the window's mean NIS
    is ``chi2_p(3 n) / n``.
 2. **A heading-locked wind.** An offset fixed to the airframe (an accelerometer offset, a thrust axis
-   tilt, a drag asymmetry the model lacks) shows as a wind that turns with the vehicle. Where the heading
-   has changed by at least ``heading_min_change_rad`` within ``heading_window_s``, the horizontal wind of
-   that window is fitted as ``w_ne(t) = w + R_yaw(t) b`` (a constant wind and a body-fixed part b, least
-   squares on 1 Hz samples, its 1-sigma widened for the residual's own lag-1 autocorrelation: turbulence
-   that happens to follow the heading over a window is not an offset); ``|b| > heading_locked_max_mps``
-   (and beyond 2 sigma of its fit) flags the
-   horizontal wind, until a later window clears it. Where the heading does not change the test cannot be
-   made (said in ``/health``; only a calibration removes such an offset then).
+   tilt, a drag the model has wrong) shows as a wind that turns with the vehicle. The horizontal wind of the
+   last ``heading_window_s``, sampled at 1 Hz, is fitted as ``w_ne(t) = w + w' (t - t_mid) + R_yaw(t) b``: a
+   wind with its own trend (a wind that ramps over a slow turn is not an offset) and a body-fixed part b,
+   least squares. The test is made only where the heading separates b from the wind: it spanned at least
+   ``heading_span_rad`` (180 deg) within the window, or it turned ``heading_min_change_rad`` (90 deg) and
+   came back by ``heading_reversal_rad`` (a reversal). b's covariance is the cluster-robust sandwich over
+   blocks of ``heading_block_s``, at least HEADING_MIN_BLOCKS of them (the residual's own correlation within a
+   block counted, turbulence that
+   follows the heading over a block not taken for an offset), and b is flagged where ``|b| >
+   heading_locked_max_mps`` and beyond ``HEADING_T_CRITICAL`` of its 1-sigma; a later window clears it. The
+   advice follows what was measured: a b along the mean airspeed (body frame) at speed is the drag law, else
+   an offset fixed to the airframe. Where the heading does not change the test cannot be made (said in
+   ``/health``; only a calibration removes such an offset then).
 3. **The vertical only where it is observable.** In a hover, the thrust scale, the z accelerometer offset
    and the vertical wind have one signature. The vertical is valid only where the thrust is known
    independently of the vertical wind (``vertical_observable``, decided from the configuration by the
@@ -58,7 +63,10 @@ import numpy as np
 
 NIS_CORRELATION_S = 0.5  # s: the accelerometer innovations' correlation time taken for the window test
 HEADING_SAMPLE_S = 1.0  # s: the heading test's samples
-MAX_RESIDUAL_CORRELATION = 0.95  # the heading fit's residual lag-1 autocorrelation taken at most
+HEADING_MIN_BLOCKS = 4  # the sandwich covariance over fewer clusters is not a variance
+HEADING_T_CRITICAL = 3.0  # b's size in its 1-sigma beyond which it is flagged (a few clusters: a wide bound)
+DRAG_ADVICE_MIN_AIRSPEED_MPS = 3.0  # a b along the airspeed is the drag's only where the vehicle moves
+DRAG_ADVICE_MAX_ANGLE_RAD = math.radians(30.0)  # b within this of the airspeed's axis (body frame): the drag
 
 
 def chi2_quantile_large(p: float, dof: float) -> float:
@@ -77,22 +85,17 @@ def chi2_quantile_large(p: float, dof: float) -> float:
     return dof * (1.0 - c + z * math.sqrt(c)) ** 3
 
 
-def _lag1_correlation(*series: np.ndarray) -> float:
-    """The lag-1 autocorrelation pooled over the series, clipped to [0, MAX_RESIDUAL_CORRELATION]."""
-    num = sum(float(s[1:] @ s[:-1]) for s in series if len(s) > 2)
-    den = sum(float(s @ s) for s in series if len(s) > 2)
-    rho = num / den if den > 0.0 else 0.0
-    return min(max(rho, 0.0), MAX_RESIDUAL_CORRELATION)
-
-
 @dataclass(frozen=True)
 class ValidityConfig:
-    nis_window_s: float = 10.0
+    nis_window_s: float = 4.0  # (a restart waits for it: 10 s cost the 5 s recovery of a killed service)
     nis_probability: float = 0.999
     nis_test: bool = True  # False where R comes from the innovations (the test would prove nothing)
     nis_window_fill: float = 0.8  # the share of nis_window_s the window must span before any wind is valid
-    heading_window_s: float = 60.0
-    heading_min_change_rad: float = math.radians(90.0)
+    heading_window_s: float = 120.0  # (60 s: 6-11% false alarms in 20 s-correlated turbulence, bench/judge.py)
+    heading_span_rad: float = math.radians(180.0)  # a window whose heading spans this is tested
+    heading_min_change_rad: float = math.radians(90.0)  # ... or one that turned this far
+    heading_reversal_rad: float = math.radians(45.0)  # ... and came back this much (a reversal)
+    heading_block_s: float = 15.0  # the clusters of b's sandwich covariance
     heading_locked_max_mps: float = 0.5
     vertical_observable: bool = True
     vertical_reason: str = ""  # why not, where not
@@ -114,7 +117,7 @@ class WindJudge:
         self.nis_bound = chi2_quantile_large(c.nis_probability, dof * n_eff) / n_eff  # on the window's mean
         self._nis: deque[tuple[float, float]] = deque()
         self._nis_sum = 0.0
-        self._heading: deque[tuple[float, float, float, float]] = deque()  # (t, yaw, w_n, w_e)
+        self._heading: deque[tuple[float, float, float, float, float, float]] = deque()  # t, yaw, w_ne, v_ne
         self._next_heading_t = -math.inf
         self.nis_mean = math.nan
         self.heading_locked_mps = math.nan  # |b| of the last window whose heading changed enough
@@ -127,6 +130,7 @@ class WindJudge:
         self._first_t: float | None = None
         self._said_not_yet = False
         self.heading_ok = True
+        self.heading_locked_cause = ""  # "drag" or "offset": what the measured b looks like
         self.valid = False
         self.vertical_valid = False
         self.changes: list[tuple[float, str, bool]] = []  # (t_s, text, is_loss), drained by the owner
@@ -184,7 +188,20 @@ class WindJudge:
         self.aided_rejected = (since is not None and t_s - since >= streak
                                and t_s - self._aided_last_gated_s <= 0.5 * streak)
 
-    def _heading_check(self, t_s: float, yaw_rad: float, wind_n: float, wind_e: float) -> None:
+    def _heading_tested_now(self, yaw: np.ndarray) -> bool:
+        """The window's heading separates a body-fixed part from the wind: a span of heading_span_rad, or a
+        turn of heading_min_change_rad and a return of heading_reversal_rad from its far end."""
+        c = self.cfg
+        span = float(yaw.max() - yaw.min())
+        if span >= c.heading_span_rad:
+            return True
+        if span < c.heading_min_change_rad:
+            return False
+        far = yaw[int(np.argmax(np.abs(yaw - yaw[0])))]
+        return abs(float(yaw[-1]) - far) >= c.heading_reversal_rad
+
+    def _heading_check(self, t_s: float, yaw_rad: float, wind_n: float, wind_e: float,
+                       vel_ne: tuple[float, float] | None) -> None:
         if t_s < self._next_heading_t:
             return
         self._next_heading_t = t_s + HEADING_SAMPLE_S
@@ -192,39 +209,69 @@ class WindJudge:
         h = self._heading
         if h and math.isfinite(wind_n + wind_e):
             yaw_rad = h[-1][1] + math.remainder(yaw_rad - h[-1][1], math.tau)  # unwrapped
+        vn, ve = vel_ne if vel_ne is not None else (math.nan, math.nan)
         if math.isfinite(wind_n + wind_e + yaw_rad):
-            h.append((t_s, yaw_rad, wind_n, wind_e))
+            h.append((t_s, yaw_rad, wind_n, wind_e, vn, ve))
         while h and h[0][0] < t_s - c.heading_window_s:
             h.popleft()
         if len(h) < 10:
             return
         arr = np.array(h)
         yaw = arr[:, 1]
-        if yaw.max() - yaw.min() < c.heading_min_change_rad:
-            return  # the heading did not change enough: no test (the last result stands)
-        cy, sy = np.cos(yaw), np.sin(yaw)
+        if not self._heading_tested_now(yaw):
+            return  # the heading did not separate b: no test (the last result stands)
         n = len(arr)
-        # w_n = w0_n + cos(yaw) b_x - sin(yaw) b_y ; w_e = w0_e + sin(yaw) b_x + cos(yaw) b_y
-        A = np.zeros((2 * n, 4))
+        tc = arr[:, 0] - 0.5 * (arr[0, 0] + arr[-1, 0])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        # w_n = w_n0 + w_n' t + cos(yaw) b_x - sin(yaw) b_y ; w_e = w_e0 + w_e' t + sin(yaw) b_x + cos(yaw) b_y
+        A = np.zeros((2 * n, 6))
         A[:n, 0] = 1.0
         A[n:, 1] = 1.0
-        A[:n, 2], A[:n, 3] = cy, -sy
-        A[n:, 2], A[n:, 3] = sy, cy
+        A[:n, 2] = tc
+        A[n:, 3] = tc
+        A[:n, 4], A[:n, 5] = cy, -sy
+        A[n:, 4], A[n:, 5] = sy, cy
         y = np.concatenate([arr[:, 2], arr[:, 3]])
-        x, *_ = np.linalg.lstsq(A, y, rcond=None)
+        AtA_inv = np.linalg.pinv(A.T @ A)
+        x = AtA_inv @ (A.T @ y)
         r = y - A @ x
-        s2 = float(r @ r) / max(2 * n - 4, 1)
-        cov = s2 * np.linalg.pinv(A.T @ A)
-        b = x[2:]
+        # the cluster-robust (sandwich) covariance: blocks of heading_block_s are the clusters, so the residual's
+        # correlation within a block is counted (Liang and Zeger 1986), with the small-sample factor G / (G - 1)
+        block = np.floor((arr[:, 0] - arr[0, 0]) / c.heading_block_s).astype(int)
+        blocks = np.unique(block)
+        meat = np.zeros((6, 6))
+        for g in blocks:
+            rows = np.concatenate([np.flatnonzero(block == g), n + np.flatnonzero(block == g)])
+            score = A[rows].T @ r[rows]
+            meat += np.outer(score, score)
+        G = len(blocks)
+        if G < HEADING_MIN_BLOCKS:
+            return  # too few clusters for b's covariance to mean anything (the last result stands)
+        cov = AtA_inv @ meat @ AtA_inv * (G / (G - 1))
+        b = x[4:]
         size = float(np.hypot(*b))
-        sd = math.sqrt(max(float(b @ cov[2:, 2:] @ b) / max(size * size, 1e-12), 0.0))
-        # the residual (turbulence, the wind's own changes) is correlated from sample to sample: with its lag-1
-        # autocorrelation rho, n samples carry n (1 - rho) / (1 + rho) independent ones (AR(1))
-        rho = _lag1_correlation(r[:n], r[n:])
-        sd *= math.sqrt((1.0 + rho) / (1.0 - rho))
+        sd = math.sqrt(max(float(b @ cov[4:, 4:] @ b) / max(size * size, 1e-12), 0.0))
         self.heading_tested = True
         self.heading_locked_mps = size
-        self.heading_ok = not (size > c.heading_locked_max_mps and size > 2.0 * sd)
+        self.heading_ok = not (size > c.heading_locked_max_mps and size > HEADING_T_CRITICAL * sd)
+        self.heading_locked_cause = "" if self.heading_ok else self._locked_cause(arr, b)
+
+    @staticmethod
+    def _locked_cause(arr: np.ndarray, b: np.ndarray) -> str:
+        """"drag" where b lies along the window's mean airspeed in the body frame and the vehicle moved, else
+        "offset" (a force fixed to the airframe whatever the airspeed)."""
+        vel = arr[:, 4:6]
+        if not np.all(np.isfinite(vel)):
+            return "offset"
+        air = vel - arr[:, 2:4]  # the horizontal airspeed, NED
+        cy, sy = np.cos(arr[:, 1]), np.sin(arr[:, 1])
+        body = np.stack([cy * air[:, 0] + sy * air[:, 1], -sy * air[:, 0] + cy * air[:, 1]], axis=1)
+        mean = body.mean(axis=0)
+        speed = float(np.hypot(*mean))
+        if speed < DRAG_ADVICE_MIN_AIRSPEED_MPS:
+            return "offset"
+        cos_angle = abs(float(mean @ b)) / (speed * max(float(np.hypot(*b)), 1e-12))
+        return "drag" if cos_angle >= math.cos(DRAG_ADVICE_MAX_ANGLE_RAD) else "offset"
 
     # ------------------------------------------------------------------ the decision
     def filter_reset(self) -> None:
@@ -241,15 +288,16 @@ class WindJudge:
 
     def step(self, t_s: float, wind_ned, nis_accel: float, yaw_rad: float, filter_valid: bool,
              filter_vertical_valid: bool, aided_counts: tuple[int, int] | None = None,
-             gps_rejections_in_row: int = 0, filter_why: str = "") -> tuple[bool, bool]:
+             gps_rejections_in_row: int = 0, filter_why: str = "",
+             vel_ne: tuple[float, float] | None = None) -> tuple[bool, bool]:
         """One filter step: its time, wind (NED), accelerometer NIS, heading and its own flags, in the
         aided mode its counts of the autopilot's velocities (fused, gated), the fixes it has gated in a
-        row, and where the owner knows it, why ``filter_valid`` is false. Returns (horizontal valid,
-        vertical valid)."""
+        row, where the owner knows it why ``filter_valid`` is false, and the filter's horizontal velocity (NE,
+        for the heading test's advice). Returns (horizontal valid, vertical valid)."""
         self._filter_why = filter_why
         self._nis_check(t_s, nis_accel)
         self._gate_check(t_s, nis_accel)
-        self._heading_check(t_s, yaw_rad, float(wind_ned[0]), float(wind_ned[1]))
+        self._heading_check(t_s, yaw_rad, float(wind_ned[0]), float(wind_ned[1]), vel_ne)
         if aided_counts is not None:
             self._aided_check(t_s, aided_counts)
         self._gps_rejections = gps_rejections_in_row
@@ -317,8 +365,14 @@ class WindJudge:
             out.append(f"the autopilot's velocity rejected for {self.cfg.aided_rejected_streak_s:g} s or more: "
                        "the filter and the autopilot disagree on the vehicle's motion")
         if not self.heading_ok:
+            if self.heading_locked_cause == "drag":
+                advice = ("along the airspeed: the drag law is wrong at this speed (calibrate the drag: fly legs at "
+                          "two speeds)")
+            else:
+                advice = ("whatever the airspeed: an offset fixed to the airframe (calibrate the accelerometer "
+                          "offset: yaw through 360 deg in a hover)")
             out.append(f"a wind that turns with the vehicle ({self.heading_locked_mps:.1f} m/s fixed to the "
-                       "airframe): calibrate the accelerometer offset")
+                       f"airframe), {advice}")
         return "; ".join(out)
 
     def health(self) -> dict:
@@ -332,8 +386,9 @@ class WindJudge:
                 "gps_rejected": self.gps_rejected,
                 "aided_velocity_rejected": self.aided_rejected,
                 "heading_locked_mps": self.heading_locked_mps if self.heading_tested else None,
-                "heading_test": "made" if self.heading_tested else "not made: the heading has not changed by "
-                                f"{math.degrees(c.heading_min_change_rad):.0f} deg within {c.heading_window_s:.0f} s",
+                "heading_test": "made" if self.heading_tested else "not made: the heading has not turned "
+                                f"{math.degrees(c.heading_span_rad):.0f} deg, or {math.degrees(c.heading_min_change_rad):.0f}"
+                                f" deg and back, within {c.heading_window_s:.0f} s",
                 "vertical": "observable" if c.vertical_observable else f"not observable: {c.vertical_reason}",
                 "vertical_reason": self.vertical_reason(),
                 "reason": self.reason() if not self.valid else ""}

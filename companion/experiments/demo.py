@@ -50,7 +50,7 @@ def run_demo(scenario: str, speed: float, out_dir: str, seed: int = 0, duration:
     from sitl_stub.scenario import load_scenario
 
     sc = load_scenario(scenario)
-    cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n))
+    cfg = ServiceConfig(airframe=sc.airframe.with_changes(disturbance_force_ned_n=sc.force_dist_ned_n).exactly_known())
     # the SITL stamps its fixes as PX4 does (their publish time): the delay is its receiver's latency, as
     # companion setup reads it from EKF2_GPS_DELAY
     cfg = replace(cfg, link=replace(cfg.link, connect=f"udpin:127.0.0.1:{port}", gps_delay_s=sc.gps.latency_s),
@@ -81,11 +81,12 @@ def run_demo(scenario: str, speed: float, out_dir: str, seed: int = 0, duration:
 
     asyncio.run(main())
     res = score(service.log.files, truth)
-    print(f"\nStreamed WIND_COV against the SITL truth ({res['messages']} messages, {res['valid']} valid, "
-          f"{res['scored']} scored after the first second):")
+    print(f"\nStreamed WIND_COV against the SITL truth ({res['messages']} messages, {res['valid']} with a horizontal "
+          f"wind, {res['valid_vertical']} with a vertical; {res['scored']} scored after the first second):")
     paper = PAPER_UKF.get(scenario)
     print(f"  {'':22s} {'N':>8s} {'E':>8s} {'D':>8s}")
-    print(f"  {'RMSE, m/s':22s} " + " ".join(f"{x:8.3f}" for x in res["rmse"]))
+    print(f"  {'RMSE where claimed, m/s':22s} " + " ".join(f"{x:8.3f}" for x in res["rmse"])
+          + ("" if res["valid_vertical"] else "   (D: the vertical not claimed, the service says why)"))
     if paper:
         print(f"  {'paper UKF (filtered)':22s} " + " ".join(f"{x:8.3f}" for x in paper))
         print("  (the paper's rates: GPS 200 Hz, no latency; the SITL here: the scenario's sensors, physical motors)")
@@ -93,10 +94,15 @@ def run_demo(scenario: str, speed: float, out_dir: str, seed: int = 0, duration:
     # than the 10 Hz stream of a short demo, with its own uncertainty checked
     logged = truth_figures(FlightLog.read([str(p) for p in service.log.files]), truth_series(str(truth)))
     if logged:
-        print(f"  {'logged estimate RMSE':22s} " + " ".join(f"{x:8.3f}" for x in logged["rmse"])
-              + f"   ({logged['samples']} estimator steps after the first second)")
+        print(f"  {'logged, every step':22s} " + " ".join(f"{x:8.3f}" for x in logged["rmse"])
+              + f"   ({logged['samples']} estimator steps after the first second, valid or not)")
+        print(f"  {'logged, where valid':22s} " + " ".join(f"{x:8.3f}" for x in logged["rmse_valid"])
+              + f"   (horizontal valid {100 * logged['valid_share']:.0f}% of the steps, vertical "
+              f"{100 * logged['valid_vertical_share']:.0f}%)")
         cover = " / ".join(f"{100 * c:.0f}%" for c in logged["coverage_2sigma"])
-        print(f"  {'':22s} NEES {logged['nees_mean']:.2f} (3 is consistent); inside 2 sigma {cover}")
+        cover_valid = " / ".join("n/a" if c != c else f"{100 * c:.0f}%" for c in logged["coverage_2sigma_valid"])
+        print(f"  {'':22s} NEES {logged['nees_mean']:.2f} (3 is consistent); inside 2 sigma {cover} (every step), "
+              f"{cover_valid} (where valid)")
     print(f"\nLogs: {', '.join(str(p) for p in service.log.files)}; truth: {truth}")
     print("Rejections:", dict(service.ingest.rejections) or "none")
     return 0

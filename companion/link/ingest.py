@@ -457,15 +457,15 @@ class Ingest:
             return []
         self.gps_stamp_convention = convention
         if convention == "fix":
-            text = (f"GPS_RAW_INT arrives {lag * 1e3:.0f} ms after its stamp (median of {GPS_LAG_FIXES} fixes): "
-                    "the stamp is the fix's own time")
+            text = (f"GPS_RAW_INT's stamp is {lag * 1e3:.0f} ms older than the newest IMU sample when it arrives "
+                    f"(median of {GPS_LAG_FIXES} fixes): the stamp is the fix's own time")
             if self.gps_delay_s > 0.0:
                 text += f", so gps_delay_s {self.gps_delay_s:g} s is not taken out of it again (now 0)"
                 self.gps_delay_s = 0.0
         else:
-            text = (f"GPS_RAW_INT arrives {lag * 1e3:.0f} ms after its stamp (median of {GPS_LAG_FIXES} fixes): "
-                    f"stamped at its publication or arrival, the receiver's latency taken as gps_delay_s = "
-                    f"{self.gps_delay_s:g} s")
+            text = (f"GPS_RAW_INT's stamp is {lag * 1e3:+.0f} ms from the newest IMU sample when it arrives "
+                    f"(median of {GPS_LAG_FIXES} fixes): stamped at its publication or arrival, the receiver's "
+                    f"latency taken as gps_delay_s = {self.gps_delay_s:g} s")
         return [VehicleEvent("gps_lag", text)]
 
     def _gps_raw_int(self, m) -> list:

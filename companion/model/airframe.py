@@ -83,6 +83,14 @@ class Airframe:
     def hover_thrust_n(self) -> float:
         return self.mass_kg * self.gravity_mps2
 
+    def exactly_known(self, accel_offset_known: bool = True) -> Airframe:
+        """This airframe as a perfect calibration would give it: every part identified, with no uncertainty left
+        in the drag law (nor in the accelerometer's offset, where ``accel_offset_known``). For a simulation that
+        hands the service its own plant's airframe (the demo, the tests); never for a real vehicle."""
+        return replace(self, identified=frozenset(CALIBRATED_PARTS) - (set() if accel_offset_known
+                                                                      else {"accel_offset"}),
+                       drag_rel_std=0.0, accel_offset_std_mps2=0.0 if accel_offset_known else None)
+
     def with_changes(self, **changes: Any) -> Airframe:
         """A copy with some fields replaced (for perturbation studies and calibration output)."""
         return replace(self, **changes)

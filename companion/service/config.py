@@ -335,10 +335,10 @@ def config_from_table(data: Mapping[str, Any], source: str = "<table>") -> Servi
             "thrust_hold_rate_nps": NONNEG, "thrust_hold_max_std_n": NONNEG, "autopilot_velocity_noise_mps": NONNEG,
             "autopilot_velocity_correlation_s": NONNEG,
             "autopilot_attitude_noise_rad": NONNEG, "gps_vel_noise_mps": NONNEG})
-        source = ct.subtable(data, "estimator", "").get("accel_noise_source", "vibration")
-        if source != "vibration":
+        noise_source = ct.subtable(data, "estimator", "").get("accel_noise_source", "vibration")
+        if noise_source != "vibration":
             raise ct.ConfigError(
-                f"estimator.accel_noise_source: only \"vibration\" (got {source!r}): with the noise adapted from "
+                f"estimator.accel_noise_source: only \"vibration\" (got {noise_source!r}): with the noise adapted from "
                 "the innovations (covariance matching) the accelerometer's NIS is driven to its dof whatever the "
                 "model's error, and the judge's test of the wind would prove nothing (estimation.validity)")
         bias = ct.subtable(data, "estimator", "").get("estimate_accel_bias", False)
@@ -414,7 +414,8 @@ def vertical_observability(cfg: ServiceConfig, accel_bias_estimated: bool | None
     accelerometer offset, a vertical force disturbance and the vertical wind have one signature (the z row of
     the specific force, paper eq. 2 with paper-notes' drag form): the vertical is observable only where the
     thrust is known independently of the vertical wind (from the ESC speeds, T = k w^2: a thrust from the
-    outputs drifts with the battery, issue 37: 3.2 m/s of vertical error over a 2-minute flight), the specific force depends on the vertical wind through
+    outputs drifts with the battery, issue 37: 3.2 m/s of vertical error over a 2-minute flight), the
+    specific force depends on the vertical wind through
     a drag this vehicle was calibrated for, and no free state absorbs it. So a calibration must have identified
     both ([airframe.calibration] identified, written by companion calibrate): a default or another airframe's
     value is a prior, not evidence. ``accel_bias_estimated``: the filter estimates the accelerometer's offset

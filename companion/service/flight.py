@@ -88,6 +88,7 @@ class FlightEstimator:
         self._attitude: np.ndarray | None = None
         self._last_fix: GpsMeasurement | None = None
         self._recent_fixes: deque[tuple[float, float]] = deque(maxlen=64)  # (t_s, down_m): the start's climb rate
+        self._inputs_were_fresh = True  # at the last IMU step: a change is said (_say_inputs)
         self._resets_said = 0  # of the running estimator's resets, how many have been told
         self._reset_reasons: dict[str, int] = {}
         self.phase = FlightPhase(config.airframe.mass_kg * config.airframe.gravity_mps2, config.airframe.mass_kg)
@@ -185,11 +186,26 @@ class FlightEstimator:
         why = (f"the drag law's and the accelerometer offset's uncertainty make the wind's 1-sigma {sd_h:.1f} m/s "
                f"(limit {est.config.wind_valid_max_std_mps:g}): {self._model_error_advice()}") if too_wide else ""
         valid, vertical = judge.step(est.t_s, wind, est.last_nis.get("accel", math.nan), est.heading_rad(),
-                                     now[2], filter_vertical, aided, est.gps_rejections_in_row, why)
+                                     now[2], filter_vertical, aided, est.gps_rejections_in_row, why, (vn, ve))
         if judge.changes:
             self._say_validity(judge)
-        trusted = valid and self._inputs_fresh(est)
+        fresh = self._inputs_fresh(est)
+        if fresh != self._inputs_were_fresh and valid:
+            self._say_inputs(est, fresh)
+        self._inputs_were_fresh = fresh
+        trusted = valid and fresh
         self.recorder.estimate(t_ns, est, trusted, step_us, trusted and vertical, now)
+
+    def _say_inputs(self, est: WindUKF, fresh: bool) -> None:
+        """A loss of the wind to a stale input, and its return, is an event like the judge's (issue 37, point 7)."""
+        if fresh:
+            self._event(f"the inputs are fresh again at t={est.t_s:.2f} s: the wind is vouched for",
+                        mavlink.MAV_SEVERITY_INFO)
+            return
+        age = est.t_s - self._last_motor_t_s
+        why = (f"the motor outputs are {age:.1f} s old (over {MOTOR_STALE_S:g} s: the thrust is held)"
+               if age > MOTOR_STALE_S else "the IMU has stopped arriving")
+        self._event(f"the wind is not valid: {why}, at t={est.t_s:.2f} s", mavlink.MAV_SEVERITY_WARNING)
 
     def _say_validity(self, judge: WindJudge) -> None:
         """Every loss and return of validity is an event, with its reason (STATUSTEXT)."""

@@ -39,6 +39,13 @@ The evidence (vehicle-interface.md: HEARTBEAT armed flag, EXTENDED_SYS_STATE lan
   65% of the weight on an uncalibrated model, would read as the ground's reaction). At a
   SITL touchdown the rotors still carried 65% of the weight for 0.2 s while the ground carried a third:
   the load test alone vouched for 40 ms of wind on the ground (issue 24).
+  Both tests need a ground the service saw (``ground_seen``): a service that joined in flight takes its first
+  height for the take-off point, and a descent there is not a landing on it (issue 37: a held-back climb's
+  descent at 3 m/s, 8 m up, with the thrust at 58% of the weight for half a second, ended the estimate in the
+  air). And the load test needs the fixes to say the vehicle is not sinking faster than TOUCHDOWN_MAX_SINK_MPS
+  (the slope of the heights of the last SINK_WINDOW_S): a thrust dip in a fast descent is the descent's, and
+  at a touchdown the ground stops the vehicle (a landing's final speed is under PX4's MPC_LAND_SPEED, 0.7 m/s
+  by default).
   The thrust in both is the motor model's times the scale the accelerometer measured in the air before
   the last whole second (AirborneThrustScale), never the running filter's: at a touchdown the filter
   explains the ground's reaction by changing its scale, and a test that used it saw the touchdown late.
@@ -64,6 +71,8 @@ UNLOADED_FRACTION = 0.6
 UNLOADED_S = 0.1
 TOUCHDOWN_HEIGHT_M = 2.0
 GROUND_REACTION_FRACTION = 0.25
+TOUCHDOWN_MAX_SINK_MPS = 1.5
+SINK_WINDOW_S = 1.0
 MAV_LANDED_STATE_ON_GROUND = 1  # MAVLink MAV_LANDED_STATE
 MAV_LANDED_STATE_IN_AIR = 2
 
@@ -130,6 +139,7 @@ class FlightPhase:
         self._ground_alt_m = math.nan  # GPS altitude (up) where the vehicle armed
         self._alt_m = math.nan  # the mean altitude of the fixes of the last ALTITUDE_WINDOW_S
         self._alts: deque[tuple[float, float]] = deque()  # (t_s, altitude up)
+        self._sink_alts: deque[tuple[float, float]] = deque()  # the same over SINK_WINDOW_S: the sink rate
         self._thrust_n = 0.0
         self._loaded_since: float | None = None  # since when the rotors carry TAKEOFF_THRUST_FRACTION
         self._loaded_s = -math.inf  # for how long, at the last motor report
@@ -180,6 +190,12 @@ class FlightPhase:
         alts.append((t_s, -down_m))
         while alts[0][0] <= t_s - ALTITUDE_WINDOW_S:
             alts.popleft()
+        sink = self._sink_alts
+        if sink and t_s < sink[-1][0]:
+            sink.clear()
+        sink.append((t_s, -down_m))
+        while sink[0][0] <= t_s - SINK_WINDOW_S:
+            sink.popleft()
         self._alt_m = sum(a for _, a in alts) / len(alts)
         if self.phase != self.IN_AIR and (not math.isfinite(self._ground_alt_m) or not self.armed):
             self._ground_alt_m = self._alt_m  # no arming point yet: the ground is where a fix found it
@@ -226,8 +242,8 @@ class FlightPhase:
         else:  # loaded from the first report heard: no spool-up to wait out
             self._loaded_s = t_s - self._loaded_since if self._seen_unloaded else math.inf
         self.load_fraction = thrust_n * scale / self.weight_n
-        if (self.phase == self.IN_AIR and self.load_fraction < UNLOADED_FRACTION
-                and self.climb_m() < TOUCHDOWN_HEIGHT_M):
+        if (self.phase == self.IN_AIR and self.load_fraction < UNLOADED_FRACTION and self.ground_seen
+                and self.climb_m() < TOUCHDOWN_HEIGHT_M and not self.sink_rate_mps() > TOUCHDOWN_MAX_SINK_MPS):
             if self._unloaded_since is None:
                 self._unloaded_since = t_s
             elif t_s - self._unloaded_since >= UNLOADED_S:
@@ -235,6 +251,18 @@ class FlightPhase:
         else:
             self._unloaded_since = None
         return self._decide()
+
+    def sink_rate_mps(self) -> float:
+        """How fast the fixes of the last SINK_WINDOW_S descend (m/s, down positive): their least-squares
+        slope; NaN with fewer than three over half the window (a 2 Hz receiver, a gap: the test does not veto)."""
+        pts = self._sink_alts
+        if len(pts) < 3 or pts[-1][0] - pts[0][0] < 0.5 * SINK_WINDOW_S:
+            return math.nan
+        n = len(pts)
+        mt = sum(t for t, _ in pts) / n
+        ma = sum(a for _, a in pts) / n
+        stt = sum((t - mt) ** 2 for t, _ in pts)
+        return -sum((t - mt) * (a - ma) for t, a in pts) / stt if stt > 0.0 else math.nan
 
     def climb_m(self) -> float:
         return self._alt_m - self._ground_alt_m if math.isfinite(self._alt_m - self._ground_alt_m) else 0.0

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 from _peer import wait_listening
+from _truth import EXACT_CALIBRATION_TOML
 
 from companion.analysis.frames import logged_frames
 from companion.logs.reader import read_messages
@@ -20,7 +21,7 @@ from companion.logs.reader import read_messages
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MAVLINK20": "1"}
 SERVICE_CONFIG = "[estimator]\nfusion_horizon_s = 0.12\ngps_pos_noise_m = 0.3\ngps_alt_noise_m = 0.5\n" \
-                 "[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n"
+                 "[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + EXACT_CALIBRATION_TOML
 # "Within its normal error": every axis inside three times the fault-free RMSE of this setting (about
 # 0.3 / 0.3 / 0.5 m/s, docs/estimator.md, realistic block), held for 2 s of vehicle time.
 NORMAL_ERROR_MPS = np.array([1.0, 1.0, 1.5])
@@ -55,7 +56,10 @@ class Flight:
     def recovery_s(self, fault_end_s: float) -> float:
         """Vehicle seconds after the fault's end until the wind is valid and within the normal error for
         HOLD_S; inf if it never is."""
-        ok = np.all(np.abs(self.error) <= NORMAL_ERROR_MPS, axis=1) & ~np.isnan(self.wind[:, 0])
+        # the vertical where it is claimed (streamed): on these flights the thrust is from the outputs and the
+        # vertical is never claimed (service.config.vertical_observability), so the horizontal decides
+        within = (np.abs(self.error) <= NORMAL_ERROR_MPS) | (np.isnan(self.error) & (np.arange(3) == 2))
+        ok = np.all(within, axis=1) & ~np.isnan(self.wind[:, 0])
         idx = np.flatnonzero(self.wind_t >= fault_end_s)
         for i in idx:
             window = (self.wind_t >= self.wind_t[i]) & (self.wind_t <= self.wind_t[i] + HOLD_S)
