@@ -6,9 +6,10 @@ that the heading test alone decides. Each case is flown with ``--trials`` seeds:
 
 - ``offset 0.8``: a body-fixed error of 0.8 m/s in a random direction (an uncalibrated accelerometer offset)
   on a wind with turbulence (1-sigma 0.3 m/s, correlation 5 s); the vehicle turns 180 deg in 20 s at 60 s.
-  Detected: the horizontal wind flagged "turns with the vehicle" within 60 s after the turn.
-- ``slow turbulence``: no error; turbulence of 1-sigma 0.3 m/s (the offset case's) with a correlation of 20 s; the same turn and a
-  second one back at 120 s. A false alarm: flagged at any time.
+  Detected: the horizontal wind flagged "turns with the vehicle" (it cannot be before the turn: the heading
+  held still until then); the median time of the first flag is printed.
+- ``slow turbulence``: no error; turbulence of 1-sigma 0.3 m/s (the offset case's) with a correlation of 20 s;
+  the same turn and a second one back at 120 s. A false alarm: flagged at any time.
 - ``ramp``: no error; the wind ramps 1 m/s a minute (along a random direction); the same two turns.
 - ``ramp, slow turn``: the same ramp while the heading turns on at 2.9 deg/s (the test's old blind spot).
 - ``sweep``: no error; turbulence 0.3 m/s, 5 s; the heading sweeps 90 deg each way and back every 40 s.

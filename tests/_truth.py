@@ -4,4 +4,5 @@ that hands the service the plant's truth says so with this, or the wind's sigma 
 (estimation.model_error) and the vertical is not claimed."""
 
 PARTS = '["thrust", "drag_z", "drag_xy", "accel_offset"]'
-EXACT_CALIBRATION_TOML = f"[airframe.calibration]\nidentified = {PARTS}\ndrag_rel_std = 0.0\naccel_offset_std_mps2 = 0.0\n"
+EXACT_CALIBRATION_TOML = (f"[airframe.calibration]\nidentified = {PARTS}\ndrag_rel_std = 0.0\n"
+                          "accel_offset_std_mps2 = 0.0\n")

@@ -386,9 +386,9 @@ class WindJudge:
                 "gps_rejected": self.gps_rejected,
                 "aided_velocity_rejected": self.aided_rejected,
                 "heading_locked_mps": self.heading_locked_mps if self.heading_tested else None,
-                "heading_test": "made" if self.heading_tested else "not made: the heading has not turned "
-                                f"{math.degrees(c.heading_span_rad):.0f} deg, or {math.degrees(c.heading_min_change_rad):.0f}"
-                                f" deg and back, within {c.heading_window_s:.0f} s",
+                "heading_test": "made" if self.heading_tested else (
+                    f"not made: the heading has not turned {math.degrees(c.heading_span_rad):.0f} deg, or "
+                    f"{math.degrees(c.heading_min_change_rad):.0f} deg and back, within {c.heading_window_s:.0f} s"),
                 "vertical": "observable" if c.vertical_observable else f"not observable: {c.vertical_reason}",
                 "vertical_reason": self.vertical_reason(),
                 "reason": self.reason() if not self.valid else ""}
