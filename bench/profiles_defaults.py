@@ -4,7 +4,8 @@ Each profile of ``sitl-stub`` (PX4 1.14 on PWM, PX4 main on DShot with UTC fixes
 DroneCAN, ArduPilot 4.5 on RAW_IMU, ArduPilot 4.6, an ArduPilot octocopter) flies the real-vehicle
 scenario (boots on the ground, a 1-1.3 m/s^2 rotor vibration with a low band, turbulence, battery sag, a
 thrust curve, momentum drag, GPS fixes stamped as the firmware stamps them) through the live service's own
-code, stepped on the vehicle's clock (companion.experiments.real_vehicle). The service gets a config of
+code, stepped on the vehicle's clock on a two-way loopback (companion.experiments.real_vehicle: the vehicle
+answers the service's stream requests and parameter reads, as the autopilot would). The service gets a config of
 vehicle facts only: the mass, the inertia and the rotors' layout; the defaults for everything else, no
 calibration (so ArduPilot's residual accelerometer offsets are unknown to it).
 
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
         cfg = vehicle_facts_config(sc.airframe)
         for seed in args.seeds:
             t0 = time.perf_counter()
-            run = fly_real_vehicle(seed, sc, cfg, duration_s=args.duration, profile=profile)
+            run = fly_real_vehicle(seed, sc, cfg, duration_s=args.duration, profile=profile, two_way=True)
             s = score(run)
             print(f"{name:18s} {seed:4d} {s['rmse_h_all']:6.2f} {s['rmse_h_valid']:7.2f} {s['valid']:6.0%} "
                   f"{s['cov_n']:6.0%} {s['cov_e']:6.0%} {s['rmse_v_all']:6.2f} {s['rmse_v_valid']:7.2f} "

@@ -20,6 +20,8 @@ import pytest
 
 pytest.importorskip("distributed", reason="the fleet extra is not installed (pip install '.[fleet]')")
 
+from _truth import EXACT_CALIBRATION_TOML  # noqa: E402
+
 from companion.fleet.engine import WORKER_SETTINGS, run_batch  # noqa: E402
 from companion.fleet.flight import BatchSettings, run_flight  # noqa: E402
 from companion.fleet.table import write_report  # noqa: E402
@@ -27,7 +29,9 @@ from companion.fleet.table import write_report  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "data" / "replay-case3.mcap"
 REAL = ROOT.parent / "shared" / "data" / "real-flights"
-FAST = BatchSettings(review=False, calibrate=False)
+# the recorded SITL demo's own airframe (the defaults' paper airframe and its Delta1), as a perfect calibration gives it
+FAST = BatchSettings(review=False, calibrate=False,
+                     config_text="[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + EXACT_CALIBRATION_TOML)
 
 
 def _cut(src: Path, dst: Path, seconds: float) -> None:
@@ -220,8 +224,10 @@ def test_the_command_line(fleet, tmp_path):
 def test_the_real_flights(tmp_path, dask_cluster):
     """Every real log in the table, with the PX4 quad's example config (and the motor outputs each import
     found), as bench/real_flights.py replays them; of the PX4 quad's and the ArduPilot flights: the six PX4
-    logs that never leave the ground (the folder's README) without wind, the others with a valid wind
-    where the judge finds nothing against it."""
+    logs that never leave the ground (the folder's README) without wind, and on the others no wind vouched
+    for: the example's airframe is a prior (a 2 kg quad's drag, no accelerometer offset), nothing of it
+    calibrated on these vehicles, and the wind's sigma carries that (estimation.model_error; issue 37: with it
+    taken as known, 5 of the 9 were "valid" at 80% or more of their time)."""
     px4 = (ROOT / "companion" / "data" / "px4-quad.toml").read_text()
     settings = BatchSettings(config_text=px4, review=False)  # each flight calibrated on its own too
     # the folders this config is for (px4-recent's and the mast's vehicles have configs of their own: the mast
@@ -236,11 +242,8 @@ def test_the_real_flights(tmp_path, dask_cluster):
     grounded = [r for r in own if not r["airborne_s"]]
     flown = [r for r in own if r["airborne_s"] and r["airborne_s"] > 10.0]
     assert len(grounded) == 6 and all(r["wind_valid_share"] is None for r in grounded)
-    # valid for most of the flight on most flights; less where the judge (issue 24) finds the specific force fixed
-    # to the airframe that the folder's README describes (-0.3..-0.5 m/s^2 in body y, uncalibrated here) as a
-    # wind that turns with the vehicle, and does not vouch for it
     shares = sorted(r["wind_valid_share"] for r in flown)
-    assert len(flown) >= 9 and shares[0] > 0.3 and sum(x >= 0.8 for x in shares) >= 5, shares
+    assert len(flown) >= 9 and all(x == 0.0 for x in shares), shares
     assert {r["autopilot"].split()[0] for r in res.rows} >= {"PX4", "ArduPilot"}
     calibrated = [r for r in flown if r["calib_thrust_scale"] is not None]
     assert len(calibrated) >= 6 and all(0.4 < r["calib_thrust_scale"] < 1.2 for r in calibrated), calibrated

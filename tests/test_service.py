@@ -192,7 +192,7 @@ def test_end_to_end_case3_realistic_rates_through_udp(tmp_path):
     rate = (mid.sum() - 1) / (t[mid][-1] - t[mid][0])
     assert rate == pytest.approx(10.0, rel=0.05)
     # nothing valid before the judge's NIS window has filled; a second after that, all of it
-    fill_s = ValidityConfig().nis_window_fill * ValidityConfig().nis_window_s
+    fill_s = ValidityConfig().nis_min_span_s
     valid = [m for _, m in got if math.isfinite(m.wind_x)]
     assert valid and min(m.time_usec for m in valid) >= (fill_s - 0.1) * 1e6
     late = [m for _, m in got if m.time_usec > (fill_s + 1.5) * 1e6]

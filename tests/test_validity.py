@@ -129,7 +129,7 @@ def _with(base, **sections):
 def test_the_vertical_is_observable_only_where_the_thrust_is_known_apart_from_it(table, observable, why):
     ok, reason = vertical_observability(config_from_table(table))
     assert ok == observable and why in reason
-    judge = WindJudge(ValidityConfig(vertical_observable=ok, vertical_reason=reason, nis_window_fill=0.0))
+    judge = WindJudge(ValidityConfig(vertical_observable=ok, vertical_reason=reason, nis_min_span_s=0.0))
     _, vertical = judge.step(0.0, (1.0, 0.0, 0.5), 3.0, 0.0, True, True)
     assert vertical == observable
 
@@ -146,7 +146,7 @@ def test_a_streak_of_gated_accelerometer_samples_takes_the_validity_and_is_said(
 def test_the_autopilots_velocity_rejected_for_a_second_is_a_loss_said_with_its_reason():
     """The aided mode: the autopilot's velocity keeps arriving and every sample is gated for 1 s. Its
     return needs fused samples again; a stream that stops is not a rejection."""
-    judge = WindJudge(ValidityConfig(nis_test=False, nis_window_fill=0.0))  # (the aided check alone)
+    judge = WindJudge(ValidityConfig(nis_test=False, nis_min_span_s=0.0))  # (the aided check alone)
     t, fused, gated = 0.0, 0, 0
     for _ in range(200):  # 1 s at 200 Hz, a velocity fused every fourth step
         t += 0.005
@@ -167,21 +167,27 @@ def test_the_autopilots_velocity_rejected_for_a_second_is_a_loss_said_with_its_r
 
 
 def test_no_wind_is_valid_before_the_nis_window_has_filled():
-    """The window must span nis_window_fill of its length before the test counts, and until then the wind is
-    not vouched for, the reason said; a filter reset empties it again."""
+    """The window must span nis_min_span_s before the test counts, and until then the wind is not vouched for,
+    the reason said; a filter reset empties it again. A window not yet full is held to the bound of the
+    samples it has: wider than the full window's, and still a test (a model error that doubles the NIS is
+    caught at the first moment the test is made)."""
     cfg = ValidityConfig()
     judge = WindJudge(cfg)
     out = _feed(judge, lambda t: 3.0, seconds=12.0)
     first = next(k for k, (v, _) in enumerate(out) if v) / 50.0
-    assert first == pytest.approx(cfg.nis_window_fill * cfg.nis_window_s, abs=0.05)
-    assert "window has not filled" in judge.reason.__func__(WindJudge(ValidityConfig()), True)
+    assert first == pytest.approx(cfg.nis_min_span_s, abs=0.05)
+    assert "does not yet span" in WindJudge(cfg).reason(True)
+    early = WindJudge(cfg)
+    out = _feed(early, lambda t: 2.0 * 3.0 * 1.4, seconds=cfg.nis_min_span_s + 0.1)
+    assert not any(v for v, _ in out) and not early.accel_consistent
+    assert early.nis_bound_now > judge.nis_bound_now == judge.nis_bound
     judge.filter_reset()
     assert not judge.step(12.1, (1.0, 0.0, 0.0), 3.0, 0.0, True, True)[0]
     assert judge.health()["nis_test"] == "window filling"
 
 
 def test_the_first_gps_rejection_takes_the_validity_before_the_divergence_reset():
-    judge = WindJudge(ValidityConfig(nis_window_fill=0.0))
+    judge = WindJudge(ValidityConfig(nis_min_span_s=0.0))
     assert judge.step(1.0, (1.0, 0.0, 0.0), 3.0, 0.0, True, True, None, 0)[0]
     assert not judge.step(1.1, (1.0, 0.0, 0.0), 3.0, 0.0, True, True, None, 1)[0]
     assert judge.gps_rejected and "beyond the filter's gate" in judge.changes[-1][1]
@@ -191,7 +197,7 @@ def test_the_first_gps_rejection_takes_the_validity_before_the_divergence_reset(
 
 
 def test_every_change_of_the_vertical_is_said_with_its_reason():
-    judge = WindJudge(ValidityConfig(nis_window_fill=0.0))
+    judge = WindJudge(ValidityConfig(nis_min_span_s=0.0))
     judge.step(0.0, (1.0, 0.0, 0.5), 3.0, 0.0, True, True)
     judge.step(0.1, (1.0, 0.0, 0.5), 3.0, 0.0, True, False)  # the filter's vertical 1-sigma over its limit
     texts = [text for _, text, _ in judge.changes]
@@ -212,7 +218,7 @@ def test_the_heading_tests_advice_follows_what_it_measured():
     turn = lambda t: math.pi * min(max((t - 30.0) / 20.0, 0.0), 1.0)  # noqa: E731  a 180 deg turn
 
     def fly(b_body, speed_body):
-        judge = WindJudge(ValidityConfig(nis_window_fill=0.0))
+        judge = WindJudge(ValidityConfig(nis_min_span_s=0.0))
         for k in range(int(100 * 50)):
             t = k / 50.0
             y = turn(t)

@@ -10,11 +10,13 @@ as such: a streak of gated accelerometer samples, the filter running on its mode
    chi-square bound of that many independent samples. It is a test only where the noise R it is computed
    with does not come from the same innovations (nav_models VibrationNoise, the service's only source; or
    a fixed R): covariance matching drives the NIS to its dof whatever the model error, so the service
-   refuses a config that would adapt R from the innovations. No wind is valid until the window has filled
-   (``nis_window_fill``): a test of two seconds of samples is not the test of ten. Innovations
+   refuses a config that would adapt R from the innovations. No wind is valid until the window spans
+   ``nis_min_span_s`` (before, no test was made at all: a wind was valid 6 s before its test), and a window
+   not yet full is held to the bound of the samples it has (wider: a test of 3 s is made at a 3 s test's
+   power, not taken for one of 10). Innovations
    are correlated over about ``NIS_CORRELATION_S``, so the window counts ``window / NIS_CORRELATION_S``
    independent samples (project model, docs/estimator.md "Validity"): the bound on the window's mean NIS
-   is ``chi2_p(3 n) / n``.
+   is ``chi2_p(3 n) / n``, with n from the span the window holds until it is full.
 2. **A heading-locked wind.** An offset fixed to the airframe (an accelerometer offset, a thrust axis
    tilt, a drag the model has wrong) shows as a wind that turns with the vehicle. The horizontal wind of the
    last ``heading_window_s``, sampled at 1 Hz, is fitted as ``w_ne(t) = w + w' (t - t_mid) + R_yaw(t) b``: a
@@ -87,10 +89,12 @@ def chi2_quantile_large(p: float, dof: float) -> float:
 
 @dataclass(frozen=True)
 class ValidityConfig:
-    nis_window_s: float = 4.0  # (a restart waits for it: 10 s cost the 5 s recovery of a killed service)
+    nis_window_s: float = 10.0
     nis_probability: float = 0.999
     nis_test: bool = True  # False where R comes from the innovations (the test would prove nothing)
-    nis_window_fill: float = 0.8  # the share of nis_window_s the window must span before any wind is valid
+    # the span the window must hold before any wind is valid (a restart waits for it: a full 10 s would cost the
+    # 5 s recovery of a killed service; a 4 s window instead false-alarmed twice on the mast hover)
+    nis_min_span_s: float = 3.0
     heading_window_s: float = 120.0  # (60 s: 6-11% false alarms in 20 s-correlated turbulence, bench/judge.py)
     heading_span_rad: float = math.radians(180.0)  # a window whose heading spans this is tested
     heading_min_change_rad: float = math.radians(90.0)  # ... or one that turned this far
@@ -113,8 +117,10 @@ class WindJudge:
     def __init__(self, config: ValidityConfig | None = None, dof: int = 3):
         self.cfg = c = config or ValidityConfig()
         self.dof = dof
-        n_eff = max(c.nis_window_s / NIS_CORRELATION_S, 1.0)
-        self.nis_bound = chi2_quantile_large(c.nis_probability, dof * n_eff) / n_eff  # on the window's mean
+        # the bound on the window's mean NIS for each whole number of independent samples it may hold
+        n_full = max(int(round(c.nis_window_s / NIS_CORRELATION_S)), 1)
+        self._bounds = [math.inf] + [chi2_quantile_large(c.nis_probability, dof * n) / n for n in range(1, n_full + 1)]
+        self.nis_bound = self._bounds[-1]  # of the full window; the bound in force is nis_bound_now
         self._nis: deque[tuple[float, float]] = deque()
         self._nis_sum = 0.0
         self._heading: deque[tuple[float, float, float, float, float, float]] = deque()  # t, yaw, w_ne, v_ne
@@ -123,7 +129,8 @@ class WindJudge:
         self.heading_locked_mps = math.nan  # |b| of the last window whose heading changed enough
         self.heading_tested = False
         self.accel_consistent = True
-        self.nis_window_full = False  # the NIS window has spanned nis_window_fill of its length
+        self.nis_window_full = False  # the NIS window has spanned nis_min_span_s
+        self.nis_bound_now = math.inf  # the bound for the span the window holds
         self.gps_rejected = False
         self._gps_rejections = 0
         self._filter_why = ""
@@ -157,9 +164,12 @@ class WindJudge:
             self.nis_mean = math.nan
             return
         self.nis_mean = self._nis_sum / len(q)
-        self.nis_window_full = self.nis_window_full or q[-1][0] - q[0][0] >= c.nis_window_fill * c.nis_window_s
+        span = q[-1][0] - q[0][0]
+        self.nis_window_full = self.nis_window_full or span >= c.nis_min_span_s
+        n = min(int(span / NIS_CORRELATION_S + 0.5), len(self._bounds) - 1)
+        self.nis_bound_now = self._bounds[n]
         if c.nis_test and self.nis_window_full:
-            self.accel_consistent = self.nis_mean <= self.nis_bound
+            self.accel_consistent = self.nis_mean <= self.nis_bound_now
 
     def _gate_check(self, t_s: float, nis: float) -> None:
         """Every accelerometer sample gated for ``gated_streak_s``: the filter runs on its model alone."""
@@ -280,6 +290,7 @@ class WindJudge:
         self._nis.clear()
         self._nis_sum = 0.0
         self.nis_window_full = False
+        self.nis_bound_now = math.inf
         self.accel_consistent = True
         self._heading.clear()
         self._next_heading_t = -math.inf
@@ -352,12 +363,12 @@ class WindJudge:
             out.append(self._filter_why or "the filter is settling or its wind is too uncertain")
         if not self.accel_consistent:
             out.append(f"the accelerometer disagrees with the model (mean NIS {self.nis_mean:.1f} over "
-                       f"{self.cfg.nis_window_s:.0f} s, bound {self.nis_bound:.1f})")
+                       f"{self.cfg.nis_window_s:.0f} s, bound {self.nis_bound_now:.1f})")
         if self.gated_streak:
             out.append(f"every accelerometer sample gated for {self.cfg.gated_streak_s:g} s or more: the filter "
                        "runs on its model alone")
         if not self.nis_window_full and filter_valid is not False:
-            out.append(f"the accelerometer's {self.cfg.nis_window_s:g} s test window has not filled")
+            out.append(f"the accelerometer's test window does not yet span {self.cfg.nis_min_span_s:g} s")
         if self.gps_rejected:
             out.append(f"{self._gps_rejections} GPS fix(es) in a row beyond the filter's gate: the filter no longer "
                        "follows the vehicle")
@@ -379,7 +390,7 @@ class WindJudge:
         """The judge's figures and flags for ``/health``."""
         c = self.cfg
         return {"valid": self.valid, "vertical_valid": self.vertical_valid,
-                "accel_nis_mean": self.nis_mean, "accel_nis_bound": self.nis_bound if c.nis_test else None,
+                "accel_nis_mean": self.nis_mean, "accel_nis_bound": self.nis_bound_now if c.nis_test else None,
                 "nis_test": ("made" if self.nis_window_full else "window filling") if c.nis_test else
                             "not made: the accelerometer noise is adapted from the innovations",
                 "accel_consistent": self.accel_consistent, "accel_gated_streak": self.gated_streak,

@@ -21,6 +21,7 @@ import io
 import math
 import os
 import tempfile
+from collections import deque
 from dataclasses import dataclass, field, replace
 from importlib import resources
 
@@ -41,17 +42,33 @@ SETTLE_IN_AIR_S = 15.0  # the valid share is counted from this long after take-o
 
 class _Loopback:
     """What SitlVehicle needs of a pymavlink connection: an encoder, ``write`` (the frames are collected
-    here) and ``recv_match`` (nothing comes back: the streams stay at the vehicle's defaults)."""
+    here) and ``recv_match`` (what the service sent, where a _ServiceEnd carries it here; else nothing comes
+    back and the streams stay at the vehicle's defaults)."""
 
     def __init__(self, sysid: int):
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.out: list[bytes] = []
+        self.inbox: deque = deque()
 
     def write(self, data: bytes) -> None:
         self.out.append(data)
 
     def recv_match(self, blocking: bool = False):
-        return None
+        return self.inbox.popleft() if self.inbox else None
+
+
+class _ServiceEnd:
+    """The service's side of a two-way loopback: what it sends is parsed into the vehicle's inbox (its
+    stream requests, parameter reads and COMMAND_LONGs are answered, as an autopilot answers them)."""
+
+    url = "loopback"
+
+    def __init__(self, vehicle_end: _Loopback):
+        self.parser = mavlink.MAVLink(None)
+        self.vehicle_end = vehicle_end
+
+    def send(self, data) -> None:
+        self.vehicle_end.inbox.extend(self.parser.parse_buffer(bytes(data)) or [])
 
 
 def px4_config() -> ServiceConfig:
@@ -90,10 +107,13 @@ class RealVehicleRun:
 
 def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: ServiceConfig | None = None,
                      duration_s: float | None = None, quiet_events: bool = True,
-                     log_path: str | None = None, profile: AutopilotProfile | None = None) -> RealVehicleRun:
+                     log_path: str | None = None, profile: AutopilotProfile | None = None,
+                     two_way: bool = False) -> RealVehicleRun:
     """One flight of ``scenario`` (default real-vehicle) with ``seed``, the service configured by
     ``config`` (default px4_config()); its log is kept at ``log_path`` when given. ``profile``: the SITL's
-    autopilot profile (default PX4 1.14); its streams stay at their defaults (nothing is asked for)."""
+    autopilot profile (default PX4 1.14); without ``two_way`` its streams stay at their defaults (nothing the
+    service sends reaches it), with it the vehicle answers the service (stream requests, parameters, the
+    RAW_IMU fallback) and the stream supervisor runs on the vehicle's clock."""
     sc = scenario or load_scenario(SCENARIO)
     cfg = config or px4_config()
     sysid = cfg.link.vehicle_sysid or 1  # 0: the service learns it, and the vehicle is system 1
@@ -111,9 +131,12 @@ def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: Se
     with tempfile.TemporaryDirectory() as tmp:
         service = WindService(cfg, log_file=log_path or os.path.join(tmp, "real-vehicle.mcap"),
                               clock_ns=lambda: clock[0])
+        if two_way:
+            service.outputs.links = [_ServiceEnd(link)]
+            service.supervisor._clock = lambda: sim.t_s  # its wall clock is the vehicle's here
         quiet = contextlib.redirect_stderr(io.StringIO()) if quiet_events else contextlib.nullcontext()
         with quiet:  # the service prints every event; a Monte Carlo run would print hundreds
-            _fly(vehicle, service, link, clock, n_steps, truth_wind, truth_ground, rows, nis)
+            _fly(vehicle, service, link, clock, n_steps, truth_wind, truth_ground, rows, nis, two_way)
         service.log.close()
     estimators = list(service.finished_estimators) + ([service.estimator] if service.estimator else [])
     a = np.array(rows, float).reshape(-1, 9)
@@ -131,12 +154,16 @@ def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: Se
                           truth_wind, truth_ground, dt)
 
 
-def _fly(vehicle, service, link, clock, n_steps, truth_wind, truth_ground, rows, nis) -> None:
+def _fly(vehicle, service, link, clock, n_steps, truth_wind, truth_ground, rows, nis, two_way=False) -> None:
     """Step the vehicle; after each step, its frames to the service, the truth and the new estimate kept."""
     sim = vehicle.sim
     last_t = -math.inf
     for k in range(1, n_steps + 1):
         vehicle.step()
+        if two_way:
+            vehicle._poll()
+            if k % 100 == 0:
+                service.supervisor.check(service.ingest.sysid)
         truth_wind[k], truth_ground[k] = sim.wind_ned, sim.on_ground
         clock[0] = int(round(sim.t_s * 1e9))
         for data in link.out:
