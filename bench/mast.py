@@ -207,18 +207,20 @@ def _f(x: float, fmt: str = "{:.2f}") -> str:
 def _row(name: str, s) -> str:
     h, v = s.horizontal, s.vertical
     return (f"| {name} | {_f(h[10].rmse_mps)} | {_f(h[60].rmse_mps)} | {s.valid_share:.0%} | "
-            f"{_f(h[10].coverage, '{:.0%}')} of {h[10].scored} | {s.valid_vertical_share:.0%} | {_f(v[10].rmse_mps)} |")
+            f"{_f(h[10].coverage, '{:.0%}')} of {h[10].scored} | {_f(h[10].coverage_bare, '{:.0%}')} | "
+            f"{s.valid_vertical_share:.0%} | {_f(v[10].rmse_mps)} |")
 
 
 def table(report: dict) -> list[str]:
     s = report["score"]
     lines = [f"scored t={s.t_from_s:.0f}-{s.t_to_s:.0f} s of the vehicle clock (calibrated against the mast before)",
-             "| estimate | 10 s RMSE | 60 s RMSE | valid | 10 s blocks in 2 sigma (+0.4) | vertical valid | "
-             "vertical 10 s RMSE |", "| --- | --- | --- | --- | --- | --- | --- |", _row("companion-wind (replay)", s)]
+             "| estimate | 10 s RMSE | 60 s RMSE | valid | 10 s blocks in 2 sigma (+0.4) | in its own 2 sigma | "
+             "vertical valid | vertical 10 s RMSE |", "| --- | --- | --- | --- | --- | --- | --- | --- |",
+             _row("companion-wind (replay)", s)]
     if "live_score" in report:
         lines.append(_row("companion-wind (live, UDP)", report["live_score"]))
     for name, p in report["peers"].items():
-        lines.append(f"| {name} | {_f(p.horizontal[10].rmse_mps)} | {_f(p.horizontal[60].rmse_mps)} | | | | "
+        lines.append(f"| {name} | {_f(p.horizontal[10].rmse_mps)} | {_f(p.horizontal[60].rmse_mps)} | | | | | "
                      f"{_f(p.vertical[10].rmse_mps)} |")
     lines.append(f"divergence resets: {report['resets']}; /wind records: {report['replay_records']}")
     if "live_identical" in report:

@@ -248,4 +248,5 @@ def test_the_real_flights(tmp_path, dask_cluster):
     calibrated = [r for r in flown if r["calib_thrust_scale"] is not None]
     assert len(calibrated) >= 6 and all(0.4 < r["calib_thrust_scale"] < 1.2 for r in calibrated), calibrated
     page = write_report(res.rows, res.failed, str(tmp_path))["html"].read_text()
-    assert page.count("<img") == 4  # the site of the PX4 flights, the ArduPilot one's, the profile, the calibration
+    # the site of the PX4 flights, the ArduPilot one's, the calibration; no wind profile: no wind was vouched for
+    assert page.count("<img") == 3 and "id='profile'" not in page and "id='calibration'" in page

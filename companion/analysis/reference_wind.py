@@ -132,6 +132,9 @@ class BlockScore:
     scored: int  # with enough valid rows
     rmse_mps: float  # horizontal vector (or vertical) RMSE of block means; nan where none scored
     coverage: float  # share of scored blocks inside 2 sigma (widened by the reference's sigma); nan: none
+    # the same inside the estimate's own 2 sigma, without the reference's allowance (issue 37: with the filter's
+    # sigma set to zero, the 0.4 m/s allowance alone held 88% of an inversion's blocks)
+    coverage_bare: float = math.nan
 
 
 def block_score(t_s: np.ndarray, err: np.ndarray, valid: np.ndarray, var: np.ndarray | None, seconds: float,
@@ -140,7 +143,7 @@ def block_score(t_s: np.ndarray, err: np.ndarray, valid: np.ndarray, var: np.nda
     docstring). ``var`` (N, k): the estimate's variance per axis, for the coverage; None: no coverage."""
     k = np.floor((t_s - t_from_s) / seconds + 1e-9).astype(int)
     full = int(k.max()) + 1 if len(k) else 0  # the last block may be short (the README's figures count it)
-    sq, inside, scored = [], [], 0
+    sq, inside, bare, scored = [], [], [], 0
     for b in range(full):
         rows = k == b
         ok = rows & valid
@@ -150,11 +153,12 @@ def block_score(t_s: np.ndarray, err: np.ndarray, valid: np.ndarray, var: np.nda
         e = err[ok].mean(axis=0)
         sq.append(float(e @ e))
         if var is not None:
-            bound = 2.0 * np.sqrt(var[ok].mean(axis=0) + sigma_ref_mps**2)
-            inside.append(bool(np.all(np.abs(e) <= bound)))
+            own = var[ok].mean(axis=0)
+            inside.append(bool(np.all(np.abs(e) <= 2.0 * np.sqrt(own + sigma_ref_mps**2))))
+            bare.append(bool(np.all(np.abs(e) <= 2.0 * np.sqrt(own))))
     rmse = math.sqrt(sum(sq) / len(sq)) if sq else math.nan
     cover = sum(inside) / len(inside) if inside else math.nan
-    return BlockScore(seconds, full, scored, rmse, cover)
+    return BlockScore(seconds, full, scored, rmse, cover, sum(bare) / len(bare) if bare else math.nan)
 
 
 @dataclass

@@ -1,13 +1,15 @@
-"""How close any calibration of the drag law can come to the mast on the mast flight (issue 24): the ceiling
-that the service's figures in bench/mast.py are to be read against.
+"""Linear predictors of the mast's wind from the hover's tilt, on the mast flight: what they are, and no more
+(issue 37, point 8: this was bench/mast_ceiling.py, and its best instantaneous linear predictor was called a
+ceiling no calibration could pass; it is not one: the same predictor with memory, or a quadratic term, is
+printed beside it).
 
 In a hover the horizontal wind is read from the body's horizontal specific force (the tilt): with linear
 drag ``f_xy = -(d/m) [R^T (v - w)]_xy``, so ``[R^T w]_xy = [R^T v]_xy + (m/d) f_xy`` plus offsets (the rotor
 thrust has no body x, y part), and the service's wind is
 within 0.02 m/s of that inversion (docs/estimator.md "The mast flight"). Here the best any linear
 calibration of it can do: per body axis ``[R^T (w_ref - v)]_xy = a + b f_xy`` (the least-squares
-predictor of the mast's wind, which shrinks the vehicle's own turbulence toward the mean: the best
-linear score, better than the physical inversion ``b = m/d``), fitted on 10 s block means of
+predictor of the mast's wind, which shrinks the vehicle's own turbulence toward the mean), fitted on 10 s
+block means of
 
 - the first ``--calibrate-s`` seconds (what a calibration can know), scored on the rest;
 - the scored window itself (an oracle: no calibration can do better with a linear drag law);
@@ -17,7 +19,11 @@ the mast, which ``companion calibrate --reference-wind`` finds as +5 s), scored 
 bench/mast.py (companion.analysis.reference_wind). The body's x, y part is taken back to NED through the
 attitude (the vehicle points north all flight and tilts 3 degrees: body x, y are nearly N, E).
 
-    python bench/mast_ceiling.py [--calibrate-s 200] [--lag-s 5]
+The variants: ``instantaneous`` (f_xy as it is: the predictor issue 24 called a ceiling); ``low-pass 5 s`` and
+``10 s`` (f_xy through a causal first-order low-pass of that time constant first: a predictor with memory, as a
+filter has); ``quadratic`` (``a + b f + c f |f|``: a drag that is not linear in the airspeed).
+
+    python bench/mast_linear_predictor.py [--calibrate-s 200] [--lag-s 5]
 """
 
 from __future__ import annotations
@@ -77,18 +83,45 @@ def block_means(t, x, t0, t1, block_s=10.0):
     return np.array([x[sel & (k == b)].mean(axis=0) for b in range(int(k[sel].max()) + 1)])
 
 
-def predictor(t, f_xy, v_ned, rots, ref_t, ref_w, t0, t1, lag_s):
-    """Per body axis (a, b) of ``[R^T (w_ref(t + lag) - v)]_xy = a + b f_xy`` over 10 s block means of [t0, t1)."""
+VARIANTS = {"instantaneous": (0.0, False), "low-pass 5 s": (5.0, False), "low-pass 10 s": (10.0, False),
+            "quadratic": (0.0, True)}
+
+
+def causal_lowpass(t, x, tau_s):
+    """``y' = (x - y) / tau``, first order, causal, exact for a held input between samples; x as it is for tau 0."""
+    if tau_s <= 0.0:
+        return x
+    y = np.empty_like(x)
+    y[0] = x[0]
+    a = np.exp(-np.diff(t, prepend=t[0]) / tau_s)
+    for k in range(1, len(x)):
+        y[k] = a[k] * y[k - 1] + (1.0 - a[k]) * x[k]
+    return y
+
+
+def regressors(f, quadratic):
+    """The predictor's columns for one body axis: 1, f (and f |f|)."""
+    cols = [np.ones(len(f)), f] + ([f * np.abs(f)] if quadratic else [])
+    return np.column_stack(cols)
+
+
+def predictor(t, f_xy, v_ned, rots, ref_t, ref_w, t0, t1, lag_s, quadratic=False):
+    """Per body axis the coefficients of ``[R^T (w_ref(t + lag) - v)]_xy = a + b f_xy (+ c f_xy |f_xy|)`` over
+    10 s block means of [t0, t1)."""
     ref_at = np.column_stack([np.interp(t + lag_s, ref_t, ref_w[:, i]) for i in range(3)])
     air_body = np.einsum("nji,nj->ni", rots, ref_at - v_ned)[:, :2]
-    F = block_means(t, f_xy, t0, t1)
     Y = block_means(t, air_body, t0, t1)
-    return [np.linalg.lstsq(np.column_stack([np.ones(len(F)), F[:, i]]), Y[:, i], rcond=None)[0] for i in range(2)]
+    out = []
+    for i in range(2):
+        X = block_means(t, regressors(f_xy[:, i], quadratic), t0, t1)
+        out.append(np.linalg.lstsq(X, Y[:, i], rcond=None)[0])
+    return out
 
 
 def score(t, f_xy, v_ned, rots, coef, ref, t0, lag_s):
     """The predictor's wind as a series on the vehicle clock, scored against the mast shifted by ``lag_s``."""
-    body = np.column_stack([coef[i][0] + coef[i][1] * f_xy[:, i] for i in range(2)] + [np.zeros(len(t))])
+    quadratic = len(coef[0]) == 3
+    body = np.column_stack([regressors(f_xy[:, i], quadratic) @ coef[i] for i in range(2)] + [np.zeros(len(t))])
     w = v_ned + np.einsum("nij,nj->ni", rots, body)
     w[:, 2] = 0.0
     series = WindSeries(t + lag_s, w, np.zeros_like(w), np.ones(len(t), bool), np.zeros(len(t), bool))
@@ -109,18 +142,20 @@ def main() -> int:
     end = float(t[-1]) + 1e-6
     print(f"# {platform.node()}, {time.strftime('%Y-%m-%d %H:%M')}, {platform.machine()}, "
           f"Python {platform.python_version()}")
-    print(f"the best linear drag-law calibration against the mast, scored on t={split:.0f}-{end:.0f} s "
-          f"(target 0.40 / 0.20)")
-    print("| fitted on | mast read at | 10 s RMSE | 60 s RMSE | b x, y (s; m/d = 4.3 in the service's calibration) |")
-    print("| --- | --- | --- | --- | --- |")
-    for lag in (0.0, args.lag_s):
-        for name, (a, b) in ((f"the first {args.calibrate_s:.0f} s", (t0, split)),
-                             ("the scored window (oracle)", (split, end))):
-            coef = predictor(t, f_xy, v_ned, rots, ref.t_s, ref.wind_ned_mps, a, b, lag)
-            r10, r60 = score(t, f_xy, v_ned, rots, coef, ref, split, lag)
-            print(f"| {name} | vehicle time {'+' if lag else ''}{lag:g} s | {r10:.2f} | {r60:.2f} | "
-                  f"{coef[0][1]:.2f}, {coef[1][1]:.2f} |")
-    print(f"\nmeasured in {time.perf_counter() - t_start:.0f} s. Command: python bench/mast_ceiling.py "
+    print(f"predictors of the mast's wind from the tilt, scored on t={split:.0f}-{end:.0f} s (issue 24's target "
+          "0.40 / 0.20)")
+    print("| predictor | fitted on | mast read at | 10 s RMSE | 60 s RMSE | b x, y |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for variant, (tau, quadratic) in VARIANTS.items():
+        f_in = np.column_stack([causal_lowpass(t, f_xy[:, i], tau) for i in range(2)])
+        for lag in (0.0, args.lag_s):
+            for name, (a, b) in ((f"the first {args.calibrate_s:.0f} s", (t0, split)),
+                                 ("the scored window (oracle)", (split, end))):
+                coef = predictor(t, f_in, v_ned, rots, ref.t_s, ref.wind_ned_mps, a, b, lag, quadratic)
+                r10, r60 = score(t, f_in, v_ned, rots, coef, ref, split, lag)
+                print(f"| {variant} | {name} | vehicle time {'+' if lag else ''}{lag:g} s | {r10:.2f} | {r60:.2f} | "
+                      f"{coef[0][1]:.2f}, {coef[1][1]:.2f} |")
+    print(f"\nmeasured in {time.perf_counter() - t_start:.0f} s. Command: python bench/mast_linear_predictor.py "
           f"--calibrate-s {args.calibrate_s:g} --lag-s {args.lag_s:g}")
     return 0
 
