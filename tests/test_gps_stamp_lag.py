@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from companion.experiments.real_vehicle import fly_real_vehicle
-from companion.link.ingest import GPS_LAG_FIXES, STAMP_AT_FIX_MIN_LAG_S, GpsArrivalLag
+from companion.link.ingest import GPS_LAG_FIXES, STAMP_AT_FIX_MIN_LAG_S, StampLag
 from companion.service.config import config_from_table
 from sitl_stub.mavlink_vehicle import SITL_PROFILES
 from sitl_stub.scenario import load_scenario
 
 
 def test_the_arrival_lag_is_the_median_of_the_last_fixes():
-    lag = GpsArrivalLag()
+    lag = StampLag()
     for _ in range(GPS_LAG_FIXES - 1):
         lag.add(0.1)
     assert np.isnan(lag.lag_s)

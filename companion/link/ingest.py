@@ -113,9 +113,10 @@ GPS_LAG_FIXES = 10  # fixes the first measurement takes (1-2 s at 5-10 Hz)
 STAMP_AT_FIX_MIN_LAG_S = 0.03
 
 
-class GpsArrivalLag:
-    """The lag of boot-time fixes' stamps behind the newest IMU sample at their arrival: its median over the
-    last GPS_LAG_FIXES fixes, kept up to date (``lag_s``, NaN until there are that many)."""
+class StampLag:
+    """The lag of a stream's boot-time stamps behind the newest IMU sample at their arrival: its median over
+    the last GPS_LAG_FIXES messages, kept up to date (``lag_s``, NaN until there are that many). For the GPS
+    it decides the stamp's convention; for the motors it is reported (``/health``)."""
 
     def __init__(self):
         self._recent: deque[float] = deque(maxlen=GPS_LAG_FIXES)
@@ -163,7 +164,8 @@ class Ingest:
         self.autopilot: int | None = None  # the vehicle HEARTBEAT's autopilot field
         self.set_imu_filters(imu_filter_hz, gyro_filter_hz)
         self.gps_delay_s = gps_delay_s
-        self.gps_arrival_lag = GpsArrivalLag()
+        self.gps_arrival_lag = StampLag()
+        self.motor_arrival_lag = StampLag()
         self.gps_stamp_convention = ""  # "fix" (the stamp is the fix's time) or "late" (publication, arrival), measured
         self.firmware_version: tuple[int, int, int, int] | None = None  # AUTOPILOT_VERSION: major, minor, patch, type
         self._esc_batch0: tuple[int, tuple] | None = None  # the newest ESC_STATUS of ESCs 1-4: (time, rpm)
@@ -442,7 +444,7 @@ class Ingest:
         return g0 + (g1 - g0) * ((t_s - t0) / (t1 - t0))
 
     def _gps_stamp_lag(self, lag_s: float) -> list:
-        """One boot-time fix's stamp lag behind the IMU at its arrival (GpsArrivalLag). Once measured, and
+        """One boot-time fix's stamp lag behind the IMU at its arrival (StampLag). Once measured, and
         whenever the convention it shows changes: a lag beyond STAMP_AT_FIX_MIN_LAG_S is a stamp at the fix's
         time, and a gps_delay_s (the config's, the parameters' or the profile's: a prior, not a gate) is not
         taken out of it again; the event names the measured lag (kind "gps_lag": the owner sees that the
@@ -646,6 +648,9 @@ class Ingest:
         ok, events = self._check_time("motors", t)
         if not ok:
             return []
+        imu_t = self._last_t.get("imu")
+        if imu_t is not None and abs(imu_t - t) < 5.0:
+            self.motor_arrival_lag.add(imu_t - t)
         f, M = self.motors.rotor_thrust_to_wrench(rotor_thrust_n)
         self.accepted[kind] += 1
         return events + [MotorMeasurement(t, np.empty(0) if pwm is None else pwm, float(f), np.asarray(M),

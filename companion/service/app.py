@@ -304,7 +304,7 @@ class WindService:
             self._cover_gps_age()
 
     def _cover_gps_age(self) -> None:
-        """A fix is this old when it arrives: the measured lag of its stamp (link.ingest.GpsArrivalLag, 0 until
+        """A fix is this old when it arrives: the measured lag of its stamp (link.ingest.StampLag, 0 until
         measured) plus the delay taken out of its stamp. The fusion horizon covers that with 20 ms to spare,
         or every fix would be stale; a raise is said (it applies from the estimator's next start)."""
         ing = self.ingest
@@ -407,6 +407,11 @@ class WindService:
             "timestamp": timestamp(t), "status": STATUS_NAMES.get(self.flight.status, "?"),
             "phase": self.flight.phase.phase, "profile": self.supervisor.profile.name,
             "streams": self.supervisor.health(), "gps_time_base": self.ingest.gps_time_base,
+            # each stream's stamp against the newest IMU sample at its arrival (link.ingest.StampLag), and what
+            # the GPS's says of its convention
+            "stamp_lag_s": {"gps": self.ingest.gps_arrival_lag.lag_s, "motors": self.ingest.motor_arrival_lag.lag_s},
+            "gps_stamp": {"convention": self.ingest.gps_stamp_convention or "not measured yet",
+                          "delay_s": self.ingest.gps_delay_s},
             "repeated": dict(self.ingest.repeated),
             "rejections": dict(self.ingest.rejections), "estimator": dict(est.counters) if est else {},
             "validity": self.flight.judge.health() if est and self.flight.judge else {},
