@@ -234,3 +234,16 @@ def test_the_heading_tests_advice_follows_what_it_measured():
     assert not offset.heading_ok and offset.heading_locked_cause == "offset" and "offset" in offset.reason()
     hover = fly((0.9, 0.0), (0.5, 0.0))
     assert not hover.heading_ok and hover.heading_locked_cause == "offset"
+
+
+def test_a_fix_beyond_the_99_9_percent_nis_takes_the_validity_before_any_is_gated():
+    """A filter drifting off the vehicle shows in the fixes' NIS before the gate (99.99%) rejects one: beyond
+    99.9% the wind is not vouched for, the reason said, and back 2 s after the fixes agree again."""
+    judge = WindJudge(ValidityConfig(nis_min_span_s=0.0))
+    assert judge.step(1.0, (1.0, 0.0, 0.0), 3.0, 0.0, True, True, None, 0, nis_gps=3.0)[0]
+    assert judge.gps_nis_bound == pytest.approx(16.27, abs=0.01)
+    assert not judge.step(1.1, (1.0, 0.0, 0.0), 3.0, 0.0, True, True, None, 0, nis_gps=18.0)[0]
+    assert "drifting off the vehicle" in judge.changes[-1][1]
+    for k in range(1, 60):
+        valid, _ = judge.step(1.1 + 0.05 * k, (1.0, 0.0, 0.0), 3.0, 0.0, True, True, None, 0, nis_gps=2.0)
+    assert valid

@@ -39,7 +39,9 @@ as such: a streak of gated accelerometer samples, the filter running on its mode
 
 4. **The GPS rejected.** A fix beyond the filter's gate is a filter that no longer follows the vehicle
    (its divergence reset comes after ``divergence_gps_rejections`` in a row, about a second later): the
-   wind is not vouched for from the first ``gps_rejections_max`` rejections in a row, not at the reset.
+   wind is not vouched for from the first ``gps_rejections_max`` rejections in a row, not at the reset,
+   nor while the newest fix fused had an NIS beyond ``gps_nis_probability`` (below the filter's gate: a
+   filter drifting off the vehicle shows there a fix before it gates one).
    After a reset of the filter (``filter_reset``) the judge forgets its windows: they were of another
    filter's wind.
 
@@ -62,6 +64,8 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+
+from companion.estimation.chi2 import chi2_quantile
 
 NIS_CORRELATION_S = 0.5  # s: the accelerometer innovations' correlation time taken for the window test
 HEADING_SAMPLE_S = 1.0  # s: the heading test's samples
@@ -109,6 +113,7 @@ class ValidityConfig:
     gated_streak_s: float = 1.0  # this long of samples all gated: the filter is not following the vehicle
     aided_rejected_streak_s: float = 1.0  # this long of the autopilot's velocity all gated (the aided mode)
     gps_rejections_max: int = 1  # this many fixes in a row beyond the filter's gate take the validity
+    gps_nis_probability: float = 0.999  # a fused fix's NIS beyond this quantile (3 dof) takes it too
 
 
 class WindJudge:
@@ -134,6 +139,7 @@ class WindJudge:
         self.gps_rejected = False
         self._gps_rejections = 0
         self._filter_why = ""
+        self._nis_gps = math.nan
         self._first_t: float | None = None
         self._said_not_yet = False
         self.heading_ok = True
@@ -141,6 +147,7 @@ class WindJudge:
         self.valid = False
         self.vertical_valid = False
         self.changes: list[tuple[float, str, bool]] = []  # (t_s, text, is_loss), drained by the owner
+        self.gps_nis_bound = chi2_quantile(c.gps_nis_probability, 3)
         self._reason = "the estimator has not started"
         self._passing_since: float | None = None
         self._gated_since: float | None = None
@@ -300,7 +307,7 @@ class WindJudge:
     def step(self, t_s: float, wind_ned, nis_accel: float, yaw_rad: float, filter_valid: bool,
              filter_vertical_valid: bool, aided_counts: tuple[int, int] | None = None,
              gps_rejections_in_row: int = 0, filter_why: str = "",
-             vel_ne: tuple[float, float] | None = None) -> tuple[bool, bool]:
+             vel_ne: tuple[float, float] | None = None, nis_gps: float = math.nan) -> tuple[bool, bool]:
         """One filter step: its time, wind (NED), accelerometer NIS, heading and its own flags, in the
         aided mode its counts of the autopilot's velocities (fused, gated), the fixes it has gated in a
         row, where the owner knows it why ``filter_valid`` is false, and the filter's horizontal velocity (NE,
@@ -312,7 +319,8 @@ class WindJudge:
         if aided_counts is not None:
             self._aided_check(t_s, aided_counts)
         self._gps_rejections = gps_rejections_in_row
-        self.gps_rejected = gps_rejections_in_row >= self.cfg.gps_rejections_max
+        self.gps_rejected = gps_rejections_in_row >= self.cfg.gps_rejections_max or nis_gps > self.gps_nis_bound
+        self._nis_gps = nis_gps
         passing = bool(filter_valid and self.nis_window_full and self.accel_consistent and self.heading_ok
                        and not self.gated_streak and not self.aided_rejected and not self.gps_rejected)
         if not passing:
@@ -370,8 +378,12 @@ class WindJudge:
         if not self.nis_window_full and filter_valid is not False:
             out.append(f"the accelerometer's test window does not yet span {self.cfg.nis_min_span_s:g} s")
         if self.gps_rejected:
-            out.append(f"{self._gps_rejections} GPS fix(es) in a row beyond the filter's gate: the filter no longer "
-                       "follows the vehicle")
+            if self._gps_rejections:
+                out.append(f"{self._gps_rejections} GPS fix(es) in a row beyond the filter's gate: the filter no "
+                           "longer follows the vehicle")
+            else:
+                out.append(f"the last GPS fix's NIS {self._nis_gps:.1f} is beyond {self.gps_nis_bound:.1f}: the filter "
+                           "is drifting off the vehicle")
         if self.aided_rejected:
             out.append(f"the autopilot's velocity rejected for {self.cfg.aided_rejected_streak_s:g} s or more: "
                        "the filter and the autopilot disagree on the vehicle's motion")

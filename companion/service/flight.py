@@ -186,7 +186,8 @@ class FlightEstimator:
         why = (f"the drag law's and the accelerometer offset's uncertainty make the wind's 1-sigma {sd_h:.1f} m/s "
                f"(limit {est.config.wind_valid_max_std_mps:g}): {self._model_error_advice()}") if too_wide else ""
         valid, vertical = judge.step(est.t_s, wind, est.last_nis.get("accel", math.nan), est.heading_rad(),
-                                     now[2], filter_vertical, aided, est.gps_rejections_in_row, why, (vn, ve))
+                                     now[2], filter_vertical, aided, est.gps_rejections_in_row, why, (vn, ve),
+                                     est.last_nis.get("gps", math.nan))
         if judge.changes:
             self._say_validity(judge)
         fresh = self._inputs_fresh(est)
