@@ -1,8 +1,11 @@
-"""The GPS stamp's convention measured, not assumed (issue 37, point 5): a vehicle that identifies as PX4, stamps
-GPS_RAW_INT at the fix's own time (the contract's convention, vehicle-interface.md, not PX4's publication time)
-and answers no parameter request. The profile's gps_delay_s (0.11 s, EKF2_GPS_DELAY's default) would make every
-fix 0.2 s old and stale (gps_stale 338 of 338 before); the service measures the stamp's lag behind the IMU at
-arrival, takes the stamp for the fix's time, says so with the measured lag, and fuses the fixes."""
+"""A vehicle the service knows only what a new user tells it of (issue 37): its time base measured, not assumed,
+and no wind vouched for where the model is a prior.
+
+The GPS stamp: a vehicle that identifies as PX4, stamps GPS_RAW_INT at the fix's own time (the contract's
+convention, vehicle-interface.md, not PX4's publication time) and answers no parameter request. The profile's
+gps_delay_s (0.11 s, EKF2_GPS_DELAY's default) would make every fix 0.2 s old and stale (gps_stale 338 of 338
+before); the service measures the stamp's lag behind the IMU at arrival, takes the stamp for the fix's time,
+says so with the measured lag, and fuses the fixes."""
 
 from dataclasses import replace
 
@@ -54,3 +57,24 @@ def test_a_stamp_at_the_fixs_time_is_detected_and_the_wind_is_valid_within_10_s_
     air = (run.t_s > run.takeoff_s + 15.0) & ~run.on_ground
     assert run.valid[air].mean() >= 0.8
     assert not any("vehicle parameters" in e and "read" in e and "from the vehicle's" in e for e in run.events)
+
+
+def test_with_a_config_of_vehicle_facts_only_no_wind_is_vouched_for_and_the_reason_is_said():
+    """Issue 37: the defaults on a vehicle whose drag is not the default's (the SITL's real vehicle: 0.22 kg/s of
+    linear drag against a 2 kg quad's quadratic one). Before, its wind was "valid" 100% of the time at 5.5 m/s of
+    error with 12-19% of it inside 2 sigma, and its vertical at 27 m/s; now the drag law's and the offset's
+    priors are in the sigma, no sample is valid, the vertical is never claimed, and the service says why."""
+    sc = load_scenario("real-vehicle")
+    af = sc.airframe
+    table = {"link": {"vehicle_sysid": 1},
+             "airframe": {"mass_kg": af.mass_kg, "inertia_kgm2": np.diag(af.inertia_kgm2).tolist(),
+                          "motors": {"arm_length_m": af.motors.arm_length_m, "thrust_max_n": af.motors.thrust_max_n}}}
+    run = fly_real_vehicle(0, sc, config_from_table(table, "vehicle-facts.toml"), duration_s=45.0,
+                           profile=SITL_PROFILES[("px4", "1.14")], two_way=True)
+    air = ~run.on_ground & (run.t_s > run.takeoff_s)
+    assert air.sum() > 5000 and not run.valid.any() and not run.valid_vertical.any()
+    err = np.hypot(*(run.wind_est - run.wind_true)[air][:, :2].T)
+    assert np.sqrt(np.mean(err**2)) > 2.0  # the wind is indeed wrong: refusing it is right
+    said = [e for e in run.events if "not valid yet" in e]
+    assert len(said) == 1 and "horizontal drag and the accelerometer offset not calibrated" in said[0], said
+    assert any("the vertical wind will not be claimed" in e for e in run.events)
