@@ -299,7 +299,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     lag = cal.gps_lag_lines(getattr(data, "gps_lag", None), cfg.link)
     lines += lag
     text += "".join(f"# {line.strip()}\n" for line in lag)
-    for line in lines:
+    for line in lines + cal.identified_lines(airframe):
         print(line)
     cal.write_airframe(args.out, text)
     print(f"airframe written to {args.out}: fly with `companion run --airframe {args.out}`")
@@ -323,7 +323,9 @@ def _calibrate_reference(args: argparse.Namespace, cfg) -> int:
     except (ValueError, OSError, LogError, LinAlgError, ReferenceError_) as exc:
         print(f"companion calibrate: {exc}", file=sys.stderr)
         return 2
-    for line in cr.reference_report_lines(result, data, notes, args.reference_wind):
+    from companion.analysis.calibrate import identified_lines
+
+    for line in cr.reference_report_lines(result, data, notes, args.reference_wind) + identified_lines(result.airframe):
         print(line)
     source = ", ".join(Path(p).name for p in args.logs)
     write_airframe(args.out, cr.reference_airframe_toml(result, source, args.reference_wind))

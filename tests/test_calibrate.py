@@ -81,6 +81,18 @@ def test_calibrate_recovers_delta1_drag_and_thrust_scale_within_10_percent(calib
     assert "1-sigma" in calibrated["file"].read_text()  # uncertainties go into the file
 
 
+def test_the_calibrated_file_says_what_it_identified_and_the_report_what_stays_a_prior(calibrated):
+    """[airframe.calibration] identified is what the service leans on (estimation.model_error, the vertical's
+    observability): the still-air flight identifies the thrust and the drag on every axis, not the
+    accelerometer's offset (no yaw to separate it), and the report says how to fly what is missing."""
+    af = calibrated["airframe"]
+    assert {"thrust", "drag_xy", "drag_z"} <= af.identified and "accel_offset" not in af.identified
+    assert "[airframe.calibration]" in calibrated["file"].read_text()
+    out = calibrated["stdout"]
+    assert "identified on this vehicle: thrust, drag_z, drag_xy" in out
+    assert "still priors: accel_offset (yaw through 360 deg in a hover)" in out
+
+
 def test_service_with_the_calibrated_airframe_is_within_10_percent_of_the_true_one_on_case3(calibrated):
     tmp = calibrated["tmp"]
     true_cfg = SENSORS + "[airframe.disturbance]\nforce_ned_n = [0.5, 0.8, -1.0]\n" + EXACT_CALIBRATION_TOML

@@ -513,5 +513,29 @@ def report_lines(result: IdentificationResult, data: FlightData) -> list[str]:
     return out
 
 
+# how to fly what a calibration left a prior (issue 37: the service vouches for no wind that rests on a prior)
+HOW_TO_IDENTIFY = {"thrust": "hover and climb for a minute (the thrust scale)",
+                   "drag_z": "climb and descend at 1-3 m/s",
+                   "drag_xy": "fly legs at two speeds, turning",
+                   "accel_offset": "yaw through 360 deg in a hover"}
+
+
+def identified_lines(af: Airframe) -> list[str]:
+    """What the calibrated airframe vouches for, what stays a prior and how to fly it, and what that means for
+    the wind the service will call valid (estimation.model_error, service.config.vertical_observability)."""
+    done = [p for p in CALIBRATED_PARTS if p in af.identified]
+    left = [p for p in CALIBRATED_PARTS if p not in af.identified]
+    out = [f"identified on this vehicle: {', '.join(done) or 'nothing'}"]
+    if left:
+        out.append("still priors: " + "; ".join(f"{p} ({HOW_TO_IDENTIFY[p]})" for p in left))
+    if "drag_xy" not in af.identified or "accel_offset" not in af.identified:
+        out.append("  the horizontal wind's sigma carries the priors' uncertainty: expect no valid wind where it "
+                   "exceeds 1.5 m/s")
+    if not {"thrust", "drag_z"} <= af.identified:
+        out.append("  the vertical wind will not be claimed (it needs the thrust and the vertical drag identified, "
+                   "and the thrust from the ESC speeds)")
+    return out
+
+
 def write_airframe(path: str | Path, text: str) -> None:
     Path(path).write_text(text)

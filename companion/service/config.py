@@ -117,6 +117,10 @@ pwm_max_us = 2000.0
 [airframe.disturbance]
 force_ned_n = [0.0, 0.0, 0.0]
 torque_body_nm = [0.0, 0.0, 0.0]
+
+[airframe.calibration]             # written by companion calibrate: what it identified on this vehicle
+identified = []                    # of "thrust", "drag_z", "drag_xy", "accel_offset"; the rest are priors, and the
+                                   # wind's sigma carries their uncertainty (no valid wind until it is under 1.5)
 """
 
 
