@@ -36,6 +36,7 @@ from companion.estimation.identification_wind import (
     fit_blocks,
     runs,
 )
+from companion.estimation.model_error import horizontal_priors
 from companion.estimation.nav_models import NavNoise
 from companion.link.dialect import ESC_TELEMETRY_MESSAGES, message_id
 from companion.link.ingest import IMU_MESSAGES, Ingest
@@ -528,7 +529,7 @@ def identified_lines(af: Airframe) -> list[str]:
     out = [f"identified on this vehicle: {', '.join(done) or 'nothing'}"]
     if left:
         out.append("still priors: " + "; ".join(f"{p} ({HOW_TO_IDENTIFY[p]})" for p in left))
-    if "drag_xy" not in af.identified or "accel_offset" not in af.identified:
+    if horizontal_priors(af):
         out.append("  the horizontal wind's sigma carries the priors' uncertainty: expect no valid wind where it "
                    "exceeds 1.5 m/s")
     if not {"thrust", "drag_z"} <= af.identified:

@@ -31,7 +31,7 @@ thrust and the vertical drag (service.config.vertical_observability).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 # A drag law from defaults or another airframe (no calibration of this vehicle): a factor of two either way is
 # common (the SITL's real vehicle against the default airframe: 4 times the force at 4 m/s). 1-sigma, relative.
@@ -44,6 +44,13 @@ DRAG_CALIBRATED_REL_STD = 0.2
 ACCEL_OFFSET_PRIOR_STD_MPS2 = 0.3
 ACCEL_OFFSET_CALIBRATED_STD_MPS2 = 0.05  # a calibration's typical 1-sigma of the offset (companion calibrate)
 MIN_DRAG_SLOPE_NPMPS = 1e-3  # F'(s) at least this (N per m/s): a vehicle with no drag at all has no wind
+HORIZONTAL_PARTS = ("drag_xy", "accel_offset")  # the calibrated parts (model.airframe) these two terms rest on
+
+
+def horizontal_priors(airframe) -> list[str]:
+    """The parts of HORIZONTAL_PARTS no calibration identified on this vehicle: the priors the wind's sigma
+    carries at their prior's uncertainty."""
+    return [p for p in HORIZONTAL_PARTS if p not in airframe.identified]
 
 
 @dataclass(frozen=True)
@@ -55,6 +62,10 @@ class ModelErrorSigma:
     half_rho_cd: float  # 1/2 rho C_d of body x, N per (m/s)^2
     drag_rel_std: float  # u
     accel_offset_std_mps2: float  # sigma_b (0 where the filter estimates the offset)
+    _drag_growth: float = field(init=False, repr=False, compare=False)  # exp(u), once: widen() runs at 200 Hz
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_drag_growth", math.exp(self.drag_rel_std))
 
     @classmethod
     def of_airframe(cls, airframe, accel_bias_estimated: bool = False) -> ModelErrorSigma:
@@ -83,7 +94,7 @@ class ModelErrorSigma:
         """(sigma_drag along the airspeed, sigma_offset per axis), m/s, at the filter's horizontal airspeed."""
         s = airspeed_mps
         force = self.k_lin_kgps * s + self.half_rho_cd * s * s
-        grow = math.exp(self.drag_rel_std)
+        grow = self._drag_growth
         sd_drag = 0.5 * (abs(s - self._airspeed_of_force(force / grow))
                          + abs(s - self._airspeed_of_force(force * grow)))
         dforce = self.mass_kg * self.accel_offset_std_mps2

@@ -16,7 +16,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.estimation.model_error import ModelErrorSigma  # noqa: E402
+from companion.estimation.model_error import ModelErrorSigma, horizontal_priors  # noqa: E402
 from companion.estimation.ukf import WindUKF, fix_slope  # noqa: E402
 from companion.estimation.validity import ValidityConfig, WindJudge  # noqa: E402
 from companion.model import so3  # noqa: E402
@@ -216,9 +216,8 @@ class FlightEstimator:
 
     def _model_error_advice(self) -> str:
         """What would narrow the model's error: the calibration of what is a prior."""
-        cal = self.cfg.airframe.identified
-        missing = [name for part, name in (("drag_xy", "the horizontal drag"), ("accel_offset", "the accelerometer "
-                                           "offset")) if part not in cal]
+        names = {"drag_xy": "the horizontal drag", "accel_offset": "the accelerometer offset"}
+        missing = [names[p] for p in horizontal_priors(self.cfg.airframe)]
         if missing:
             return f"{' and '.join(missing)} not calibrated on this vehicle (companion calibrate)"
         return "at this airspeed even the calibrated drag law leaves that much"
