@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from companion.experiments.real_vehicle import fly_real_vehicle
-from companion.link.ingest import GPS_LAG_FIXES, STAMP_AT_FIX_MIN_LAG_S, StampLag
+from companion.link.ingest import STAMP_AT_FIX_MIN_LAG_S, STAMP_LAG_SAMPLES, StampLag
 from companion.service.config import config_from_table
 from sitl_stub.mavlink_vehicle import SITL_PROFILES
 from sitl_stub.scenario import load_scenario
@@ -21,12 +21,12 @@ from sitl_stub.scenario import load_scenario
 
 def test_the_arrival_lag_is_the_median_of_the_last_fixes():
     lag = StampLag()
-    for _ in range(GPS_LAG_FIXES - 1):
+    for _ in range(STAMP_LAG_SAMPLES - 1):
         lag.add(0.1)
     assert np.isnan(lag.lag_s)
     lag.add(5.0)  # one fix held up on the link does not move the median
     assert lag.lag_s == pytest.approx(0.1)
-    for _ in range(GPS_LAG_FIXES):
+    for _ in range(STAMP_LAG_SAMPLES):
         lag.add(0.002)
     assert lag.lag_s == pytest.approx(0.002) and lag.lag_s < STAMP_AT_FIX_MIN_LAG_S
 

@@ -109,27 +109,23 @@ def _lowpass_lag_s(cutoff_hz: float) -> float:
 # milliseconds of the IMU of that moment; one that arrives later than STAMP_AT_FIX_MIN_LAG_S after it is the
 # fix's own time (the contract's convention, vehicle-interface.md), its receiver latency already in it, so a
 # gps_delay_s taken out of it again would make every fix that much older than it is.
-GPS_LAG_FIXES = 10  # fixes the first measurement takes (1-2 s at 5-10 Hz)
+STAMP_LAG_SAMPLES = 10  # messages a measurement takes (a GPS's: 1-2 s at 5-10 Hz)
 STAMP_AT_FIX_MIN_LAG_S = 0.03
 
 
 class StampLag:
     """The lag of a stream's boot-time stamps behind the newest IMU sample at their arrival: its median over
-    the last GPS_LAG_FIXES messages, kept up to date (``lag_s``, NaN until there are that many). For the GPS
+    the last STAMP_LAG_SAMPLES messages, kept up to date (``lag_s``, NaN until there are that many). For the GPS
     it decides the stamp's convention; for the motors it is reported (``/health``)."""
 
     def __init__(self):
-        self._recent: deque[float] = deque(maxlen=GPS_LAG_FIXES)
+        self._recent: deque[float] = deque(maxlen=STAMP_LAG_SAMPLES)
         self.lag_s = math.nan
 
     def add(self, lag_s: float) -> None:
         self._recent.append(lag_s)
-        if len(self._recent) == GPS_LAG_FIXES:
+        if len(self._recent) == STAMP_LAG_SAMPLES:
             self.lag_s = float(np.median(self._recent))
-
-    def clear(self) -> None:
-        self._recent.clear()
-        self.lag_s = math.nan
 
 
 class Ingest:
@@ -443,6 +439,12 @@ class Ingest:
             return gyro  # a gap: nothing to interpolate over
         return g0 + (g1 - g0) * ((t_s - t0) / (t1 - t0))
 
+    def _lag_behind_imu(self, stamp_s: float) -> float | None:
+        """How far a boot-time stamp is behind the newest IMU sample as it arrives (None before an IMU sample,
+        or across a clock jump, which the time checks handle)."""
+        imu_t = self._last_t.get("imu")
+        return imu_t - stamp_s if imu_t is not None and abs(imu_t - stamp_s) < 5.0 else None
+
     def _gps_stamp_lag(self, lag_s: float) -> list:
         """One boot-time fix's stamp lag behind the IMU at its arrival (StampLag). Once measured, and
         whenever the convention it shows changes: a lag beyond STAMP_AT_FIX_MIN_LAG_S is a stamp at the fix's
@@ -460,13 +462,13 @@ class Ingest:
         self.gps_stamp_convention = convention
         if convention == "fix":
             text = (f"GPS_RAW_INT's stamp is {lag * 1e3:.0f} ms older than the newest IMU sample when it arrives "
-                    f"(median of {GPS_LAG_FIXES} fixes): the stamp is the fix's own time")
+                    f"(median of {STAMP_LAG_SAMPLES} fixes): the stamp is the fix's own time")
             if self.gps_delay_s > 0.0:
                 text += f", so gps_delay_s {self.gps_delay_s:g} s is not taken out of it again (now 0)"
                 self.gps_delay_s = 0.0
         else:
             text = (f"GPS_RAW_INT's stamp is {lag * 1e3:+.0f} ms from the newest IMU sample when it arrives "
-                    f"(median of {GPS_LAG_FIXES} fixes): stamped at its publication or arrival, the receiver's "
+                    f"(median of {STAMP_LAG_SAMPLES} fixes): stamped at its publication or arrival, the receiver's "
                     f"latency taken as gps_delay_s = {self.gps_delay_s:g} s")
         return [VehicleEvent("gps_lag", text)]
 
@@ -509,9 +511,9 @@ class Ingest:
                 self.gps_time_base = "boot"
                 events.append(VehicleEvent("gps_time", "GPS fixes stamped in boot time again"))
             stamp_s = time_us * 1e-6
-            imu_t = self._last_t.get("imu")
-            if imu_t is not None and abs(imu_t - stamp_s) < 5.0:  # (a clock jump is the time checks')
-                events += self._gps_stamp_lag(imu_t - stamp_s)
+            lag = self._lag_behind_imu(stamp_s)
+            if lag is not None:
+                events += self._gps_stamp_lag(lag)
             return stamp_s - self.gps_delay_s, events
         if self.gps_time_base != "utc":
             self.gps_time_base = "utc"
@@ -648,9 +650,9 @@ class Ingest:
         ok, events = self._check_time("motors", t)
         if not ok:
             return []
-        imu_t = self._last_t.get("imu")
-        if imu_t is not None and abs(imu_t - t) < 5.0:
-            self.motor_arrival_lag.add(imu_t - t)
+        lag = self._lag_behind_imu(t)
+        if lag is not None:
+            self.motor_arrival_lag.add(lag)
         f, M = self.motors.rotor_thrust_to_wrench(rotor_thrust_n)
         self.accepted[kind] += 1
         return events + [MotorMeasurement(t, np.empty(0) if pwm is None else pwm, float(f), np.asarray(M),
