@@ -44,12 +44,12 @@ def main() -> int:
     args = ap.parse_args()
     sys.path.insert(0, os.path.abspath(args.root))
     os.environ.setdefault("MAVLINK20", "1")
-    from companion.experiments.real_vehicle import _Loopback, fly_real_vehicle
+    from companion.experiments.real_vehicle import Loopback, fly_real_vehicle
     from sitl_stub.mavlink_vehicle import AutopilotProfile, SitlVehicle
     from sitl_stub.scenario import load_scenario
 
     sc = load_scenario("real-vehicle")
-    link = _Loopback(1)
+    link = Loopback(1)
     vehicle = SitlVehicle(sc, 0, link, sysid=1, profile=AutopilotProfile())
 
     def step():

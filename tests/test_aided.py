@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion.estimation.nav_models import NavNoise  # noqa: E402
 from companion.estimation.ukf import UkfConfig, WindUKF  # noqa: E402
-from companion.experiments.real_vehicle import _Loopback  # noqa: E402
+from companion.experiments.real_vehicle import Loopback  # noqa: E402
 from companion.link.ingest import FrameParser, Ingest  # noqa: E402
 from companion.model.measurements import GpsMeasurement, ImuMeasurement, VelocityMeasurement  # noqa: E402
 from companion.model.motors import MotorModel  # noqa: E402
@@ -63,7 +63,7 @@ def test_the_velocity_is_requested_only_in_the_aided_mode():
 
 
 def test_the_sitl_vehicle_streams_its_own_velocity():
-    link = _Loopback(1)
+    link = Loopback(1)
     vehicle = SitlVehicle(load_scenario("case3"), 0, link)
     parser = FrameParser()
     got = []
@@ -158,7 +158,7 @@ def test_the_sitl_vehicles_navigation_state_is_the_truth_plus_its_gauss_markov_e
     from companion.model import so3
 
     scenario = load_scenario("case3")
-    vehicle = SitlVehicle(scenario, 4, _Loopback(1))
+    vehicle = SitlVehicle(scenario, 4, Loopback(1))
     rng = np.random.default_rng([4, 0x5A7E])
     e = scenario.nav_error
     phi = np.exp(-vehicle.sim.dt / e.tau_s)

@@ -12,7 +12,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from companion import config_tables as ct  # noqa: E402
-from companion.experiments.real_vehicle import _Loopback, error_sums, fly_real_vehicle  # noqa: E402
+from companion.experiments.real_vehicle import Loopback, error_sums, fly_real_vehicle  # noqa: E402
 from companion.link.ingest import FrameParser  # noqa: E402
 from sitl_stub.mavlink_vehicle import SitlVehicle  # noqa: E402
 from sitl_stub.scenario import load_scenario, scenario_from_table  # noqa: E402
@@ -147,7 +147,7 @@ def test_the_sitl_vehicle_says_when_it_is_armed_and_in_the_air():
     """HEARTBEAT's armed flag follows the arming; EXTENDED_SYS_STATE says ON_GROUND, then IN_AIR after the
     take-off (at once, not at the next 1 s period). A SITL that starts in the air has no land detector."""
     sc = load_scenario("real-vehicle")
-    link = _Loopback(1)
+    link = Loopback(1)
     frames = _frames(SitlVehicle(sc, 0, link), link, 12.0)
     beats = [(t, bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)) for t, m in frames
              if m.get_type() == "HEARTBEAT"]
@@ -156,7 +156,7 @@ def test_the_sitl_vehicle_says_when_it_is_armed_and_in_the_air():
     first_air = next(t for t, s in states if s == MAV_LANDED_STATE_IN_AIR)
     assert all(s == MAV_LANDED_STATE_ON_GROUND for t, s in states if t < first_air)
     assert sc.trajectory.takeoff_s < first_air < sc.trajectory.takeoff_s + 0.5
-    link = _Loopback(1)
+    link = Loopback(1)
     assert not any(m.get_type() == "EXTENDED_SYS_STATE" for _, m in _frames(
         SitlVehicle(load_scenario("case3"), 0, link), link, 2.0))
 

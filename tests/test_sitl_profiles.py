@@ -5,15 +5,14 @@ octocopter, each against PX4 1.14 with PWM (the contract) on the same airframe, 
 stream supervisor runs on the vehicle's clock, so the test does not depend on the load."""
 
 import os
-from collections import deque
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from companion.experiments.real_vehicle import Loopback, ServiceEnd  # noqa: E402
 from companion.model.motors import symmetric_frame  # noqa: E402
 from companion.service.app import WindService  # noqa: E402
 from companion.service.config import ServiceConfig  # noqa: E402
@@ -21,34 +20,6 @@ from sitl_stub.mavlink_vehicle import ARDUPILOT_ACCEL_BIAS_MPS2, SITL_PROFILES, 
 from sitl_stub.scenario import load_scenario  # noqa: E402
 
 FLIGHT_S = 30.0
-
-
-class VehicleEnd:
-    """The SITL's side: what it writes is collected; what the service sent waits in ``inbox``."""
-
-    def __init__(self):
-        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-        self.out: list[bytes] = []
-        self.inbox: deque = deque()
-
-    def write(self, data):
-        self.out.append(bytes(data))
-
-    def recv_match(self, blocking=False):
-        return self.inbox.popleft() if self.inbox else None
-
-
-class ServiceEnd:
-    """The service's side: what it sends is parsed into the vehicle's inbox."""
-
-    url = "loopback"
-
-    def __init__(self, vehicle_end):
-        self.parser = mavlink.MAVLink(None)
-        self.vehicle_end = vehicle_end
-
-    def send(self, data):
-        self.vehicle_end.inbox.extend(self.parser.parse_buffer(bytes(data)) or [])
 
 
 def scenario(rotors=4, thrust_loss_per_s=0.0, thrust_coeff_n_s2=0.0):
@@ -91,7 +62,7 @@ def fly(tmp_path, autopilot, firmware, rotors=4, outputs=None, params=None, gps_
         cfg = replace(cfg, estimator=replace(cfg.estimator, estimate_accel_bias="auto"))
     if estimator:
         cfg = replace(cfg, estimator=replace(cfg.estimator, **estimator))
-    end = VehicleEnd()
+    end = Loopback(1)
     profile = SITL_PROFILES[(autopilot, firmware)]
     if outputs:
         profile = replace(profile, motor_encoding=outputs)

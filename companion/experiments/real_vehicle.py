@@ -40,9 +40,9 @@ SCENARIO = "real-vehicle"
 SETTLE_IN_AIR_S = 15.0  # the valid share is counted from this long after take-off (issue 14)
 
 
-class _Loopback:
+class Loopback:
     """What SitlVehicle needs of a pymavlink connection: an encoder, ``write`` (the frames are collected
-    here) and ``recv_match`` (what the service sent, where a _ServiceEnd carries it here; else nothing comes
+    here) and ``recv_match`` (what the service sent, where a ServiceEnd carries it here; else nothing comes
     back and the streams stay at the vehicle's defaults)."""
 
     def __init__(self, sysid: int):
@@ -57,13 +57,13 @@ class _Loopback:
         return self.inbox.popleft() if self.inbox else None
 
 
-class _ServiceEnd:
+class ServiceEnd:
     """The service's side of a two-way loopback: what it sends is parsed into the vehicle's inbox (its
     stream requests, parameter reads and COMMAND_LONGs are answered, as an autopilot answers them)."""
 
     url = "loopback"
 
-    def __init__(self, vehicle_end: _Loopback):
+    def __init__(self, vehicle_end: Loopback):
         self.parser = mavlink.MAVLink(None)
         self.vehicle_end = vehicle_end
 
@@ -117,7 +117,7 @@ def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: Se
     sc = scenario or load_scenario(SCENARIO)
     cfg = config or px4_config()
     sysid = cfg.link.vehicle_sysid or 1  # 0: the service learns it, and the vehicle is system 1
-    link = _Loopback(sysid)
+    link = Loopback(sysid)
     vehicle = SitlVehicle(sc, seed, link, sysid=sysid, profile=profile or AutopilotProfile())
     sim = vehicle.sim
     dt = sim.dt
@@ -132,7 +132,7 @@ def fly_real_vehicle(seed: int = 0, scenario: Scenario | None = None, config: Se
         service = WindService(cfg, log_file=log_path or os.path.join(tmp, "real-vehicle.mcap"),
                               clock_ns=lambda: clock[0])
         if two_way:
-            service.outputs.links = [_ServiceEnd(link)]
+            service.outputs.links = [ServiceEnd(link)]
             service.supervisor._clock = lambda: sim.t_s  # its wall clock is the vehicle's here
         quiet = contextlib.redirect_stderr(io.StringIO()) if quiet_events else contextlib.nullcontext()
         with quiet:  # the service prints every event; a Monte Carlo run would print hundreds
