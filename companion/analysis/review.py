@@ -146,7 +146,7 @@ def truth_figures(log: FlightLog, truth: dict, skip_s: float = 1.0) -> dict:
             "rmse_valid": rmse_valid, "coverage_2sigma_valid": cover_valid,
             "mean_error": err.mean(axis=0).tolist(), "nees_mean": float(nees.mean()),
             "nees_band_95": [chi2_quantile(0.025, 3), chi2_quantile(0.975, 3)],
-            "coverage_2sigma": np.mean(np.abs(err) <= 2 * sd, axis=0).tolist(),
+            "coverage_2sigma": np.mean(hit, axis=0).tolist(),
             "_t": log.wind_t[keep], "_err": err, "_sd": sd, "_truth_wind": truth["wind"][idx[keep]]}
 
 
